@@ -1,0 +1,3 @@
+from lmsim_zenoh.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,140 @@
+"""Scenario configuration: dataclasses loaded from TOML files in configs/.
+
+A scenario file has the sections [world], [vehicle], [sensor], [noise] and
+[run]; every key is optional and falls back to the reference's defaults.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from lmsim_zenoh.motion import Constraints
+from lmsim_zenoh.sensing import SensorLimits
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = PROJECT_ROOT / "configs"
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is wrong; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class NoiseProfile:
+    """Standard deviations of the process noise (per step) and the sensor noise."""
+
+    sigma_fwd: float = 0.01
+    sigma_ang: float = 0.001
+    sigma_range: float = 0.01
+    sigma_bearing: float = 0.01
+
+
+NOISE_PROFILES: MappingProxyType[str, NoiseProfile] = MappingProxyType({
+    "low": NoiseProfile(0.01, 0.001, 0.01, 0.01),
+    "high": NoiseProfile(0.03, 0.005, 0.1, 0.05),
+})
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    kind: str = "random"  # random | grid | demo | csv
+    num_landmarks: int = 20
+    bound: float = 10.0
+    min_sep: float = 0.05
+    grid_step: float = 4.0
+    csv: str | None = None
+    occ_map: str | None = None  # image file for the occupancy grid (issue: grids)
+    occ_map_size: int = 150
+    occ_map_balloon_amt: int = 2
+    occ_threshold: int = 200
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    world: WorldConfig = field(default_factory=WorldConfig)
+    constraints: Constraints = field(default_factory=Constraints)
+    sensor: SensorLimits = field(default_factory=SensorLimits)
+    noise: NoiseProfile = field(default_factory=lambda: NOISE_PROFILES["low"])
+    dt: float = 0.05
+    init_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    hide_ids: bool = False
+    seed: int = 0
+
+
+def _build(cls, data: dict[str, Any], section: str):
+    names = {f.name: f for f in fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ConfigError(f"[{section}]: unknown key(s) {', '.join(sorted(unknown))}")
+    out = {}
+    for k, v in data.items():
+        default = getattr(cls(), k)
+        if isinstance(default, bool) and not isinstance(v, bool):
+            raise ConfigError(f"[{section}] {k}: expected true/false, got {v!r}")
+        if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if isinstance(default, (int, float)) and not isinstance(default, bool) and not isinstance(v, (int, float)):
+            raise ConfigError(f"[{section}] {k}: expected a number, got {v!r}")
+        out[k] = v
+    return cls(**out)
+
+
+def resolve_path(p: str | Path, base: Path | None = None) -> Path:
+    """Find a file: as given, then relative to ``base`` (the file that names it), then under configs/."""
+    p = Path(p).expanduser()
+    candidates = [p]
+    if not p.is_absolute():
+        if base is not None:
+            candidates.append(base / p)
+        candidates += [CONFIG_DIR / p, PROJECT_ROOT / p]
+    for c in candidates:
+        if c.exists():
+            return c.resolve()
+    raise ConfigError(f"file not found: {p}")
+
+
+def load_sim_config(path: str | Path | None = None, noise: str | None = None, seed: int | None = None,
+                    hide_ids: bool | None = None) -> SimConfig:
+    """Load a scenario TOML (default configs/scenarios/default.toml) and apply command-line overrides."""
+    path = resolve_path(path or "scenarios/default.toml")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    known = {"world", "vehicle", "sensor", "noise", "run"}
+    if set(data) - known:
+        raise ConfigError(f"{path}: unknown section(s) {', '.join(sorted(set(data) - known))}")
+    world = _build(WorldConfig, dict(data.get("world", {})), "world")
+    for key in ("csv", "occ_map"):
+        if getattr(world, key):
+            world = replace(world, **{key: str(resolve_path(getattr(world, key), path.parent))})
+    constraints = _build(Constraints, dict(data.get("vehicle", {})), "vehicle")
+    sensor = _build(SensorLimits, dict(data.get("sensor", {})), "sensor")
+    ndata = dict(data.get("noise", {}))
+    profile = noise or ndata.pop("profile", "low")
+    if profile not in NOISE_PROFILES:
+        raise ConfigError(f"unknown noise profile {profile!r} (choose from {', '.join(NOISE_PROFILES)})")
+    if noise:
+        ndata = {}
+    _build(NoiseProfile, ndata, "noise")  # validates the keys and types
+    noise_cfg = replace(NOISE_PROFILES[profile], **{k: float(v) for k, v in ndata.items()})
+    run = dict(data.get("run", {}))
+    init_pose = tuple(float(v) for v in run.pop("init_pose", (0.0, 0.0, 0.0)))
+    if len(init_pose) != 3:
+        raise ConfigError("[run] init_pose must be [x, y, yaw]")
+    cfg = SimConfig(world=world, constraints=constraints, sensor=sensor, noise=noise_cfg,
+                    dt=float(run.pop("dt", 0.05)), init_pose=init_pose,
+                    hide_ids=bool(run.pop("hide_ids", False)), seed=int(run.pop("seed", 0)))
+    if run:
+        raise ConfigError(f"[run]: unknown key(s) {', '.join(sorted(run))}")
+    if seed is not None:
+        cfg = replace(cfg, seed=seed)
+    if hide_ids is not None:
+        cfg = replace(cfg, hide_ids=hide_ids)
+    if cfg.dt <= 0:
+        raise ConfigError("[run] dt must be positive")
+    return cfg

@@ -1,0 +1,46 @@
+"""Vehicle motion model: unicycle odometry, one command per step.
+
+A command u = (d, dtheta) moves the vehicle ``d`` metres along its current
+heading, then turns it by ``dtheta``:
+
+    x' = x + d cos(theta)
+    y' = y + d sin(theta)
+    theta' = wrap(theta + dtheta)
+
+The simulator clips each command to the constraints, then adds Gaussian
+process noise v ~ N(0, diag(sigma_fwd^2, sigma_ang^2)) to obtain the true motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lmsim_zenoh.geometry import wrap
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """Per-step command limits: fwd in [0, d_max], ang in [-th_max, th_max]."""
+
+    d_max: float = 0.1
+    th_max: float = 0.0546
+
+    def clip(self, fwd: float, ang: float) -> tuple[float, float]:
+        return (float(min(max(fwd, 0.0), self.d_max)), float(min(max(ang, -self.th_max), self.th_max)))
+
+
+def move(pose: np.ndarray, fwd: float, ang: float) -> np.ndarray:
+    """Apply one odometry step to ``pose`` = [x, y, theta]; returns a new array."""
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+    return np.array([x + fwd * np.cos(th), y + fwd * np.sin(th), wrap(th + ang)])
+
+
+def jacobians(pose: np.ndarray, fwd: float) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of :func:`move` w.r.t. the pose (F, 3x3) and the command (G, 3x2)."""
+    th = float(pose[2])
+    c, s = np.cos(th), np.sin(th)
+    F = np.array([[1.0, 0.0, -fwd * s], [0.0, 1.0, fwd * c], [0.0, 0.0, 1.0]])
+    G = np.array([[c, 0.0], [s, 0.0], [0.0, 1.0]])
+    return F, G

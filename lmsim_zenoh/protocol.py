@@ -1,0 +1,483 @@
+"""Wire protocol v1: one message dataclass and one decoder per key.
+
+Payloads are msgpack maps carrying ``"v": 1``. The JSON Schemas in ``schemas/``
+are the contract for filters written in other languages; this module is the
+Python side of it. Every decoder validates types, lengths and finiteness and
+raises :class:`DecodeError` with a reason, so a node can drop bad input with
+its state untouched.
+
+Keys are relative (``sim/meas``); :func:`namespaced` puts them under a namespace.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any
+
+import msgpack
+import numpy as np
+
+VERSION = 1
+MAX_ITEMS = 100_000  # longest array any payload may carry (landmarks, detections, path points)
+MAX_GRID_CELLS = 4096 * 4096
+
+# Relative keys of the protocol.
+CMD = "sim/cmd"
+MEAS = "sim/meas"
+TRUTH_POSE = "sim/truth/pose"
+TRUTH_LANDMARKS = "sim/truth/landmarks"
+TRUTH_INIT = "sim/truth/init"
+GRID = "sim/grid"
+FILTER_STATE = "filter/state"  # + "/<name>"
+PLAN_GOAL = "plan/goal"
+PLAN_PATH = "plan/path"
+NODES = "lmsim/nodes"  # liveliness tokens: lmsim/nodes/<name>/<host>/<pid>
+
+
+class DecodeError(ValueError):
+    """A payload does not follow the protocol; ``str(e)`` is the reason."""
+
+
+def namespaced(namespace: str, key: str) -> str:
+    ns = namespace.strip("/")
+    return f"{ns}/{key}" if ns else key
+
+
+# --------------------------------------------------------------------------- validation helpers
+
+def _unpack(payload: bytes) -> dict:
+    try:
+        d = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=MAX_GRID_CELLS * 2,
+                            max_array_len=MAX_ITEMS * 4, max_map_len=64, max_str_len=1 << 16)
+    except Exception as e:  # msgpack raises many types; all mean "not a valid payload"
+        raise DecodeError(f"not msgpack: {type(e).__name__}: {e}"[:200]) from None
+    if not isinstance(d, dict):
+        raise DecodeError(f"payload is a {type(d).__name__}, expected a map")
+    v = d.get("v")
+    if v != VERSION:
+        raise DecodeError(f"unsupported protocol version {v!r} (expected {VERSION})")
+    return d
+
+
+def _req(d: dict, k: str) -> Any:
+    if k not in d:
+        raise DecodeError(f"missing field {k!r}")
+    return d[k]
+
+
+def _int(d: dict, k: str, lo: int | None = 0, default: Any = ...) -> int:
+    if default is not ... and k not in d:
+        return default
+    x = _req(d, k)
+    if isinstance(x, bool) or not isinstance(x, int):
+        raise DecodeError(f"{k!r} must be an integer, got {type(x).__name__}")
+    if lo is not None and x < lo:
+        raise DecodeError(f"{k!r} must be >= {lo}, got {x}")
+    return x
+
+
+def _num(d: dict, k: str, default: Any = ...) -> float:
+    if default is not ... and k not in d:
+        return default
+    return _finite(_req(d, k), k)
+
+
+def _finite(x: Any, what: str) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise DecodeError(f"{what!r} must be a number, got {type(x).__name__}")
+    x = float(x)
+    if not math.isfinite(x):
+        raise DecodeError(f"{what!r} must be finite, got {x}")
+    return x
+
+
+def _str(d: dict, k: str) -> str:
+    x = _req(d, k)
+    if not isinstance(x, str) or not x:
+        raise DecodeError(f"{k!r} must be a non-empty string")
+    return x
+
+
+def _floats(x: Any, what: str, n: int | None = None) -> np.ndarray:
+    """A flat list of finite numbers (optionally of length n)."""
+    if not isinstance(x, (list, tuple)):
+        raise DecodeError(f"{what!r} must be an array, got {type(x).__name__}")
+    if len(x) > MAX_ITEMS:
+        raise DecodeError(f"{what!r} has {len(x)} items (max {MAX_ITEMS})")
+    if n is not None and len(x) != n:
+        raise DecodeError(f"{what!r} must have {n} items, got {len(x)}")
+    if any(isinstance(e, bool) or not isinstance(e, (int, float)) for e in x):
+        raise DecodeError(f"{what!r} must contain only numbers")
+    a = np.array(x, dtype=float)
+    if not np.all(np.isfinite(a)):
+        raise DecodeError(f"{what!r} contains a non-finite value")
+    return a
+
+
+def _ints(x: Any, what: str, lo: int = -1) -> np.ndarray:
+    if not isinstance(x, (list, tuple)):
+        raise DecodeError(f"{what!r} must be an array, got {type(x).__name__}")
+    if len(x) > MAX_ITEMS:
+        raise DecodeError(f"{what!r} has {len(x)} items (max {MAX_ITEMS})")
+    if any(isinstance(e, bool) or not isinstance(e, int) for e in x):
+        raise DecodeError(f"{what!r} must contain only integers")
+    a = np.array(x, dtype=np.int64)
+    if a.size and (a.min() < lo or a.max() >= 2**53):
+        raise DecodeError(f"{what!r} has an id out of range [{lo}, 2^53)")
+    return a
+
+
+def _rows(x: Any, what: str, width: int) -> np.ndarray:
+    """A list of fixed-width rows of finite numbers -> (n, width) array."""
+    if not isinstance(x, (list, tuple)):
+        raise DecodeError(f"{what!r} must be an array, got {type(x).__name__}")
+    if len(x) > MAX_ITEMS:
+        raise DecodeError(f"{what!r} has {len(x)} items (max {MAX_ITEMS})")
+    for r in x:
+        if not isinstance(r, (list, tuple)) or len(r) != width:
+            raise DecodeError(f"{what!r} must be a list of {width}-element arrays")
+    flat = [e for r in x for e in r]
+    return _floats(flat, what).reshape(-1, width) if x else np.zeros((0, width))
+
+
+def _pose(x: Any, what: str = "pose") -> np.ndarray:
+    p = _floats(x, what, 3)
+    if not -math.pi - 1e-9 <= p[2] <= math.pi + 1e-9:
+        raise DecodeError(f"{what!r} yaw {p[2]} outside [-pi, pi]")
+    return p
+
+
+def _same_len(**arrays: np.ndarray) -> None:
+    lens = {k: len(v) for k, v in arrays.items()}
+    if len(set(lens.values())) > 1:
+        raise DecodeError("length mismatch: " + ", ".join(f"{k}={n}" for k, n in lens.items()))
+
+
+def _pack(d: dict) -> bytes:
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def _fl(a) -> list:
+    return np.asarray(a, dtype=float).tolist()
+
+
+# --------------------------------------------------------------------------- messages
+
+@dataclass(frozen=True)
+class Cmd:
+    """``sim/cmd``: commanded motion for one step (metres, radians)."""
+
+    fwd: float
+    ang: float
+    step: int | None = None
+
+    def to_wire(self) -> dict:
+        d = {"v": VERSION, "fwd": float(self.fwd), "ang": float(self.ang)}
+        if self.step is not None:
+            d["step"] = int(self.step)
+        return d
+
+    @classmethod
+    def from_wire(cls, d: dict) -> Cmd:
+        return cls(_num(d, "fwd"), _num(d, "ang"), _int(d, "step", default=None))
+
+
+@dataclass(frozen=True)
+class Meas:
+    """``sim/meas``: executed (clipped, noise-free) command and detections at one step."""
+
+    step: int
+    t: float
+    cmd: tuple[float, float]
+    ids: np.ndarray
+    ranges: np.ndarray
+    bearings: np.ndarray
+
+    def to_wire(self) -> dict:
+        return {"v": VERSION, "step": int(self.step), "t": float(self.t), "cmd": _fl(self.cmd),
+                "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "ranges": _fl(self.ranges),
+                "bearings": _fl(self.bearings)}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> Meas:
+        cmd = _floats(_req(d, "cmd"), "cmd", 2)
+        ids = _ints(_req(d, "ids"), "ids")
+        ranges = _floats(_req(d, "ranges"), "ranges")
+        bearings = _floats(_req(d, "bearings"), "bearings")
+        _same_len(ids=ids, ranges=ranges, bearings=bearings)
+        if ranges.size and ranges.min() < 0:
+            raise DecodeError("'ranges' must be >= 0")
+        return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])), ids, ranges, bearings)
+
+
+@dataclass(frozen=True)
+class TruthPose:
+    """``sim/truth/pose``: the true pose after a step."""
+
+    step: int
+    t: float
+    pose: np.ndarray
+
+    def to_wire(self) -> dict:
+        return {"v": VERSION, "step": int(self.step), "t": float(self.t), "pose": _fl(self.pose)}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> TruthPose:
+        return cls(_int(d, "step"), _num(d, "t"), _pose(_req(d, "pose")))
+
+
+@dataclass(frozen=True)
+class TruthLandmarks:
+    """``sim/truth/landmarks`` (latched): the true map."""
+
+    ids: np.ndarray
+    xy: np.ndarray
+
+    def to_wire(self) -> dict:
+        return {"v": VERSION, "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "xy": _fl(self.xy)}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> TruthLandmarks:
+        ids = _ints(_req(d, "ids"), "ids", lo=0)
+        xy = _rows(_req(d, "xy"), "xy", 2)
+        _same_len(ids=ids, xy=xy)
+        if len(set(ids.tolist())) != len(ids):
+            raise DecodeError("'ids' must be unique")
+        return cls(ids, xy)
+
+
+@dataclass(frozen=True)
+class TruthInit:
+    """``sim/truth/init`` (latched): initial pose, step length and, optionally, the sim's models.
+
+    ``noise`` (sigma_fwd, sigma_ang, sigma_range, sigma_bearing), ``constraints``
+    (d_max, th_max) and ``sensor`` (range_max, fov_min, fov_max) are optional
+    fields that let a filter default to the simulator's own models.
+    """
+
+    pose: np.ndarray
+    dt: float
+    noise: dict[str, float] | None = None
+    constraints: dict[str, float] | None = None
+    sensor: dict[str, float] | None = None
+    hide_ids: bool = False
+    bound: float | None = None
+
+    _GROUPS = {"noise": ("sigma_fwd", "sigma_ang", "sigma_range", "sigma_bearing"),
+               "constraints": ("d_max", "th_max"), "sensor": ("range_max", "fov_min", "fov_max")}
+
+    def to_wire(self) -> dict:
+        d: dict[str, Any] = {"v": VERSION, "pose": _fl(self.pose), "dt": float(self.dt),
+                             "hide_ids": bool(self.hide_ids)}
+        for g in self._GROUPS:
+            val = getattr(self, g)
+            if val is not None:
+                d[g] = {k: float(val[k]) for k in self._GROUPS[g]}
+        if self.bound is not None:
+            d["bound"] = float(self.bound)
+        return d
+
+    @classmethod
+    def from_wire(cls, d: dict) -> TruthInit:
+        groups: dict[str, dict[str, float] | None] = {}
+        for g, names in cls._GROUPS.items():
+            sub = d.get(g)
+            if sub is None:
+                groups[g] = None
+                continue
+            if not isinstance(sub, dict):
+                raise DecodeError(f"{g!r} must be a map")
+            groups[g] = {k: _num(sub, k) for k in names}
+        hide = d.get("hide_ids", False)
+        if not isinstance(hide, bool):
+            raise DecodeError("'hide_ids' must be a boolean")
+        dt = _num(d, "dt")
+        if dt <= 0:
+            raise DecodeError("'dt' must be positive")
+        bound = _num(d, "bound", default=None)
+        return cls(_pose(_req(d, "pose")), dt, groups["noise"], groups["constraints"], groups["sensor"],
+                   hide, bound)
+
+
+@dataclass(frozen=True)
+class FilterState:
+    """``filter/state/<name>``: a filter's estimate after processing one step.
+
+    ``landmark_cov`` holds each landmark's 2x2 marginal covariance, row-major.
+    """
+
+    step: int
+    t: float
+    filter: str
+    pose: np.ndarray
+    pose_cov: np.ndarray  # 3x3
+    ids: np.ndarray
+    landmarks: np.ndarray  # n x 2
+    landmark_cov: np.ndarray  # n x 2 x 2
+
+    def to_wire(self) -> dict:
+        return {"v": VERSION, "step": int(self.step), "t": float(self.t), "filter": self.filter,
+                "pose": _fl(self.pose), "pose_cov": _fl(np.asarray(self.pose_cov).reshape(9)),
+                "ids": np.asarray(self.ids, dtype=np.int64).tolist(),
+                "landmarks": _fl(np.asarray(self.landmarks).reshape(-1, 2)),
+                "landmark_cov": _fl(np.asarray(self.landmark_cov).reshape(-1, 4))}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> FilterState:
+        ids = _ints(_req(d, "ids"), "ids", lo=0)
+        lms = _rows(_req(d, "landmarks"), "landmarks", 2)
+        lcov = _rows(_req(d, "landmark_cov"), "landmark_cov", 4)
+        _same_len(ids=ids, landmarks=lms, landmark_cov=lcov)
+        return cls(_int(d, "step"), _num(d, "t"), _str(d, "filter"), _pose(_req(d, "pose")),
+                   _floats(_req(d, "pose_cov"), "pose_cov", 9).reshape(3, 3), ids, lms,
+                   lcov.reshape(-1, 2, 2))
+
+
+@dataclass(frozen=True)
+class Grid:
+    """``sim/grid`` (latched): occupancy grid of the square world [-bound, bound]^2.
+
+    ``raw`` and ``inflated`` are row-major uint8 arrays (1 = occupied) of
+    ``rows x cols`` cells; row 0 is the top of the map (largest y). Cell (r, c)
+    has its centre at x = origin[0] + (c + 0.5) * resolution,
+    y = origin[1] + (rows - r - 0.5) * resolution, with origin the world's
+    lower-left corner. ``image_png`` is the colour map image for display.
+    """
+
+    rows: int
+    cols: int
+    resolution: float
+    origin: tuple[float, float]
+    raw: np.ndarray  # rows x cols bool
+    inflated: np.ndarray  # rows x cols bool
+    image_png: bytes = b""
+
+    def to_wire(self) -> dict:
+        return {"v": VERSION, "rows": int(self.rows), "cols": int(self.cols),
+                "resolution": float(self.resolution), "origin": _fl(self.origin),
+                "raw": np.ascontiguousarray(self.raw, dtype=np.uint8).tobytes(),
+                "inflated": np.ascontiguousarray(self.inflated, dtype=np.uint8).tobytes(),
+                "image_png": bytes(self.image_png)}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> Grid:
+        rows, cols = _int(d, "rows", lo=1), _int(d, "cols", lo=1)
+        if rows * cols > MAX_GRID_CELLS:
+            raise DecodeError(f"grid of {rows}x{cols} cells is too large")
+        res = _num(d, "resolution")
+        if res <= 0:
+            raise DecodeError("'resolution' must be positive")
+        origin = _floats(_req(d, "origin"), "origin", 2)
+        cells = []
+        for k in ("raw", "inflated"):
+            b = _req(d, k)
+            if not isinstance(b, bytes) or len(b) != rows * cols:
+                raise DecodeError(f"{k!r} must be {rows * cols} bytes")
+            cells.append(np.frombuffer(b, dtype=np.uint8).reshape(rows, cols) != 0)
+        png = d.get("image_png", b"")
+        if not isinstance(png, bytes):
+            raise DecodeError("'image_png' must be bytes")
+        return cls(rows, cols, res, (float(origin[0]), float(origin[1])), cells[0], cells[1], png)
+
+
+@dataclass(frozen=True)
+class PlanGoal:
+    """``plan/goal``: a goal point for the planner (the reference's clicked point)."""
+
+    x: float
+    y: float
+    id: int | None = None
+
+    def to_wire(self) -> dict:
+        d = {"v": VERSION, "x": float(self.x), "y": float(self.y)}
+        if self.id is not None:
+            d["id"] = int(self.id)
+        return d
+
+    @classmethod
+    def from_wire(cls, d: dict) -> PlanGoal:
+        return cls(_num(d, "x"), _num(d, "y"), _int(d, "id", default=None))
+
+
+@dataclass(frozen=True)
+class PlanPath:
+    """``plan/path``: the planner's current path in world coordinates, and its goal."""
+
+    step: int
+    t: float
+    path: np.ndarray  # n x 2
+    goal: tuple[float, float] | None = None
+    mode: str = ""
+
+    def to_wire(self) -> dict:
+        d = {"v": VERSION, "step": int(self.step), "t": float(self.t),
+             "path": _fl(np.asarray(self.path).reshape(-1, 2))}
+        if self.goal is not None:
+            d["goal"] = _fl(self.goal)
+        if self.mode:
+            d["mode"] = self.mode
+        return d
+
+    @classmethod
+    def from_wire(cls, d: dict) -> PlanPath:
+        goal = d.get("goal")
+        g = None if goal is None else tuple(_floats(goal, "goal", 2).tolist())
+        mode = d.get("mode", "")
+        if not isinstance(mode, str):
+            raise DecodeError("'mode' must be a string")
+        return cls(_int(d, "step"), _num(d, "t"), _rows(_req(d, "path"), "path", 2), g, mode)
+
+
+@dataclass(frozen=True)
+class Codec:
+    key: str
+    cls: type
+
+    def decode(self, payload: bytes):
+        d = _unpack(payload)
+        try:
+            return self.cls.from_wire(d)
+        except DecodeError:
+            raise
+        except (TypeError, ValueError, OverflowError) as e:
+            raise DecodeError(f"{type(e).__name__}: {e}"[:200]) from None
+
+
+CODECS: MappingProxyType[str, Codec] = MappingProxyType({c.key: c for c in (
+    Codec(CMD, Cmd), Codec(MEAS, Meas), Codec(TRUTH_POSE, TruthPose), Codec(TRUTH_LANDMARKS, TruthLandmarks),
+    Codec(TRUTH_INIT, TruthInit), Codec(GRID, Grid), Codec(FILTER_STATE, FilterState),
+    Codec(PLAN_GOAL, PlanGoal), Codec(PLAN_PATH, PlanPath))})
+
+
+def codec_for(rel_key: str) -> Codec:
+    """The codec of a relative key; ``filter/state/<name>`` uses the filter-state codec."""
+    if rel_key.startswith(FILTER_STATE + "/"):
+        return CODECS[FILTER_STATE]
+    try:
+        return CODECS[rel_key]
+    except KeyError:
+        raise KeyError(f"no codec for key {rel_key!r}") from None
+
+
+def encode(msg) -> bytes:
+    return _pack(msg.to_wire())
+
+
+def decode(rel_key: str, payload: bytes):
+    return codec_for(rel_key).decode(payload)
+
+
+def to_json_compatible(obj: Any) -> Any:
+    """A wire dict made JSON-ready (bytes -> base64 strings), for ``lmsim echo`` and schema checks."""
+    import base64
+
+    if isinstance(obj, dict):
+        return {k: to_json_compatible(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_json_compatible(v) for v in obj]
+    if isinstance(obj, bytes):
+        return base64.b64encode(obj).decode("ascii")
+    return obj
+
