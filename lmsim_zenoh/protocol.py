@@ -214,18 +214,25 @@ class Meas:
 
 @dataclass(frozen=True)
 class TruthPose:
-    """``sim/truth/pose``: the true pose after a step."""
+    """``sim/truth/pose``: the true pose after a step.
+
+    ``collisions`` (optional): steps so far whose true pose lay in an occupied cell.
+    """
 
     step: int
     t: float
     pose: np.ndarray
+    collisions: int | None = None
 
     def to_wire(self) -> dict:
-        return {"v": VERSION, "step": int(self.step), "t": float(self.t), "pose": _fl(self.pose)}
+        d = {"v": VERSION, "step": int(self.step), "t": float(self.t), "pose": _fl(self.pose)}
+        if self.collisions is not None:
+            d["collisions"] = int(self.collisions)
+        return d
 
     @classmethod
     def from_wire(cls, d: dict) -> TruthPose:
-        return cls(_int(d, "step"), _num(d, "t"), _pose(_req(d, "pose")))
+        return cls(_int(d, "step"), _num(d, "t"), _pose(_req(d, "pose")), _int(d, "collisions", default=None))
 
 
 @dataclass(frozen=True)
@@ -306,6 +313,9 @@ class FilterState:
     """``filter/state/<name>``: a filter's estimate after processing one step.
 
     ``landmark_cov`` holds each landmark's 2x2 marginal covariance, row-major.
+    ``id_source`` (optional, default "truth") says whether ``ids`` are the
+    simulator's landmark ids or ids the filter assigned itself ("filter", when
+    it associates hidden-id detections on its own).
     """
 
     step: int
@@ -316,13 +326,17 @@ class FilterState:
     ids: np.ndarray
     landmarks: np.ndarray  # n x 2
     landmark_cov: np.ndarray  # n x 2 x 2
+    id_source: str = "truth"
 
     def to_wire(self) -> dict:
-        return {"v": VERSION, "step": int(self.step), "t": float(self.t), "filter": self.filter,
-                "pose": _fl(self.pose), "pose_cov": _fl(np.asarray(self.pose_cov).reshape(9)),
-                "ids": np.asarray(self.ids, dtype=np.int64).tolist(),
-                "landmarks": _fl(np.asarray(self.landmarks).reshape(-1, 2)),
-                "landmark_cov": _fl(np.asarray(self.landmark_cov).reshape(-1, 4))}
+        d = {"v": VERSION, "step": int(self.step), "t": float(self.t), "filter": self.filter,
+             "pose": _fl(self.pose), "pose_cov": _fl(np.asarray(self.pose_cov).reshape(9)),
+             "ids": np.asarray(self.ids, dtype=np.int64).tolist(),
+             "landmarks": _fl(np.asarray(self.landmarks).reshape(-1, 2)),
+             "landmark_cov": _fl(np.asarray(self.landmark_cov).reshape(-1, 4))}
+        if self.id_source != "truth":
+            d["id_source"] = self.id_source
+        return d
 
     @classmethod
     def from_wire(cls, d: dict) -> FilterState:
@@ -330,9 +344,12 @@ class FilterState:
         lms = _rows(_req(d, "landmarks"), "landmarks", 2)
         lcov = _rows(_req(d, "landmark_cov"), "landmark_cov", 4)
         _same_len(ids=ids, landmarks=lms, landmark_cov=lcov)
+        src = d.get("id_source", "truth")
+        if src not in ("truth", "filter"):
+            raise DecodeError("'id_source' must be 'truth' or 'filter'")
         return cls(_int(d, "step"), _num(d, "t"), _str(d, "filter"), _pose(_req(d, "pose")),
                    _floats(_req(d, "pose_cov"), "pose_cov", 9).reshape(3, 3), ids, lms,
-                   lcov.reshape(-1, 2, 2))
+                   lcov.reshape(-1, 2, 2), src)
 
 
 @dataclass(frozen=True)

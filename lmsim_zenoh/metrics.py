@@ -1,0 +1,93 @@
+"""Evaluation: trajectory errors, NEES, landmark errors, TUM files.
+
+All functions take arrays aligned by step (row k of the truth and of the
+estimate belong to the same step).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lmsim_zenoh.geometry import wrap_angle
+
+
+def pose_errors(truth: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position error norm (m) and wrapped heading error (rad) per step."""
+    truth, est = np.asarray(truth, float).reshape(-1, 3), np.asarray(est, float).reshape(-1, 3)
+    return np.hypot(*(est[:, :2] - truth[:, :2]).T), wrap_angle(est[:, 2] - truth[:, 2])
+
+
+def nees(truth: np.ndarray, est: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """3-DOF pose NEES e^T P^-1 e per step; NaN where P is not positive definite (e.g. a known pose)."""
+    truth, est = np.asarray(truth, float).reshape(-1, 3), np.asarray(est, float).reshape(-1, 3)
+    cov = np.asarray(cov, float).reshape(-1, 3, 3)
+    e = est - truth
+    e[:, 2] = wrap_angle(e[:, 2])
+    out = np.full(len(e), np.nan)
+    for k in range(len(e)):
+        try:
+            L = np.linalg.cholesky(cov[k])
+        except np.linalg.LinAlgError:
+            continue
+        y = np.linalg.solve(L, e[k])
+        out[k] = float(y @ y)
+    return out
+
+
+def match_landmarks(true_ids: np.ndarray, true_xy: np.ndarray, est_ids: np.ndarray, est_xy: np.ndarray,
+                    by_id: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (true index, estimate index): by id, or (filter's own ids) greedily by nearest distance."""
+    true_xy, est_xy = np.asarray(true_xy, float).reshape(-1, 2), np.asarray(est_xy, float).reshape(-1, 2)
+    if by_id:
+        pos = {int(i): k for k, i in enumerate(true_ids)}
+        pairs = [(pos[int(i)], j) for j, i in enumerate(est_ids) if int(i) in pos]
+    else:
+        d = np.linalg.norm(true_xy[:, None, :] - est_xy[None, :, :], axis=2) if len(true_xy) and len(est_xy) \
+            else np.zeros((len(true_xy), len(est_xy)))
+        pairs, used_t, used_e = [], set(), set()
+        for flat in np.argsort(d, axis=None):
+            ti, ej = divmod(int(flat), d.shape[1])
+            if ti not in used_t and ej not in used_e:
+                pairs.append((ti, ej))
+                used_t.add(ti)
+                used_e.add(ej)
+    if not pairs:
+        return np.zeros(0, int), np.zeros(0, int)
+    a = np.array(pairs, dtype=int)
+    return a[:, 0], a[:, 1]
+
+
+def landmark_rmse(true_ids, true_xy, est_ids, est_xy, by_id: bool = True) -> float | None:
+    ti, ej = match_landmarks(np.asarray(true_ids), true_xy, np.asarray(est_ids), est_xy, by_id)
+    if len(ti) == 0:
+        return None
+    d = np.asarray(est_xy, float).reshape(-1, 2)[ej] - np.asarray(true_xy, float).reshape(-1, 2)[ti]
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def summarize(truth: np.ndarray, est: np.ndarray, cov: np.ndarray) -> dict[str, float | None]:
+    pos, yaw = pose_errors(truth, est)
+    n = nees(truth, est, cov)
+    ok = np.isfinite(n)
+    return {"ate_rmse": float(np.sqrt(np.mean(pos ** 2))) if len(pos) else None,
+            "mean_pos_err": float(np.mean(pos)) if len(pos) else None,
+            "max_pos_err": float(np.max(pos)) if len(pos) else None,
+            "mean_abs_heading_err": float(np.mean(np.abs(yaw))) if len(yaw) else None,
+            "mean_nees": float(np.mean(n[ok])) if ok.any() else None}
+
+
+def write_tum(path: str | Path, t: np.ndarray, poses: np.ndarray) -> None:
+    """TUM trajectory: ``t x y z qx qy qz qw`` per line (planar: z = 0, rotation about z)."""
+    poses = np.asarray(poses, float).reshape(-1, 3)
+    half = poses[:, 2] / 2.0
+    with open(path, "w") as fh:
+        for tk, (x, y, _), h in zip(np.asarray(t, float), poses, half, strict=True):
+            fh.write(f"{tk:.6f} {x:.9f} {y:.9f} 0 0 0 {np.sin(h):.9f} {np.cos(h):.9f}\n")
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    a = np.loadtxt(path, ndmin=2)
+    yaw = 2.0 * np.arctan2(a[:, 6], a[:, 7])
+    return a[:, 0], np.column_stack([a[:, 1], a[:, 2], wrap_angle(yaw)])

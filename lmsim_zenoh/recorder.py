@@ -1,0 +1,134 @@
+"""Collects truth and filter states during a run and turns them into TUM files and a summary.
+
+Fed with decoded protocol messages (from any thread); no Zenoh import.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lmsim_zenoh import metrics
+from lmsim_zenoh import protocol as P
+from lmsim_zenoh.sensing import SensorLimits, range_bearing, visible
+
+
+@dataclass
+class _Track:
+    poses: dict[int, np.ndarray] = field(default_factory=dict)
+    covs: dict[int, np.ndarray] = field(default_factory=dict)
+    last: P.FilterState | None = None
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.init: P.TruthInit | None = None
+        self.landmarks: P.TruthLandmarks | None = None
+        self.grid: P.Grid | None = None
+        self.truth: dict[int, np.ndarray] = {}
+        self.collisions = 0
+        self.filters: dict[str, _Track] = {}
+        self.first_time: float | None = None
+        self.last_time: float | None = None
+        self.plan_paths = 0
+        self.last_path: P.PlanPath | None = None
+        self.goals_reached = 0
+
+    def on_message(self, key: str, msg: Any) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if isinstance(msg, P.TruthPose):
+                if self.first_time is None:
+                    self.first_time = now
+                self.truth[msg.step] = msg.pose
+                if msg.collisions is not None:
+                    self.collisions = max(self.collisions, msg.collisions)
+            elif isinstance(msg, P.FilterState):
+                tr = self.filters.setdefault(msg.filter, _Track())
+                if msg.step > 0:
+                    tr.poses[msg.step] = msg.pose
+                    tr.covs[msg.step] = msg.pose_cov
+                if tr.last is None or msg.step >= tr.last.step:
+                    tr.last = msg
+            elif isinstance(msg, P.TruthInit):
+                self.init = msg
+            elif isinstance(msg, P.TruthLandmarks):
+                self.landmarks = msg
+            elif isinstance(msg, P.Grid):
+                self.grid = msg
+            elif isinstance(msg, P.PlanPath):
+                self.plan_paths += 1
+                self.last_path = msg
+            self.last_time = now
+
+    def progress(self) -> tuple[int, dict[str, int]]:
+        """Highest truth step and each filter's highest step."""
+        with self._lock:
+            return (max(self.truth, default=0),
+                    {n: (t.last.step if t.last else 0) for n, t in self.filters.items()})
+
+    def complete(self, steps: int, expected_filters: int = 0) -> bool:
+        top, fs = self.progress()
+        return top >= steps and len(fs) >= expected_filters and all(s >= steps for s in fs.values())
+
+    def true_landmarks_seen(self) -> int | None:
+        """How many true landmarks the vehicle detected (the sim's own visibility test on the true path)."""
+        if self.landmarks is None or self.init is None or not self.truth:
+            return None
+        lim = SensorLimits(**self.init.sensor) if self.init.sensor else SensorLimits()
+        seen = np.zeros(len(self.landmarks.ids), bool)
+        for pose in self.truth.values():
+            r, b = range_bearing(pose, self.landmarks.xy)
+            seen |= visible(r, b, lim)
+        return int(seen.sum())
+
+    def summary(self, steps: int, seed: int | None, extra: dict | None = None) -> dict:
+        with self._lock:
+            truth_steps = sorted(s for s in self.truth if 1 <= s <= steps)
+            wall = (self.last_time - self.first_time) if self.first_time and self.last_time else 0.0
+            out: dict[str, Any] = {"steps": len(truth_steps), "seed": seed, "wall_s": round(wall, 4),
+                                   "steps_per_s": round(len(truth_steps) / wall, 1) if wall > 0 else None,
+                                   "filters": {}}
+            for name, tr in sorted(self.filters.items()):
+                common = [s for s in truth_steps if s in tr.poses]
+                truth = np.array([self.truth[s] for s in common]).reshape(-1, 3)
+                est = np.array([tr.poses[s] for s in common]).reshape(-1, 3)
+                cov = np.array([tr.covs[s] for s in common]).reshape(-1, 3, 3)
+                m: dict[str, Any] = {"steps": len(common), **metrics.summarize(truth, est, cov)}
+                last = tr.last
+                m["landmarks_seen"] = int(len(last.ids)) if last is not None else 0
+                m["landmark_rmse"] = None
+                if last is not None and self.landmarks is not None and len(last.ids):
+                    m["landmark_rmse"] = metrics.landmark_rmse(self.landmarks.ids, self.landmarks.xy, last.ids,
+                                                               last.landmarks, by_id=last.id_source == "truth")
+                out["filters"][name] = m
+        out["true_landmarks"] = int(len(self.landmarks.ids)) if self.landmarks is not None else None
+        out["true_landmarks_seen"] = self.true_landmarks_seen()
+        if self.grid is not None:
+            out["collisions"] = self.collisions
+        if extra:
+            out.update(extra)
+        return out
+
+    def write(self, out_dir: str | Path, steps: int, seed: int | None, extra: dict | None = None) -> dict:
+        """Write truth.tum, <filter>.tum and summary.json into ``out_dir``; returns the summary."""
+        d = Path(out_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        dt = self.init.dt if self.init else 0.05
+        with self._lock:
+            truth_steps = sorted(s for s in self.truth if 1 <= s <= steps)
+            metrics.write_tum(d / "truth.tum", np.array(truth_steps) * dt,
+                              np.array([self.truth[s] for s in truth_steps]))
+            for name, tr in self.filters.items():
+                st = sorted(s for s in tr.poses if 1 <= s <= steps)
+                metrics.write_tum(d / f"{name}.tum", np.array(st) * dt, np.array([tr.poses[s] for s in st]))
+        summary = self.summary(steps, seed, extra)
+        (d / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        return summary

@@ -1,0 +1,216 @@
+"""Launch files and process supervision (like roslaunch), without Zenoh.
+
+A launch file (TOML) lists nodes::
+
+    scenario = "scenarios/default.toml"   # passed to the sim (relative to this file or configs/)
+
+    [[node]]
+    name = "sim"                 # unique; also the node's liveliness name
+    command = "sim"              # an `lmsim` subcommand
+    args = ["--noise", "low"]    # extra arguments
+    restart = "on-failure"       # never | on-failure
+    max_restarts = 3
+    required = true              # the launch fails when this node fails for good
+    wait_for = ["sim"]           # start after these nodes are alive
+    when = "always"              # always | live | headless
+
+Each node runs as its own OS process (``python -m lmsim_zenoh <command> ...``)
+in its own process group; its output lines are prefixed with its name.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from lmsim_zenoh.config import ConfigError, resolve_path
+
+RESTART_POLICIES = ("never", "on-failure")
+STOP_TIMEOUT_S = 3.0  # SIGTERM, then SIGKILL after this; the whole stop stays within 5 s
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    name: str
+    command: str
+    args: tuple[str, ...] = ()
+    restart: str = "never"
+    max_restarts: int = 3
+    required: bool = True
+    wait_for: tuple[str, ...] = ()
+    when: str = "always"
+
+
+@dataclass(frozen=True)
+class LaunchSpec:
+    path: Path
+    nodes: tuple[NodeSpec, ...]
+    scenario: str | None = None
+    description: str = ""
+
+
+def load_launch(path: str | Path) -> LaunchSpec:
+    p = resolve_path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: {e}") from None
+    unknown = set(data) - {"scenario", "description", "node"}
+    if unknown:
+        raise ConfigError(f"{p}: unknown key(s) {', '.join(sorted(unknown))}")
+    nodes = []
+    allowed = {f for f in NodeSpec.__dataclass_fields__}
+    for i, nd in enumerate(data.get("node", [])):
+        bad = set(nd) - allowed
+        if bad:
+            raise ConfigError(f"{p}: node #{i + 1}: unknown key(s) {', '.join(sorted(bad))}")
+        if "name" not in nd or "command" not in nd:
+            raise ConfigError(f"{p}: node #{i + 1} needs a name and a command")
+        spec = NodeSpec(name=str(nd["name"]), command=str(nd["command"]),
+                        args=tuple(str(a) for a in nd.get("args", ())),
+                        restart=str(nd.get("restart", "never")), max_restarts=int(nd.get("max_restarts", 3)),
+                        required=bool(nd.get("required", True)),
+                        wait_for=tuple(str(w) for w in nd.get("wait_for", ())), when=str(nd.get("when", "always")))
+        if spec.restart not in RESTART_POLICIES:
+            raise ConfigError(f"{p}: node {spec.name!r}: restart must be one of {', '.join(RESTART_POLICIES)}")
+        if spec.when not in ("always", "live", "headless"):
+            raise ConfigError(f"{p}: node {spec.name!r}: when must be always, live or headless")
+        nodes.append(spec)
+    names = [n.name for n in nodes]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{p}: node names must be unique")
+    for n in nodes:
+        for w in n.wait_for:
+            if w not in names:
+                raise ConfigError(f"{p}: node {n.name!r} waits for unknown node {w!r}")
+    scenario = data.get("scenario")
+    if scenario is not None:
+        scenario = str(resolve_path(scenario, p.parent))
+    return LaunchSpec(p, tuple(nodes), scenario, str(data.get("description", "")))
+
+
+@dataclass
+class _Proc:
+    spec: NodeSpec
+    argv: list[str]
+    popen: subprocess.Popen | None = None
+    restarts: int = 0
+    failed: bool = False  # failed for good
+    exited_ok: bool = False
+    threads: list[threading.Thread] = field(default_factory=list)
+
+
+class Supervisor:
+    """Starts, watches, restarts and stops node processes.
+
+    ``argv_for(spec)`` gives the full command line of a node; ``ready(names)``
+    tells whether the nodes a spec waits for are alive (e.g. from liveliness).
+    """
+
+    def __init__(self, specs: list[NodeSpec], argv_for: Callable[[NodeSpec], list[str]],
+                 ready: Callable[[tuple[str, ...]], bool] = lambda names: True,
+                 out: IO[str] | None = None, env: dict[str, str] | None = None) -> None:
+        self.procs = [_Proc(s, argv_for(s)) for s in specs]
+        self._ready = ready
+        self._out = out or sys.stderr
+        self._out_lock = threading.Lock()
+        self._env = env
+        self.stopping = False
+        self.events: list[str] = []
+
+    def emit(self, name: str, line: str) -> None:
+        with self._out_lock:
+            self._out.write(f"[{name}] {line.rstrip()}\n")
+            self._out.flush()
+
+    def _start(self, p: _Proc) -> None:
+        env = dict(os.environ if self._env is None else self._env)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        p.popen = subprocess.Popen(p.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                   env=env, start_new_session=True, text=True, bufsize=1, errors="replace")
+        t = threading.Thread(target=self._pump, args=(p.spec.name, p.popen.stdout), daemon=True)
+        t.start()
+        p.threads.append(t)
+        self.events.append(f"start {p.spec.name} pid {p.popen.pid}")
+        self.emit("demo", f"started {p.spec.name} (pid {p.popen.pid})")
+
+    def _pump(self, name: str, stream: IO[str]) -> None:
+        for line in stream:
+            self.emit(name, line)
+
+    def pids(self) -> dict[str, int]:
+        return {p.spec.name: p.popen.pid for p in self.procs if p.popen is not None and p.popen.poll() is None}
+
+    def poll(self) -> str | None:
+        """Start what is ready, reap what exited, restart per policy. Returns a fatal reason or None."""
+        fatal = None
+        for p in self.procs:
+            if p.popen is None:
+                if not p.failed and not p.exited_ok and self._ready(p.spec.wait_for):
+                    self._start(p)
+                continue
+            rc = p.popen.poll()
+            if rc is None or self.stopping:
+                continue
+            for t in p.threads:
+                t.join(timeout=1.0)
+            p.threads.clear()
+            if rc == 0:
+                self.emit("demo", f"{p.spec.name} exited normally")
+                p.exited_ok = True
+                p.popen = None
+                continue
+            if p.spec.restart == "on-failure" and p.restarts < p.spec.max_restarts:
+                p.restarts += 1
+                self.events.append(f"restart {p.spec.name}")
+                self.emit("demo", f"{p.spec.name} failed (exit {rc}); restart {p.restarts}/{p.spec.max_restarts}")
+                p.popen = None
+                self._start(p)
+                continue
+            p.failed = True
+            p.popen = None
+            self.emit("demo", f"{p.spec.name} failed for good (exit {rc})")
+            if p.spec.required:
+                fatal = fatal or f"required node {p.spec.name} failed (exit {rc})"
+        return fatal
+
+    def finished(self, name: str) -> bool:
+        return any(p.spec.name == name and p.exited_ok for p in self.procs)
+
+    def stop(self) -> None:
+        """SIGTERM every process group, then SIGKILL what is left after STOP_TIMEOUT_S."""
+        self.stopping = True
+        live = [p for p in self.procs if p.popen is not None and p.popen.poll() is None]
+        for p in live:
+            _signal_group(p.popen, signal.SIGTERM)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for p in live:
+            try:
+                p.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self.emit("demo", f"{p.spec.name} did not stop in {STOP_TIMEOUT_S:.0f} s: SIGKILL")
+                _signal_group(p.popen, signal.SIGKILL)
+                p.popen.wait(timeout=2.0)
+        for p in self.procs:
+            for t in p.threads:
+                t.join(timeout=0.5)
+
+
+def _signal_group(popen: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(popen.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def lmsim_argv(command: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", "lmsim_zenoh", command, *args]

@@ -1,0 +1,76 @@
+"""``lmsim echo KEY``: print each payload on KEY as one JSON line (like ``ros2 topic echo``).
+
+KEY is relative to the namespace and may be a wildcard (``sim/truth/**``,
+``filter/state/*``). Malformed payloads are printed to stderr with the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import threading
+
+import msgpack
+
+from lmsim_zenoh import protocol as P
+from lmsim_zenoh.bus import Bus, UsageError, bus_config_from_args
+
+log = logging.getLogger("lmsim.echo")
+LATCHED = (P.TRUTH_INIT, P.TRUTH_LANDMARKS, P.GRID)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("key", help="key to print, e.g. sim/meas, sim/truth/**, filter/state/ekf_slam")
+    p.add_argument("-n", "--count", type=int, default=0, help="exit after this many payloads (0: never)")
+    p.add_argument("--raw", action="store_true", help="print payloads without validating them")
+    p.add_argument("--no-bytes", action="store_true", help="elide binary fields (grid cells, images)")
+
+
+def _latched_keys(pattern: str) -> list[str]:
+    import zenoh
+
+    pat = zenoh.KeyExpr(pattern)
+    return [k for k in LATCHED if pat.intersects(zenoh.KeyExpr(k))]
+
+
+def run(args: argparse.Namespace) -> int:
+    done = threading.Event()
+    count = [0]
+    lock = threading.Lock()
+
+    def on_payload(key: str, payload: bytes) -> None:
+        try:
+            if args.raw:
+                d = msgpack.unpackb(payload, raw=False)
+            else:
+                d = P.decode(key, payload).to_wire()
+        except Exception as e:
+            print(f"{key}: malformed payload: {e}", file=sys.stderr, flush=True)
+            return
+        if args.no_bytes and isinstance(d, dict):
+            d = {k: (f"<{len(v)} bytes>" if isinstance(v, bytes) else v) for k, v in d.items()}
+        body = P.to_json_compatible(d if isinstance(d, dict) else {"value": d})
+        line = json.dumps({"key": key, **body}, default=str, separators=(",", ":"))
+        with lock:
+            if done.is_set():
+                return
+            print(line, flush=True)
+            count[0] += 1
+            if args.count and count[0] >= args.count:
+                done.set()
+
+    import zenoh
+
+    try:
+        zenoh.KeyExpr(args.key)
+    except Exception:
+        raise UsageError(f"bad key expression {args.key!r}") from None
+    with Bus(bus_config_from_args(args), "echo", log) as bus:
+        latched = _latched_keys(args.key)
+        for k in latched:
+            bus.subscribe_raw_latched(k, on_payload)
+        bus.subscribe_raw(args.key, lambda k, p: None if k in latched else on_payload(k, p))
+        done.wait()
+    return 0

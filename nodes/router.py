@@ -1,0 +1,32 @@
+"""``lmsim router``: a Zenoh router, the meeting point for nodes on other machines.
+
+Example: on machine A ``lmsim router --listen tcp/0.0.0.0:7447``, then on any
+machine ``lmsim sim --connect tcp/A:7447`` and ``lmsim filter --connect tcp/A:7447``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+
+from dataclasses import replace
+
+from lmsim_zenoh.bus import Bus, bus_config_from_args
+
+log = logging.getLogger("lmsim.router")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.set_defaults(mode="router")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = bus_config_from_args(args)
+    cfg = replace(cfg, mode=cfg.mode or "router")
+    with Bus(cfg, "router", log) as bus:
+        bus.announce()
+        log.info("Zenoh router %s listening on %s", bus.session.info.zid(),
+                 ", ".join(cfg.listen) or "tcp/127.0.0.1:7447")
+        threading.Event().wait()  # until Ctrl-C / SIGTERM
+    return 0
