@@ -1,0 +1,100 @@
+"""Data association helpers for hidden landmark ids.
+
+* :func:`greedy_assign` - mutually exclusive gated nearest neighbour: all
+  (detection, landmark) pairs inside the chi-square gate are taken in order of
+  increasing Mahalanobis distance, each detection and each landmark at most once.
+* :class:`CandidateTracker` - detections that match no landmark become
+  *candidates* (a world position and its covariance). A candidate is promoted
+  to a landmark on its ``confirm``-th sighting; one not seen for ``ttl`` update
+  steps expires, so a one-off outlier never becomes a phantom landmark.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+CHI2_2DOF_99 = 9.21  # 99% gate for a 2-D innovation
+
+
+def mahalanobis2(nu: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distances nu^T S^-1 nu; ``nu`` (..., 2), ``S`` (..., 2, 2) broadcastable."""
+    nu, S = np.asarray(nu, dtype=float), np.asarray(S, dtype=float)
+    shape = np.broadcast_shapes(nu.shape[:-1], S.shape[:-2])
+    nu = np.broadcast_to(nu, (*shape, 2))
+    sol = np.linalg.solve(np.broadcast_to(S, (*shape, 2, 2)), nu[..., None])[..., 0]
+    return np.einsum("...i,...i->...", nu, sol)
+
+
+def greedy_assign(d2: np.ndarray, gate: float) -> np.ndarray:
+    """Column assigned to each row of the (m x c) distance matrix ``d2``, or -1; pairs must be < gate."""
+    m = d2.shape[0]
+    out = np.full(m, -1, dtype=np.int64)
+    if d2.size == 0:
+        return out
+    ii, jj = np.nonzero(d2 < gate)
+    used = np.zeros(d2.shape[1], dtype=bool)
+    for k in np.argsort(d2[ii, jj], kind="stable"):
+        i, j = ii[k], jj[k]
+        if out[i] < 0 and not used[j]:
+            out[i] = j
+            used[j] = True
+    return out
+
+
+@dataclass
+class CandidateTracker:
+    """Tentative landmarks waiting for confirmation (see the module docstring)."""
+
+    gate: float = CHI2_2DOF_99
+    confirm: int = 3
+    ttl: int = 10
+    xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
+    hits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    last_seen: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return int(self.hits.shape[0])
+
+    def observe(self, step: int, points: np.ndarray, covs: np.ndarray) -> np.ndarray:
+        """Match this step's unassociated detections (world ``points`` (k,2), ``covs`` (k,2,2)).
+
+        Returns a boolean mask of the detections whose candidate is confirmed now;
+        confirmed candidates leave the tracker (the caller inserts them as landmarks).
+        """
+        keep = step - self.last_seen <= self.ttl
+        self._select(keep)
+        k = points.shape[0]
+        confirmed = np.zeros(k, dtype=bool)
+        if k == 0:
+            return confirmed
+        if len(self):
+            d2 = mahalanobis2(points[:, None, :] - self.xy[None], covs[:, None] + self.cov[None])
+            match = greedy_assign(d2, self.gate)
+        else:
+            match = np.full(k, -1, dtype=np.int64)
+        hit = match >= 0
+        j = match[hit]
+        self.hits[j] += 1
+        self.xy[j] = points[hit]
+        self.cov[j] = covs[hit]
+        self.last_seen[j] = step
+        new = ~hit
+        self.xy = np.concatenate([self.xy, points[new]])
+        self.cov = np.concatenate([self.cov, covs[new]])
+        self.hits = np.concatenate([self.hits, np.ones(int(new.sum()), dtype=np.int64)])
+        self.last_seen = np.concatenate([self.last_seen, np.full(int(new.sum()), step, dtype=np.int64)])
+        slot = match.copy()
+        slot[new] = len(self) - int(new.sum()) + np.arange(int(new.sum()))
+        done = self.hits[slot] >= self.confirm
+        confirmed[done] = True
+        drop = np.zeros(len(self), dtype=bool)
+        drop[slot[done]] = True
+        self._select(~drop)
+        return confirmed
+
+    def _select(self, mask: np.ndarray) -> None:
+        self.xy, self.cov = self.xy[mask], self.cov[mask]
+        self.hits, self.last_seen = self.hits[mask], self.last_seen[mask]

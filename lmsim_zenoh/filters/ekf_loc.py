@@ -1,0 +1,104 @@
+"""EKF localization on the true map.
+
+State: the pose x = (x, y, theta) and its 3x3 covariance P.
+
+    predict   x' = move(x, u),  P' = F P F^T + G V G^T          (motion.jacobians)
+    update    z_j = h(x, l_j) + w,  l_j the TRUE landmark j (set_true_landmarks)
+              H = [Hx_1; ...; Hx_m] (2m x 3),  S = H P H^T + W_stack,  K = P H^T S^-1
+              x += K nu (bearing innovations wrapped),  P = (I - K H) P (I - K H)^T + K W_stack K^T
+
+All of a step's readings are fused in one batched update. Readings with an id
+not in the true map are skipped; with hidden ids (-1) a reading is associated
+to the nearest true landmark inside the chi-square ``gate`` (mutually
+exclusive, :func:`~lmsim_zenoh.filters.association.greedy_assign`). Until the
+map is set, ``update`` does nothing (the filter dead-reckons).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lmsim_zenoh import motion, sensing
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
+from lmsim_zenoh.geometry import wrap, wrap_angle
+
+
+class EkfLoc(Filter):
+    """Pose-only EKF using the true landmark positions."""
+
+    name = "ekf_loc"
+    needs_truth_landmarks = True
+
+    def __init__(self, init_pose, V, W, gate: float = CHI2_2DOF_99, prefilter_margin: float = 2.0,
+                 P0=None) -> None:
+        super().__init__(init_pose, V, W)
+        self.gate = float(gate)
+        self.prefilter_margin = float(prefilter_margin)
+        self.x = self.init_pose.copy()
+        self.x[2] = wrap(self.x[2])
+        self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)
+        self._map_ids = np.zeros(0, dtype=np.int64)
+        self._map_xy = np.zeros((0, 2))
+        self._index: dict[int, int] = {}
+
+    def set_true_landmarks(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        self._map_ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
+        self._map_xy = np.asarray(xy, dtype=float).reshape(-1, 2).copy()
+        self._index = {int(i): k for k, i in enumerate(self._map_ids)}
+
+    def predict(self, fwd: float, ang: float) -> None:
+        F, G = motion.jacobians(self.x, fwd)
+        self.x = motion.move(self.x, fwd, ang)
+        P = F @ self.P @ F.T + G @ self.V @ G.T
+        self.P = 0.5 * (P + P.T)
+
+    def _associate(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> np.ndarray:
+        """Index into the true map of each reading, or -1."""
+        idx = np.array([self._index.get(int(i), -1) for i in ids], dtype=np.int64)
+        hidden = np.flatnonzero(ids < 0)
+        if hidden.size == 0 or self._map_xy.shape[0] == 0:
+            return idx
+        reach = ranges[hidden].max() + self.prefilter_margin
+        cand = np.flatnonzero(np.sum((self._map_xy - self.x[:2]) ** 2, axis=1) <= reach * reach)
+        cand = np.setdiff1d(cand, idx[idx >= 0])  # a landmark already seen by id is not available
+        if cand.size == 0:
+            return idx
+        zhat = np.zeros((cand.size, 2))
+        S = np.zeros((cand.size, 2, 2))
+        for k, c in enumerate(cand):
+            zhat[k], Hx, _ = sensing.observation_jacobians(self.x, self._map_xy[c])
+            S[k] = Hx @ self.P @ Hx.T + self.W
+        nu = np.stack([ranges[hidden], bearings[hidden]], axis=1)[:, None, :] - zhat[None]
+        nu[..., 1] = wrap_angle(nu[..., 1])
+        a = greedy_assign(mahalanobis2(nu, S[None]), self.gate)
+        idx[hidden[a >= 0]] = cand[a[a >= 0]]
+        return idx
+
+    def update(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        ids, ranges, bearings = as_readings(ids, ranges, bearings)
+        if self._map_xy.shape[0] == 0 or ids.size == 0:
+            return
+        idx = self._associate(ids, ranges, bearings)
+        use = np.flatnonzero(idx >= 0)
+        m = use.size
+        if m == 0:
+            return
+        H = np.zeros((2 * m, 3))
+        nu = np.zeros(2 * m)
+        for k, i in enumerate(use):
+            zhat, H[2 * k : 2 * k + 2], _ = sensing.observation_jacobians(self.x, self._map_xy[idx[i]])
+            nu[2 * k : 2 * k + 2] = (ranges[i] - zhat[0], wrap(bearings[i] - zhat[1]))
+        Wst = np.kron(np.eye(m), self.W)
+        PHt = self.P @ H.T
+        S = H @ PHt
+        S = 0.5 * (S + S.T) + Wst
+        K = np.linalg.solve(S, PHt.T).T  # S symmetric: K = P H^T S^-1
+        self.x = self.x + K @ nu
+        self.x[2] = wrap(self.x[2])
+        IKH = np.eye(3) - K @ H
+        P = IKH @ self.P @ IKH.T + K @ Wst @ K.T
+        self.P = 0.5 * (P + P.T)
+
+    def estimate(self) -> Estimate:
+        return Estimate(self.x.copy(), self.P.copy(), *empty_landmarks())

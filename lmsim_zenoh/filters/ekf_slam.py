@@ -1,0 +1,310 @@
+"""EKF-SLAM: joint pose + landmark-map extended Kalman filter.
+
+State ``mean`` = [x, y, theta, l0x, l0y, l1x, l1y, ...] (N = 3 + 2n), ``cov`` = P (N x N).
+
+Model (see :mod:`lmsim_zenoh.motion` and :mod:`lmsim_zenoh.sensing`):
+
+    predict   x' = move(x, u),  u = (fwd, ang) + v,  v ~ N(0, V)
+              P_xx = F P_xx F^T + G V G^T,  P_xm = F P_xm        (F, G = motion.jacobians)
+    observe   z = h(x, l_j) + w,  w ~ N(0, W),  H_j = [Hx 0 .. Hl 0 ..]  (sensing.observation_jacobians)
+    update    S = H P H^T + W,  K = P H^T S^-1,  mean += K nu,  P -= K S K^T
+    insert    l = g(x, z),  P_ll = Gx P_xx Gx^T + Gz W Gz^T,  P_l: = Gx P_x:  (sensing.inverse_jacobians)
+
+Per step, all observations of landmarks already in the state are fused in one
+batched update; new landmarks are inserted afterwards, from the updated pose
+(a second batched update fuses any further readings of a just-inserted id in
+the same step). The pose covariance starts at ``P0`` (default zero: the map
+frame is anchored at the initial pose).
+
+Cost per step is O(n^2) (one rank-2m update of P) and predict is O(n); H is
+never formed densely. P is stored C-contiguous in a flat buffer whose landmark
+capacity doubles; a step that inserts landmarks re-lays the rows out in place
+(one O(n^2) pass, no reallocation) - contiguous P makes the update about twice
+as fast as a strided view into a capacity-sized square buffer.
+
+Association:
+
+* ``"known"``: ``ids`` are the landmark ids and are required (a negative id
+  raises ``ValueError``; use ``"nearest"`` when the simulator hides ids). The
+  published ids are the simulator's.
+* ``"nearest"``: ids are ignored. Each detection is matched to the landmark
+  with the smallest Mahalanobis distance inside the chi-square ``gate``, with
+  mutual exclusion (:func:`~lmsim_zenoh.filters.association.greedy_assign`);
+  only landmarks within ``max(range) + prefilter_margin`` of the predicted pose
+  are considered. An unmatched detection closer than ``new_gate`` to some
+  landmark is ambiguous and dropped; one farther from every landmark becomes a
+  candidate, promoted to a landmark on its ``confirm``-th sighting (candidates
+  unseen for ``candidate_ttl`` steps expire). Published ids are the filter's
+  own: 0, 1, 2, ... in insertion order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lmsim_zenoh import motion, sensing
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, CandidateTracker, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
+from lmsim_zenoh.geometry import wrap, wrap_angle
+
+
+class EkfSlam(Filter):
+    """EKF-SLAM with known ids or gated nearest-neighbour association (see the module docstring)."""
+
+    name = "ekf_slam"
+
+    def __init__(self, init_pose, V, W, association: str = "known", gate: float = CHI2_2DOF_99,
+                 new_gate: float | None = None, confirm: int = 3, candidate_ttl: int = 10,
+                 prefilter_margin: float = 2.0, P0=None, capacity: int = 16,
+                 symmetrize_every: int = 100) -> None:
+        super().__init__(init_pose, V, W)
+        if association not in ("known", "nearest"):
+            raise ValueError(f"association must be 'known' or 'nearest', got {association!r}")
+        if gate <= 0 or confirm < 1 or candidate_ttl < 0 or capacity < 1:
+            raise ValueError("gate must be > 0, confirm >= 1, candidate_ttl >= 0, capacity >= 1")
+        self.association = association
+        self.gate = float(gate)
+        self.new_gate = float(new_gate) if new_gate is not None else 4.0 * self.gate
+        self.prefilter_margin = float(prefilter_margin)
+        self.symmetrize_every = int(symmetrize_every)
+        self.candidates = CandidateTracker(self.gate, int(confirm), int(candidate_ttl))
+        self._n = 0
+        self._cap = int(capacity)
+        dim = 3 + 2 * self._cap
+        self._x = np.zeros(dim)
+        self._pbuf = np.zeros(dim * dim)
+        self._ids = np.zeros(self._cap, dtype=np.int64)
+        self._slot: dict[int, int] = {}  # landmark id -> slot k (state rows 3+2k, 4+2k)
+        self._next_id = 0  # own ids in "nearest" mode
+        self._steps = 0  # update() calls, for candidate ages and periodic symmetrization
+        self._x[:3] = self.init_pose
+        self._x[2] = wrap(self._x[2])
+        if P0 is not None:
+            P0 = np.array(P0, dtype=float)
+            if P0.shape != (3, 3):
+                raise ValueError("P0 must be 3x3")
+            self.cov[:, :] = 0.5 * (P0 + P0.T)
+
+    # ------------------------------------------------------------------ state views
+
+    @property
+    def dim(self) -> int:
+        return 3 + 2 * self._n
+
+    @property
+    def mean(self) -> np.ndarray:
+        """State mean (view, length 3 + 2n)."""
+        return self._x[: self.dim]
+
+    @property
+    def cov(self) -> np.ndarray:
+        """State covariance (C-contiguous view, (3 + 2n)^2)."""
+        N = self.dim
+        return self._pbuf[: N * N].reshape(N, N)
+
+    @property
+    def landmark_ids(self) -> np.ndarray:
+        """Landmark ids in state order."""
+        return self._ids[: self._n].copy()
+
+    # ------------------------------------------------------------------ predict
+
+    def predict(self, fwd: float, ang: float) -> None:
+        x, P = self._x, self.cov
+        F, G = motion.jacobians(x[:3], fwd)
+        x[:3] = motion.move(x[:3], fwd, ang)
+        Pxx = F @ P[:3, :3] @ F.T + G @ self.V @ G.T
+        P[:3, :3] = 0.5 * (Pxx + Pxx.T)
+        if self._n:
+            Pxm = F @ P[:3, 3:]
+            P[:3, 3:] = Pxm
+            P[3:, :3] = Pxm.T
+
+    # ------------------------------------------------------------------ update
+
+    def update(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        ids, ranges, bearings = as_readings(ids, ranges, bearings)
+        self._steps += 1
+        if self.association == "known":
+            self._update_known(ids, ranges, bearings)
+        else:
+            self._update_nearest(ranges, bearings)
+        if self.symmetrize_every > 0 and self._steps % self.symmetrize_every == 0:
+            P = self.cov
+            P[:, :] = 0.5 * (P + P.T)
+
+    def _update_known(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        if ids.size and ids.min() < 0:
+            raise ValueError("association='known' needs landmark ids; got id -1 (use association='nearest')")
+        slots = np.array([self._slot.get(int(i), -1) for i in ids], dtype=np.int64)
+        known = slots >= 0
+        self._batch_update(slots[known], ranges[known], bearings[known])
+        new_idx = np.flatnonzero(~known)
+        if new_idx.size == 0:
+            return
+        _, first = np.unique(ids[new_idx], return_index=True)
+        first = np.sort(new_idx[first])
+        self._insert(ids[first], ranges[first], bearings[first])
+        again = np.setdiff1d(new_idx, first)  # further readings of an id inserted in this step
+        if again.size:
+            self._batch_update(np.array([self._slot[int(i)] for i in ids[again]], dtype=np.int64),
+                               ranges[again], bearings[again])
+
+    def _update_nearest(self, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        m = ranges.size
+        if m == 0:
+            return
+        match = np.full(m, -1, dtype=np.int64)
+        near = np.zeros(m, dtype=bool)  # inside new_gate of some landmark
+        if self._n:
+            pose = self._x[:3]
+            lms = self._x[3 : self.dim].reshape(-1, 2)
+            reach = ranges.max() + self.prefilter_margin
+            cand = np.flatnonzero(np.sum((lms - pose[:2]) ** 2, axis=1) <= reach * reach)
+            if cand.size:
+                zhat, S = self._predicted_readings(cand)
+                nu = np.stack([ranges, bearings], axis=1)[:, None, :] - zhat[None]
+                nu[..., 1] = wrap_angle(nu[..., 1])
+                d2 = mahalanobis2(nu, S[None])
+                a = greedy_assign(d2, self.gate)
+                match[a >= 0] = cand[a[a >= 0]]
+                near = d2.min(axis=1) < self.new_gate
+        hit = match >= 0
+        self._batch_update(match[hit], ranges[hit], bearings[hit])
+        free = np.flatnonzero(~hit & ~near)
+        if free.size == 0:
+            self.candidates.observe(self._steps, np.zeros((0, 2)), np.zeros((0, 2, 2)))
+            return
+        pose, Pxx = self._x[:3].copy(), self.cov[:3, :3]
+        pts = np.zeros((free.size, 2))
+        covs = np.zeros((free.size, 2, 2))
+        for k, i in enumerate(free):
+            pts[k] = sensing.inverse(pose, ranges[i], bearings[i])
+            Gx, Gz = sensing.inverse_jacobians(pose, ranges[i], bearings[i])
+            covs[k] = Gx @ Pxx @ Gx.T + Gz @ self.W @ Gz.T
+        ok = self.candidates.observe(self._steps, pts, covs)
+        sel = free[ok]
+        if sel.size:
+            new_ids = np.arange(self._next_id, self._next_id + sel.size, dtype=np.int64)
+            self._next_id += sel.size
+            self._insert(new_ids, ranges[sel], bearings[sel])
+
+    def _predicted_readings(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted (r, beta) (c,2) and innovation covariances S (c,2,2) of the landmarks in ``slots``."""
+        x, P = self._x, self.cov
+        c = slots.size
+        zhat = np.zeros((c, 2))
+        Hx = np.zeros((c, 2, 3))
+        Hl = np.zeros((c, 2, 2))
+        for k, s in enumerate(slots):
+            zhat[k], Hx[k], Hl[k] = sensing.observation_jacobians(x[:3], x[3 + 2 * s : 5 + 2 * s])
+        cols = 3 + 2 * slots[:, None] + np.arange(2)  # (c, 2)
+        Pxl = P[:3][:, cols].transpose(1, 0, 2)  # (c, 3, 2)
+        Pll = P[cols[:, :, None], cols[:, None, :]]  # (c, 2, 2)
+        HxPxl_Hl = Hx @ Pxl @ Hl.transpose(0, 2, 1)
+        S = Hx @ P[:3, :3] @ Hx.transpose(0, 2, 1) + HxPxl_Hl + HxPxl_Hl.transpose(0, 2, 1)
+        S += Hl @ Pll @ Hl.transpose(0, 2, 1) + self.W
+        return zhat, S
+
+    def _batch_update(self, slots: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        """One EKF update with the m readings of the landmarks in ``slots`` (duplicates allowed)."""
+        m = slots.size
+        if m == 0:
+            return
+        N = self.dim
+        x, P = self._x, self.cov
+        pose = x[:3].copy()
+        nu = np.zeros((m, 2))
+        Hx = np.zeros((m, 2, 3))
+        Hl = np.zeros((m, 2, 2))
+        for k, s in enumerate(slots):
+            zhat, Hx[k], Hl[k] = sensing.observation_jacobians(pose, x[3 + 2 * s : 5 + 2 * s])
+            nu[k] = (ranges[k] - zhat[0], wrap(bearings[k] - zhat[1]))
+        cols = (3 + 2 * slots[:, None] + np.arange(2)).ravel()  # (2m,) state rows of the landmarks
+        Hx2 = Hx.reshape(2 * m, 3)
+        # P H^T (N x 2m) from the pose columns and the observed landmark columns only.
+        PHt = P[:, :3] @ Hx2.T
+        PHt += np.einsum("nmk,mjk->nmj", P[:, cols].reshape(N, m, 2), Hl).reshape(N, 2 * m)
+        # S = H (P H^T) + W_stack (2m x 2m).
+        HlPHt = np.einsum("mjk,mkc->mjc", Hl, PHt[cols].reshape(m, 2, 2 * m)).reshape(2 * m, 2 * m)
+        HPHt = Hx2 @ PHt[:3] + HlPHt
+        S = 0.5 * (HPHt + HPHt.T)
+        S += np.kron(np.eye(m), self.W)
+        # S = L L^T;  A = L^-1 (P H^T)^T  =>  K nu = A^T L^-1 nu,  K S K^T = A^T A.
+        L = np.linalg.cholesky(S)
+        A = np.linalg.solve(L, PHt.T)  # (2m x N)
+        x[:N] += A.T @ np.linalg.solve(L, nu.reshape(-1))
+        x[2] = wrap(x[2])
+        # P -= A^T A, in place, in row blocks small enough for the temporary to stay in cache.
+        At = np.ascontiguousarray(A.T)
+        step = max(8, 32768 // N)
+        for r in range(0, N, step):
+            P[r : r + step] -= At[r : r + step] @ A
+
+    # ------------------------------------------------------------------ insertion
+
+    def _reserve(self, k: int) -> None:
+        """Make room for k more landmarks, keeping P C-contiguous at its new size."""
+        n_old, n_new = self._n, self._n + k
+        N_old, N_new = 3 + 2 * n_old, 3 + 2 * n_new
+        if n_new > self._cap:
+            cap = max(2 * self._cap, n_new)
+            dim = 3 + 2 * cap
+            x = np.zeros(dim)
+            x[:N_old] = self._x[:N_old]
+            buf = np.zeros(dim * dim)
+            buf[: N_new * N_new].reshape(N_new, N_new)[:N_old, :N_old] = self.cov
+            ids = np.zeros(cap, dtype=np.int64)
+            ids[:n_old] = self._ids[:n_old]
+            self._x, self._pbuf, self._ids, self._cap = x, buf, ids, cap
+        else:
+            buf = self._pbuf
+            # Move rows to stride N_new, last rows first: a chunk's destination never covers a
+            # row not yet moved (numpy copies through a temporary where a chunk overlaps itself).
+            chunk = max(1, 65536 // N_new)
+            hi = N_old
+            while hi > 0:
+                lo = max(0, hi - chunk)
+                src = buf[lo * N_old : hi * N_old].reshape(hi - lo, N_old)
+                dst = buf[lo * N_new : hi * N_new].reshape(hi - lo, N_new)
+                dst[:, :N_old] = src
+                dst[:, N_old:] = 0.0
+                hi = lo
+            buf[N_old * N_new : N_new * N_new] = 0.0
+        self._n = n_new
+
+    def _insert(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        """Append landmarks from readings at the current pose (cross-covariances with everything)."""
+        k = ids.size
+        if k == 0:
+            return
+        N0 = self.dim
+        self._reserve(k)
+        x, P = self._x, self.cov
+        pose = x[:3].copy()
+        for i in range(k):
+            j = N0 + 2 * i
+            l = sensing.inverse(pose, ranges[i], bearings[i])  # noqa: E741
+            Gx, Gz = sensing.inverse_jacobians(pose, ranges[i], bearings[i])
+            Plx = Gx @ P[:3, :j]  # cross-covariances with the pose and every earlier landmark
+            P[j : j + 2, :j] = Plx
+            P[:j, j : j + 2] = Plx.T
+            Pll = Gx @ P[:3, :3] @ Gx.T + Gz @ self.W @ Gz.T
+            P[j : j + 2, j : j + 2] = 0.5 * (Pll + Pll.T)
+            x[j : j + 2] = l
+            slot = (j - 3) // 2
+            self._ids[slot] = ids[i]
+            self._slot[int(ids[i])] = slot
+
+    # ------------------------------------------------------------------ output
+
+    def estimate(self) -> Estimate:
+        n, P = self._n, self.cov
+        i = 3 + 2 * np.arange(n)
+        lcov = np.empty((n, 2, 2))
+        lcov[:, 0, 0] = P[i, i]
+        lcov[:, 1, 1] = P[i + 1, i + 1]
+        lcov[:, 0, 1] = lcov[:, 1, 0] = 0.5 * (P[i, i + 1] + P[i + 1, i])
+        Pxx = P[:3, :3]
+        return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[:n].copy(),
+                        self._x[3 : self.dim].reshape(-1, 2).copy(), lcov)

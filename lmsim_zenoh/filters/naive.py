@@ -1,0 +1,39 @@
+"""Naive dead reckoning: integrate the commands, ignore the detections.
+
+    x' = move(x, u),  P' = F P F^T + G V G^T   (F, G = motion.jacobians)
+
+The covariance grows without bound, so NEES stays meaningful; no landmarks
+are estimated. This is the baseline every comparison shows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lmsim_zenoh import motion
+from lmsim_zenoh.filters.base import Estimate, Filter, empty_landmarks
+from lmsim_zenoh.geometry import wrap
+
+
+class Naive(Filter):
+    """Dead reckoning from the executed commands (pose only)."""
+
+    name = "naive"
+
+    def __init__(self, init_pose, V, W, P0=None) -> None:
+        super().__init__(init_pose, V, W)
+        self.x = self.init_pose.copy()
+        self.x[2] = wrap(self.x[2])
+        self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)
+
+    def predict(self, fwd: float, ang: float) -> None:
+        F, G = motion.jacobians(self.x, fwd)
+        self.x = motion.move(self.x, fwd, ang)
+        P = F @ self.P @ F.T + G @ self.V @ G.T
+        self.P = 0.5 * (P + P.T)
+
+    def update(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        """Detections are ignored."""
+
+    def estimate(self) -> Estimate:
+        return Estimate(self.x.copy(), self.P.copy(), *empty_landmarks())

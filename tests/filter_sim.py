@@ -1,0 +1,118 @@
+"""A tiny pure simulation for the filter tests: seeded, no Zenoh, no simulator node.
+
+The vehicle steers toward the nearest not-yet-visited landmark (true pose),
+commands are clipped to the constraints, the true motion gets Gaussian
+command noise, and readings of visible landmarks get Gaussian sensor noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lmsim_zenoh import motion, sensing
+from lmsim_zenoh.filters import Filter, noise_covariances
+from lmsim_zenoh.geometry import wrap, wrap_angle
+from lmsim_zenoh.world import LandmarkMap, random_map
+
+LOW_NOISE = (0.01, 0.001, 0.01, 0.01)  # sigma_fwd, sigma_ang, sigma_range, sigma_bearing
+CONSTRAINTS = motion.Constraints(0.1, 0.0546)
+LIMITS = sensing.SensorLimits(3.0, -1.57, 1.57)
+
+
+@dataclass
+class Run:
+    world: LandmarkMap
+    poses: np.ndarray  # (T+1, 3) true poses, poses[0] = initial pose
+    cmds: np.ndarray  # (T, 2) executed (clipped) commands
+    meas: list[tuple[np.ndarray, np.ndarray, np.ndarray]]  # per step (ids, ranges, bearings)
+    noise: tuple[float, float, float, float]
+
+    @property
+    def V(self) -> np.ndarray:
+        return noise_covariances(*self.noise)[0]
+
+    @property
+    def W(self) -> np.ndarray:
+        return noise_covariances(*self.noise)[1]
+
+    def seen_ids(self) -> set[int]:
+        return {int(i) for ids, _, _ in self.meas for i in ids if i >= 0}
+
+
+def simulate(seed: int = 0, steps: int = 1000, num_landmarks: int = 20, bound: float = 5.0,
+             min_sep: float = 1.0, noise: tuple[float, float, float, float] = LOW_NOISE,
+             world: LandmarkMap | None = None) -> Run:
+    rng = np.random.default_rng(seed)
+    if world is None:
+        world = random_map(rng, num_landmarks, bound, min_sep)
+    sf, sa, sr, sb = noise
+    pose = np.zeros(3)
+    poses, cmds, meas = [pose], [], []
+    visited = np.zeros(len(world), dtype=bool)
+    for _ in range(steps):
+        d = np.hypot(*(world.xy - pose[:2]).T)
+        visited |= d < 0.7
+        if visited.all():
+            visited[:] = False
+            visited[np.argmin(d)] = True
+        goal = world.xy[np.argmin(np.where(visited, np.inf, d))]
+        err = wrap(np.arctan2(goal[1] - pose[1], goal[0] - pose[0]) - pose[2])
+        fwd, ang = CONSTRAINTS.clip(0.1 if abs(err) < 0.3 else 0.02, err)
+        pose = motion.move(pose, fwd + rng.normal(0, sf), ang + rng.normal(0, sa))
+        r, b = sensing.range_bearing(pose, world.xy)
+        vis = sensing.visible(r, b, LIMITS)
+        ids = world.ids[vis].astype(np.int64)
+        k = int(vis.sum())
+        rn = r[vis] + rng.normal(0, sr, k)
+        bn = wrap_angle(b[vis] + rng.normal(0, sb, k))
+        poses.append(pose)
+        cmds.append((fwd, ang))
+        meas.append((ids, rn, bn))
+    return Run(world, np.array(poses), np.array(cmds), meas, noise)
+
+
+def hide_ids(run: Run, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The run's readings with ids -1 and shuffled within each step (same noise realisation)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for ids, r, b in run.meas:
+        perm = rng.permutation(len(ids))
+        out.append((np.full(len(ids), -1, dtype=np.int64), r[perm], b[perm]))
+    return out
+
+
+@dataclass
+class Result:
+    pos_err: np.ndarray  # (T,) position error per step
+    nees: np.ndarray  # (T,) 3-DOF pose NEES per step (nan where the covariance is singular)
+    final: object  # last Estimate
+
+    @property
+    def ate(self) -> float:
+        return float(np.sqrt(np.mean(self.pos_err**2)))
+
+
+def run_filter(f: Filter, run: Run, meas: list | None = None) -> Result:
+    """Feed ``run`` to ``f`` step by step, as a filter process would."""
+    meas = run.meas if meas is None else meas
+    if f.needs_truth_landmarks:
+        f.set_true_landmarks(run.world.ids, run.world.xy)
+    errs, nees = [], []
+    est = None
+    for k, (cmd, (ids, r, b)) in enumerate(zip(run.cmds, meas, strict=True)):
+        f.predict(float(cmd[0]), float(cmd[1]))
+        if f.needs_truth_pose:
+            f.set_true_pose(run.poses[k + 1])
+        f.update(ids, r, b)
+        est = f.estimate()
+        e = est.pose - run.poses[k + 1]
+        e[2] = wrap(e[2])
+        errs.append(np.hypot(e[0], e[1]))
+        try:
+            nees.append(float(e @ np.linalg.solve(est.pose_cov, e)) if np.linalg.det(est.pose_cov) > 0
+                        else np.nan)
+        except np.linalg.LinAlgError:
+            nees.append(np.nan)
+    return Result(np.array(errs), np.array(nees), est)
