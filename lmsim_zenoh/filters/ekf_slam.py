@@ -130,8 +130,23 @@ class EkfSlam(Filter):
         else:
             self._update_nearest(ranges, bearings)
         if self.symmetrize_every > 0 and self._steps % self.symmetrize_every == 0:
-            P = self.cov
-            P[:, :] = 0.5 * (P + P.T)
+            self._symmetrize()
+
+    def _symmetrize(self, block: int = 64) -> None:
+        """P = (P + P^T) / 2 in place, tile by tile (a whole-matrix P.T pass is cache-hostile).
+
+        The row-block update ``P -= A^T A`` is symmetric only up to rounding; this
+        runs every ``symmetrize_every`` updates so the asymmetry cannot accumulate.
+        """
+        P, N = self.cov, self.dim
+        for i in range(0, N, block):
+            d = P[i : i + block, i : i + block]
+            d[...] = 0.5 * (d + d.T)
+            for j in range(i + block, N, block):
+                a, b = P[i : i + block, j : j + block], P[j : j + block, i : i + block]
+                m = 0.5 * (a + b.T)
+                a[...] = m
+                b[...] = m.T
 
     def _update_known(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
         if ids.size and ids.min() < 0:
