@@ -12,7 +12,7 @@ import logging
 import sys
 
 from lmsim_zenoh import __version__
-from lmsim_zenoh.bus import Shutdown, UsageError, add_bus_args, install_signal_handlers
+from lmsim_zenoh.bus import Shutdown, UsageError, add_bus_args, bus_config_from_args, install_signal_handlers
 from lmsim_zenoh.config import ConfigError
 
 # subcommand -> (module, help); modules live in nodes/ (processes) and are imported lazily.
@@ -68,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s.%(msecs)03d %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
     install_signal_handlers()
     try:
+        if getattr(modules[args.command], "USES_BUS", True):
+            bus_config_from_args(args)  # reject bad endpoints and names before the node does any work
         return int(modules[args.command].run(args) or 0)
     except (UsageError, ConfigError, FileNotFoundError) as e:
         print(f"lmsim {args.command}: error: {e}", file=sys.stderr)

@@ -290,10 +290,10 @@ class TruthInit:
     def from_wire(cls, d: dict) -> TruthInit:
         groups: dict[str, dict[str, float] | None] = {}
         for g, names in cls._GROUPS.items():
-            sub = d.get(g)
-            if sub is None:
+            if g not in d:
                 groups[g] = None
                 continue
+            sub = d[g]
             if not isinstance(sub, dict):
                 raise DecodeError(f"{g!r} must be a map")
             groups[g] = {k: _num(sub, k) for k in names}
@@ -439,8 +439,7 @@ class PlanPath:
 
     @classmethod
     def from_wire(cls, d: dict) -> PlanPath:
-        goal = d.get("goal")
-        g = None if goal is None else tuple(_floats(goal, "goal", 2).tolist())
+        g = tuple(_floats(d["goal"], "goal", 2).tolist()) if "goal" in d else None
         mode = d.get("mode", "")
         if not isinstance(mode, str):
             raise DecodeError("'mode' must be a string")

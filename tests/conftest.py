@@ -1,0 +1,122 @@
+"""Shared test helpers: start lmsim processes (stopped by PID), schemas, a raw Zenoh session."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCHEMAS = ROOT / "schemas"
+
+
+def free_port() -> int:
+    from lmsim_zenoh.bus import free_tcp_port
+
+    return free_tcp_port()
+
+
+class Procs:
+    """Starts ``python -m lmsim_zenoh ...`` processes and kills them by PID at teardown."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[tuple[subprocess.Popen, Path]] = []
+
+    def start(self, *args: str, name: str | None = None) -> subprocess.Popen:
+        log = self.tmp / f"{name or args[0]}-{len(self.procs)}.log"
+        fh = open(log, "w")
+        p = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh", *args], stdout=fh, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, start_new_session=True, cwd=self.tmp,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        fh.close()
+        self.procs.append((p, log))
+        return p
+
+    def log(self, p: subprocess.Popen) -> str:
+        return next(log.read_text() for q, log in self.procs if q is p)
+
+    def stop(self, p: subprocess.Popen, timeout: float = 5.0) -> int:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGTERM)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+        return p.returncode
+
+    def close(self) -> None:
+        for p, _ in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait(5)
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    pr = Procs(tmp_path)
+    yield pr
+    pr.close()
+
+
+@pytest.fixture
+def router(procs: Procs) -> str:
+    """A running `lmsim router` on a free loopback port; returns its endpoint."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    procs.start("router", "--listen", ep, name="router")
+    wait_port(port)
+    return ep
+
+
+def wait_port(port: int, timeout: float = 10.0) -> None:
+    import socket
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"nothing listens on port {port}")
+
+
+def wait_for(cond, timeout: float = 10.0, what: str = "condition") -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise TimeoutError(f"timed out waiting for {what}")
+
+
+def schema_for(rel_key: str) -> dict:
+    name = "filter_state" if rel_key.startswith("filter/state/") else rel_key.replace("/", "_")
+    return json.loads((SCHEMAS / f"{name}.json").read_text())
+
+
+@pytest.fixture
+def zsession(router: str):
+    """A raw Zenoh client session on the test router (for publishing garbage and capturing payloads)."""
+    import zenoh
+
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", json.dumps([router]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    s = zenoh.open(c)
+    try:
+        yield s
+    finally:
+        s.close()

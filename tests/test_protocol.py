@@ -1,0 +1,124 @@
+"""Wire protocol: round trips, schemas, and rejection of malformed payloads."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jsonschema
+import msgpack
+import numpy as np
+import pytest
+from conftest import SCHEMAS, schema_for
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lmsim_zenoh import protocol as P
+
+
+def samples() -> list[tuple[str, object]]:
+    lms = P.TruthLandmarks(np.arange(3), np.array([[0.0, 1.0], [2.0, -3.5], [4.0, 4.0]]))
+    return [
+        (P.CMD, P.Cmd(0.1, -0.02)),
+        (P.CMD, P.Cmd(0.1, -0.02, step=4)),
+        (P.MEAS, P.Meas(4, 0.2, (0.1, 0.0), np.array([1, 2]), np.array([1.0, 2.5]), np.array([0.3, -1.2]))),
+        (P.MEAS, P.Meas(5, 0.25, (0.1, 0.0), np.zeros(0, int), np.zeros(0), np.zeros(0))),
+        (P.TRUTH_POSE, P.TruthPose(4, 0.2, np.array([1.0, 2.0, -3.0]))),
+        (P.TRUTH_POSE, P.TruthPose(4, 0.2, np.array([1.0, 2.0, -3.0]), collisions=2)),
+        (P.TRUTH_LANDMARKS, lms),
+        (P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05)),
+        (P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, {"sigma_fwd": 0.01, "sigma_ang": 0.001, "sigma_range": 0.01,
+                                                        "sigma_bearing": 0.01}, {"d_max": 0.1, "th_max": 0.05},
+                                   {"range_max": 3.0, "fov_min": -1.5, "fov_max": 1.5}, True, 10.0)),
+        ("filter/state/ekf_slam", P.FilterState(3, 0.15, "ekf_slam", np.array([0.0, 1.0, 0.5]), np.eye(3) * 0.01,
+                                                np.array([4, 9]), np.array([[1.0, 2.0], [3.0, 4.0]]),
+                                                np.stack([np.eye(2) * 0.1] * 2))),
+        ("filter/state/x", P.FilterState(0, 0.0, "x", np.zeros(3), np.zeros((3, 3)), np.zeros(0, int),
+                                         np.zeros((0, 2)), np.zeros((0, 2, 2)), id_source="filter")),
+        (P.GRID, P.Grid(3, 2, 0.5, (-0.5, -0.75), np.eye(3, 2, dtype=bool), np.ones((3, 2), bool), b"\x89PNG")),
+        (P.PLAN_GOAL, P.PlanGoal(3.0, -2.0)),
+        (P.PLAN_PATH, P.PlanPath(7, 0.35, np.array([[0.0, 0.0], [1.0, 1.0]]), (1.0, 1.0), "goal")),
+    ]
+
+
+def wire_json(payload: bytes) -> dict:
+    return P.to_json_compatible(msgpack.unpackb(payload, raw=False))
+
+
+def test_one_schema_per_key():
+    names = {p.stem for p in SCHEMAS.glob("*.json")}
+    assert names == {"sim_cmd", "sim_meas", "sim_truth_pose", "sim_truth_landmarks", "sim_truth_init", "sim_grid",
+                     "filter_state", "plan_goal", "plan_path"}
+    for p in SCHEMAS.glob("*.json"):
+        jsonschema.Draft202012Validator.check_schema(json.loads(p.read_text()))
+
+
+@pytest.mark.parametrize("key,msg", samples(), ids=lambda x: x if isinstance(x, str) else "")
+def test_round_trip_and_schema(key, msg):
+    payload = P.encode(msg)
+    jsonschema.validate(wire_json(payload), schema_for(key))
+    back = P.decode(key, payload)
+    assert P.encode(back) == payload
+
+
+BAD = [
+    b"", b"\xc1", b"\x00\x01\x02", msgpack.packb([1, 2, 3]), msgpack.packb({"v": 2, "fwd": 0.1, "ang": 0}),
+    msgpack.packb({"fwd": 0.1, "ang": 0.0}),
+]
+
+
+@pytest.mark.parametrize("key", list(P.CODECS))
+@pytest.mark.parametrize("payload", BAD)
+def test_garbage_is_rejected_on_every_key(key, payload):
+    with pytest.raises(P.DecodeError):
+        P.decode(key if key != P.FILTER_STATE else "filter/state/a", payload)
+
+
+def _mutate(key: str, msg, field: str, value) -> bytes:
+    d = msg.to_wire()
+    d[field] = value
+    return msgpack.packb(d, use_bin_type=True)
+
+
+@pytest.mark.parametrize("key,msg", samples(), ids=lambda x: x if isinstance(x, str) else "")
+def test_wrong_types_nan_and_huge_arrays_are_rejected(key, msg):
+    d = msg.to_wire()
+    for field, value in d.items():
+        if field == "v":
+            continue
+        bads = [None, "x", {"a": 1}, True]
+        if isinstance(value, float):
+            bads += [math.nan, math.inf, [1.0]]
+        if isinstance(value, list):
+            bads += [[math.nan] * max(1, len(value)), list(range(P.MAX_ITEMS + 1)), value + [value[0]] if value else
+                     [[1.0, math.nan]]]
+        for b in bads:
+            payload = _mutate(key, msg, field, b)
+            try:
+                P.decode(key, payload)
+            except P.DecodeError:
+                continue
+            # The only acceptable success: an optional field that accepts this value by its schema.
+            jsonschema.validate(wire_json(payload), schema_for(key))
+
+
+def test_length_mismatch_reason_is_clear():
+    d = samples()[2][1].to_wire()
+    d["ranges"] = [1.0]
+    with pytest.raises(P.DecodeError, match="length mismatch"):
+        P.decode(P.MEAS, msgpack.packb(d))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_random_bytes_never_raise_anything_but_decode_error(data):
+    for key in ("sim/cmd", "sim/meas", "sim/truth/pose", "filter/state/a", "sim/grid", "plan/goal"):
+        try:
+            P.decode(key, data)
+        except P.DecodeError:
+            pass
+
+
+def test_namespaced():
+    assert P.namespaced("", "sim/cmd") == "sim/cmd"
+    assert P.namespaced("lab/a/", "sim/cmd") == "lab/a/sim/cmd"
