@@ -10,8 +10,8 @@ largest y). Regenerate with ``python -m lmsim_zenoh.maps configs/maps``.
   neighbour, so goals there need two doorways.
 * ``track.png`` + ``track_landmarks.csv``: a looping track course in the style of
   the reference's IGVC course: dark-green outside (occupied), a 2.8 m wide grey
-  road (free) with black borders, and barrels (landmarks) just outside the road,
-  alternating sides. Start on the road at :data:`TRACK_START` heading along it
+  road (free) with black borders, and barrels (landmarks) in pairs just outside
+  both road edges. Start on the road at :data:`TRACK_START` heading along it
   (counter-clockwise); the same pose is in the CSV's ``# start: x y yaw`` header.
 """
 
@@ -30,8 +30,8 @@ WALL_PX = 6  # wall thickness (0.2 m)
 TRACK_WIDTH = 2.8  # road width in metres
 TRACK_BORDER = 0.13  # black border width in metres
 BARREL_RADIUS = 0.15
-BARREL_OFFSET = 0.35  # barrel centre beyond the road edge, metres
-BARREL_SPACING = 1.25  # arclength between consecutive barrels (alternating sides)
+BARREL_OFFSET = 0.25  # barrel centre beyond the road edge, metres
+BARREL_SPACING = 2.2  # arclength between consecutive barrel pairs (one each side of the road)
 
 GREEN = (40, 100, 40)  # BGR
 GREY = (215, 215, 215)
@@ -100,18 +100,18 @@ TRACK_START = track_start()
 
 
 def track_landmarks() -> np.ndarray:
-    """Barrel positions (n, 2): just outside the road edges, alternating inside/outside."""
+    """Barrel positions (n, 2): pairs just outside both road edges every BARREL_SPACING metres."""
     c = track_centreline()
     seg = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
     normals = _normals(c)
     rng = np.random.default_rng(7)
     out = []
-    for k, sk in enumerate(np.arange(0.5, s[-1] + seg[-1] - 0.5, BARREL_SPACING)):
-        i = int(np.searchsorted(s, sk))
-        side = 1.0 if k % 2 == 0 else -1.0
-        off = TRACK_WIDTH / 2 + BARREL_OFFSET + float(rng.uniform(0.0, 0.15))
-        out.append(c[i] + side * off * normals[i])
+    for sk in np.arange(0.5, s[-1] + seg[-1] - 0.5, BARREL_SPACING):
+        for side in (1.0, -1.0):
+            i = int(np.searchsorted(s, sk + float(rng.uniform(-0.2, 0.2))))
+            off = TRACK_WIDTH / 2 + BARREL_OFFSET + float(rng.uniform(0.0, 0.1))
+            out.append(c[i % len(c)] + side * off * normals[i % len(c)])
     return np.array(out)
 
 
