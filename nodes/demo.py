@@ -65,9 +65,7 @@ def _inject(spec: NodeSpec, launch: LaunchSpec, args: argparse.Namespace, endpoi
         for x, y in args.goal:
             out += ["--goal", str(x), str(y)]
     if spec.command == "viewer" and args.rrd:
-        out += ["--save", args.rrd]
-        if args.headless:
-            out.append("--no-live")
+        out += ["--save", args.rrd]  # headless: --save alone means no live output
     return out
 
 
