@@ -420,13 +420,17 @@ class PlanGoal:
 
 @dataclass(frozen=True)
 class PlanPath:
-    """``plan/path``: the planner's current path in world coordinates, and its goal."""
+    """``plan/path``: the planner's current path in world coordinates, and its goal.
+
+    ``goals_reached`` (optional): how many goals the planner has reached so far.
+    """
 
     step: int
     t: float
     path: np.ndarray  # n x 2
     goal: tuple[float, float] | None = None
     mode: str = ""
+    goals_reached: int | None = None
 
     def to_wire(self) -> dict:
         d = {"v": VERSION, "step": int(self.step), "t": float(self.t),
@@ -435,6 +439,8 @@ class PlanPath:
             d["goal"] = _fl(self.goal)
         if self.mode:
             d["mode"] = self.mode
+        if self.goals_reached is not None:
+            d["goals_reached"] = int(self.goals_reached)
         return d
 
     @classmethod
@@ -443,7 +449,8 @@ class PlanPath:
         mode = d.get("mode", "")
         if not isinstance(mode, str):
             raise DecodeError("'mode' must be a string")
-        return cls(_int(d, "step"), _num(d, "t"), _rows(_req(d, "path"), "path", 2), g, mode)
+        return cls(_int(d, "step"), _num(d, "t"), _rows(_req(d, "path"), "path", 2), g, mode,
+                   _int(d, "goals_reached", default=None))
 
 
 @dataclass(frozen=True)

@@ -106,8 +106,7 @@ class FilterRunner:
     def states(self, step: int, t: float) -> list[tuple[str, P.FilterState]]:
         out = []
         for name, f in self.filters:
-            e = f.estimate()
-            out.append((name, P.FilterState(step, t, name, e.pose, e.pose_cov, e.ids, e.landmarks, e.landmark_cov)))
+            out.append((name, f.estimate().to_filter_state(step, t, name)))
         return out
 
     def set_landmarks(self, msg: P.TruthLandmarks) -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
-
 from dataclasses import replace
 
 from lmsim_zenoh.bus import Bus, bus_config_from_args

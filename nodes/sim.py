@@ -17,11 +17,14 @@ log = logging.getLogger("lmsim.sim")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="scenarios/default.toml", metavar="FILE",
                    help="scenario TOML (world, vehicle, sensor, noise, run); default %(default)s")
-    p.add_argument("--seed", type=int, default=None, help="seed of the world and all noise (default: the scenario's)")
-    p.add_argument("--noise", choices=tuple(NOISE_PROFILES), default=None, help="noise profile (overrides the scenario)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the world and all noise (default: the scenario's)")
+    p.add_argument("--noise", choices=tuple(NOISE_PROFILES), default=None,
+                   help="noise profile (overrides the scenario)")
     p.add_argument("--hide-ids", action="store_true", default=None,
                    help="send ids = -1 in sim/meas: filters must associate detections themselves")
-    p.add_argument("--landmarks", metavar="CSV", default=None, help="landmark file (id,x,y) instead of the scenario's world")
+    p.add_argument("--landmarks", metavar="CSV", default=None,
+                   help="landmark file (id,x,y) instead of the scenario's world")
     p.add_argument("--map", metavar="IMAGE", default=None,
                    help="occupancy map image (PNG/JPG) published on sim/grid (overrides the scenario's occ_map)")
 

@@ -72,8 +72,8 @@ def test_wait_for_orders_start():
     out = io.StringIO()
     ready = {"a": False}
     specs = [NodeSpec("a", "x"), NodeSpec("b", "x", wait_for=("a",))]
-    sup = Supervisor(specs, lambda s: _py("import time; time.sleep(30)"), ready=lambda names: all(ready[n] for n in names),
-                     out=out)
+    sup = Supervisor(specs, lambda s: _py("import time; time.sleep(30)"),
+                     ready=lambda names: all(ready[n] for n in names), out=out)
     sup.poll()
     assert set(sup.pids()) == {"a"}
     ready["a"] = True

@@ -36,10 +36,11 @@ class Estimate:
     ids: np.ndarray  # (n,) int64
     landmarks: np.ndarray  # (n, 2)
     landmark_cov: np.ndarray  # (n, 2, 2)
+    id_source: str = "truth"  # "filter" when the ids are the filter's own (unknown data association)
 
     def to_filter_state(self, step: int, t: float, filter_name: str) -> FilterState:
         return FilterState(step, t, filter_name, self.pose, self.pose_cov, self.ids, self.landmarks,
-                           self.landmark_cov)
+                           self.landmark_cov, self.id_source)
 
 
 def noise_covariances(sigma_fwd: float, sigma_ang: float, sigma_range: float,

@@ -322,4 +322,5 @@ class EkfSlam(Filter):
         lcov[:, 0, 1] = lcov[:, 1, 0] = 0.5 * (P[i, i + 1] + P[i + 1, i])
         Pxx = P[:3, :3]
         return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[:n].copy(),
-                        self._x[3 : self.dim].reshape(-1, 2).copy(), lcov)
+                        self._x[3 : self.dim].reshape(-1, 2).copy(), lcov,
+                        "filter" if self.association == "nearest" else "truth")
