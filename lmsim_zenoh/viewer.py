@@ -28,7 +28,6 @@ Entity tree (the world is y-up: ``world`` carries a static y-flip)::
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections import deque
@@ -42,37 +41,20 @@ import rerun.blueprint as rrb
 
 from lmsim_zenoh import metrics
 from lmsim_zenoh import protocol as P
+from lmsim_zenoh.report import PALETTE, ellipse_strips, grid_rgb
 
 log = logging.getLogger("lmsim.viewer")
 
-PALETTE: tuple[tuple[int, int, int], ...] = (
-    (255, 99, 71), (30, 144, 255), (218, 112, 214), (255, 165, 0), (0, 206, 209), (240, 230, 140),
-    (154, 205, 50), (255, 105, 180))
 TRUTH_COLOR = (60, 220, 60)
 TRUE_LANDMARK_COLOR = (250, 250, 250)
 RAY_COLOR = (255, 230, 80, 160)
 PLAN_COLOR = (0, 255, 255)
 QUEUE_MAX = 100_000  # samples held per stream before the oldest are dropped (counted as skipped)
 MAX_ELLIPSES = 5_000  # landmark ellipses drawn per frame at most
-ELLIPSE_POINTS = 33
 ARROW_LEN = 0.6
 TRUTH_KEEP = 20_000  # truth poses kept for matching filter states to the truth of the same step
 TIMELINES = ("step", "sim_time")
 METRICS = ("position", "heading", "nees", "landmarks")
-
-
-def ellipse_strips(centers: np.ndarray, covs: np.ndarray, n_sigma: float,
-                   n_points: int = ELLIPSE_POINTS) -> np.ndarray:
-    """Outlines (n, n_points, 2) of the n-sigma ellipses of 2x2 covariances, from their eigendecomposition."""
-    centers = np.asarray(centers, float).reshape(-1, 2)
-    covs = np.asarray(covs, float).reshape(-1, 2, 2)
-    covs = 0.5 * (covs + covs.transpose(0, 2, 1))
-    vals, vecs = np.linalg.eigh(covs)
-    axes = n_sigma * np.sqrt(np.clip(vals, 0.0, None))  # (n, 2) semi-axes along the eigenvectors
-    t = np.linspace(0.0, 2.0 * math.pi, n_points)
-    circle = np.stack([np.cos(t), np.sin(t)], axis=1)  # (m, 2)
-    local = circle[None, :, :] * axes[:, None, :]  # (n, m, 2) in eigen coordinates
-    return centers[:, None, :] + np.einsum("nij,nmj->nmi", vecs, local)
 
 
 def _heading_vectors(poses: np.ndarray, length: float = ARROW_LEN) -> np.ndarray:
@@ -280,7 +262,7 @@ class SimViewer:
                                                  labels=["goal" if msg.id is None else f"goal {msg.id}"]))
 
     def _log_grid(self, g: P.Grid) -> None:
-        img = _grid_image(g)
+        img = grid_rgb(g)
         h, w = img.shape[:2]
         sx, sy = g.cols * g.resolution / w, g.rows * g.resolution / h
         top = g.origin[1] + g.rows * g.resolution
@@ -465,17 +447,3 @@ def _warn_inner_gaps(v: SimViewer, key: str, steps: list[int]) -> None:
     for a, b in zip(steps, steps[1:], strict=False):
         if b > a + 1:
             v.event(f"step gap in {key}: {a} -> {b} ({b - a - 1} missing)", "WARN")
-
-
-def _grid_image(g: P.Grid) -> np.ndarray:
-    """RGB image of the grid: its colour map image if it decodes, else the cells (dark = occupied)."""
-    if g.image_png:
-        import cv2
-
-        img = cv2.imdecode(np.frombuffer(g.image_png, np.uint8), cv2.IMREAD_COLOR)
-        if img is not None and img.size:
-            return np.ascontiguousarray(img[:, :, ::-1])
-    img = np.full((g.rows, g.cols, 3), 235, np.uint8)
-    img[g.inflated] = (170, 170, 170)
-    img[g.raw] = (40, 40, 40)
-    return img
