@@ -26,6 +26,14 @@ class _Track:
     last: P.FilterState | None = None
 
 
+def laps_around(xy: np.ndarray, centre: tuple[float, float] = (0.0, 0.0)) -> float:
+    """Signed turns of the path around ``centre`` (the world's centre: the track course loops around it)."""
+    if len(xy) < 2:
+        return 0.0
+    a = np.unwrap(np.arctan2(xy[:, 1] - centre[1], xy[:, 0] - centre[0]))
+    return float((a[-1] - a[0]) / (2 * np.pi))
+
+
 class Recorder:
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -39,6 +47,7 @@ class Recorder:
         self.last_time: float | None = None
         self.plan_paths = 0
         self.last_path: P.PlanPath | None = None
+        self.last_goal: tuple[float, float] | None = None
         self.goals_reached = 0
 
     def on_message(self, key: str, msg: Any) -> None:
@@ -66,6 +75,10 @@ class Recorder:
             elif isinstance(msg, P.PlanPath):
                 self.plan_paths += 1
                 self.last_path = msg
+                if msg.goal is not None and msg.mode != "local":  # a local target is not a user's goal
+                    self.last_goal = msg.goal
+                if msg.goals_reached is not None:
+                    self.goals_reached = max(self.goals_reached, msg.goals_reached)
             self.last_time = now
 
     def progress(self) -> tuple[int, dict[str, int]]:
@@ -113,6 +126,16 @@ class Recorder:
         out["true_landmarks_seen"] = self.true_landmarks_seen()
         if self.grid is not None:
             out["collisions"] = self.collisions
+        with self._lock:
+            truth = np.array([self.truth[s] for s in sorted(self.truth) if s <= steps]).reshape(-1, 3)
+            if self.init is not None and len(truth):
+                truth = np.vstack([self.init.pose, truth])
+            out["laps"] = round(laps_around(truth[:, :2]), 3) if len(truth) else 0.0
+            if self.plan_paths:
+                out["goals_reached"] = self.goals_reached
+                out["last_goal"] = list(self.last_goal) if self.last_goal else None
+                out["final_goal_dist"] = (round(float(np.hypot(*(truth[-1, :2] - self.last_goal))), 4)
+                                          if self.last_goal and len(truth) else None)
         if extra:
             out.update(extra)
         return out

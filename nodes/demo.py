@@ -20,6 +20,7 @@ from pathlib import Path
 
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.bus import Bus, BusConfig, Shutdown, UsageError, bus_config_from_args, free_tcp_port
+from lmsim_zenoh.config import load_sim_config
 from lmsim_zenoh.recorder import Recorder
 from lmsim_zenoh.supervisor import LaunchSpec, NodeSpec, Supervisor, lmsim_argv, load_launch
 
@@ -146,7 +147,9 @@ def run(args: argparse.Namespace) -> int:
         finally:
             sup.stop()
         if args.headless and rc == 0:
-            summary = rec.write(out_dir, steps, args.seed, extra={"config": launch.path.name})
+            seed = args.seed if args.seed is not None else (
+                load_sim_config(launch.scenario).seed if launch.scenario else None)
+            summary = rec.write(out_dir, steps, seed, extra={"config": launch.path.name})
             _write_png(rec, out_dir)
             log.info("wrote %s: %.0f steps/s, %s", out_dir, summary["steps_per_s"] or 0,
                      ", ".join(f"{n} ate_rmse={m['ate_rmse']:.3f} m" for n, m in summary["filters"].items()

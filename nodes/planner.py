@@ -26,7 +26,7 @@ KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", dest="plan_mode", choices=MODES, default="goal", help="planning mode; default %(default)s")
+    p.add_argument("--plan-mode", choices=MODES, default="goal", help="planning mode; default %(default)s")
     p.add_argument("--filter", default=None, metavar="NAME",
                    help="follow filter/state/NAME (default: the first filter seen)")
     p.add_argument("--goal", nargs=2, type=float, action="append", default=[], metavar=("X", "Y"),

@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
                        sensor=vars(cfg.sensor), hide_ids=cfg.hide_ids, bound=cfg.world.bound)
     log.info("world: %d landmarks (%s), seed %d, noise sigma fwd=%g ang=%g range=%g bearing=%g%s",
              len(sim.landmarks), cfg.world.kind, cfg.seed, n.sigma_fwd, n.sigma_ang, n.sigma_range,
-             n.sigma_bearing, f", grid {grid.size}x{grid.size}" if grid else "")
+             n.sigma_bearing, f", grid {grid.rows}x{grid.cols}" if grid else "")
 
     with Bus(bus_config_from_args(args), "sim", log) as bus:
         pub_init = bus.publisher(P.TRUTH_INIT, latched=True)
