@@ -25,17 +25,21 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import signal
 import socket
 import threading
 import time
 from pathlib import Path
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import unquote, urlsplit
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, UsageError, bus_config_from_args
+from lmsim_zenoh.bus import Bus, UsageError, add_bus_args, bus_config_from_args
 
 log = logging.getLogger("lmsim.viewer")
+# The CLI must not validate --connect as Zenoh endpoints before run() takes the Rerun URL out of it:
+# this node adds the bus arguments itself (add_arguments) and builds its bus config in run().
+USES_BUS = False
 RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://", "http://", "https://")
 REACH_TIMEOUT_S = 2.0
 FINAL_QUIET_S = 0.3  # on stop: keep draining until nothing arrived for this long ...
@@ -58,6 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nice", type=int, default=10,
                    help="CPU niceness increment of this process, so drawing yields to the simulation; "
                         "default %(default)s (0: none)")
+    add_bus_args(p)
 
 
 def split_connect(entries: list[str]) -> tuple[str | None, list[str]]:
@@ -73,9 +78,9 @@ def grpc_url(url: str) -> str:
     parts = urlsplit(url)
     scheme = parts.scheme.lower()
     if scheme in ("http", "https"):
-        inner = parse_qs(parts.query).get("url")
-        if inner:  # a web viewer link: http://HOST:9090/?url=rerun+http://HOST:9876/proxy
-            return grpc_url(inner[0])
+        inner = re.search(r"(?:^|&)url=([^&]+)", parts.query)
+        if inner:  # a web viewer link: http://HOST:9090/?url=rerun+http://HOST:9876/proxy ('+' kept)
+            return grpc_url(unquote(inner.group(1)))
         scheme = "rerun+" + scheme
     if not parts.hostname:
         raise UsageError(f"--connect: no host in {url!r}")
