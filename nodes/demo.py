@@ -16,11 +16,12 @@ import logging
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.bus import Bus, BusConfig, Shutdown, UsageError, bus_config_from_args, free_tcp_port
-from lmsim_zenoh.config import load_sim_config
+from lmsim_zenoh.config import load_sim_config, resolve_path
 from lmsim_zenoh.recorder import Recorder
 from lmsim_zenoh.supervisor import LaunchSpec, NodeSpec, Supervisor, lmsim_argv, load_launch
 
@@ -36,6 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed passed to the simulator and the command source")
     p.add_argument("--out", default=None, metavar="DIR", help="headless: output directory (default out/<config>)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="record the viewer to FILE.rrd (runs the viewer)")
+    p.add_argument("--scenario", default=None, metavar="FILE",
+                   help="scenario TOML for the simulator, instead of the launch file's (e.g. scenarios/grid.toml)")
     p.add_argument("--goal", nargs=2, type=float, action="append", default=[], metavar=("X", "Y"),
                    help="goal for the planner (repeatable: goals queue)")
     p.add_argument("--stall-timeout", type=float, default=STALL_S,
@@ -72,6 +75,8 @@ def _inject(spec: NodeSpec, launch: LaunchSpec, args: argparse.Namespace, endpoi
 
 def run(args: argparse.Namespace) -> int:
     launch = load_launch(args.config)
+    if args.scenario:
+        launch = replace(launch, scenario=str(resolve_path(args.scenario)))
     if args.steps is not None and args.steps < 1:
         raise UsageError("--steps must be >= 1")
     steps = args.steps if args.steps is not None else (1000 if args.headless else None)

@@ -96,7 +96,7 @@ def test_ekf_map_block_update_is_exact():
     np.testing.assert_allclose(f.estimate().landmark_cov[0], np.diag([0.5e-4, 2e-4]), atol=1e-12)
 
 
-@pytest.mark.parametrize("confirm,tol", [(1, 0.10), (3, 0.20)])
+@pytest.mark.parametrize("confirm,tol", [(1, 0.10), (3, 0.10)])
 def test_nearest_association_matches_known_ids(confirm, tol):
     known = np.mean([_result(s, "ekf_slam").ate for s in SEEDS])
     nn = np.mean([_result(s, "ekf_slam", True, association="nearest", confirm=confirm).ate for s in SEEDS])

@@ -93,7 +93,7 @@ def test_launch_file_errors(tmp_path):
     f.write_text('[[node]]\nname = "a"\ncommand = "sim"\ncolour = 1\n')
     with pytest.raises(ConfigError, match="unknown key"):
         load_launch(f)
-    assert [n.name for n in load_launch("ekf_demo.toml").nodes] == ["sim", "ekf_slam", "viewer", "trajectory"]
+    assert [n.name for n in load_launch("ekf_demo.toml").nodes] == ["sim", "filters", "viewer", "trajectory"]
 
 
 def _demo(*args: str, cwd) -> subprocess.Popen:

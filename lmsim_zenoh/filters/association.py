@@ -43,6 +43,20 @@ def greedy_assign(d2: np.ndarray, gate: float) -> np.ndarray:
     return out
 
 
+def drop_ambiguous(d2: np.ndarray, assigned: np.ndarray, gate: float, margin: float) -> np.ndarray:
+    """Unassign rows whose match has a rival: another column inside the gate, not taken by another
+    row, and less than ``margin`` farther than the match. Returns a new assignment array."""
+    out = assigned.copy()
+    taken = np.zeros(d2.shape[1], dtype=bool)
+    taken[assigned[assigned >= 0]] = True
+    for i in np.flatnonzero(assigned >= 0):
+        j = assigned[i]
+        rivals = d2[i][~taken]
+        if rivals.size and rivals.min() < gate and rivals.min() - d2[i, j] < margin:
+            out[i] = -1
+    return out
+
+
 @dataclass
 class CandidateTracker:
     """Tentative landmarks waiting for confirmation (see the module docstring)."""

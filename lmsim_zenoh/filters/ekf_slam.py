@@ -31,11 +31,19 @@ Association:
   with the smallest Mahalanobis distance inside the chi-square ``gate``, with
   mutual exclusion (:func:`~lmsim_zenoh.filters.association.greedy_assign`);
   only landmarks within ``max(range) + prefilter_margin`` of the predicted pose
-  are considered. An unmatched detection closer than ``new_gate`` to some
-  landmark is ambiguous and dropped; one farther from every landmark becomes a
-  candidate, promoted to a landmark on its ``confirm``-th sighting (candidates
-  unseen for ``candidate_ttl`` steps expire). Published ids are the filter's
-  own: 0, 1, 2, ... in insertion order.
+  are considered. A match is dropped as ambiguous when another landmark not
+  taken by this step's other detections is also inside the gate and less than
+  ``ambiguity`` farther (squared Mahalanobis units: a likelihood ratio below
+  e^(ambiguity/2)): with two landmarks close together and only one of them in
+  view, guessing would corrupt the pose. An unmatched detection closer than ``new_gate`` to some
+  landmark is ambiguous and dropped; one farther from every landmark enters the
+  state at once as a *tentative* landmark (so its first readings are not
+  wasted). A tentative landmark takes part in association and updates like any
+  other and is confirmed on its ``confirm``-th sighting; one not seen again
+  within ``candidate_ttl`` steps is removed from the state (marginalised out:
+  its rows and columns are dropped), so a one-off outlier never becomes a
+  phantom. Only confirmed landmarks are published, with the filter's own ids
+  0, 1, 2, ... in order of confirmation.
 """
 
 from __future__ import annotations
@@ -43,7 +51,7 @@ from __future__ import annotations
 import numpy as np
 
 from lmsim_zenoh import motion, sensing
-from lmsim_zenoh.filters.association import CHI2_2DOF_99, CandidateTracker, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, drop_ambiguous, greedy_assign, mahalanobis2
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
 from lmsim_zenoh.geometry import wrap, wrap_angle
 
@@ -55,6 +63,7 @@ class EkfSlam(Filter):
 
     def __init__(self, init_pose, V, W, association: str = "known", gate: float = CHI2_2DOF_99,
                  new_gate: float | None = None, confirm: int = 3, candidate_ttl: int = 10,
+                 ambiguity: float = 6.0,
                  prefilter_margin: float = 2.0, P0=None, capacity: int = 16,
                  symmetrize_every: int = 100) -> None:
         super().__init__(init_pose, V, W)
@@ -67,13 +76,17 @@ class EkfSlam(Filter):
         self.new_gate = float(new_gate) if new_gate is not None else 4.0 * self.gate
         self.prefilter_margin = float(prefilter_margin)
         self.symmetrize_every = int(symmetrize_every)
-        self.candidates = CandidateTracker(self.gate, int(confirm), int(candidate_ttl))
+        self.ambiguity = float(ambiguity)
+        self.confirm = int(confirm)
+        self.candidate_ttl = int(candidate_ttl)
         self._n = 0
         self._cap = int(capacity)
         dim = 3 + 2 * self._cap
         self._x = np.zeros(dim)
         self._pbuf = np.zeros(dim * dim)
-        self._ids = np.zeros(self._cap, dtype=np.int64)
+        self._ids = np.zeros(self._cap, dtype=np.int64)  # -1 while tentative ("nearest" mode)
+        self._hits = np.zeros(self._cap, dtype=np.int64)  # sightings per slot
+        self._last_seen = np.zeros(self._cap, dtype=np.int64)  # update() count at the last sighting
         self._slot: dict[int, int] = {}  # landmark id -> slot k (state rows 3+2k, 4+2k)
         self._next_id = 0  # own ids in "nearest" mode
         self._steps = 0  # update() calls, for candidate ages and periodic symmetrization
@@ -104,7 +117,7 @@ class EkfSlam(Filter):
 
     @property
     def landmark_ids(self) -> np.ndarray:
-        """Landmark ids in state order."""
+        """Landmark ids in state order (-1 for a tentative landmark in "nearest" mode)."""
         return self._ids[: self._n].copy()
 
     # ------------------------------------------------------------------ predict
@@ -181,28 +194,43 @@ class EkfSlam(Filter):
                 nu = np.stack([ranges, bearings], axis=1)[:, None, :] - zhat[None]
                 nu[..., 1] = wrap_angle(nu[..., 1])
                 d2 = mahalanobis2(nu, S[None])
-                a = greedy_assign(d2, self.gate)
+                a = drop_ambiguous(d2, greedy_assign(d2, self.gate), self.gate, self.ambiguity)
                 match[a >= 0] = cand[a[a >= 0]]
                 near = d2.min(axis=1) < self.new_gate
         hit = match >= 0
         self._batch_update(match[hit], ranges[hit], bearings[hit])
+        self._sighted(match[hit])
         free = np.flatnonzero(~hit & ~near)
-        if free.size == 0:
-            self.candidates.observe(self._steps, np.zeros((0, 2)), np.zeros((0, 2, 2)))
+        if free.size:
+            first = self._n
+            self._insert(np.full(free.size, -1, dtype=np.int64), ranges[free], bearings[free])
+            self._sighted(np.arange(first, self._n))
+        self._prune_tentative()
+
+    def _sighted(self, slots: np.ndarray) -> None:
+        """Count sightings; a tentative landmark seen ``confirm`` times gets its public id."""
+        self._hits[slots] += 1
+        self._last_seen[slots] = self._steps
+        for s in slots[(self._ids[slots] < 0) & (self._hits[slots] >= self.confirm)]:
+            self._ids[s] = self._next_id
+            self._next_id += 1
+
+    def _prune_tentative(self) -> None:
+        """Marginalise out tentative landmarks not seen for ``candidate_ttl`` steps."""
+        n = self._n
+        stale = (self._ids[:n] < 0) & (self._steps - self._last_seen[:n] > self.candidate_ttl)
+        if not stale.any():
             return
-        pose, Pxx = self._x[:3].copy(), self.cov[:3, :3]
-        pts = np.zeros((free.size, 2))
-        covs = np.zeros((free.size, 2, 2))
-        for k, i in enumerate(free):
-            pts[k] = sensing.inverse(pose, ranges[i], bearings[i])
-            Gx, Gz = sensing.inverse_jacobians(pose, ranges[i], bearings[i])
-            covs[k] = Gx @ Pxx @ Gx.T + Gz @ self.W @ Gz.T
-        ok = self.candidates.observe(self._steps, pts, covs)
-        sel = free[ok]
-        if sel.size:
-            new_ids = np.arange(self._next_id, self._next_id + sel.size, dtype=np.int64)
-            self._next_id += sel.size
-            self._insert(new_ids, ranges[sel], bearings[sel])
+        keep_slot = ~stale
+        keep = np.concatenate([np.ones(3, bool), np.repeat(keep_slot, 2)])
+        x_new = self._x[: self.dim][keep]
+        P_new = self.cov[np.ix_(keep, keep)]
+        for arr in (self._ids, self._hits, self._last_seen):
+            kept = arr[:n][keep_slot]
+            arr[: kept.size] = kept
+        self._n = int(keep_slot.sum())
+        self._x[: self.dim] = x_new
+        self.cov[...] = P_new
 
     def _predicted_readings(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted (r, beta) (c,2) and innovation covariances S (c,2,2) of the landmarks in ``slots``."""
@@ -269,9 +297,13 @@ class EkfSlam(Filter):
             x[:N_old] = self._x[:N_old]
             buf = np.zeros(dim * dim)
             buf[: N_new * N_new].reshape(N_new, N_new)[:N_old, :N_old] = self.cov
-            ids = np.zeros(cap, dtype=np.int64)
-            ids[:n_old] = self._ids[:n_old]
-            self._x, self._pbuf, self._ids, self._cap = x, buf, ids, cap
+            grown = []
+            for arr in (self._ids, self._hits, self._last_seen):
+                a = np.zeros(cap, dtype=np.int64)
+                a[:n_old] = arr[:n_old]
+                grown.append(a)
+            self._x, self._pbuf, self._cap = x, buf, cap
+            self._ids, self._hits, self._last_seen = grown
         else:
             buf = self._pbuf
             # Move rows to stride N_new, last rows first: a chunk's destination never covers a
@@ -309,18 +341,23 @@ class EkfSlam(Filter):
             x[j : j + 2] = l
             slot = (j - 3) // 2
             self._ids[slot] = ids[i]
-            self._slot[int(ids[i])] = slot
+            self._hits[slot] = 0
+            if ids[i] >= 0:
+                self._slot[int(ids[i])] = slot
 
     # ------------------------------------------------------------------ output
 
     def estimate(self) -> Estimate:
-        n, P = self._n, self.cov
-        i = 3 + 2 * np.arange(n)
+        P = self.cov
+        slots = np.flatnonzero(self._ids[: self._n] >= 0)  # confirmed landmarks only, in id order
+        slots = slots[np.argsort(self._ids[slots], kind="stable")]
+        n = slots.size
+        i = 3 + 2 * slots
         lcov = np.empty((n, 2, 2))
         lcov[:, 0, 0] = P[i, i]
         lcov[:, 1, 1] = P[i + 1, i + 1]
         lcov[:, 0, 1] = lcov[:, 1, 0] = 0.5 * (P[i, i + 1] + P[i + 1, i])
         Pxx = P[:3, :3]
-        return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[:n].copy(),
-                        self._x[3 : self.dim].reshape(-1, 2).copy(), lcov,
+        return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots].copy(),
+                        self._x[3 : self.dim].reshape(-1, 2)[slots].copy(), lcov,
                         "filter" if self.association == "nearest" else "truth")
