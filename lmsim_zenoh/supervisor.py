@@ -14,8 +14,15 @@ A launch file (TOML) lists nodes::
     wait_for = ["sim"]           # start after these nodes are alive
     when = "always"              # always | live | headless
 
-Each node runs as its own OS process (``python -m lmsim_zenoh <command> ...``)
-in its own process group; its output lines are prefixed with its name.
+    [[node]]                     # any program, e.g. your own filter in another language
+    name = "myfilter"
+    exec = ["python3", "myfilter.py", "--fast"]   # instead of command; relative to the launch file
+    filters = ["myfilter"]       # filter/state/<name> keys it publishes (the demo waits for them)
+
+Each node runs as its own OS process (``python -m lmsim_zenoh <command> ...``,
+or its ``exec`` argv with LMSIM_CONNECT, LMSIM_NAMESPACE and LMSIM_NODE_NAME in
+its environment) in its own process group; its output lines are prefixed with
+its name.
 """
 
 from __future__ import annotations
@@ -48,6 +55,8 @@ class NodeSpec:
     required: bool = True
     wait_for: tuple[str, ...] = ()
     when: str = "always"
+    exec: tuple[str, ...] = ()  # a program to run instead of an lmsim command
+    filters: tuple[str, ...] = ()  # filter/state names an exec node publishes
 
 
 @dataclass(frozen=True)
@@ -73,9 +82,15 @@ def load_launch(path: str | Path) -> LaunchSpec:
         bad = set(nd) - allowed
         if bad:
             raise ConfigError(f"{p}: node #{i + 1}: unknown key(s) {', '.join(sorted(bad))}")
-        if "name" not in nd or "command" not in nd:
-            raise ConfigError(f"{p}: node #{i + 1} needs a name and a command")
-        spec = NodeSpec(name=str(nd["name"]), command=str(nd["command"]),
+        if "name" not in nd or ("command" in nd) == ("exec" in nd):
+            raise ConfigError(f"{p}: node #{i + 1} needs a name and either a command or an exec")
+        argv = tuple(str(a) for a in nd.get("exec", ()))
+        if "exec" in nd and not argv:
+            raise ConfigError(f"{p}: node {nd['name']!r}: exec must be a non-empty list")
+        if len(argv) > 1 and not Path(argv[1]).is_absolute() and (p.parent / argv[1]).exists():
+            argv = (argv[0], str(p.parent / argv[1]), *argv[2:])  # a script next to the launch file
+        spec = NodeSpec(name=str(nd["name"]), command=str(nd.get("command", "")), exec=argv,
+                        filters=tuple(str(f) for f in nd.get("filters", ())),
                         args=tuple(str(a) for a in nd.get("args", ())),
                         restart=str(nd.get("restart", "never")), max_restarts=int(nd.get("max_restarts", 3)),
                         required=bool(nd.get("required", True)),
@@ -135,6 +150,7 @@ class Supervisor:
     def _start(self, p: _Proc) -> None:
         env = dict(os.environ if self._env is None else self._env)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env["LMSIM_NODE_NAME"] = p.spec.name
         p.popen = subprocess.Popen(p.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                    env=env, start_new_session=True, text=True, bufsize=1, errors="replace")
         t = threading.Thread(target=self._pump, args=(p.spec.name, p.popen.stdout), daemon=True)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
@@ -46,6 +47,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _filter_names(spec: NodeSpec) -> list[str]:
+    if spec.exec:
+        return list(spec.filters)
+    if spec.command != "filter":
+        return []
     a = list(spec.args)
     val = lambda flag, default: a[a.index(flag) + 1] if flag in a and a.index(flag) + 1 < len(a) else default  # noqa: E731
     return [n.strip() for n in val("--name", val("--type", "ekf_slam")).split(",") if n.strip()]
@@ -93,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     endpoint = f"tcp/127.0.0.1:{port}"
     router_cfg = BusConfig(connect=bc.connect, listen=(endpoint, *bc.listen), mode="router",
                            namespace=bc.namespace, zenoh_config=bc.zenoh_config, node_name=bc.node_name or "demo")
-    expected_filters = sum(len(_filter_names(n)) for n in specs if n.command == "filter")
+    expected_filters = sum(len(_filter_names(n)) for n in specs)
     rec = Recorder()
     alive: set[str] = set()
     alive_lock = threading.Lock()
@@ -116,9 +121,13 @@ def run(args: argparse.Namespace) -> int:
         bus.announce()
         log.info("%s: %d nodes, router on %s%s", launch.path.name, len(specs), endpoint,
                  f", {steps} steps" if steps else "")
-        sup = Supervisor(specs, lambda s: lmsim_argv(s.command, *s.args,
-                                                     *_inject(s, launch, args, endpoint, bc.namespace, steps)),
-                         ready=ready)
+        def argv_for(s: NodeSpec) -> list[str]:
+            if s.exec:
+                return list(s.exec)
+            return lmsim_argv(s.command, *s.args, *_inject(s, launch, args, endpoint, bc.namespace, steps))
+
+        env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace}
+        sup = Supervisor(specs, argv_for, ready=ready, env=env)
         rc = 0
         t0 = time.monotonic()
         last_progress, last_top, last_line = t0, -1, 0.0
