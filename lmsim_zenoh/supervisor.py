@@ -163,6 +163,11 @@ class Supervisor:
         for line in stream:
             self.emit(name, line)
 
+    def _waits(self, p: _Proc) -> tuple[str, ...]:
+        """The nodes ``p`` still waits for: those of this launch not left out (mode) nor failed for good."""
+        live = {q.spec.name for q in self.procs if not q.failed}
+        return tuple(n for n in p.spec.wait_for if n in live)
+
     def pids(self) -> dict[str, int]:
         return {p.spec.name: p.popen.pid for p in self.procs if p.popen is not None and p.popen.poll() is None}
 
@@ -171,7 +176,7 @@ class Supervisor:
         fatal = None
         for p in self.procs:
             if p.popen is None:
-                if not p.failed and not p.exited_ok and self._ready(p.spec.wait_for):
+                if not p.failed and not p.exited_ok and self._ready(self._waits(p)):
                     self._start(p)
                 continue
             rc = p.popen.poll()

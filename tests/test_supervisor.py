@@ -153,3 +153,16 @@ def test_live_demo_restarts_a_killed_node_and_stops_on_sigterm(tmp_path):
     time.sleep(0.2)
     for name, pid in pids.items():
         assert not _alive(pid), name
+
+
+def test_wait_for_skips_nodes_left_out_or_failed_for_good():
+    out = io.StringIO()
+    specs = [NodeSpec("viewer", "x", required=False), NodeSpec("b", "x", wait_for=("viewer", "absent"))]
+    argv = {"viewer": _py("import sys; sys.exit(1)"), "b": _py("import time; time.sleep(30)")}
+    sup = Supervisor(specs, lambda s: argv[s.name], ready=lambda names: not names, out=out)
+    end = time.monotonic() + 10
+    while "b" not in sup.pids() and time.monotonic() < end:
+        assert sup.poll() is None  # the viewer is not required
+        time.sleep(0.02)
+    assert "b" in sup.pids() and "viewer failed for good" in out.getvalue()
+    sup.stop()
