@@ -33,14 +33,18 @@ name = "foreign"
 exec = ["{sys.executable}", "{EXAMPLE}"]
 filters = ["foreign"]
 [[node]]
+name = "viewer"
+command = "viewer"
+[[node]]
 name = "trajectory"
 command = "trajectory"
-wait_for = ["sim", "filters", "foreign"]
+wait_for = ["sim", "filters", "foreign", "viewer"]
 ''')
     out = tmp_path / "run"
+    rrd = tmp_path / "run.rrd"
     r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "demo", "--config", str(launch), "--headless", "--steps",
-                        "300", "--seed", "2", "--out", str(out)], capture_output=True, text=True, timeout=120,
-                       cwd=tmp_path)
+                        "300", "--seed", "2", "--out", str(out), "--rrd", str(rrd)], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     foreign, naive = s["filters"]["foreign"], s["filters"]["naive"]
@@ -49,3 +53,9 @@ wait_for = ["sim", "filters", "foreign"]
     assert abs(foreign["ate_rmse"] - naive["ate_rmse"]) < 1e-9
     assert abs(foreign["mean_nees"] - naive["mean_nees"]) < 1e-6
     assert sum(1 for _ in open(out / "foreign.tum")) == 300
+    # ... and the viewer drew it like any other filter: a pose at every step, its error series.
+    from test_viewer import read_rrd, temporal_steps
+
+    by = read_rrd(rrd)
+    assert set(temporal_steps(by["/world/filters/foreign/pose"]).tolist()) >= set(range(1, 301))
+    assert set(temporal_steps(by["/errors/position/foreign"]).tolist()) >= set(range(1, 301))

@@ -173,3 +173,44 @@ def test_user_mistakes_give_one_line_and_exit_2(argv, needle):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_closed_loop_payloads_validate_grid_path_goal_hidden_ids(procs, router, zsession):
+    """Planner, grid, goals, hidden ids and the mapping filter: every payload matches its schema."""
+    cap = Capture(zsession)
+    common = ["--connect", router]
+    procs.start("sim", *common, "--scenario", "scenarios/building.toml", "--hide-ids", "--seed", "2")
+    procs.start("filter", *common, "--type", "ekf_slam,ekf_map")
+    planner = procs.start("planner", *common, "--plan-mode", "goal", "--filter", "ekf_slam", "--steps", "400")
+    wait_for(lambda: cap.by_key(P.GRID) and cap.by_key("filter/state/ekf_map"), 20, "sim and filters")
+    r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "goal", "3", "-7", *common], capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    assert planner.wait(60) == 0, procs.log(planner)
+    wait_for(lambda: 400 in cap.steps("filter/state/ekf_slam"), 15, "filters to reach step 400")
+    with cap.lock:
+        samples = list(cap.samples)
+    seen = set()
+    for key, payload in samples:
+        seen.add(key)
+        jsonschema.validate(P.to_json_compatible(msgpack.unpackb(payload, raw=False)), schema_for(key))
+    assert {P.GRID, P.PLAN_GOAL, P.PLAN_PATH, P.CMD, "filter/state/ekf_map", "filter/state/ekf_slam"} <= seen
+    last = P.decode("filter/state/ekf_slam", cap.by_key("filter/state/ekf_slam")[-1])
+    assert last.id_source == "filter" and len(last.ids) > 0
+    meas = P.decode(P.MEAS, cap.by_key(P.MEAS)[-1])
+    assert np.all(meas.ids == -1)
+    cap.close()
+
+
+def test_zenoh_config_file_and_sigint(procs, router, tmp_path):
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text(f'{{ mode: "client", connect: {{ endpoints: ["{router}"] }} }}\n')
+    sim = procs.start("sim", "--zenoh-config", str(conf), "--node-name", "cfgsim")
+    run = lambda *a: subprocess.run([sys.executable, "-m", "lmsim_zenoh", *a], capture_output=True, text=True,  # noqa: E731
+                                    timeout=30)
+    wait_for(lambda: "cfgsim" in run("nodes", "--connect", router).stdout, 20, "the sim via its config file")
+    import signal
+
+    os.killpg(sim.pid, signal.SIGINT)  # Ctrl-C: the session closes and the node exits 0
+    assert sim.wait(10) == 0
+    wait_for(lambda: "cfgsim" not in run("nodes", "--connect", router).stdout, 20, "the sim to leave")

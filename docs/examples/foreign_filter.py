@@ -99,11 +99,11 @@ def mul(A, B):
 
 
 def tr(A):
-    return [list(r) for r in zip(*A)]
+    return [list(r) for r in zip(*A, strict=True)]
 
 
 def add(A, B):
-    return [[a + b for a, b in zip(ra, rb)] for ra, rb in zip(A, B)]
+    return [[a + b for a, b in zip(ra, rb, strict=True)] for ra, rb in zip(A, B, strict=True)]
 
 
 if __name__ == "__main__":
