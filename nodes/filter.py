@@ -174,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
         bus.announce()
         runner: FilterRunner | None = None
         early: deque[tuple[str, object]] = deque(maxlen=REORDER_WINDOW * 64)  # before init arrives
-        processed, t_report = 0, time.monotonic()
+        processed, reported, t_report = 0, 0, time.monotonic()
         log.info("filters %s waiting for sim/truth/init", ", ".join(f"{n} ({k})" for k, n in specs))
         while True:
             item = inbox.get(timeout=0.2)
@@ -202,10 +202,10 @@ def run(args: argparse.Namespace) -> int:
                 for name, st in runner.states(m.step, m.t):
                     pubs[name].put(st)
                 processed += 1
-            if now - t_report >= 10.0:
+            if now - t_report >= 10.0 and processed != reported:
                 log.info("processed %d steps (next %d), %d gap(s), %s", processed, runner.next_step, runner.gaps,
                          bus.error_summary())
-                t_report = now
+                t_report, reported = now, processed
 
 
 def _feed(runner: FilterRunner, key: str, msg, bus: Bus) -> None:

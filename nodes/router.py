@@ -1,7 +1,9 @@
 """``lmsim router``: a Zenoh router, the meeting point for nodes on other machines.
 
-Example: on machine A ``lmsim router --listen tcp/0.0.0.0:7447``, then on any
-machine ``lmsim sim --connect tcp/A:7447`` and ``lmsim filter --connect tcp/A:7447``.
+Without --listen it listens on tcp/127.0.0.1:7447 (this machine only), where every
+node connects by default. For other machines: on machine A
+``lmsim router --listen tcp/0.0.0.0:7447``, then anywhere
+``lmsim sim --connect tcp/A:7447`` and ``lmsim filter --connect tcp/A:7447``.
 """
 
 from __future__ import annotations
