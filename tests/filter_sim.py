@@ -1,8 +1,8 @@
-"""A tiny pure simulation for the filter tests: seeded, no Zenoh, no simulator node.
+"""Seeded runs for the filter tests: the simulator core without Zenoh.
 
-The vehicle steers toward the nearest not-yet-visited landmark (true pose),
-commands are clipped to the constraints, the true motion gets Gaussian
-command noise, and readings of visible landmarks get Gaussian sensor noise.
+The vehicle steers toward the nearest not-yet-visited landmark (true pose); the
+simulator clips the commands, adds the Gaussian command noise and produces the
+noisy readings of the visible landmarks.
 """
 
 from __future__ import annotations
@@ -11,10 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmsim_zenoh import motion, sensing
+from lmsim_zenoh import metrics, motion, sensing
+from lmsim_zenoh.config import NoiseProfile, SimConfig, WorldConfig
 from lmsim_zenoh.filters import Filter, noise_covariances
-from lmsim_zenoh.geometry import wrap, wrap_angle
-from lmsim_zenoh.world import LandmarkMap, random_map
+from lmsim_zenoh.geometry import wrap
+from lmsim_zenoh.simulator import Simulator
+from lmsim_zenoh.world import LandmarkMap
 
 LOW_NOISE = (0.01, 0.001, 0.01, 0.01)  # sigma_fwd, sigma_ang, sigma_range, sigma_bearing
 CONSTRAINTS = motion.Constraints(0.1, 0.0546)
@@ -44,14 +46,15 @@ class Run:
 def simulate(seed: int = 0, steps: int = 1000, num_landmarks: int = 20, bound: float = 5.0,
              min_sep: float = 1.0, noise: tuple[float, float, float, float] = LOW_NOISE,
              world: LandmarkMap | None = None) -> Run:
-    rng = np.random.default_rng(seed)
-    if world is None:
-        world = random_map(rng, num_landmarks, bound, min_sep)
-    sf, sa, sr, sb = noise
-    pose = np.zeros(3)
-    poses, cmds, meas = [pose], [], []
+    """Drive the real simulator core (no bus) with a closed-loop policy on the true pose."""
+    cfg = SimConfig(world=WorldConfig(num_landmarks=num_landmarks, bound=bound, min_sep=min_sep),
+                    constraints=CONSTRAINTS, sensor=LIMITS, noise=NoiseProfile(*noise), seed=seed)
+    sim = Simulator(cfg, landmarks=world)
+    world = sim.landmarks
+    poses, cmds, meas = [sim.pose.copy()], [], []
     visited = np.zeros(len(world), dtype=bool)
     for _ in range(steps):
+        pose = sim.pose
         d = np.hypot(*(world.xy - pose[:2]).T)
         visited |= d < 0.7
         if visited.all():
@@ -59,17 +62,10 @@ def simulate(seed: int = 0, steps: int = 1000, num_landmarks: int = 20, bound: f
             visited[np.argmin(d)] = True
         goal = world.xy[np.argmin(np.where(visited, np.inf, d))]
         err = wrap(np.arctan2(goal[1] - pose[1], goal[0] - pose[0]) - pose[2])
-        fwd, ang = CONSTRAINTS.clip(0.1 if abs(err) < 0.3 else 0.02, err)
-        pose = motion.move(pose, fwd + rng.normal(0, sf), ang + rng.normal(0, sa))
-        r, b = sensing.range_bearing(pose, world.xy)
-        vis = sensing.visible(r, b, LIMITS)
-        ids = world.ids[vis].astype(np.int64)
-        k = int(vis.sum())
-        rn = r[vis] + rng.normal(0, sr, k)
-        bn = wrap_angle(b[vis] + rng.normal(0, sb, k))
-        poses.append(pose)
-        cmds.append((fwd, ang))
-        meas.append((ids, rn, bn))
+        r = sim.step(0.1 if abs(err) < 0.3 else 0.02, err)
+        poses.append(r.pose)
+        cmds.append(r.cmd)
+        meas.append((r.ids.astype(np.int64), r.ranges, r.bearings))
     return Run(world, np.array(poses), np.array(cmds), meas, noise)
 
 
@@ -99,7 +95,7 @@ def run_filter(f: Filter, run: Run, meas: list | None = None) -> Result:
     meas = run.meas if meas is None else meas
     if f.needs_truth_landmarks:
         f.set_true_landmarks(run.world.ids, run.world.xy)
-    errs, nees = [], []
+    est_poses, covs = [], []
     est = None
     for k, (cmd, (ids, r, b)) in enumerate(zip(run.cmds, meas, strict=True)):
         f.predict(float(cmd[0]), float(cmd[1]))
@@ -107,12 +103,7 @@ def run_filter(f: Filter, run: Run, meas: list | None = None) -> Result:
             f.set_true_pose(run.poses[k + 1])
         f.update(ids, r, b)
         est = f.estimate()
-        e = est.pose - run.poses[k + 1]
-        e[2] = wrap(e[2])
-        errs.append(np.hypot(e[0], e[1]))
-        try:
-            nees.append(float(e @ np.linalg.solve(est.pose_cov, e)) if np.linalg.det(est.pose_cov) > 0
-                        else np.nan)
-        except np.linalg.LinAlgError:
-            nees.append(np.nan)
-    return Result(np.array(errs), np.array(nees), est)
+        est_poses.append(est.pose)
+        covs.append(est.pose_cov)
+    pos_err, _ = metrics.pose_errors(run.poses[1:], np.array(est_poses))
+    return Result(pos_err, metrics.nees(run.poses[1:], np.array(est_poses), np.array(covs)), est)
