@@ -119,6 +119,58 @@ def test_astar_large_maze_matches_baseline():
     assert path_length(path) == pytest.approx(path_length(ref), abs=1e-9)
 
 
+def _maze_grid(n: int, seed: int) -> np.ndarray:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from astar_bench import maze_grid
+
+    return maze_grid(n, seed=seed)
+
+
+def _serpentine(rows: int, cols: int) -> np.ndarray:
+    """Full-width walls every other row with one gap at alternating ends: a long winding corridor."""
+    occ = np.zeros((rows, cols), dtype=bool)
+    for i, r in enumerate(range(1, rows - 1, 2)):
+        occ[r, :] = True
+        occ[r, -1 if i % 2 == 0 else 0] = False
+    return occ
+
+
+@pytest.mark.parametrize("diagonal", [True, False])
+def test_astar_mazes_and_corridors_match_dijkstra(diagonal):
+    rng = np.random.default_rng(7)
+    grids = [_maze_grid(n, seed) for n, seed in ((40, 0), (64, 1), (90, 2))]
+    grids += [_serpentine(31, 23), _serpentine(12, 70)]
+    for occ in grids:
+        free = np.argwhere(~occ)
+        pairs = [(tuple(free[0]), tuple(free[-1]))]
+        pairs += [tuple(tuple(int(v) for v in free[i]) for i in rng.choice(len(free), 2, replace=False))
+                  for _ in range(5)]
+        for s, t in pairs:
+            s, t = tuple(int(v) for v in s), tuple(int(v) for v in t)
+            ref = dijkstra(occ, s, t, diagonal)
+            path = astar(occ, s, t, diagonal=diagonal)
+            assert ref is not None
+            check_valid(occ, path, s, t, diagonal)
+            assert path_length(path) == pytest.approx(ref, abs=1e-9)
+
+
+@pytest.mark.parametrize("diagonal", [True, False])
+def test_astar_unreachable_from_either_side(diagonal):
+    occ = np.zeros((60, 60), dtype=bool)
+    occ[10:15, 10:15] = True
+    occ[11:14, 11:14] = False  # a 3x3 pocket inside a closed ring
+    occ[40, 40] = True
+    for s, t in (((12, 12), (55, 55)), ((55, 55), (12, 12)), ((11, 11), (13, 13))):
+        expected = None if (s[0] < 20) != (t[0] < 20) else dijkstra(occ, s, t, diagonal)
+        path = astar(occ, s, t, diagonal=diagonal)
+        if expected is None:
+            assert path is None
+        else:
+            assert path_length(path) == pytest.approx(expected, abs=1e-9)
+
+
 @pytest.mark.parametrize("gains", ["loose", "tight"])
 @pytest.mark.parametrize("mode", ["path", "direct"])
 def test_pursuit_converges(gains, mode):

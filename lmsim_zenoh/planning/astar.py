@@ -9,9 +9,13 @@ passes between are free (no cutting past the corner of an occupied cell).
 API) it runs an exact *bidirectional batched Dijkstra* in numpy: every edge costs
 at least 1, so all open cells whose tentative distance is below ``min + 1`` are
 final and are expanded together in one vectorised step. The number of numpy
-steps is about the path length in cells rather than the number of cells, which
-brings a 1000x1000 maze from several seconds (plain heapq A*) to a few hundred
-milliseconds. :func:`astar_reference` is the plain heapq A* kept as the baseline.
+steps is about half the path length in cells (the two searches advance together)
+rather than the number of cells, which brings a 1000x1000 maze from several
+seconds (plain heapq A*) to under 200 ms, and a 150x150 one to about 6 ms. Each
+step is kept to about twenty numpy calls: distances are exact integers carrying
+the move that set them (one ``np.minimum.at`` updates both), duplicates are
+dropped with one stamp array, and meeting cells are checked every few steps.
+:func:`astar_reference` is the plain heapq A* kept as the baseline.
 """
 
 from __future__ import annotations
@@ -61,50 +65,18 @@ def _moves(diagonal: bool) -> list[tuple[int, int, float]]:
     return moves
 
 
-class _Graph:
-    """The padded flat grid with, for each move, where it is allowed."""
-
-    def __init__(self, occ: np.ndarray, diagonal: bool):
-        rows, cols = occ.shape
-        self.width = cols + 2
-        free = np.zeros((rows + 2, cols + 2), dtype=bool)  # a 1-cell occupied border
-        free[1:-1, 1:-1] = ~occ
-        self.size = free.size
-        moves = _moves(diagonal)
-        self.offsets = np.array([dr * self.width + dc for dr, dc, _ in moves], dtype=np.int64)
-        self.costs = np.array([w for _, _, w in moves])
-        # ok[k, i]: move k from flat cell i lands on a free cell without cutting a corner.
-        ok = np.zeros((len(moves),) + free.shape, dtype=bool)
-        inner = (slice(1, -1), slice(1, -1))
-        h, w = free.shape
-
-        def shifted(dr: int, dc: int) -> np.ndarray:  # free[r + dr, c + dc] over the inner cells
-            return free[1 + dr:h - 1 + dr, 1 + dc:w - 1 + dc]
-
-        for k, (dr, dc, _) in enumerate(moves):
-            m = free[inner] & shifted(dr, dc)
-            if dr and dc:
-                m &= shifted(dr, 0) & shifted(0, dc)
-            ok[k][inner] = m
-        ok = ok.reshape(len(moves), -1)
-        self.ok2 = np.concatenate((ok, ok), axis=1)  # ok2[k, i] for i in 0..2N-1 (both searches)
-
-    def flat(self, cell: Cell) -> int:
-        return (cell[0] + 1) * self.width + (cell[1] + 1)
-
-    def cell(self, i: int) -> Cell:
-        return (i // self.width - 1, i % self.width - 1)
-
-
-def _chain(move: np.ndarray, offsets: np.ndarray, i: int) -> list[int]:
-    """Follow the recorded moves back from cell ``i`` to its search's source."""
-    out = [i]
-    k = int(move[i])
-    while k >= 0:
-        i -= int(offsets[k])
-        out.append(i)
-        k = int(move[i])
-    return out
+# Exact integer arithmetic: an orthogonal move costs _Q and a diagonal one _P, where _P / _Q is a
+# Pell convergent of sqrt(2) (_P**2 - 2 * _Q**2 == 1, |_P / _Q - sqrt(2)| < 1 / (2.8 * _Q**2)). Two paths
+# with a and b orthogonal and diagonal moves then compare in integers exactly as a + b * sqrt(2) do while
+# their diagonal counts differ by less than ~_Q / 6 (millions of moves), and equal lengths tie exactly
+# (integer sums never round, so no tolerance is needed and nothing churns).
+_Q = 15994428
+_P = 22619537
+_KB = 5  # the low _KB bits of a label hold the index of the move that set it
+_LOW = (1 << _KB) - 1
+_ROOT = _LOW  # move code of a search's source cell
+_FLUSH = 8  # batches between meeting checks
+_INF = 1 << 61  # label of a free cell not reached yet; occupied (and border) cells hold -1: never improved
 
 
 def astar(occupied: np.ndarray, start: Cell, goal: Cell, diagonal: bool = True) -> list[Cell] | None:
@@ -112,62 +84,112 @@ def astar(occupied: np.ndarray, start: Cell, goal: Cell, diagonal: bool = True) 
 
     Raises ValueError when the grid is not 2-D or start/goal is off the grid or occupied.
 
-    Both searches (from the start and from the goal) live in one pair of arrays of
-    2N labels (forward cells are 0..N-1, backward cells N..2N-1) so that one round
-    of numpy calls advances both wavefronts. The search stops when the two open
-    minima add up to at least the best meeting length found, which is exact.
+    Both searches (from the start and from the goal) share one label array: flat cell i is label
+    2i for the forward search and 2i + 1 for the backward one, so one round of numpy calls advances
+    both wavefronts and a label's partner is ``label ^ 1``. A label is the integer distance shifted
+    left by _KB bits plus the index of the move that set it, so a single ``np.minimum.at`` keeps the
+    shortest candidate together with its move, and the path is read back from the labels.
     """
     occ, s, t = _validate(occupied, start, goal)
     if s == t:
         return [s]
-    g = _Graph(occ, diagonal)
-    n = g.size
-    dist = np.full(2 * n, np.inf)
-    move = np.full(2 * n, -1, dtype=np.int8)  # index of the move that reached each cell
-    stamp = np.full(2 * n, -1, dtype=np.int64)
-    src_f, src_b = g.flat(s), g.flat(t) + n
-    dist[src_f] = dist[src_b] = 0.0
-    cells = np.array([src_f, src_b])  # the open cells of both searches
-    side = np.array([False, True])  # True for backward cells
-    n2 = 2 * n
-    best, meet = math.inf, -1
+    rows, cols = occ.shape
+    width = cols + 2
+    free = np.zeros((rows + 2, width), dtype=bool)  # a 1-cell occupied border
+    free[1:-1, 1:-1] = ~occ
+    free = free.ravel()
+    n = free.size
+    moves = [(dr, dc, _Q) for dr, dc in _ORTHO] + ([(dr, dc, _P) for dr, dc in _DIAG] if diagonal else [])
+
+    def shifted(off: int) -> np.ndarray:  # out[i] = free[i + off], False off the array
+        out = np.zeros_like(free)
+        if off >= 0:
+            out[:n - off] = free[off:]
+        else:
+            out[-off:] = free[:off]
+        return out
+
+    # ok[i, k]: move k from flat cell i lands on a free cell without cutting a corner.
+    ok = np.empty((n, len(moves)), dtype=bool)
+    for k, (dr, dc, _) in enumerate(moves):
+        ok[:, k] = shifted(dr * width + dc)
+        if dr and dc:
+            ok[:, k] &= shifted(dr * width) & shifted(dc)
+    ok = np.repeat(ok, 2, axis=0)  # one row per label
+    off2 = np.array([2 * (dr * width + dc) for dr, dc, _ in moves], dtype=np.int64)
+    code = np.array([(w << _KB) | k for k, (_, _, w) in enumerate(moves)], dtype=np.int64)
+    layer = _Q << _KB  # the cheapest move: every open label below min + layer is final
+    mask = ~_LOW
+    dist = np.repeat(np.where(free, np.int64(_INF), np.int64(-1)), 2)
+    src = [2 * ((r + 1) * width + c + 1) + side for side, (r, c) in enumerate((s, t))]
+    dist[src] = _ROOT
+    cells = np.array(src, dtype=np.int64)  # the open labels of both searches
+    stamp = np.zeros(2 * n, dtype=np.int64)
+    ar = np.arange(1024, dtype=np.int64)
+    best, meet = _INF, -1
+    # Meeting cells are looked for among expanded (final) labels, a few batches at a time. When the
+    # stop test below holds, every shortest path has a move whose two ends are final in opposite
+    # searches; whichever was checked after the other's expansion saw the sum of both true distances,
+    # so once the pending checks are flushed ``best`` is the shortest length. Delaying checks only
+    # delays a stop (``best`` can only drop), it never causes a wrong one.
+    pending: list[np.ndarray] = []
+    it = 0
     while True:
-        d = dist[cells]
-        d_f, d_b = d[~side], d[side]
-        top_f = float(d_f.min()) if d_f.size else math.inf
-        top_b = float(d_b.min()) if d_b.size else math.inf
-        if top_f + top_b >= best:
-            break  # no path through a cell still open can be shorter
-        if math.isinf(top_f) or math.isinf(top_b):
-            return None  # one side exhausted its component without meeting the other
-        # Every open cell below its side's min + 1 is final (each move costs >= 1): expand them all.
-        sel = d < np.where(side, top_b + 1.0, top_f + 1.0)
-        batch, d_batch, rest = cells[sel], d[sel], cells[~sel]
-        ks, rows = g.ok2[:, batch].nonzero()
-        nb = batch[rows] + g.offsets[ks]
-        nd = d_batch[rows] + g.costs[ks]
-        better = nd < dist[nb] - 1e-9  # the tolerance stops float-rounding churn
-        ks, nb, nd = ks[better], nb[better], nd[better]
-        np.minimum.at(dist, nb, nd)
-        d_nb = dist[nb]
-        win = d_nb == nd
-        move[nb[win]] = ks[win]
-        if nb.size:
-            both = d_nb + dist[(nb + n) % n2]
-            k = int(np.argmin(both))
-            if both[k] < best:
-                best, meet = float(both[k]), int(nb[k]) % n
-        # New open cells: the unexpanded rest plus the improved cells, each once.
-        cand = np.concatenate((rest, nb))
-        idx = np.arange(cand.size)
-        stamp[cand] = idx
-        cells = cand[stamp[cand] == idx]
-        side = cells >= n
-    if meet < 0:
+        stop = not cells.size
+        if not stop:
+            e = dist[cells]
+            m = int(e.min()) & mask
+            stop = 2 * m >= best  # no path through a cell still open (in either search) can be shorter
+            if not it & 7:  # has a search exhausted its component without meeting the other?
+                nf = int(np.count_nonzero(cells & 1))
+                stop |= nf == 0 or nf == cells.size
+        if stop or len(pending) == _FLUSH:
+            if pending:
+                done = np.concatenate(pending)
+                pending = []
+                sums = dist[done] + dist[done ^ 1]
+                k = int(sums.argmin())
+                if int(sums[k]) < best:
+                    best, meet = int(sums[k]), int(done[k])
+            if stop:
+                break
+        it += 1
+        # Every open label below min + layer is final (each move costs >= layer): expand them all.
+        # (The threshold is a multiple of 1 << _KB, so comparing labels with their move bits is exact.)
+        sel = e < m + layer
+        batch = cells[sel]
+        pending.append(batch)
+        nb = np.add.outer(batch, off2)
+        cand = np.add.outer(e[sel] & mask, code)
+        better = cand < dist[nb]
+        better &= ok[batch]
+        nb = nb[better]
+        np.minimum.at(dist, nb, cand[better])
+        # New open labels: the unexpanded ones plus the improved ones, each once. (The batch is final,
+        # so no improved label is in it: even an equal-length candidate comes from a cell below m.)
+        cells = np.concatenate((cells, nb))
+        if cells.size > ar.size:
+            ar = np.arange(2 * cells.size, dtype=np.int64)
+        idx = ar[:cells.size]
+        stamp[cells] = idx
+        stamp[batch] = -1
+        cells = cells[stamp[cells] == idx]
+    if best >= _INF:
         return None
-    fwd = _chain(move, g.offsets, meet)[::-1]
-    bwd = [i - n for i in _chain(move, g.offsets, meet + n)[1:]]
-    return [g.cell(i) for i in fwd + bwd]
+    fwd = _chain(dist, meet & ~1, off2)[::-1]
+    bwd = _chain(dist, meet | 1, off2)[1:]
+    return [(i // width - 1, i % width - 1) for i in fwd + bwd]
+
+
+def _chain(dist: np.ndarray, label: int, off2: np.ndarray) -> list[int]:
+    """Flat cells from ``label`` back to its search's source, following the stored move codes."""
+    out = [label >> 1]
+    k = int(dist[label]) & _LOW
+    while k != _ROOT:
+        label -= int(off2[k])
+        out.append(label >> 1)
+        k = int(dist[label]) & _LOW
+    return out
 
 
 def astar_reference(
