@@ -36,7 +36,8 @@ import zenoh
 
 from lmsim_zenoh import protocol
 
-DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+DEFAULT_PORT = 7447
+DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 log = logging.getLogger("lmsim.bus")
 
 
@@ -118,6 +119,17 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
         # A client waits for its router instead of failing at once (the router may start later).
         conf.insert_json5("connect/timeout_ms", "-1")
     return conf
+
+
+def port_is_free(port: int) -> bool:
+    """True when nothing listens on 127.0.0.1:port and we may bind it."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a recently closed listener is free
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
 
 
 def free_tcp_port() -> int:

@@ -21,7 +21,16 @@ from dataclasses import replace
 from pathlib import Path
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, BusConfig, Shutdown, UsageError, bus_config_from_args, free_tcp_port
+from lmsim_zenoh.bus import (
+    DEFAULT_PORT,
+    Bus,
+    BusConfig,
+    Shutdown,
+    UsageError,
+    bus_config_from_args,
+    free_tcp_port,
+    port_is_free,
+)
 from lmsim_zenoh.config import load_sim_config, resolve_path
 from lmsim_zenoh.recorder import Recorder
 from lmsim_zenoh.supervisor import LaunchSpec, NodeSpec, Supervisor, lmsim_argv, load_launch
@@ -68,7 +77,7 @@ def _inject(spec: NodeSpec, launch: LaunchSpec, args: argparse.Namespace, endpoi
         out += ["--seed", str(args.seed)]
     if spec.command in ("trajectory", "planner") and steps is not None:
         out += ["--steps", str(steps)]
-    if spec.command == "trajectory" and args.headless and "--fast" not in has:
+    if spec.command in ("trajectory", "planner") and args.headless and "--fast" not in has:
         out.append("--fast")
     if spec.command == "planner":
         for x, y in args.goal:
@@ -94,7 +103,9 @@ def run(args: argparse.Namespace) -> int:
         out_dir = Path(args.out or Path("out") / launch.path.stem)
         out_dir.mkdir(parents=True, exist_ok=True)
     bc = bus_config_from_args(args)
-    port = free_tcp_port()
+    # The default router port when it is free, so `lmsim goal`, `echo`, `nodes` and extra filters
+    # reach a running demo without flags; otherwise any free port (printed below).
+    port = DEFAULT_PORT if port_is_free(DEFAULT_PORT) else free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router_cfg = BusConfig(connect=bc.connect, listen=(endpoint, *bc.listen), mode="router",
                            namespace=bc.namespace, zenoh_config=bc.zenoh_config, node_name=bc.node_name or "demo")
@@ -119,8 +130,9 @@ def run(args: argparse.Namespace) -> int:
         for key in (P.TRUTH_POSE, f"{P.FILTER_STATE}/*", P.PLAN_PATH):
             bus.subscribe(key, rec.on_message)
         bus.announce()
-        log.info("%s: %d nodes, router on %s%s", launch.path.name, len(specs), endpoint,
-                 f", {steps} steps" if steps else "")
+        log.info("%s: %d nodes, router on %s%s%s", launch.path.name, len(specs), endpoint,
+                 f", {steps} steps" if steps else "",
+                 "" if port == DEFAULT_PORT else f" ({DEFAULT_PORT} is busy: give other nodes --connect {endpoint})")
         def argv_for(s: NodeSpec) -> list[str]:
             if s.exec:
                 return list(s.exec)

@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--goal", nargs=2, type=float, action="append", default=[], metavar=("X", "Y"),
                    help="initial goal (repeatable; more arrive on plan/goal)")
     p.add_argument("--steps", type=int, default=0, help="stop after this many commands (0: run until stopped)")
+    p.add_argument("--fast", action="store_true",
+                   help="as fast as the loop goes (default: one command per dt of sim time, in real time)")
     p.add_argument("--seed", type=int, default=0, help="seed of the auto mode's goal choice")
     p.add_argument("--gains", choices=("loose", "tight"), default=None, help="pure-pursuit gain set")
     p.add_argument("--local-planner-dist", type=float, default=1.8, help="local mode look-ahead window (m)")
@@ -84,6 +86,7 @@ class _Loop:
         self.last_cmd_step = 0
         self.sent = 0
         self.ready_since: float | None = None
+        self.t0: float | None = None  # wall time of the first command (real-time pacing)
         self.finished = False
         self.last_status = ""
 
@@ -143,6 +146,12 @@ class _Loop:
             self.finished = True
             return
         fwd, ang, changed = self.planner.step(pose)
+        if not self.args.fast:  # real time: step k+1 goes out no earlier than k * dt after the first
+            if self.t0 is None:
+                self.t0 = time.monotonic()
+            delay = self.t0 + self.sent * self.init.dt - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
         self.pub_cmd.put(P.Cmd(fwd, ang, step + 1))
         self.last_cmd_step = step + 1
         self.sent += 1
