@@ -9,6 +9,9 @@ heading, then turns it by ``dtheta``:
 
 The simulator clips each command to the constraints, then adds Gaussian
 process noise v ~ N(0, diag(sigma_fwd^2, sigma_ang^2)) to obtain the true motion.
+A *stop* (fwd = 0 and ang = 0 after clipping) is the exception: a vehicle told
+to stand still stays where it is, with no noise (see :func:`is_stop`), so the
+filters skip their prediction for it.
 """
 
 from __future__ import annotations
@@ -29,6 +32,11 @@ class Constraints:
 
     def clip(self, fwd: float, ang: float) -> tuple[float, float]:
         return (float(min(max(fwd, 0.0), self.d_max)), float(min(max(ang, -self.th_max), self.th_max)))
+
+
+def is_stop(fwd: float, ang: float) -> bool:
+    """True for the (clipped) command (0, 0): the vehicle stands still and no process noise applies."""
+    return fwd == 0.0 and ang == 0.0
 
 
 def move(pose: np.ndarray, fwd: float, ang: float) -> np.ndarray:

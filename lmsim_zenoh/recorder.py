@@ -49,6 +49,7 @@ class Recorder:
         self.last_path: P.PlanPath | None = None
         self.last_goal: tuple[float, float] | None = None
         self.goals_reached = 0
+        self.reached_at: list[tuple[int, tuple[float, float] | None]] = []  # (step, goal) per goal reached
 
     def on_message(self, key: str, msg: Any) -> None:
         now = time.monotonic()
@@ -75,10 +76,11 @@ class Recorder:
             elif isinstance(msg, P.PlanPath):
                 self.plan_paths += 1
                 self.last_path = msg
+                if msg.goals_reached is not None and msg.goals_reached > self.goals_reached:
+                    self.goals_reached = msg.goals_reached
+                    self.reached_at.append((msg.step, self.last_goal))  # before a queued next goal replaces it
                 if msg.goal is not None and msg.mode != "local":  # a local target is not a user's goal
                     self.last_goal = msg.goal
-                if msg.goals_reached is not None:
-                    self.goals_reached = max(self.goals_reached, msg.goals_reached)
             self.last_time = now
 
     def progress(self) -> tuple[int, dict[str, int]]:
@@ -136,6 +138,10 @@ class Recorder:
                 out["last_goal"] = list(self.last_goal) if self.last_goal else None
                 out["final_goal_dist"] = (round(float(np.hypot(*(truth[-1, :2] - self.last_goal))), 4)
                                           if self.last_goal and len(truth) else None)
+                # The true distance to each goal at the step the planner declared it reached.
+                out["reached_goal_dists"] = [
+                    round(float(np.hypot(*(self.truth[s][:2] - np.asarray(g)))), 4)
+                    for s, g in self.reached_at if g is not None and s in self.truth]
         if extra:
             out.update(extra)
         return out

@@ -9,7 +9,7 @@ import numpy as np
 
 from lmsim_zenoh.config import SimConfig
 from lmsim_zenoh.geometry import wrap_angle
-from lmsim_zenoh.motion import move
+from lmsim_zenoh.motion import is_stop, move
 from lmsim_zenoh.sensing import range_bearing, visible
 from lmsim_zenoh.world import LandmarkMap, demo_map, grid_map, load_csv, random_map
 
@@ -46,7 +46,8 @@ class Simulator:
 
     The map is drawn first from the generator, then each step draws the process
     noise (2 normals) and the measurement noise (2 normals per detection), so the
-    same seed and commands give bit-identical truth and measurements.
+    same seed and commands give bit-identical truth and measurements. A stop
+    command leaves the pose as it is (no process noise; see motion.is_stop).
     """
 
     def __init__(self, cfg: SimConfig, landmarks: LandmarkMap | None = None,
@@ -63,8 +64,9 @@ class Simulator:
     def step(self, fwd: float, ang: float) -> StepResult:
         c, n, s = self.cfg.constraints, self.cfg.noise, self.cfg.sensor
         cf, ca = c.clip(fwd, ang)
-        v = self.rng.normal(0.0, 1.0, size=2) * (n.sigma_fwd, n.sigma_ang)
-        self.pose = move(self.pose, cf + v[0], ca + v[1])
+        v = self.rng.normal(0.0, 1.0, size=2) * (n.sigma_fwd, n.sigma_ang)  # drawn always: same stream
+        if not is_stop(cf, ca):
+            self.pose = move(self.pose, cf + v[0], ca + v[1])
         self.step_count += 1
         collided = bool(self._occupied is not None and self._occupied(self.pose[0], self.pose[1]))
         self.collisions += collided

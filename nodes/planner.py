@@ -37,6 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the auto mode's goal choice")
     p.add_argument("--gains", choices=("loose", "tight"), default=None, help="pure-pursuit gain set")
     p.add_argument("--local-planner-dist", type=float, default=1.8, help="local mode look-ahead window (m)")
+    p.add_argument("--goal-tolerance", type=float, default=PlannerParams.goal_tolerance,
+                   help="a goal is reached when the estimate is this close (m); default %(default)s")
     p.add_argument("--no-diagonal", action="store_true", help="4-connected A* instead of 8-connected")
     p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the simulator; default %(default)s")
 
@@ -46,7 +48,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--steps must be >= 0")
     if args.filter is not None and any(c in args.filter for c in "/*$?#"):
         raise UsageError(f"bad --filter {args.filter!r}")
+    if args.goal_tolerance <= 0:
+        raise UsageError("--goal-tolerance must be positive")
     params = PlannerParams(local_planner_dist=args.local_planner_dist, diagonal=not args.no_diagonal,
+                           goal_tolerance=args.goal_tolerance,
                            **({"gains": args.gains} if args.gains else {}))
     with Bus(bus_config_from_args(args), "planner", log) as bus:
         inbox = Inbox()

@@ -138,3 +138,28 @@ def test_hidden_ids():
     seen = [sim.step(0.1, 0.02) for _ in range(200)]
     ids = np.concatenate([s.ids for s in seen])
     assert ids.size > 0 and np.all(ids == -1)
+
+
+def test_a_stop_stands_still_without_noise():
+    sim = Simulator(load_sim_config(seed=4))
+    sim.step(0.1, 0.02)
+    before = sim.pose.copy()
+    for _ in range(50):
+        r = sim.step(0.0, 0.0)
+        assert r.cmd == (0.0, 0.0)
+    assert sim.pose.tobytes() == before.tobytes()
+    r = sim.step(-1.0, 0.0)  # clips to a stop too
+    assert r.cmd == (0.0, 0.0) and sim.pose.tobytes() == before.tobytes()
+
+
+def test_filters_skip_the_prediction_of_a_stop():
+    from lmsim_zenoh.filters import make_filter
+
+    V, W = np.diag([1e-4, 1e-6]), np.diag([1e-4, 1e-4])
+    for kind in ("ekf_slam", "naive", "ekf_loc"):
+        f = make_filter(kind, np.zeros(3), V, W)
+        f.predict(0.1, 0.01)
+        e0 = f.estimate()
+        f.predict(0.0, 0.0)
+        e1 = f.estimate()
+        assert e1.pose.tobytes() == e0.pose.tobytes() and e1.pose_cov.tobytes() == e0.pose_cov.tobytes(), kind

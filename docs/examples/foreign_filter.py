@@ -73,6 +73,9 @@ def main() -> int:
                     publish(pub, a.name, 0, 0.0, x, P)
                 elif kind == "meas" and x is not None:
                     fwd, ang = d["cmd"]
+                    if fwd == 0 and ang == 0:  # a stop: the vehicle stood still, no process noise
+                        publish(pub, a.name, d["step"], d["t"], x, P)
+                        continue
                     c, s_ = math.cos(x[2]), math.sin(x[2])
                     F = [[1, 0, -fwd * s_], [0, 1, fwd * c], [0, 0, 1]]
                     G = [[c, 0], [s_, 0], [0, 1]]

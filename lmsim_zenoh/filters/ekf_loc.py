@@ -48,6 +48,8 @@ class EkfLoc(Filter):
         self._index = {int(i): k for k, i in enumerate(self._map_ids)}
 
     def predict(self, fwd: float, ang: float) -> None:
+        if motion.is_stop(fwd, ang):
+            return  # the vehicle stood still: no motion, no process noise
         F, G = motion.jacobians(self.x, fwd)
         self.x = motion.move(self.x, fwd, ang)
         P = F @ self.P @ F.T + G @ self.V @ G.T

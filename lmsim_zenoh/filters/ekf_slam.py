@@ -123,6 +123,8 @@ class EkfSlam(Filter):
     # ------------------------------------------------------------------ predict
 
     def predict(self, fwd: float, ang: float) -> None:
+        if motion.is_stop(fwd, ang):
+            return  # the vehicle stood still: no motion, no process noise
         x, P = self._x, self.cov
         F, G = motion.jacobians(x[:3], fwd)
         x[:3] = motion.move(x[:3], fwd, ang)

@@ -27,6 +27,8 @@ class Naive(Filter):
         self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)
 
     def predict(self, fwd: float, ang: float) -> None:
+        if motion.is_stop(fwd, ang):
+            return  # the vehicle stood still: no motion, no process noise
         F, G = motion.jacobians(self.x, fwd)
         self.x = motion.move(self.x, fwd, ang)
         P = F @ self.P @ F.T + G @ self.V @ G.T
