@@ -28,6 +28,7 @@ PALETTE: tuple[tuple[int, int, int], ...] = (
     (255, 99, 71), (30, 144, 255), (218, 112, 214), (255, 165, 0), (0, 206, 209), (154, 205, 50),
     (255, 105, 180), (139, 69, 19))
 TRUTH_RGB = (40, 170, 40)
+GOAL_BGR = (200, 0, 200)
 ELLIPSE_POINTS = 33
 
 
@@ -93,6 +94,9 @@ def render_summary(rec: Recorder, size: int = 900, n_sigma: float = 2.0, title: 
         truth = np.array([rec.truth[s] for s in truth_steps]).reshape(-1, 3)
         tracks = {n: (sorted(t.poses), dict(t.poses), t.last) for n, t in rec.filters.items()}
         landmarks, grid, init = rec.landmarks, rec.grid, rec.init
+        goals = [g for _, g in rec.reached_at if g is not None]
+        if rec.last_goal is not None and rec.last_goal not in goals:
+            goals.append(rec.last_goal)
 
     # Extent: the world square, grown to what was drawn.
     b = init.bound if init is not None and init.bound else 10.0
@@ -155,7 +159,14 @@ def render_summary(rec: Recorder, size: int = 900, n_sigma: float = 2.0, title: 
         legend.append((f"estimated landmarks, {n_sigma:g}-sigma ellipses", (90, 90, 90), "ellipse"))
     if len(truth):
         s0 = fr.pts(truth[:1, :2]).reshape(2)
-        cv2.circle(img, (int(s0[0]), int(s0[1])), 6, _bgr(TRUTH_RGB), 2, aa)
+        cv2.circle(img, (int(s0[0]), int(s0[1])), 6, _bgr(TRUTH_RGB), 2, aa)  # start: ring
+        s1 = fr.pts(truth[-1:, :2]).reshape(2)
+        cv2.circle(img, (int(s1[0]), int(s1[1])), 5, _bgr(TRUTH_RGB), -1, aa)  # end: dot
+    if goals:
+        for p in fr.pts(np.array(goals)).reshape(-1, 2):
+            cv2.drawMarker(img, (int(p[0]), int(p[1])), GOAL_BGR, cv2.MARKER_STAR, 18, 2, aa)
+        legend.append((f"planner goal{'s' if len(goals) > 1 else ''} ({len(goals)})", GOAL_BGR, "star"))
+        pts.append(np.array(goals))
     if grid is not None:
         legend.append((f"occupancy grid {grid.rows}x{grid.cols}", (60, 60, 60), "box"))
     skip = 2 if grid is not None else 1  # the world square and the grid's corners are not drawn marks
@@ -221,8 +232,9 @@ def _draw_legend(img: np.ndarray, items: list[tuple[str, tuple[int, int, int], s
     corners = [(fr.left + plot - pad - w, fr.top + pad), (fr.left + pad, fr.top + pad),
                (fr.left + plot - pad - w, fr.top + plot - pad - h), (fr.left + pad, fr.top + plot - pad - h)]
 
-    def hidden(c: tuple[int, int]) -> int:
-        inside = ((drawn[:, 0] >= c[0]) & (drawn[:, 0] <= c[0] + w) & (drawn[:, 1] >= c[1]) & (drawn[:, 1] <= c[1] + h))
+    def hidden(c: tuple[int, int], margin: int = 16) -> int:  # marks near the box are hidden by it too
+        inside = ((drawn[:, 0] >= c[0] - margin) & (drawn[:, 0] <= c[0] + w + margin)
+                  & (drawn[:, 1] >= c[1] - margin) & (drawn[:, 1] <= c[1] + h + margin))
         return int(inside.sum())
 
     x0, y0 = min(corners, key=hidden)
@@ -236,6 +248,8 @@ def _draw_legend(img: np.ndarray, items: list[tuple[str, tuple[int, int, int], s
             cv2.line(img, (x0 + 8, cy), (x0 + 38, cy), col, 3, aa)
         elif kind == "cross":
             cv2.drawMarker(img, (x0 + 23, cy), col, cv2.MARKER_TILTED_CROSS, 12, 2, aa)
+        elif kind == "star":
+            cv2.drawMarker(img, (x0 + 23, cy), col, cv2.MARKER_STAR, 14, 2, aa)
         elif kind == "ellipse":
             cv2.ellipse(img, (x0 + 23, cy), (13, 6), 20, 0, 360, col, 1, aa)
             cv2.circle(img, (x0 + 23, cy), 3, col, -1, aa)
