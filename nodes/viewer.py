@@ -109,12 +109,13 @@ def has_display() -> bool:
 
 
 def _host_ip() -> str:
+    """This machine's address as other machines would use it in the printed URLs (best effort)."""
+    name = socket.gethostname()
     try:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.connect(("192.0.2.1", 9))  # no packet is sent: this only picks the outgoing interface
-            return s.getsockname()[0]
+        ip = socket.gethostbyname(name)
     except OSError:
-        return socket.gethostname()
+        return name
+    return name if ip.startswith("127.") else ip  # a loopback address is no use to another machine
 
 
 def run(args: argparse.Namespace) -> int:
