@@ -52,3 +52,15 @@ def jacobians(pose: np.ndarray, fwd: float) -> tuple[np.ndarray, np.ndarray]:
     F = np.array([[1.0, 0.0, -fwd * s], [0.0, 1.0, fwd * c], [0.0, 0.0, 1.0]])
     G = np.array([[c, 0.0], [s, 0.0], [0.0, 1.0]])
     return F, G
+
+
+def propagate(pose: np.ndarray, P: np.ndarray, fwd: float, ang: float, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """EKF prediction of a pose and its 3x3 covariance: x' = move(x, u), P' = F P F^T + G V G^T.
+
+    A stop (:func:`is_stop`) returns them unchanged: the vehicle stood still, without noise.
+    """
+    if is_stop(fwd, ang):
+        return pose, P
+    F, G = jacobians(pose, fwd)
+    P = F @ P @ F.T + G @ V @ G.T
+    return move(pose, fwd, ang), 0.5 * (P + P.T)

@@ -33,6 +33,7 @@ from lmsim_zenoh.bus import (
 )
 from lmsim_zenoh.config import load_sim_config, resolve_path
 from lmsim_zenoh.recorder import Recorder
+from lmsim_zenoh.report import write_summary_png
 from lmsim_zenoh.supervisor import LaunchSpec, NodeSpec, Supervisor, lmsim_argv, load_launch
 
 log = logging.getLogger("lmsim.demo")
@@ -176,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
             seed = args.seed if args.seed is not None else (
                 load_sim_config(launch.scenario).seed if launch.scenario else None)
             summary = rec.write(out_dir, steps, seed, extra={"config": launch.path.name})
-            _write_png(rec, out_dir)
+            write_summary_png(rec, out_dir / "summary.png")
             log.info("wrote %s: %.0f steps/s, %s", out_dir, summary["steps_per_s"] or 0,
                      ", ".join(f"{n} ate_rmse={m['ate_rmse']:.3f} m" for n, m in summary["filters"].items()
                                if m.get("ate_rmse") is not None))
@@ -189,10 +190,3 @@ def _progress_line(top: int, steps: int, fs: dict[str, int], elapsed: float, tty
     sys.stderr.write(("\r" + line + ("\n" if final else "")) if tty else line + "\n")
     sys.stderr.flush()
 
-
-def _write_png(rec: Recorder, out_dir: Path) -> None:
-    try:
-        from lmsim_zenoh.report import write_summary_png
-    except ImportError:
-        return
-    write_summary_png(rec, out_dir / "summary.png")

@@ -18,6 +18,7 @@ import numpy as np
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.bus import Bus, Inbox, UsageError, bus_config_from_args
 from lmsim_zenoh.config import NOISE_PROFILES
+from lmsim_zenoh.filters import FILTERS, make_filter
 
 log = logging.getLogger("lmsim.filter")
 REORDER_WINDOW = 64  # measurements held while waiting for a missing step
@@ -25,8 +26,6 @@ REORDER_WAIT_S = 1.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from lmsim_zenoh.filters import FILTERS
-
     p.add_argument("--type", default="ekf_slam",
                    help=f"filter kind(s), comma-separated, e.g. ekf_slam,naive (kinds: {', '.join(FILTERS)})")
     p.add_argument("--name", default=None,
@@ -46,8 +45,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _names(args: argparse.Namespace) -> list[tuple[str, str]]:
-    from lmsim_zenoh.filters import FILTERS
-
     kinds = [k.strip() for k in args.type.split(",") if k.strip()]
     for k in kinds:
         if k not in FILTERS:
@@ -81,8 +78,6 @@ class FilterRunner:
     """Holds the filters and the ordering logic; the node feeds it decoded messages."""
 
     def __init__(self, specs: list[tuple[str, str]], args: argparse.Namespace, init: P.TruthInit) -> None:
-        from lmsim_zenoh.filters import make_filter
-
         V, W = _noise(args, init)
         self.filters = []
         for kind, name in specs:
@@ -166,8 +161,6 @@ def run(args: argparse.Namespace) -> int:
         bus.subscribe(P.TRUTH_INIT, inbox.put, latched=True)
         bus.subscribe(P.TRUTH_LANDMARKS, inbox.put, latched=True)
         bus.subscribe(P.MEAS, inbox.put)
-        from lmsim_zenoh.filters import FILTERS
-
         if any(FILTERS[k].needs_truth_pose for k, _ in specs):
             bus.subscribe(P.TRUTH_POSE, inbox.put)
         pubs = {name: bus.publisher(f"{P.FILTER_STATE}/{name}") for _, name in specs}

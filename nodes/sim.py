@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from dataclasses import replace
 
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.bus import Bus, Inbox, bus_config_from_args
 from lmsim_zenoh.config import NOISE_PROFILES, load_sim_config
+from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.simulator import Simulator
 
 log = logging.getLogger("lmsim.sim")
@@ -30,8 +32,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
     cfg = load_sim_config(args.scenario, noise=args.noise, seed=args.seed, hide_ids=args.hide_ids)
     if args.landmarks:
         cfg = replace(cfg, world=replace(cfg.world, kind="csv", csv=args.landmarks))
@@ -84,8 +84,6 @@ def run(args: argparse.Namespace) -> int:
 def _load_grid(cfg):
     if not cfg.world.occ_map:
         return None
-    from lmsim_zenoh.planning.occupancy import OccupancyGrid
-
     w = cfg.world
     return OccupancyGrid.from_image(w.occ_map, bound=w.bound, size=w.occ_map_size, threshold=w.occ_threshold,
                                     balloon=w.occ_map_balloon_amt)

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, bus_config_from_args
+from lmsim_zenoh.bus import Bus, UsageError, bus_config_from_args
 from lmsim_zenoh.motion import Constraints
 from lmsim_zenoh.trajectory import Tour, TourConfig
 
@@ -35,7 +35,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.steps < 0 or args.window < 1:
-        from lmsim_zenoh.bus import UsageError
         raise UsageError("--steps must be >= 0 and --window >= 1")
     latest: dict[str, object] = {}
     got = threading.Condition()

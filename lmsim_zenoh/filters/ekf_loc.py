@@ -48,12 +48,7 @@ class EkfLoc(Filter):
         self._index = {int(i): k for k, i in enumerate(self._map_ids)}
 
     def predict(self, fwd: float, ang: float) -> None:
-        if motion.is_stop(fwd, ang):
-            return  # the vehicle stood still: no motion, no process noise
-        F, G = motion.jacobians(self.x, fwd)
-        self.x = motion.move(self.x, fwd, ang)
-        P = F @ self.P @ F.T + G @ self.V @ G.T
-        self.P = 0.5 * (P + P.T)
+        self.x, self.P = motion.propagate(self.x, self.P, fwd, ang, self.V)
 
     def _associate(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> np.ndarray:
         """Index into the true map of each reading, or -1."""

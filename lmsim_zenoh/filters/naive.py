@@ -27,12 +27,7 @@ class Naive(Filter):
         self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)
 
     def predict(self, fwd: float, ang: float) -> None:
-        if motion.is_stop(fwd, ang):
-            return  # the vehicle stood still: no motion, no process noise
-        F, G = motion.jacobians(self.x, fwd)
-        self.x = motion.move(self.x, fwd, ang)
-        P = F @ self.P @ F.T + G @ self.V @ G.T
-        self.P = 0.5 * (P + P.T)
+        self.x, self.P = motion.propagate(self.x, self.P, fwd, ang, self.V)
 
     def update(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
         """Detections are ignored."""

@@ -52,16 +52,6 @@ GAINS: dict[str, Gains] = {
 }
 
 
-def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distances of points ``p`` (n, 2) to the segment a-b."""
-    ab = b - a
-    denom = float(ab @ ab)
-    if denom < 1e-12:
-        return np.linalg.norm(p - a, axis=1)
-    t = np.clip((p - a) @ ab / denom, 0.0, 1.0)
-    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
-
-
 class PurePursuit:
     """Pure-pursuit controller; ``mode="path"`` follows a path, ``"direct"`` heads straight for a goal."""
 
@@ -124,20 +114,40 @@ class PurePursuit:
         self._path = p[i:]
 
     def _choose_lookahead(self, pos: np.ndarray) -> np.ndarray:
+        """Grow the radius from l_init by l_step up to l_max; the lookahead point is the first path
+        point at least that far, as long as the chord to it stays within the corridor of the path.
+
+        All radii are evaluated in a few array operations (this runs every step of the closed loop).
+        """
         p = self._path
         d = np.linalg.norm(p - pos, axis=1)
         best = len(p) - 1 if d[-1] < self.l_init else None
-        radius = self.l_init
-        while radius <= self.l_max + 1e-9:
-            far = np.nonzero(d >= radius)[0]
-            if far.size == 0:
+        n_r = int(np.floor((self.l_max - self.l_init) / self.l_step + 1e-9)) + 1
+        radii = self.l_init + self.l_step * np.arange(max(n_r, 0))
+        far = d[None, :] >= radii[:, None]  # (radii, points)
+        has = far.any(axis=1)
+        first = far.argmax(axis=1)  # first point at least that far (valid where has)
+        jmax = int(first[has].max()) if has.any() else 0
+        if jmax > 0:
+            # Distance of each earlier point p[:jmax] to each chord pos -> p[first[k]].
+            a, b = pos[None, None, :], p[first][:, None, :]
+            ab = b - a
+            denom = np.maximum(np.sum(ab * ab, axis=2), 1e-12)
+            q = p[None, :jmax, :]
+            t = np.clip(np.sum((q - a) * ab, axis=2) / denom, 0.0, 1.0)
+            dist = np.linalg.norm(q - (a + t[..., None] * ab), axis=2)
+            dist[np.arange(jmax)[None, :] >= first[:, None]] = 0.0  # only the points before each target
+            off = dist.max(axis=1)
+        else:
+            off = np.zeros(len(radii))
+        for k in range(len(radii)):
+            if not has[k]:
                 best = len(p) - 1  # the whole remaining path is within the radius
                 break
-            j = int(far[0])
-            if best is not None and j > 0 and _seg_dist(p[:j], pos, p[j]).max() > self.gains.corridor:
+            j = int(first[k])
+            if best is not None and j > 0 and off[k] > self.gains.corridor:
                 break  # the chord would cut too far off the path: keep the shorter lookahead
             best = j
-            radius += self.l_step
         return p[best if best is not None else 0]
 
     # -- control ----------------------------------------------------------------------------------
