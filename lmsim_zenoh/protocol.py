@@ -11,6 +11,7 @@ Keys are relative (``sim/meas``); :func:`namespaced` puts them under a namespace
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -100,28 +101,39 @@ def _str(d: dict, k: str) -> str:
     return x
 
 
-def _floats(x: Any, what: str, n: int | None = None) -> np.ndarray:
-    """A flat list of finite numbers (optionally of length n)."""
+def _array(x: Any, what: str) -> None:
     if not isinstance(x, (list, tuple)):
         raise DecodeError(f"{what!r} must be an array, got {type(x).__name__}")
     if len(x) > MAX_ITEMS:
         raise DecodeError(f"{what!r} has {len(x)} items (max {MAX_ITEMS})")
-    if n is not None and len(x) != n:
-        raise DecodeError(f"{what!r} must have {n} items, got {len(x)}")
-    if any(isinstance(e, bool) or not isinstance(e, (int, float)) for e in x):
-        raise DecodeError(f"{what!r} must contain only numbers")
+
+
+# Element types are checked as a set (C-speed ``map``), so validating a large state stays cheap;
+# bool is its own type here, so True/False are rejected where numbers are expected.
+_NUMBERS = frozenset((int, float))
+_SEQUENCES = frozenset((list, tuple))
+
+
+def _finite_array(x: Any, what: str) -> np.ndarray:
     a = np.array(x, dtype=float)
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise DecodeError(f"{what!r} contains a non-finite value")
     return a
 
 
+def _floats(x: Any, what: str, n: int | None = None) -> np.ndarray:
+    """A flat list of finite numbers (optionally of length n)."""
+    _array(x, what)
+    if n is not None and len(x) != n:
+        raise DecodeError(f"{what!r} must have {n} items, got {len(x)}")
+    if not set(map(type, x)) <= _NUMBERS:
+        raise DecodeError(f"{what!r} must contain only numbers")
+    return _finite_array(x, what)
+
+
 def _ints(x: Any, what: str, lo: int = -1) -> np.ndarray:
-    if not isinstance(x, (list, tuple)):
-        raise DecodeError(f"{what!r} must be an array, got {type(x).__name__}")
-    if len(x) > MAX_ITEMS:
-        raise DecodeError(f"{what!r} has {len(x)} items (max {MAX_ITEMS})")
-    if any(isinstance(e, bool) or not isinstance(e, int) for e in x):
+    _array(x, what)
+    if not set(map(type, x)) <= {int}:
         raise DecodeError(f"{what!r} must contain only integers")
     a = np.array(x, dtype=np.int64)
     if a.size and (a.min() < lo or a.max() >= 2**53):
@@ -131,15 +143,14 @@ def _ints(x: Any, what: str, lo: int = -1) -> np.ndarray:
 
 def _rows(x: Any, what: str, width: int) -> np.ndarray:
     """A list of fixed-width rows of finite numbers -> (n, width) array."""
-    if not isinstance(x, (list, tuple)):
-        raise DecodeError(f"{what!r} must be an array, got {type(x).__name__}")
-    if len(x) > MAX_ITEMS:
-        raise DecodeError(f"{what!r} has {len(x)} items (max {MAX_ITEMS})")
-    for r in x:
-        if not isinstance(r, (list, tuple)) or len(r) != width:
-            raise DecodeError(f"{what!r} must be a list of {width}-element arrays")
-    flat = [e for r in x for e in r]
-    return _floats(flat, what).reshape(-1, width) if x else np.zeros((0, width))
+    _array(x, what)
+    if not x:
+        return np.zeros((0, width))
+    if not set(map(type, x)) <= _SEQUENCES or set(map(len, x)) != {width}:
+        raise DecodeError(f"{what!r} must be a list of {width}-element arrays")
+    if not set(map(type, itertools.chain.from_iterable(x))) <= _NUMBERS:
+        raise DecodeError(f"{what!r} must contain only numbers")
+    return _finite_array(x, what).reshape(-1, width)
 
 
 def _pose(x: Any, what: str = "pose") -> np.ndarray:

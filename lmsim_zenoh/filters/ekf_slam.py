@@ -274,7 +274,8 @@ class EkfSlam(Filter):
         HlPHt = np.einsum("mjk,mkc->mjc", Hl, PHt[cols].reshape(m, 2, 2 * m)).reshape(2 * m, 2 * m)
         HPHt = Hx2 @ PHt[:3] + HlPHt
         S = 0.5 * (HPHt + HPHt.T)
-        S += np.kron(np.eye(m), self.W)
+        k = np.arange(m)
+        S.reshape(m, 2, m, 2)[k, :, k, :] += self.W  # + blockdiag(W, ..., W), without a kron temporary
         # S = L L^T;  A = L^-1 (P H^T)^T  =>  K nu = A^T L^-1 nu,  K S K^T = A^T A.
         L = np.linalg.cholesky(S)
         A = np.linalg.solve(L, PHt.T)  # (2m x N)
