@@ -1,0 +1,96 @@
+"""Closed-loop throughput: sim, filter and planner as separate processes vs the same loop in one process.
+
+    python benchmarks/closed_loop.py                 # track and goal demos, 3 runs each
+    python benchmarks/closed_loop.py --repeats 5 --steps 3000
+
+Each run is `lmsim demo --headless` (the command for step k+1 is computed from the
+filter's state at step k, so every step crosses the bus three times). The baseline,
+measured in the same run, is the identical loop of core objects in this process with
+no bus: the ratio is what distribution costs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lmsim_zenoh.config import load_sim_config
+from lmsim_zenoh.filters import make_filter
+from lmsim_zenoh.planning.occupancy import OccupancyGrid
+from lmsim_zenoh.planning.planner import Planner, PlannerParams
+from lmsim_zenoh.simulator import Simulator
+
+CASES = {  # launch file, scenario, planner mode, goal, goal tolerance
+    "track": ("track_demo.toml", "scenarios/track.toml", "local", None, None),
+    "goal": ("goal_demo.toml", "scenarios/building.toml", "goal", (8.0, -8.0), 0.05),
+}
+
+
+def in_process(scenario: str, mode: str, goal, tol, steps: int, seed: int) -> float:
+    """Steps/s of sim -> filter -> planner in one process, no bus (same models and parameters)."""
+    cfg = load_sim_config(scenario, seed=seed)
+    w = cfg.world
+    grid = OccupancyGrid.from_image(w.occ_map, bound=w.bound, size=w.occ_map_size, threshold=w.occ_threshold,
+                                    balloon=w.occ_map_balloon_amt)
+    sim = Simulator(cfg, occupied=lambda x, y: grid.is_occupied(x, y, inflated=False))
+    n = cfg.noise
+    f = make_filter("ekf_slam", sim.pose, np.diag([n.sigma_fwd ** 2, n.sigma_ang ** 2]),
+                    np.diag([n.sigma_range ** 2, n.sigma_bearing ** 2]))
+    params = PlannerParams(goal_tolerance=tol) if tol else PlannerParams()
+    planner = Planner(grid, cfg.constraints, mode, np.random.default_rng(seed), params)
+    if goal:
+        planner.add_goal(*goal)
+    pose = sim.pose.copy()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        fwd, ang, _ = planner.step(pose)
+        r = sim.step(fwd, ang)
+        f.predict(*r.cmd)
+        f.update(r.ids, r.ranges, r.bearings)
+        pose = f.estimate().pose
+    return steps / (time.perf_counter() - t0)
+
+
+def distributed(launch: str, goal, steps: int, seed: int, out: Path) -> dict:
+    cmd = [sys.executable, "-m", "lmsim_zenoh", "demo", "--config", launch, "--headless", "--steps", str(steps),
+           "--seed", str(seed), "--out", str(out)]
+    if goal:
+        cmd += ["--goal", str(goal[0]), str(goal[1])]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"{launch} failed:\n{r.stderr[-2000:]}")
+    return json.loads((out / "summary.json").read_text())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--cases", default="track,goal")
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="lmsim-loop-"))
+    for name in a.cases.split(","):
+        launch, scenario, mode, goal, tol = CASES[name]
+        dist, local = [], []
+        for k in range(a.repeats):
+            s = distributed(launch, goal, a.steps, k, tmp / f"{name}{k}")
+            dist.append(s["steps_per_s"])
+            local.append(in_process(scenario, mode, goal, tol, a.steps, k))
+            print(f"{name} run {k}: separate processes {dist[-1]:.0f} steps/s (collisions {s.get('collisions')}, "
+                  f"laps {s.get('laps')}, goals {s.get('goals_reached')}), one process {local[-1]:.0f} steps/s",
+                  flush=True)
+        md, ml = statistics.median(dist), statistics.median(local)
+        print(f"{name}: median {md:.0f} steps/s as separate processes, {ml:.0f} in one process: ratio {md / ml:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
