@@ -28,6 +28,7 @@ its name.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -89,6 +90,8 @@ def load_launch(path: str | Path) -> LaunchSpec:
             raise ConfigError(f"{p}: node {nd['name']!r}: exec must be a non-empty list")
         if len(argv) > 1 and not Path(argv[1]).is_absolute() and (p.parent / argv[1]).exists():
             argv = (argv[0], str(p.parent / argv[1]), *argv[2:])  # a script next to the launch file
+        if argv and shutil.which(argv[0]) is None:
+            raise ConfigError(f"{p}: node {nd['name']!r}: program not found: {argv[0]}")
         spec = NodeSpec(name=str(nd["name"]), command=str(nd.get("command", "")), exec=argv,
                         filters=tuple(str(f) for f in nd.get("filters", ())),
                         args=tuple(str(a) for a in nd.get("args", ())),

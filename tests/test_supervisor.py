@@ -93,6 +93,9 @@ def test_launch_file_errors(tmp_path):
     f.write_text('[[node]]\nname = "a"\ncommand = "sim"\ncolour = 1\n')
     with pytest.raises(ConfigError, match="unknown key"):
         load_launch(f)
+    f.write_text('[[node]]\nname = "a"\nexec = ["no-such-program-xyz"]\n')
+    with pytest.raises(ConfigError, match="program not found"):
+        load_launch(f)
     assert [n.name for n in load_launch("ekf_demo.toml").nodes] == ["sim", "filters", "viewer", "trajectory"]
 
 
