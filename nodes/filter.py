@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 import time
 from collections import deque
 
 import numpy as np
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, Inbox, UsageError, bus_config_from_args
+from lmsim_zenoh.bus import Bus, UsageError, bus_config_from_args
 from lmsim_zenoh.config import NOISE_PROFILES
 from lmsim_zenoh.filters import FILTERS, make_filter
 
@@ -154,51 +155,75 @@ class FilterRunner:
             del self.truth_poses[s]
 
 
+class _Node:
+    """The filter process's state machine. Subscriber callbacks run on Zenoh threads, one per key:
+    every entry point takes ``lock``, so the filters see one message at a time, in arrival order,
+    with no hand-off to another thread on the measurement's critical path."""
+
+    def __init__(self, specs: list[tuple[str, str]], args: argparse.Namespace, bus: Bus) -> None:
+        self.specs, self.args, self.bus = specs, args, bus
+        self.lock = threading.Lock()
+        self.pubs = {name: bus.publisher(f"{P.FILTER_STATE}/{name}") for _, name in specs}
+        self.runner: FilterRunner | None = None
+        self.early: deque[tuple[str, object]] = deque(maxlen=REORDER_WINDOW * 64)  # before init arrives
+        self.processed = 0
+
+    def on_message(self, key: str, msg) -> None:
+        with self.lock:
+            if key == P.TRUTH_INIT:
+                if self.runner is None:
+                    self._start(msg)
+                return
+            if self.runner is None:
+                self.early.append((key, msg))
+                return
+            _feed(self.runner, key, msg, self.bus)
+            self._drain()
+
+    def tick(self) -> None:
+        """Periodic: a gap in steps that did not fill in time is skipped (and logged) here."""
+        with self.lock:
+            if self.runner is not None:
+                self._drain()
+
+    def _start(self, init: P.TruthInit) -> None:
+        self.runner = FilterRunner(self.specs, self.args, init)
+        log.info("initialised at pose %s", np.round(init.pose, 3).tolist())
+        for name, st in self.runner.states(0, 0.0):
+            self.pubs[name].put(st)
+        for key, msg in self.early:
+            _feed(self.runner, key, msg, self.bus)
+        self.early.clear()
+        self._drain()
+
+    def _drain(self) -> None:
+        for m in self.runner.ready(time.monotonic(), lambda s: self.bus.warn("gap", s)):
+            self.runner.process(m)
+            for name, st in self.runner.states(m.step, m.t):
+                self.pubs[name].put(st)
+            self.processed += 1
+
+
 def run(args: argparse.Namespace) -> int:
     specs = _names(args)
     with Bus(bus_config_from_args(args), "filter-" + "-".join(n for _, n in specs), log) as bus:
-        inbox = Inbox()
-        bus.subscribe(P.TRUTH_INIT, inbox.put, latched=True)
-        bus.subscribe(P.TRUTH_LANDMARKS, inbox.put, latched=True)
-        bus.subscribe(P.MEAS, inbox.put)
+        node = _Node(specs, args, bus)
+        bus.subscribe(P.TRUTH_INIT, node.on_message, latched=True)
+        bus.subscribe(P.TRUTH_LANDMARKS, node.on_message, latched=True)
+        bus.subscribe(P.MEAS, node.on_message)
         if any(FILTERS[k].needs_truth_pose for k, _ in specs):
-            bus.subscribe(P.TRUTH_POSE, inbox.put)
-        pubs = {name: bus.publisher(f"{P.FILTER_STATE}/{name}") for _, name in specs}
+            bus.subscribe(P.TRUTH_POSE, node.on_message)
         bus.announce()
-        runner: FilterRunner | None = None
-        early: deque[tuple[str, object]] = deque(maxlen=REORDER_WINDOW * 64)  # before init arrives
-        processed, reported, t_report = 0, 0, time.monotonic()
+        reported, t_report = 0, time.monotonic()
         log.info("filters %s waiting for sim/truth/init", ", ".join(f"{n} ({k})" for k, n in specs))
         while True:
-            item = inbox.get(timeout=0.2)
+            time.sleep(0.2)
+            node.tick()
             now = time.monotonic()
-            if item is not None:
-                key, msg = item
-                if key == P.TRUTH_INIT:
-                    if runner is None:
-                        runner = FilterRunner(specs, args, msg)
-                        log.info("initialised at pose %s", np.round(msg.pose, 3).tolist())
-                        for name, st in runner.states(0, 0.0):
-                            pubs[name].put(st)
-                        for k2, m2 in early:
-                            _feed(runner, k2, m2, bus)
-                        early.clear()
-                    continue
-                if runner is None:
-                    early.append(item)
-                    continue
-                _feed(runner, key, msg, bus)
-            if runner is None:
-                continue
-            for m in runner.ready(now, lambda s: bus.warn("gap", s)):
-                runner.process(m)
-                for name, st in runner.states(m.step, m.t):
-                    pubs[name].put(st)
-                processed += 1
-            if now - t_report >= 10.0 and processed != reported:
-                log.info("processed %d steps (next %d), %d gap(s), %s", processed, runner.next_step, runner.gaps,
-                         bus.error_summary())
-                t_report, reported = now, processed
+            if now - t_report >= 10.0 and node.processed != reported and node.runner is not None:
+                log.info("processed %d steps (next %d), %d gap(s), %s", node.processed, node.runner.next_step,
+                         node.runner.gaps, bus.error_summary())
+                t_report, reported = now, node.processed
 
 
 def _feed(runner: FilterRunner, key: str, msg, bus: Bus) -> None:

@@ -8,7 +8,7 @@ import time
 from dataclasses import replace
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, Inbox, bus_config_from_args
+from lmsim_zenoh.bus import Bus, bus_config_from_args
 from lmsim_zenoh.config import NOISE_PROFILES, load_sim_config
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.simulator import Simulator
@@ -55,30 +55,30 @@ def run(args: argparse.Namespace) -> int:
         pub_lms.put(P.TruthLandmarks(sim.landmarks.ids, sim.landmarks.xy))
         if grid is not None:
             bus.publisher(P.GRID, latched=True).put(grid.to_msg())
-        inbox = Inbox()
-        bus.subscribe(P.CMD, inbox.put)
+        def on_cmd(key: str, cmd: P.Cmd) -> None:
+            # Runs on the sim/cmd subscriber's thread, the only one that touches the simulator: one
+            # step per command, in order, without a hand-off to another thread (it is on the
+            # closed loop's critical path).
+            if cmd.step is not None and cmd.step <= sim.step_count:
+                bus.warn("stale-cmd", f"dropped sim/cmd for step {cmd.step}: already at step {sim.step_count}")
+                return
+            r = sim.step(cmd.fwd, cmd.ang)
+            # The measurement first: the filters wait for it (a mapping filter pairs the pose by step).
+            pub_meas.put(P.Meas(r.step, r.t, r.cmd, r.ids, r.ranges, r.bearings))
+            pub_pose.put(P.TruthPose(r.step, r.t, r.pose, sim.collisions if grid is not None else None))
+            if r.collided:
+                bus.warn("collision", f"step {r.step}: true pose {r.pose[:2].round(2).tolist()} is in an occupied cell")
+
+        bus.subscribe(P.CMD, on_cmd)
         bus.announce()
         last_report, last_steps = time.monotonic(), 0
         while True:
-            item = inbox.get(timeout=1.0)
-            now = time.monotonic()
-            if now - last_report >= 10.0 and sim.step_count > last_steps:
-                log.info("step %d (%.0f steps/s), collisions %d, %s", sim.step_count,
-                         (sim.step_count - last_steps) / (now - last_report), sim.collisions, bus.error_summary())
-                last_report, last_steps = now, sim.step_count
-            if item is None:
-                continue
-            cmd: P.Cmd = item[1]
-            if cmd.step is not None and cmd.step <= sim.step_count:
-                bus.warn("stale-cmd", f"dropped sim/cmd for step {cmd.step}: already at step "
-                                                 f"{sim.step_count}")
-                continue
-            r = sim.step(cmd.fwd, cmd.ang)
-            pub_pose.put(P.TruthPose(r.step, r.t, r.pose, sim.collisions if grid is not None else None))
-            pub_meas.put(P.Meas(r.step, r.t, r.cmd, r.ids, r.ranges, r.bearings))
-            if r.collided:
-                bus.warn("collision", f"step {r.step}: true pose {r.pose[:2].round(2).tolist()} "
-                                                 "is in an occupied cell")
+            time.sleep(1.0)  # the work happens in on_cmd; this thread reports and waits for a signal
+            now, steps = time.monotonic(), sim.step_count
+            if now - last_report >= 10.0 and steps > last_steps:
+                log.info("step %d (%.0f steps/s), collisions %d, %s", steps,
+                         (steps - last_steps) / (now - last_report), sim.collisions, bus.error_summary())
+                last_report, last_steps = now, steps
 
 
 def _load_grid(cfg):
