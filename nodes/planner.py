@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 import time
 
 import numpy as np
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, Inbox, UsageError, bus_config_from_args
+from lmsim_zenoh.bus import Bus, UsageError, bus_config_from_args
 from lmsim_zenoh.motion import Constraints
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.planning.planner import MODES, Planner, PlannerParams
@@ -54,24 +55,31 @@ def run(args: argparse.Namespace) -> int:
                            goal_tolerance=args.goal_tolerance,
                            **({"gains": args.gains} if args.gains else {}))
     with Bus(bus_config_from_args(args), "planner", log) as bus:
-        inbox = Inbox()
-        for key in (P.TRUTH_INIT, P.GRID):
-            bus.subscribe(key, inbox.put, latched=True)
-        bus.subscribe(f"{P.FILTER_STATE}/{args.filter or '*'}", inbox.put)
-        bus.subscribe(P.PLAN_GOAL, inbox.put)
         pub_cmd = bus.publisher(P.CMD)
         pub_path = bus.publisher(P.PLAN_PATH)
-        bus.announce()
         loop = _Loop(args, params, bus, pub_cmd, pub_path)
+        lock = threading.Lock()  # one message at a time: the callbacks run on one Zenoh thread per key
+
+        def on_message(key: str, msg) -> None:
+            with lock:
+                if not loop.finished:
+                    loop.handle(key, msg)  # a filter state is answered here: no hand-off on the loop
+
+        for key in (P.TRUTH_INIT, P.GRID):
+            bus.subscribe(key, on_message, latched=True)
+        bus.subscribe(f"{P.FILTER_STATE}/{args.filter or '*'}", on_message)
+        bus.subscribe(P.PLAN_GOAL, on_message)
+        bus.announce()
         t_start = time.monotonic()
-        while not loop.finished:
-            item = inbox.get(timeout=0.1)
-            if item is not None:
-                loop.handle(*item)
-            elif loop.planner is None and time.monotonic() - t_start > args.wait:
-                log.error("no sim/truth/init after %.0f s: is the simulator running?", args.wait)
-                return 1
-            loop.maybe_kickoff()
+        while True:
+            time.sleep(0.05)
+            with lock:
+                if loop.finished:
+                    break
+                if loop.planner is None and loop.init is None and time.monotonic() - t_start > args.wait:
+                    log.error("no sim/truth/init after %.0f s: is the simulator running?", args.wait)
+                    return 1
+                loop.maybe_kickoff()
         log.info("sent %d commands; goals reached %d; %s", loop.sent, loop.planner.goals_reached if loop.planner
                  else 0, bus.error_summary())
     return 0
