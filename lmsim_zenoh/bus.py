@@ -20,7 +20,6 @@ import argparse
 import json
 import logging
 import os
-import queue
 import re
 import signal
 import socket
@@ -284,7 +283,9 @@ class Bus:
     def subscribe(self, rel: str, handler: Handler, *, latched: bool = False) -> None:
         """Call ``handler(rel_key, message)`` for each valid payload on ``rel`` (may be a wildcard).
 
-        The handler runs on a Zenoh thread: keep it short (e.g. put into an :class:`Inbox`).
+        The handler runs on a Zenoh thread, one per subscription and in arrival order: handlers of a
+        node that share state take one lock. While a handler runs, that key's delivery waits, so a
+        slow node pushes back on lossless publishers instead of losing samples.
         """
         key = self.key(rel)
 
@@ -363,29 +364,6 @@ def _latched_subscriber(session: zenoh.Session, key: str, cb: Callable) -> Any:
 
     return zx.declare_advanced_subscriber(
         session, key, cb, history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1))
-
-
-class Inbox:
-    """A thread-safe queue of (rel_key, message) that the node's main thread drains in order.
-
-    Bounded, so a node that falls behind pushes back on its lossless publishers
-    (their puts block) instead of growing without limit.
-    """
-
-    def __init__(self, maxsize: int = 4096) -> None:
-        self._q: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize)
-
-    def put(self, key: str, msg: Any) -> None:
-        self._q.put((key, msg))
-
-    def get(self, timeout: float | None = None) -> tuple[str, Any] | None:
-        try:
-            return self._q.get(timeout=timeout)
-        except queue.Empty:
-            return None
-
-    def qsize(self) -> int:
-        return self._q.qsize()
 
 
 class Shutdown(Exception):
