@@ -291,12 +291,8 @@ class Bus:
 
         def on_sample(sample: zenoh.Sample) -> None:
             k = self.rel(str(sample.key_expr))
-            self.stats.received[k] += 1
-            try:
-                msg = protocol.decode(k, sample.payload.to_bytes())
-            except (protocol.DecodeError, KeyError) as e:
-                self.stats.decode_errors[k] += 1
-                self._errlog.warning(k, f"dropped malformed payload on {k}: {e}")
+            msg = self.decode(k, sample.payload.to_bytes())
+            if msg is None:
                 return
             try:
                 handler(k, msg)
@@ -308,6 +304,25 @@ class Bus:
         else:
             sub = self.session.declare_subscriber(key, on_sample)
         self._decls.append(sub)
+
+    def subscribe_ring(self, rel: str, capacity: int = 20_000) -> Mailbox:
+        """Samples on ``rel`` held in a Zenoh ring buffer of the newest ``capacity``, read with
+        :meth:`Mailbox.drain`. The Zenoh thread never waits for Python (no GIL, no handler), so a slow
+        reader such as the viewer never pushes back on lossless publishers; it loses the oldest samples
+        instead, once it is ``capacity`` behind."""
+        zsub = self.session.declare_subscriber(self.key(rel), zenoh.handlers.RingChannel(capacity))
+        self._decls.append(zsub)
+        return Mailbox(self, zsub)
+
+    def decode(self, key: str, payload: bytes) -> Any | None:
+        """Decode a payload of relative key ``key``; a malformed one is counted, logged and None."""
+        self.stats.received[key] += 1
+        try:
+            return protocol.decode(key, payload)
+        except (protocol.DecodeError, KeyError) as e:
+            self.stats.decode_errors[key] += 1
+            self._errlog.warning(key, f"dropped malformed payload on {key}: {e}")
+            return None
 
     def subscribe_raw(self, rel: str, handler: Callable[[str, bytes], None]) -> None:
         """Raw payloads (for ``lmsim echo``, which reports decode errors itself)."""
@@ -364,6 +379,27 @@ def _latched_subscriber(session: zenoh.Session, key: str, cb: Callable) -> Any:
 
     return zx.declare_advanced_subscriber(
         session, key, cb, history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1))
+
+
+class Mailbox:
+    """The reading end of :meth:`Bus.subscribe_ring`."""
+
+    def __init__(self, bus: Bus, zsub: Any) -> None:
+        self._bus = bus
+        self._sub = zsub
+
+    def drain(self, limit: int = 1_000_000) -> list[tuple[str, Any]]:
+        """Every valid message received since the last call (at most ``limit``), oldest first."""
+        out: list[tuple[str, Any]] = []
+        while len(out) < limit:
+            sample = self._sub.try_recv()
+            if sample is None:
+                break
+            k = self._bus.rel(str(sample.key_expr))
+            msg = self._bus.decode(k, sample.payload.to_bytes())
+            if msg is not None:
+                out.append((k, msg))
+        return out
 
 
 class Shutdown(Exception):

@@ -15,9 +15,10 @@ Output (combinable; default: --spawn when a display is available, else --serve):
 rerun://, rerun+http(s)://, http(s):// are the viewer; tcp/..., udp/..., tls/...
 are Zenoh endpoints. An unreachable viewer URL is an error at start-up.
 
-The viewer never slows the simulation: it queues samples with cheap callbacks,
-logs every pose, and draws the heavy frame (ellipses, landmarks, rays) only for
-the latest sample of each batch, counting the others as skipped.
+The viewer never slows the simulation: per-step samples wait in Zenoh ring
+buffers (the Zenoh thread never waits for Python), every pose is logged, and the
+heavy frame (ellipses, landmarks, rays) is drawn only for the latest sample of
+each batch, counting the others as skipped.
 """
 
 from __future__ import annotations
@@ -152,7 +153,10 @@ def run(args: argparse.Namespace) -> int:
     with Bus(bus_config_from_args(args), "viewer", log) as bus:
         for key in (P.TRUTH_INIT, P.TRUTH_LANDMARKS, P.GRID):
             bus.subscribe(key, push, latched=True)
-        for key in (P.TRUTH_POSE, P.MEAS, f"{P.FILTER_STATE}/*", P.PLAN_PATH, P.PLAN_GOAL):
+        # The per-step keys go into Zenoh ring buffers read by this thread: the viewer never holds up
+        # the lossless publishers of the simulation, however busy drawing keeps it.
+        rings = [bus.subscribe_ring(key) for key in (P.TRUTH_POSE, P.MEAS, f"{P.FILTER_STATE}/*")]
+        for key in (P.PLAN_PATH, P.PLAN_GOAL):
             bus.subscribe(key, push)
         node_events: list[tuple[str, bool]] = []
         node_sink: list = [lambda k, a: node_events.append((k, a))]
@@ -174,10 +178,10 @@ def run(args: argparse.Namespace) -> int:
         for k, a in list(node_events):
             on_node(k, a)
         try:
-            _loop(viewer, bus, stop, 1.0 / args.fps)
+            _loop(viewer, bus, rings, stop, 1.0 / args.fps)
         except KeyboardInterrupt:
             pass
-        _final_drain(viewer, bus)
+        _final_drain(viewer, bus, rings)
         log.info("%s; %s", viewer.summary(), bus.error_summary())
         try:
             viewer.rec.flush(timeout_sec=1.0)
@@ -218,11 +222,18 @@ def _open_recording(args, spawn: bool, serve: bool, url: str | None, SimViewer, 
     return viewer
 
 
-def _loop(viewer, bus: Bus, stop: threading.Event, period: float) -> None:
+def _pull(viewer, rings) -> None:
+    for ring in rings:
+        for key, msg in ring.drain():
+            viewer.push(key, msg)
+
+
+def _loop(viewer, bus: Bus, rings, stop: threading.Event, period: float) -> None:
     t_report = time.monotonic()
     last_skipped = 0
     while not stop.is_set():
         t0 = time.monotonic()
+        _pull(viewer, rings)
         viewer.report_decode_errors(bus.stats.decode_errors)
         viewer.drain()
         if t0 - t_report >= 10.0:
@@ -233,11 +244,12 @@ def _loop(viewer, bus: Bus, stop: threading.Event, period: float) -> None:
         stop.wait(max(0.0, period - (time.monotonic() - t0)))
 
 
-def _final_drain(viewer, bus: Bus) -> None:
+def _final_drain(viewer, bus: Bus, rings) -> None:
     """Log what is still arriving (the last steps of a headless run), then return."""
     end = time.monotonic() + FINAL_MAX_S
     quiet_since = time.monotonic()
     while time.monotonic() < end:
+        _pull(viewer, rings)
         viewer.report_decode_errors(bus.stats.decode_errors)
         st = viewer.drain()
         now = time.monotonic()
