@@ -13,6 +13,7 @@ import sys
 import threading
 
 import msgpack
+import zenoh
 
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.bus import Bus, UsageError, bus_config_from_args
@@ -29,8 +30,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _latched_keys(pattern: str) -> list[str]:
-    import zenoh
-
     pat = zenoh.KeyExpr(pattern)
     return [k for k in LATCHED if pat.intersects(zenoh.KeyExpr(k))]
 
@@ -60,8 +59,6 @@ def run(args: argparse.Namespace) -> int:
             count[0] += 1
             if args.count and count[0] >= args.count:
                 done.set()
-
-    import zenoh
 
     try:
         zenoh.KeyExpr(args.key)
