@@ -46,7 +46,6 @@ class Recorder:
         self.first_time: float | None = None
         self.last_time: float | None = None
         self.plan_paths = 0
-        self.last_path: P.PlanPath | None = None
         self.last_goal: tuple[float, float] | None = None
         self.goals_reached = 0
         self.reached_at: list[tuple[int, tuple[float, float] | None]] = []  # (step, goal) per goal reached
@@ -75,7 +74,6 @@ class Recorder:
                 self.grid = msg
             elif isinstance(msg, P.PlanPath):
                 self.plan_paths += 1
-                self.last_path = msg
                 if msg.goals_reached is not None and msg.goals_reached > self.goals_reached:
                     self.goals_reached = msg.goals_reached
                     self.reached_at.append((msg.step, self.last_goal))  # before a queued next goal replaces it
