@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lmsim_zenoh.config import load_sim_config
-from lmsim_zenoh.filters import make_filter
+from lmsim_zenoh.filters import make_filter, noise_covariances
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.planning.planner import Planner, PlannerParams
 from lmsim_zenoh.simulator import Simulator
@@ -41,9 +41,7 @@ def in_process(scenario: str, mode: str, goal, tol, steps: int, seed: int) -> fl
     grid = OccupancyGrid.from_image(w.occ_map, bound=w.bound, size=w.occ_map_size, threshold=w.occ_threshold,
                                     balloon=w.occ_map_balloon_amt)
     sim = Simulator(cfg, occupied=lambda x, y: grid.is_occupied(x, y, inflated=False))
-    n = cfg.noise
-    f = make_filter("ekf_slam", sim.pose, np.diag([n.sigma_fwd ** 2, n.sigma_ang ** 2]),
-                    np.diag([n.sigma_range ** 2, n.sigma_bearing ** 2]))
+    f = make_filter("ekf_slam", sim.pose, *noise_covariances(cfg.noise))
     params = PlannerParams(goal_tolerance=tol) if tol else PlannerParams()
     planner = Planner(grid, cfg.constraints, mode, np.random.default_rng(seed), params)
     if goal:

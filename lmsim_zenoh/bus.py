@@ -75,13 +75,14 @@ def bus_config_from_args(a: argparse.Namespace) -> BusConfig:
         raise UsageError(f"--zenoh-config: no such file: {a.zenoh_config}")
     for ep in list(a.connect) + list(a.listen):
         if not re.fullmatch(r"[a-z0-9]+/.+", ep):
-            raise UsageError(f"bad endpoint {ep!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447")
+            hint = " (a Rerun viewer URL goes to the viewer's --rerun-connect)" if "://" in ep else ""
+            raise UsageError(f"bad endpoint {ep!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447{hint}")
     ns = a.namespace.strip("/")
-    if ns and not re.fullmatch(r"[A-Za-z0-9_\-.]+(/[A-Za-z0-9_\-.]+)*", ns):
-        raise UsageError(f"bad --namespace {a.namespace!r}: use letters, digits, '_', '-', '.' and '/'")
+    if ns and not all(protocol.valid_name(c) for c in ns.split("/")):
+        raise UsageError(f"bad --namespace {a.namespace!r}: use {protocol.NAME_CHARS}, chunks separated by '/'")
     name = a.node_name
-    if name is not None and not re.fullmatch(r"[A-Za-z0-9_\-.]+", name):
-        raise UsageError(f"bad --node-name {name!r}: use letters, digits, '_', '-' and '.'")
+    if name is not None and not protocol.valid_name(name):
+        raise UsageError(f"bad --node-name {name!r}: use {protocol.NAME_CHARS}")
     return BusConfig(tuple(a.connect), tuple(a.listen), a.mode, ns, a.zenoh_config, name)
 
 
@@ -90,31 +91,33 @@ class UsageError(Exception):
 
 
 def zenoh_config(bc: BusConfig) -> zenoh.Config:
-    """Build the session config: the user's file first, then our defaults and overrides."""
-    if bc.zenoh_config:
-        conf = zenoh.Config.from_file(bc.zenoh_config)
-        text = Path(bc.zenoh_config).read_text()
-    else:
-        conf, text = zenoh.Config(), ""
-    mode = bc.mode or ("" if '"mode"' in text or re.search(r"\bmode\s*:", text) else "peer")
+    """Build the session config: the user's file first, then our defaults where the file left
+    Zenoh's own default (read back from the parsed config, not guessed from the file's text),
+    then the command line's mode and endpoints."""
+    conf = zenoh.Config.from_file(bc.zenoh_config) if bc.zenoh_config else zenoh.Config()
+    default = zenoh.Config()
+
+    def user_set(key: str) -> bool:
+        return bc.zenoh_config is not None and conf.get_json(key) != default.get_json(key)
+
+    mode = bc.mode or ("" if user_set("mode") else "peer")
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
     effective_mode = mode or json.loads(conf.get_json("mode"))
-    # Multicast scouting stays off unless the user's file turns it on.
-    if "multicast" not in text:
-        conf.insert_json5("scouting/multicast/enabled", "false")
+    if not user_set("scouting/multicast/enabled"):
+        conf.insert_json5("scouting/multicast/enabled", "false")  # off unless the user's file turns it on
     connect = list(bc.connect)
-    if not connect and "connect" not in text and effective_mode != "router":
+    if not connect and not user_set("connect/endpoints") and effective_mode != "router":
         connect = [DEFAULT_ROUTER]
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     listen = list(bc.listen)
-    if not listen and "listen" not in text:
+    if not listen and not user_set("listen/endpoints"):
         listen = [DEFAULT_ROUTER] if effective_mode == "router" else (
             ["tcp/127.0.0.1:0"] if effective_mode == "peer" else [])
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
-    if effective_mode == "client" and "timeout_ms" not in text:
+    if effective_mode == "client" and not user_set("connect/timeout_ms"):
         # A client waits for its router instead of failing at once (the router may start later).
         conf.insert_json5("connect/timeout_ms", "-1")
     return conf
@@ -167,9 +170,6 @@ class Publisher:
 
     def put(self, msg: Any) -> None:
         self._pub.put(protocol.encode(msg))
-
-    def put_raw(self, payload: bytes) -> None:
-        self._pub.put(payload)
 
     def matched(self) -> bool:
         try:

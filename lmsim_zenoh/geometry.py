@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+MAX_COORD = 1e6  # metres: a position, bound, range or goal beyond this is rejected as no simulation
+
 
 def wrap_angle(a):
     """Wrap an angle (scalar or array) to [-pi, pi)."""

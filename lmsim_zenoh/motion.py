@@ -30,6 +30,13 @@ class Constraints:
     d_max: float = 0.1
     th_max: float = 0.0546
 
+    def check(self) -> None:
+        """Raise ValueError unless 0 <= d_max <= 1000 m and 0 <= th_max <= pi."""
+        if not 0 <= self.d_max <= 1e3:
+            raise ValueError(f"d_max must be in [0, 1000] m per step, got {self.d_max!r}")
+        if not 0 <= self.th_max <= np.pi:
+            raise ValueError(f"th_max must be in [0, pi] rad per step, got {self.th_max!r}")
+
     def clip(self, fwd: float, ang: float) -> tuple[float, float]:
         return (float(min(max(fwd, 0.0), self.d_max)), float(min(max(ang, -self.th_max), self.th_max)))
 

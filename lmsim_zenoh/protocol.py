@@ -13,16 +13,22 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from types import MappingProxyType
-from typing import Any
+from typing import Any, ClassVar
 
 import msgpack
 import numpy as np
 
+from lmsim_zenoh.config import NoiseProfile
+from lmsim_zenoh.geometry import MAX_COORD
+from lmsim_zenoh.motion import Constraints
+from lmsim_zenoh.sensing import SensorLimits
+
 VERSION = 1
 MAX_ITEMS = 100_000  # longest array any payload may carry (landmarks, detections, path points)
 MAX_GRID_CELLS = 4096 * 4096
+MAX_DT = 1e3  # seconds per step
 
 # Relative keys of the protocol.
 CMD = "sim/cmd"
@@ -153,10 +159,12 @@ def _rows(x: Any, what: str, width: int) -> np.ndarray:
     return _finite_array(x, what).reshape(-1, width)
 
 
-def _pose(x: Any, what: str = "pose") -> np.ndarray:
+def _pose(x: Any, what: str = "pose", bounded: bool = False) -> np.ndarray:
     p = _floats(x, what, 3)
     if not -math.pi - 1e-9 <= p[2] <= math.pi + 1e-9:
         raise DecodeError(f"{what!r} yaw {p[2]} outside [-pi, pi]")
+    if bounded and np.abs(p[:2]).max() > MAX_COORD:
+        raise DecodeError(f"{what!r} position {p[:2].tolist()} beyond +-{MAX_COORD:g} m")
     return p
 
 
@@ -270,21 +278,22 @@ class TruthLandmarks:
 class TruthInit:
     """``sim/truth/init`` (latched): initial pose, step length and, optionally, the sim's models.
 
-    ``noise`` (sigma_fwd, sigma_ang, sigma_range, sigma_bearing), ``constraints``
-    (d_max, th_max) and ``sensor`` (range_max, fov_min, fov_max) are optional
-    fields that let a filter default to the simulator's own models.
+    ``noise``, ``constraints`` and ``sensor`` are the simulator's own typed structures
+    (:class:`~lmsim_zenoh.config.NoiseProfile`, :class:`~lmsim_zenoh.motion.Constraints`,
+    :class:`~lmsim_zenoh.sensing.SensorLimits`); on the wire each is a map of its fields. They are
+    optional so that a filter can default to the simulator's models when they are there. Every
+    value is range-checked like a scenario file (positive dt and sigmas, finite bounded pose).
     """
 
     pose: np.ndarray
     dt: float
-    noise: dict[str, float] | None = None
-    constraints: dict[str, float] | None = None
-    sensor: dict[str, float] | None = None
+    noise: NoiseProfile | None = None
+    constraints: Constraints | None = None
+    sensor: SensorLimits | None = None
     hide_ids: bool = False
     bound: float | None = None
 
-    _GROUPS = {"noise": ("sigma_fwd", "sigma_ang", "sigma_range", "sigma_bearing"),
-               "constraints": ("d_max", "th_max"), "sensor": ("range_max", "fov_min", "fov_max")}
+    _GROUPS: ClassVar[dict[str, type]] = {"noise": NoiseProfile, "constraints": Constraints, "sensor": SensorLimits}
 
     def to_wire(self) -> dict:
         d: dict[str, Any] = {"v": VERSION, "pose": _fl(self.pose), "dt": float(self.dt),
@@ -292,31 +301,38 @@ class TruthInit:
         for g in self._GROUPS:
             val = getattr(self, g)
             if val is not None:
-                d[g] = {k: float(val[k]) for k in self._GROUPS[g]}
+                d[g] = {f.name: float(getattr(val, f.name)) for f in fields(val)}
         if self.bound is not None:
             d["bound"] = float(self.bound)
         return d
 
     @classmethod
     def from_wire(cls, d: dict) -> TruthInit:
-        groups: dict[str, dict[str, float] | None] = {}
-        for g, names in cls._GROUPS.items():
+        groups: dict[str, Any] = {}
+        for g, typ in cls._GROUPS.items():
             if g not in d:
                 groups[g] = None
                 continue
             sub = d[g]
             if not isinstance(sub, dict):
                 raise DecodeError(f"{g!r} must be a map")
-            groups[g] = {k: _num(sub, k) for k in names}
+            val = typ(**{f.name: _num(sub, f.name) for f in fields(typ)})
+            try:
+                val.check()
+            except ValueError as e:
+                raise DecodeError(f"{g}: {e}") from None
+            groups[g] = val
         hide = d.get("hide_ids", False)
         if not isinstance(hide, bool):
             raise DecodeError("'hide_ids' must be a boolean")
         dt = _num(d, "dt")
-        if dt <= 0:
-            raise DecodeError("'dt' must be positive")
+        if not 0 < dt <= MAX_DT:
+            raise DecodeError(f"'dt' must be in (0, {MAX_DT:g}] s, got {dt}")
         bound = _num(d, "bound", default=None)
-        return cls(_pose(_req(d, "pose")), dt, groups["noise"], groups["constraints"], groups["sensor"],
-                   hide, bound)
+        if bound is not None and not 0 < bound <= MAX_COORD:
+            raise DecodeError(f"'bound' must be in (0, {MAX_COORD:g}], got {bound}")
+        return cls(_pose(_req(d, "pose"), bounded=True), dt, groups["noise"], groups["constraints"],
+                   groups["sensor"], hide, bound)
 
 
 @dataclass(frozen=True)
@@ -426,7 +442,10 @@ class PlanGoal:
 
     @classmethod
     def from_wire(cls, d: dict) -> PlanGoal:
-        return cls(_num(d, "x"), _num(d, "y"), _int(d, "id", default=None))
+        x, y = _num(d, "x"), _num(d, "y")
+        if max(abs(x), abs(y)) > MAX_COORD:
+            raise DecodeError(f"goal ({x:g}, {y:g}) beyond +-{MAX_COORD:g} m")
+        return cls(x, y, _int(d, "id", default=None))
 
 
 @dataclass(frozen=True)
@@ -479,20 +498,55 @@ class Codec:
             raise DecodeError(f"{type(e).__name__}: {e}"[:200]) from None
 
 
-CODECS: MappingProxyType[str, Codec] = MappingProxyType({c.key: c for c in (
-    Codec(CMD, Cmd), Codec(MEAS, Meas), Codec(TRUTH_POSE, TruthPose), Codec(TRUTH_LANDMARKS, TruthLandmarks),
-    Codec(TRUTH_INIT, TruthInit), Codec(GRID, Grid), Codec(FILTER_STATE, FilterState),
-    Codec(PLAN_GOAL, PlanGoal), Codec(PLAN_PATH, PlanPath))})
+@dataclass(frozen=True)
+class KeySpec:
+    """One key of the protocol: its message class, whether it is latched, its schema file."""
+
+    key: str
+    cls: type
+    latched: bool = False
+
+    @property
+    def schema(self) -> str:
+        """The JSON Schema's file name in schemas/."""
+        return self.key.replace("/", "_") + ".json"
+
+
+# The protocol's keys, in one place: codecs, latched-ness and schema files all come from here.
+KEYS: MappingProxyType[str, KeySpec] = MappingProxyType({k.key: k for k in (
+    KeySpec(CMD, Cmd), KeySpec(MEAS, Meas), KeySpec(TRUTH_POSE, TruthPose),
+    KeySpec(TRUTH_LANDMARKS, TruthLandmarks, latched=True), KeySpec(TRUTH_INIT, TruthInit, latched=True),
+    KeySpec(GRID, Grid, latched=True), KeySpec(FILTER_STATE, FilterState), KeySpec(PLAN_GOAL, PlanGoal),
+    KeySpec(PLAN_PATH, PlanPath))})
+CODECS: MappingProxyType[str, Codec] = MappingProxyType({k: Codec(k, spec.cls) for k, spec in KEYS.items()})
+LATCHED: tuple[str, ...] = tuple(k for k, spec in KEYS.items() if spec.latched)
+
+
+def key_spec(rel_key: str) -> KeySpec:
+    """The spec of a relative key; ``filter/state/<name>`` is the filter-state key."""
+    if rel_key.startswith(FILTER_STATE + "/"):
+        return KEYS[FILTER_STATE]
+    try:
+        return KEYS[rel_key]
+    except KeyError:
+        raise KeyError(f"no codec for key {rel_key!r}") from None
+
+
+def is_latched(rel_key: str) -> bool:
+    return rel_key in KEYS and KEYS[rel_key].latched
 
 
 def codec_for(rel_key: str) -> Codec:
     """The codec of a relative key; ``filter/state/<name>`` uses the filter-state codec."""
-    if rel_key.startswith(FILTER_STATE + "/"):
-        return CODECS[FILTER_STATE]
-    try:
-        return CODECS[rel_key]
-    except KeyError:
-        raise KeyError(f"no codec for key {rel_key!r}") from None
+    return CODECS[key_spec(rel_key).key]
+
+
+NAME_CHARS = "letters, digits, '_', '-' and '.'"
+
+
+def valid_name(name: str) -> bool:
+    """A node, filter or namespace chunk name: one key chunk with no wildcard or special character."""
+    return bool(name) and all(c.isalnum() and c.isascii() or c in "_-." for c in name)
 
 
 def encode(msg) -> bytes:

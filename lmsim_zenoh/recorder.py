@@ -16,6 +16,7 @@ import numpy as np
 
 from lmsim_zenoh import metrics
 from lmsim_zenoh import protocol as P
+from lmsim_zenoh.node import Port
 from lmsim_zenoh.sensing import SensorLimits, range_bearing, visible
 
 
@@ -35,6 +36,11 @@ def laps_around(xy: np.ndarray, centre: tuple[float, float] = (0.0, 0.0)) -> flo
 
 
 class Recorder:
+    """What a headless run keeps; ``INPUTS`` are the keys it is fed (the demo subscribes to them)."""
+
+    INPUTS: tuple[Port, ...] = (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.GRID), Port(P.TRUTH_POSE),
+                                Port(f"{P.FILTER_STATE}/*"), Port(P.PLAN_PATH))
+
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self.init: P.TruthInit | None = None
@@ -49,37 +55,44 @@ class Recorder:
         self.last_goal: tuple[float, float] | None = None
         self.goals_reached = 0
         self.reached_at: list[tuple[int, tuple[float, float] | None]] = []  # (step, goal) per goal reached
+        self._handlers = self._handler_table()
 
     def on_message(self, key: str, msg: Any) -> None:
         now = time.monotonic()
+        handler = self._handlers.get(P.key_spec(key).key)
         with self._lock:
-            if isinstance(msg, P.TruthPose):
-                if self.first_time is None:
-                    self.first_time = now
-                self.truth[msg.step] = msg.pose
-                if msg.collisions is not None:
-                    self.collisions = max(self.collisions, msg.collisions)
-            elif isinstance(msg, P.FilterState):
-                tr = self.filters.setdefault(msg.filter, _Track())
-                if msg.step > 0:
-                    tr.poses[msg.step] = msg.pose
-                    tr.covs[msg.step] = msg.pose_cov
-                if tr.last is None or msg.step >= tr.last.step:
-                    tr.last = msg
-            elif isinstance(msg, P.TruthInit):
-                self.init = msg
-            elif isinstance(msg, P.TruthLandmarks):
-                self.landmarks = msg
-            elif isinstance(msg, P.Grid):
-                self.grid = msg
-            elif isinstance(msg, P.PlanPath):
-                self.plan_paths += 1
-                if msg.goals_reached is not None and msg.goals_reached > self.goals_reached:
-                    self.goals_reached = msg.goals_reached
-                    self.reached_at.append((msg.step, self.last_goal))  # before a queued next goal replaces it
-                if msg.goal is not None and msg.mode != "local":  # a local target is not a user's goal
-                    self.last_goal = msg.goal
+            if handler is not None:
+                handler(msg, now)
             self.last_time = now
+
+    def _handler_table(self) -> dict[str, Any]:
+        return {P.TRUTH_POSE: self._on_truth, P.FILTER_STATE: self._on_state, P.PLAN_PATH: self._on_path,
+                P.TRUTH_INIT: lambda m, _: setattr(self, "init", m),
+                P.TRUTH_LANDMARKS: lambda m, _: setattr(self, "landmarks", m),
+                P.GRID: lambda m, _: setattr(self, "grid", m)}
+
+    def _on_truth(self, msg: P.TruthPose, now: float) -> None:
+        if self.first_time is None:
+            self.first_time = now
+        self.truth[msg.step] = msg.pose
+        if msg.collisions is not None:
+            self.collisions = max(self.collisions, msg.collisions)
+
+    def _on_state(self, msg: P.FilterState, now: float) -> None:
+        tr = self.filters.setdefault(msg.filter, _Track())
+        if msg.step > 0:
+            tr.poses[msg.step] = msg.pose
+            tr.covs[msg.step] = msg.pose_cov
+        if tr.last is None or msg.step >= tr.last.step:
+            tr.last = msg
+
+    def _on_path(self, msg: P.PlanPath, now: float) -> None:
+        self.plan_paths += 1
+        if msg.goals_reached is not None and msg.goals_reached > self.goals_reached:
+            self.goals_reached = msg.goals_reached
+            self.reached_at.append((msg.step, self.last_goal))  # before a queued next goal replaces it
+        if msg.goal is not None and msg.mode != "local":  # a local target is not a user's goal
+            self.last_goal = msg.goal
 
     def progress(self) -> tuple[int, dict[str, int]]:
         """Highest truth step and each filter's highest step."""
@@ -95,7 +108,7 @@ class Recorder:
         """How many true landmarks the vehicle detected (the sim's own visibility test on the true path)."""
         if self.landmarks is None or self.init is None or not self.truth:
             return None
-        lim = SensorLimits(**self.init.sensor) if self.init.sensor else SensorLimits()
+        lim = self.init.sensor or SensorLimits()
         seen = np.zeros(len(self.landmarks.ids), bool)
         for pose in self.truth.values():
             r, b = range_bearing(pose, self.landmarks.xy)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmsim_zenoh.geometry import wrap_angle
+from lmsim_zenoh.geometry import MAX_COORD, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -24,6 +24,13 @@ class SensorLimits:
     range_max: float = 3.0
     fov_min: float = -1.57
     fov_max: float = 1.57
+
+    def check(self) -> None:
+        """Raise ValueError unless 0 <= range_max <= MAX_COORD and -pi <= fov_min < fov_max <= pi."""
+        if not 0 <= self.range_max <= MAX_COORD:
+            raise ValueError(f"range_max must be in [0, {MAX_COORD:g}] m, got {self.range_max!r}")
+        if not -np.pi <= self.fov_min < self.fov_max <= np.pi:
+            raise ValueError(f"need -pi <= fov_min < fov_max <= pi, got [{self.fov_min!r}, {self.fov_max!r}]")
 
 
 def range_bearing(pose: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -2,12 +2,14 @@
 
 A launch file (TOML) lists nodes::
 
+    description = "what this launch file shows"   # printed when the demo starts
     scenario = "scenarios/default.toml"   # passed to the sim (relative to this file or configs/)
 
     [[node]]
     name = "sim"                 # unique; also the node's liveliness name
     command = "sim"              # an `lmsim` subcommand
-    args = ["--noise", "low"]    # extra arguments
+    args = ["--noise", "low"]    # its options as command-line words, and/or:
+    options = { noise = "low" }  # its options as a table (the names of its flags, with '_')
     restart = "on-failure"       # never | on-failure
     max_restarts = 3
     required = true              # the launch fails when this node fails for good
@@ -19,10 +21,11 @@ A launch file (TOML) lists nodes::
     exec = ["python3", "myfilter.py", "--fast"]   # instead of command; relative to the launch file
     filters = ["myfilter"]       # filter/state/<name> keys it publishes (the demo waits for them)
 
-Each node runs as its own OS process (``python -m lmsim_zenoh <command> ...``,
-or its ``exec`` argv with LMSIM_CONNECT, LMSIM_NAMESPACE and LMSIM_NODE_NAME in
-its environment) in its own process group; its output lines are prefixed with
-its name.
+A command node's options are checked when the file is loaded, by the node's own declaration (an
+unknown option or a wrong type is an error naming the file and the node). Each node runs as its
+own OS process (``python -m lmsim_zenoh <command> ...``, or its ``exec`` argv with LMSIM_CONNECT,
+LMSIM_NAMESPACE and LMSIM_NODE_NAME in its environment) in its own process group; its output
+lines are prefixed with its name.
 """
 
 from __future__ import annotations
@@ -38,19 +41,24 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from lmsim_zenoh.config import ConfigError, resolve_path
 
 RESTART_POLICIES = ("never", "on-failure")
 STOP_TIMEOUT_S = 3.0  # SIGTERM, then SIGKILL after this; the whole stop stays within 5 s
+NODE_KEYS = {"name", "command", "args", "options", "restart", "max_restarts", "required", "wait_for", "when",
+             "exec", "filters"}
+# command, launch-file args, launch-file options table -> the command's typed options (raises ValueError)
+OptionsResolver = Callable[[str, list[str], dict[str, Any]], Any]
 
 
 @dataclass(frozen=True)
 class NodeSpec:
     name: str
     command: str
-    args: tuple[str, ...] = ()
+    options: Any = None  # the command's typed options (see lmsim_zenoh.options)
+    set_options: frozenset[str] = frozenset()  # the options the launch file gives (the demo won't override them)
     restart: str = "never"
     max_restarts: int = 3
     required: bool = True
@@ -68,41 +76,17 @@ class LaunchSpec:
     description: str = ""
 
 
-def load_launch(path: str | Path) -> LaunchSpec:
+def load_launch(path: str | Path, resolve: OptionsResolver) -> LaunchSpec:
+    """Read and check a launch file; ``resolve`` turns a command node's args and options into its options."""
     p = resolve_path(path)
     try:
         data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{p}: {e}") from None
     unknown = set(data) - {"scenario", "description", "node"}
     if unknown:
         raise ConfigError(f"{p}: unknown key(s) {', '.join(sorted(unknown))}")
-    nodes = []
-    allowed = {f for f in NodeSpec.__dataclass_fields__}
-    for i, nd in enumerate(data.get("node", [])):
-        bad = set(nd) - allowed
-        if bad:
-            raise ConfigError(f"{p}: node #{i + 1}: unknown key(s) {', '.join(sorted(bad))}")
-        if "name" not in nd or ("command" in nd) == ("exec" in nd):
-            raise ConfigError(f"{p}: node #{i + 1} needs a name and either a command or an exec")
-        argv = tuple(str(a) for a in nd.get("exec", ()))
-        if "exec" in nd and not argv:
-            raise ConfigError(f"{p}: node {nd['name']!r}: exec must be a non-empty list")
-        if len(argv) > 1 and not Path(argv[1]).is_absolute() and (p.parent / argv[1]).exists():
-            argv = (argv[0], str(p.parent / argv[1]), *argv[2:])  # a script next to the launch file
-        if argv and shutil.which(argv[0]) is None:
-            raise ConfigError(f"{p}: node {nd['name']!r}: program not found: {argv[0]}")
-        spec = NodeSpec(name=str(nd["name"]), command=str(nd.get("command", "")), exec=argv,
-                        filters=tuple(str(f) for f in nd.get("filters", ())),
-                        args=tuple(str(a) for a in nd.get("args", ())),
-                        restart=str(nd.get("restart", "never")), max_restarts=int(nd.get("max_restarts", 3)),
-                        required=bool(nd.get("required", True)),
-                        wait_for=tuple(str(w) for w in nd.get("wait_for", ())), when=str(nd.get("when", "always")))
-        if spec.restart not in RESTART_POLICIES:
-            raise ConfigError(f"{p}: node {spec.name!r}: restart must be one of {', '.join(RESTART_POLICIES)}")
-        if spec.when not in ("always", "live", "headless"):
-            raise ConfigError(f"{p}: node {spec.name!r}: when must be always, live or headless")
-        nodes.append(spec)
+    nodes = [_node_spec(p, i, nd, resolve) for i, nd in enumerate(data.get("node", []))]
     names = [n.name for n in nodes]
     if len(set(names)) != len(names):
         raise ConfigError(f"{p}: node names must be unique")
@@ -114,6 +98,50 @@ def load_launch(path: str | Path) -> LaunchSpec:
     if scenario is not None:
         scenario = str(resolve_path(scenario, p.parent))
     return LaunchSpec(p, tuple(nodes), scenario, str(data.get("description", "")))
+
+
+def _node_spec(p: Path, i: int, nd: dict[str, Any], resolve: OptionsResolver) -> NodeSpec:
+    bad = set(nd) - NODE_KEYS
+    if bad:
+        raise ConfigError(f"{p}: node #{i + 1}: unknown key(s) {', '.join(sorted(bad))}")
+    if "name" not in nd or ("command" in nd) == ("exec" in nd):
+        raise ConfigError(f"{p}: node #{i + 1} needs a name and either a command or an exec")
+    name = str(nd["name"])
+    argv = tuple(str(a) for a in nd.get("exec", ()))
+    if "exec" in nd and not argv:
+        raise ConfigError(f"{p}: node {name!r}: exec must be a non-empty list")
+    if len(argv) > 1 and not Path(argv[1]).is_absolute() and (p.parent / argv[1]).exists():
+        argv = (argv[0], str(p.parent / argv[1]), *argv[2:])  # a script next to the launch file
+    if argv and shutil.which(argv[0]) is None:
+        raise ConfigError(f"{p}: node {name!r}: program not found: {argv[0]}")
+    options, given = None, frozenset()
+    if "command" in nd:
+        table = nd.get("options", {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{p}: node {name!r}: options must be a table")
+        try:
+            options = resolve(str(nd["command"]), [str(a) for a in nd.get("args", ())], dict(table))
+        except ValueError as e:
+            raise ConfigError(f"{p}: node {name!r}: {e}") from None
+        given = frozenset(table) | _flag_names(nd.get("args", ()))
+    elif "args" in nd or "options" in nd:
+        raise ConfigError(f"{p}: node {name!r}: an exec node takes its arguments in exec")
+    spec = NodeSpec(name=name, command=str(nd.get("command", "")), options=options, set_options=given, exec=argv,
+                    filters=tuple(str(f) for f in nd.get("filters", ())),
+                    restart=str(nd.get("restart", "never")), max_restarts=int(nd.get("max_restarts", 3)),
+                    required=bool(nd.get("required", True)),
+                    wait_for=tuple(str(w) for w in nd.get("wait_for", ())), when=str(nd.get("when", "always")))
+    if spec.restart not in RESTART_POLICIES:
+        raise ConfigError(f"{p}: node {spec.name!r}: restart must be one of {', '.join(RESTART_POLICIES)}")
+    if spec.when not in ("always", "live", "headless"):
+        raise ConfigError(f"{p}: node {spec.name!r}: when must be always, live or headless")
+    return spec
+
+
+def _flag_names(args) -> frozenset[str]:
+    """Option names of the flags among command-line words (``--seed 3`` -> ``seed``)."""
+    return frozenset(str(a)[2:].split("=")[0].replace("-", "_")
+                     for a in args if str(a).startswith("--"))
 
 
 @dataclass

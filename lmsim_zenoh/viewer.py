@@ -70,7 +70,6 @@ def _segments(prev: np.ndarray | None, xy: np.ndarray) -> np.ndarray:
 @dataclass
 class ViewerOptions:
     n_sigma: float = 2.0  # covariance ellipses at this many standard deviations
-    app_id: str = "lmsim"
 
 
 @dataclass
@@ -124,18 +123,19 @@ class SimViewer:
         self._rate_step = 0
         self._decode_seen: dict[str, int] = {}
         self._time: tuple[int, float] = (0, 0.0)  # latest (step, sim_time) for events and stats
+        self._misc_handlers = self._misc_handler_table()
 
     # ------------------------------------------------------------------ any thread
     def push(self, key: str, msg: Any) -> None:
         """Queue a decoded message (cheap: called on Zenoh threads)."""
-        if isinstance(msg, P.FilterState):
+        if key.startswith(P.FILTER_STATE + "/"):
             q: deque = self._state_q
-        elif isinstance(msg, P.TruthPose):
+        elif key == P.TRUTH_POSE:
             q = self._truth_q
-        elif isinstance(msg, P.Meas):
+        elif key == P.MEAS:
             q = self._meas_q
         else:
-            q = self._misc_q
+            q, msg = self._misc_q, (key, msg)
         if len(q) == q.maxlen:
             with self._overflow_lock:
                 self.overflowed += 1
@@ -192,8 +192,10 @@ class SimViewer:
         truth = _pop_all(self._truth_q)
         meas = _pop_all(self._meas_q)
         states = _pop_all(self._state_q)
-        for msg in misc:
-            self._guard(self._on_misc, msg)
+        for key, msg in misc:
+            handler = self._misc_handlers.get(key)
+            if handler is not None:
+                self._guard(handler, msg)
         if truth:
             st.truth = len(truth)
             self._guard(self._on_truth, truth)
@@ -233,33 +235,38 @@ class SimViewer:
     def _indexes(self, steps: np.ndarray, ts: np.ndarray) -> list[rr.TimeColumn]:
         return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=ts)]
 
-    def _on_misc(self, msg: Any) -> None:
-        r = self.rec
-        if isinstance(msg, P.TruthInit):
-            if msg.bound is not None and msg.bound != self.bound:
-                self.bound = msg.bound
-                self.send_blueprint()
-        elif isinstance(msg, P.TruthLandmarks):
-            self.landmarks = msg
-            r.log("world/landmarks/true", rr.Points2D(
-                msg.xy, labels=[str(int(i)) for i in msg.ids], colors=[TRUE_LANDMARK_COLOR], radii=[0.12],
-                show_labels=True), static=True)
-            self.event(f"true map: {len(msg.ids)} landmarks")
-        elif isinstance(msg, P.Grid):
-            self.grid = msg
-            self._log_grid(msg)
-        elif isinstance(msg, P.PlanPath):
-            self._set_time(msg.step, msg.t)
-            r.log("world/plan/path", rr.LineStrips2D([msg.path] if len(msg.path) >= 2 else [],
-                                                     colors=[PLAN_COLOR], radii=[0.04]))
-            if msg.goal is not None:
-                r.log("world/plan/goal", rr.Points2D([msg.goal], colors=[PLAN_COLOR], radii=[0.2],
-                                                     labels=["goal"]))
-        elif isinstance(msg, P.PlanGoal):
-            step, t = self._time
-            self._set_time(step, t)
-            r.log("world/plan/goal", rr.Points2D([[msg.x, msg.y]], colors=[PLAN_COLOR], radii=[0.2],
-                                                 labels=["goal" if msg.id is None else f"goal {msg.id}"]))
+    def _misc_handler_table(self) -> dict[str, Callable[[Any], None]]:
+        return {P.TRUTH_INIT: self._on_init, P.TRUTH_LANDMARKS: self._on_landmarks, P.GRID: self._on_grid,
+                P.PLAN_PATH: self._on_plan_path, P.PLAN_GOAL: self._on_plan_goal}
+
+    def _on_init(self, msg: P.TruthInit) -> None:
+        if msg.bound is not None and msg.bound != self.bound:
+            self.bound = msg.bound
+            self.send_blueprint()
+
+    def _on_landmarks(self, msg: P.TruthLandmarks) -> None:
+        self.landmarks = msg
+        self.rec.log("world/landmarks/true", rr.Points2D(
+            msg.xy, labels=[str(int(i)) for i in msg.ids], colors=[TRUE_LANDMARK_COLOR], radii=[0.12],
+            show_labels=True), static=True)
+        self.event(f"true map: {len(msg.ids)} landmarks")
+
+    def _on_grid(self, msg: P.Grid) -> None:
+        self.grid = msg
+        self._log_grid(msg)
+
+    def _on_plan_path(self, msg: P.PlanPath) -> None:
+        self._set_time(msg.step, msg.t)
+        self.rec.log("world/plan/path", rr.LineStrips2D([msg.path] if len(msg.path) >= 2 else [],
+                                                        colors=[PLAN_COLOR], radii=[0.04]))
+        if msg.goal is not None:
+            self.rec.log("world/plan/goal", rr.Points2D([msg.goal], colors=[PLAN_COLOR], radii=[0.2],
+                                                        labels=["goal"]))
+
+    def _on_plan_goal(self, msg: P.PlanGoal) -> None:
+        self._set_time(*self._time)
+        self.rec.log("world/plan/goal", rr.Points2D([[msg.x, msg.y]], colors=[PLAN_COLOR], radii=[0.2],
+                                                    labels=["goal" if msg.id is None else f"goal {msg.id}"]))
 
     def _log_grid(self, g: P.Grid) -> None:
         img = grid_rgb(g)

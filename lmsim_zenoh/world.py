@@ -8,10 +8,13 @@ a CSV file of ``id,x,y`` rows.
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from lmsim_zenoh.geometry import MAX_COORD
 
 # The reference's fixed 20-landmark "demo" map, ids 0..19 in this order.
 DEMO_LANDMARKS: tuple[tuple[float, float], ...] = (
@@ -53,9 +56,6 @@ class LandmarkMap:
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
-
-    def as_dict(self) -> dict[int, tuple[float, float]]:
-        return {int(i): (float(p[0]), float(p[1])) for i, p in zip(self.ids, self.xy, strict=True)}
 
 
 def random_map(rng: np.random.Generator, num: int, bound: float, min_sep: float,
@@ -103,6 +103,8 @@ def load_csv(path: str | Path) -> LandmarkMap:
                 if not ids:  # header line
                     continue
                 raise ValueError(f"{path}: bad landmark row {row!r}") from None
+            if not (math.isfinite(x) and math.isfinite(y) and max(abs(x), abs(y)) <= MAX_COORD):
+                raise ValueError(f"{path}: landmark {i} at ({x}, {y}) not finite or beyond +-{MAX_COORD:g} m")
             ids.append(i)
             xy.append((x, y))
     if not ids:

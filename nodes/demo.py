@@ -11,106 +11,92 @@ Ctrl-C or SIGTERM every node gets SIGTERM, then SIGKILL, within 5 s.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import sys
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
+from lmsim_zenoh import options as O
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import (
-    DEFAULT_PORT,
-    Bus,
-    BusConfig,
-    Shutdown,
-    UsageError,
-    bus_config_from_args,
-    free_tcp_port,
-    port_is_free,
-)
-from lmsim_zenoh.config import load_sim_config, resolve_path
+from lmsim_zenoh.bus import DEFAULT_PORT, Bus, BusConfig, Shutdown, UsageError, free_tcp_port, port_is_free
+from lmsim_zenoh.config import NOISE_PROFILES, load_sim_config, resolve_path
+from lmsim_zenoh.node import Tool
 from lmsim_zenoh.recorder import Recorder
 from lmsim_zenoh.report import write_summary_png
 from lmsim_zenoh.supervisor import LaunchSpec, NodeSpec, Supervisor, lmsim_argv, load_launch
+from nodes import definition, launch_options
 
 log = logging.getLogger("lmsim.demo")
 STALL_S = 60.0  # headless: fail when no step has progressed for this long
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="ekf_demo.toml", metavar="FILE",
-                   help="launch file (TOML; looked up as given, then in configs/); default %(default)s")
-    p.add_argument("--headless", action="store_true", help="no viewer (unless --rrd); run --steps fast and exit")
-    p.add_argument("--steps", type=int, default=None, help="steps to run (headless default 1000)")
-    p.add_argument("--seed", type=int, default=None, help="seed passed to the simulator and the command source")
-    p.add_argument("--out", default=None, metavar="DIR", help="headless: output directory (default out/<config>)")
-    p.add_argument("--rrd", default=None, metavar="FILE", help="record the viewer to FILE.rrd (runs the viewer)")
-    p.add_argument("--scenario", default=None, metavar="FILE",
-                   help="scenario TOML for the simulator, instead of the launch file's (e.g. scenarios/grid.toml)")
-    p.add_argument("--goal", nargs=2, type=float, action="append", default=[], metavar=("X", "Y"),
-                   help="goal for the planner (repeatable: goals queue)")
-    p.add_argument("--stall-timeout", type=float, default=STALL_S,
-                   help="headless: seconds without progress before giving up; default %(default)s")
+@dataclass(frozen=True)
+class DemoOptions:
+    config: str = O.opt("ekf_demo.toml", "launch file (TOML; looked up as given, then in configs/)",
+                        metavar="FILE")
+    headless: bool = O.opt(False, "no viewer (unless --rrd); run --steps fast and exit")
+    steps: int | None = O.opt(None, "steps to run (headless default 1000)")
+    seed: int | None = O.opt(None, "seed passed to the simulator and the command source")
+    noise: str | None = O.opt(None, "noise profile of the simulator (overrides the scenario's)",
+                              choices=tuple(NOISE_PROFILES))
+    out: str | None = O.opt(None, "headless: output directory (default out/<config>)", metavar="DIR")
+    rrd: str | None = O.opt(None, "record the viewer to FILE.rrd (runs the viewer)", metavar="FILE")
+    scenario: str | None = O.opt(None, "scenario TOML for the simulator, instead of the launch file's (e.g. "
+                                 "scenarios/grid.toml)", metavar="FILE")
+    goal: O.PAIRS = O.opt((), "goal for the planner (repeatable: goals queue)", metavar="X Y")
+    stall_timeout: float = O.opt(STALL_S, "headless: seconds without progress before giving up")
+
+    def check(self) -> None:
+        if self.steps is not None and self.steps < 1:
+            raise ValueError("--steps must be >= 1")
 
 
-def _filter_names(spec: NodeSpec) -> list[str]:
+def run_values(o: DemoOptions, launch: LaunchSpec, steps: int | None) -> dict[str, Any]:
+    """The run-wide values the supervisor gives every node whose options declare them (``opt(run=...)``)."""
+    return {"seed": o.seed, "steps": steps, "fast": True if o.headless else None, "scenario": launch.scenario,
+            "noise": o.noise, "goal": o.goal or None, "save": o.rrd}
+
+
+def node_options(spec: NodeSpec, values: dict[str, Any]) -> Any:
+    """A node's options with the run-wide values filled in, except those its launch file sets."""
+    fill = {s.name: values[s.run] for s in O.specs(type(spec.options))
+            if s.run and values.get(s.run) is not None and s.name not in spec.set_options}
+    return replace(spec.options, **fill)
+
+
+def filter_names(spec: NodeSpec) -> list[str]:
+    """The filter/state/<name> keys a node publishes (its declared outputs, or an exec node's list)."""
     if spec.exec:
         return list(spec.filters)
-    if spec.command != "filter":
-        return []
-    a = list(spec.args)
-    val = lambda flag, default: a[a.index(flag) + 1] if flag in a and a.index(flag) + 1 < len(a) else default  # noqa: E731
-    return [n.strip() for n in val("--name", val("--type", "ekf_slam")).split(",") if n.strip()]
+    d = definition(spec.command)
+    prefix = P.FILTER_STATE + "/"
+    return [p.key[len(prefix):] for p in d.outputs(spec.options) if p.key.startswith(prefix)]
 
 
-def _inject(spec: NodeSpec, launch: LaunchSpec, args: argparse.Namespace, endpoint: str, ns: str,
-            steps: int | None) -> list[str]:
-    out = ["--connect", endpoint, "--node-name", spec.name, "--log-level", args.log_level]
-    if ns:
-        out += ["--namespace", ns]
-    has = set(spec.args)
-    if spec.command == "sim" and launch.scenario and "--scenario" not in has:
-        out += ["--scenario", launch.scenario]
-    if args.seed is not None and spec.command in ("sim", "trajectory", "planner") and "--seed" not in has:
-        out += ["--seed", str(args.seed)]
-    if spec.command in ("trajectory", "planner") and steps is not None:
-        out += ["--steps", str(steps)]
-    if spec.command in ("trajectory", "planner") and args.headless and "--fast" not in has:
-        out.append("--fast")
-    if spec.command == "planner":
-        for x, y in args.goal:
-            out += ["--goal", str(x), str(y)]
-    if spec.command == "viewer" and args.rrd:
-        out += ["--save", args.rrd]  # headless: --save alone means no live output
-    return out
-
-
-def run(args: argparse.Namespace) -> int:
-    launch = load_launch(args.config)
-    if args.scenario:
-        launch = replace(launch, scenario=str(resolve_path(args.scenario)))
-    if args.steps is not None and args.steps < 1:
-        raise UsageError("--steps must be >= 1")
-    steps = args.steps if args.steps is not None else (1000 if args.headless else None)
-    if args.goal and not any(n.command == "planner" for n in launch.nodes):
+def run(o: DemoOptions, bc: BusConfig) -> int:
+    launch = load_launch(o.config, launch_options)
+    if o.scenario:
+        launch = replace(launch, scenario=str(resolve_path(o.scenario)))
+    steps = o.steps if o.steps is not None else (1000 if o.headless else None)
+    if o.goal and not any(n.command == "planner" for n in launch.nodes):
         raise UsageError(f"--goal needs a planner node; {launch.path.name} has none")
-    mode = "headless" if args.headless else "live"
-    specs = [n for n in launch.nodes if n.when in ("always", mode)
-             and not (n.command == "viewer" and args.headless and not args.rrd)]
-    if args.headless:
-        out_dir = Path(args.out or Path("out") / launch.path.stem)
+    mode = "headless" if o.headless else "live"
+    values = run_values(o, launch, steps)
+    specs = [replace(n, options=node_options(n, values)) if n.options is not None else n for n in launch.nodes
+             if n.when in ("always", mode) and not (n.command == "viewer" and o.headless and not o.rrd)]
+    if o.headless:
+        out_dir = Path(o.out or Path("out") / launch.path.stem)
         out_dir.mkdir(parents=True, exist_ok=True)
-    bc = bus_config_from_args(args)
     # The default router port when it is free, so `lmsim goal`, `echo`, `nodes` and extra filters
     # reach a running demo without flags; otherwise any free port (printed below).
     port = DEFAULT_PORT if port_is_free(DEFAULT_PORT) else free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    router_cfg = BusConfig(connect=bc.connect, listen=(endpoint, *bc.listen), mode="router",
-                           namespace=bc.namespace, zenoh_config=bc.zenoh_config, node_name=bc.node_name or "demo")
-    expected_filters = sum(len(_filter_names(n)) for n in specs)
+    router_cfg = replace(bc, listen=(endpoint, *bc.listen), mode="router", node_name=bc.node_name or "demo")
+    expected_filters = sum(len(filter_names(n)) for n in specs)
     rec = Recorder()
     alive: set[str] = set()
     alive_lock = threading.Lock()
@@ -126,55 +112,26 @@ def run(args: argparse.Namespace) -> int:
 
     with Bus(router_cfg, "demo", log) as bus:
         bus.watch_nodes(on_node)
-        for key in (P.TRUTH_INIT, P.TRUTH_LANDMARKS, P.GRID):
-            bus.subscribe(key, rec.on_message, latched=True)
-        for key in (P.TRUTH_POSE, f"{P.FILTER_STATE}/*", P.PLAN_PATH):
-            bus.subscribe(key, rec.on_message)
+        for port_ in Recorder.INPUTS:
+            bus.subscribe(port_.key, rec.on_message, latched=port_.latched)
         bus.announce()
-        log.info("%s: %d nodes, router on %s%s%s", launch.path.name, len(specs), endpoint,
-                 f", {steps} steps" if steps else "",
+        log.info("%s: %s; %d nodes, router on %s%s%s", launch.path.name, launch.description or "no description",
+                 len(specs), endpoint, f", {steps} steps" if steps else "",
                  "" if port == DEFAULT_PORT else f" ({DEFAULT_PORT} is busy: give other nodes --connect {endpoint})")
+        child_bus = ["--connect", endpoint, "--log-level", logging.getLevelName(log.getEffectiveLevel()).lower()]
+        if bc.namespace:
+            child_bus += ["--namespace", bc.namespace]
+
         def argv_for(s: NodeSpec) -> list[str]:
             if s.exec:
                 return list(s.exec)
-            return lmsim_argv(s.command, *s.args, *_inject(s, launch, args, endpoint, bc.namespace, steps))
+            return lmsim_argv(s.command, *O.to_argv(s.options), *child_bus, "--node-name", s.name)
 
         env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace}
         sup = Supervisor(specs, argv_for, ready=ready, env=env)
-        rc = 0
-        t0 = time.monotonic()
-        last_progress, last_top, last_line = t0, -1, 0.0
-        tty = sys.stderr.isatty()
-        try:
-            while True:
-                fatal = sup.poll()
-                if fatal:
-                    log.error("%s; stopping", fatal)
-                    rc = 1
-                    break
-                now = time.monotonic()
-                top, fs = rec.progress()
-                if top != last_top:
-                    last_top, last_progress = top, now
-                if args.headless:
-                    if rec.complete(steps, expected_filters):
-                        _progress_line(top, steps, fs, now - t0, tty, final=True)
-                        break
-                    if now - last_progress > args.stall_timeout:
-                        log.error("no progress for %.0f s (truth at step %d, filters %s); giving up",
-                                  args.stall_timeout, top, fs)
-                        rc = 1
-                        break
-                    if now - last_line >= (0.5 if tty else 2.0):
-                        _progress_line(top, steps, fs, now - t0, tty)
-                        last_line = now
-                time.sleep(0.02)
-        except (KeyboardInterrupt, Shutdown):
-            log.info("stopping all nodes")
-        finally:
-            sup.stop()
-        if args.headless and rc == 0:
-            seed = args.seed if args.seed is not None else (
+        rc = _supervise(sup, rec, o, steps, expected_filters)
+        if o.headless and rc == 0:
+            seed = o.seed if o.seed is not None else (
                 load_sim_config(launch.scenario).seed if launch.scenario else None)
             summary = rec.write(out_dir, steps, seed, extra={"config": launch.path.name})
             write_summary_png(rec, out_dir / "summary.png")
@@ -184,9 +141,47 @@ def run(args: argparse.Namespace) -> int:
     return rc
 
 
+def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, steps: int | None, expected_filters: int) -> int:
+    """Poll the supervisor until the run ends: headless when every step is in, live on Ctrl-C."""
+    rc = 0
+    t0 = time.monotonic()
+    last_progress, last_top, last_line = t0, -1, 0.0
+    tty = sys.stderr.isatty()
+    try:
+        while True:
+            fatal = sup.poll()
+            if fatal:
+                log.error("%s; stopping", fatal)
+                return 1
+            now = time.monotonic()
+            top, fs = rec.progress()
+            if top != last_top:
+                last_top, last_progress = top, now
+            if o.headless:
+                if rec.complete(steps, expected_filters):
+                    _progress_line(top, steps, fs, now - t0, tty, final=True)
+                    return 0
+                if now - last_progress > o.stall_timeout:
+                    log.error("no progress for %.0f s (truth at step %d, filters %s); giving up",
+                              o.stall_timeout, top, fs)
+                    return 1
+                if now - last_line >= (0.5 if tty else 2.0):
+                    _progress_line(top, steps, fs, now - t0, tty)
+                    last_line = now
+            time.sleep(0.02)
+    except (KeyboardInterrupt, Shutdown):
+        log.info("stopping all nodes")
+    finally:
+        sup.stop()
+    return rc
+
+
 def _progress_line(top: int, steps: int, fs: dict[str, int], elapsed: float, tty: bool, final: bool = False) -> None:
     filt = " ".join(f"{n}={s}" for n, s in sorted(fs.items()))
     line = f"step {top}/{steps}  {filt}  {top / max(elapsed, 1e-9):.0f} steps/s"
     sys.stderr.write(("\r" + line + ("\n" if final else "")) if tty else line + "\n")
     sys.stderr.flush()
 
+
+
+TOOL = Tool("demo", "launch a set of nodes from a launch file (the supervisor)", DemoOptions, run)

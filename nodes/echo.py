@@ -6,35 +6,37 @@ KEY is relative to the namespace and may be a wildcard (``sim/truth/**``,
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
 import threading
+from dataclasses import dataclass
 
 import msgpack
 import zenoh
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, UsageError, bus_config_from_args
+from lmsim_zenoh.bus import Bus, BusConfig, UsageError
+from lmsim_zenoh.node import Tool
+from lmsim_zenoh.options import opt
 
 log = logging.getLogger("lmsim.echo")
-LATCHED = (P.TRUTH_INIT, P.TRUTH_LANDMARKS, P.GRID)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("key", help="key to print, e.g. sim/meas, sim/truth/**, filter/state/ekf_slam")
-    p.add_argument("-n", "--count", type=int, default=0, help="exit after this many payloads (0: never)")
-    p.add_argument("--raw", action="store_true", help="print payloads without validating them")
-    p.add_argument("--no-bytes", action="store_true", help="elide binary fields (grid cells, images)")
+@dataclass(frozen=True)
+class EchoOptions:
+    key: str = opt("", "key to print, e.g. sim/meas, sim/truth/**, filter/state/ekf_slam", positional=True)
+    count: int = opt(0, "exit after this many payloads (0: never)", short="-n")
+    raw: bool = opt(False, "print payloads without validating them")
+    no_bytes: bool = opt(False, "elide binary fields (grid cells, images)")
 
 
 def _latched_keys(pattern: str) -> list[str]:
     pat = zenoh.KeyExpr(pattern)
-    return [k for k in LATCHED if pat.intersects(zenoh.KeyExpr(k))]
+    return [k for k in P.LATCHED if pat.intersects(zenoh.KeyExpr(k))]
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: EchoOptions, bc: BusConfig) -> int:
     done = threading.Event()
     count = [0]
     lock = threading.Lock()
@@ -64,10 +66,13 @@ def run(args: argparse.Namespace) -> int:
         zenoh.KeyExpr(args.key)
     except Exception:
         raise UsageError(f"bad key expression {args.key!r}") from None
-    with Bus(bus_config_from_args(args), "echo", log) as bus:
+    with Bus(bc, "echo", log) as bus:
         latched = _latched_keys(args.key)
         for k in latched:
             bus.subscribe_raw_latched(k, on_payload)
         bus.subscribe_raw(args.key, lambda k, p: None if k in latched else on_payload(k, p))
         done.wait()
     return 0
+
+
+TOOL = Tool("echo", "print decoded payloads of a key as JSON lines", EchoOptions, run)

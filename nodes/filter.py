@@ -4,92 +4,149 @@ Each step's measurement carries the command the simulator executed, so a step is
 one (predict, update) pair. Steps are processed strictly in order: an early
 one waits in a small reorder buffer; a gap that doesn't fill is logged and
 skipped, never mis-paired. Each filter publishes ``filter/state/<name>``.
+
+The options of each kind (``lmsim filter --type KIND --help``) come from the
+kind's ``Options`` declaration; an option no selected kind has is an error.
 """
 
 from __future__ import annotations
 
 import argparse
-import logging
-import threading
-import time
+import dataclasses
+import functools
+import typing
 from collections import deque
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, UsageError, bus_config_from_args
-from lmsim_zenoh.config import NOISE_PROFILES
-from lmsim_zenoh.filters import FILTERS, make_filter
+from lmsim_zenoh.config import NOISE_PROFILES, NoiseProfile
+from lmsim_zenoh.filters import FILTERS, make_filter, noise_covariances
+from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.options import OptionError, opt
 
-log = logging.getLogger("lmsim.filter")
 REORDER_WINDOW = 64  # measurements held while waiting for a missing step
 REORDER_WAIT_S = 1.0
+DEFAULT_KIND = "ekf_slam"
+SIGMAS = tuple(f.name for f in dataclasses.fields(NoiseProfile))
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--type", default="ekf_slam",
-                   help=f"filter kind(s), comma-separated, e.g. ekf_slam,naive (kinds: {', '.join(FILTERS)})")
-    p.add_argument("--name", default=None,
-                   help="state key name(s), comma-separated, one per --type (default: the kind): "
-                        "publishes filter/state/<name>")
-    p.add_argument("--noise", choices=tuple(NOISE_PROFILES), default=None,
-                   help="the filter's noise model V, W from a profile (default: the sim's, from sim/truth/init)")
-    for k, what in (("fwd", "forward motion (m/step)"), ("ang", "turn (rad/step)"),
-                    ("range", "range (m)"), ("bearing", "bearing (rad)")):
-        p.add_argument(f"--sigma-{k}", type=float, default=None, help=f"std dev of the {what} noise in the model")
-    p.add_argument("--association", choices=("known", "nearest"), default=None,
-                   help="ekf_slam data association: known ids, or Mahalanobis nearest neighbour "
-                        "(default: nearest when the sim hides ids, else known)")
-    p.add_argument("--gate", type=float, default=None, help="nearest: chi-square gate (2 DOF)")
-    p.add_argument("--confirm", type=int, default=None,
-                   help="nearest: detections needed before a candidate becomes a landmark")
+@dataclass(frozen=True)
+class FilterOptions:
+    """The filter node's own options; the selected kinds' options are added to these (see ``options_for``)."""
+
+    type: str = opt(DEFAULT_KIND, f"filter kind(s), comma-separated, e.g. ekf_slam,naive (kinds: {', '.join(FILTERS)})")
+    name: str | None = opt(None, "state key name(s), comma-separated, one per --type (default: the kind): "
+                           "publishes filter/state/<name>")
+    noise: str | None = opt(None, "the filter's noise model V, W from a profile (default: the sim's, from "
+                            "sim/truth/init)", choices=tuple(NOISE_PROFILES))
+    sigma_fwd: float | None = opt(None, "std dev of the forward motion noise in the model (m/step)")
+    sigma_ang: float | None = opt(None, "std dev of the turn noise in the model (rad/step)")
+    sigma_range: float | None = opt(None, "std dev of the range noise in the model (m)")
+    sigma_bearing: float | None = opt(None, "std dev of the bearing noise in the model (rad)")
+
+    def kinds(self) -> list[str]:
+        return [k.strip() for k in self.type.split(",") if k.strip()]
+
+    def specs(self) -> list[tuple[str, str]]:
+        """(kind, name) per filter."""
+        kinds = self.kinds()
+        names = [n.strip() for n in self.name.split(",")] if self.name else kinds
+        return list(zip(kinds, names, strict=True))
+
+    def check(self) -> None:
+        kinds = self.kinds()
+        for k in kinds:
+            if k not in FILTERS:
+                raise ValueError(f"unknown filter type {k!r} (choose from {', '.join(FILTERS)})")
+        names = [n.strip() for n in self.name.split(",")] if self.name else kinds
+        if not kinds or len(names) != len(kinds):
+            raise ValueError("--name needs one name per --type")
+        if len(set(names)) != len(names):
+            raise ValueError("filter names must be unique; give --name")
+        for n in names:
+            if not P.valid_name(n):
+                raise ValueError(f"bad filter name {n!r}: use {P.NAME_CHARS}")
+        for s in SIGMAS:
+            v = getattr(self, s)
+            if v is not None and not 0 < v <= 1e3:
+                raise ValueError(f"--{s.replace('_', '-')} must be in (0, 1000], got {v}")
+
+    def noise_model(self, init: P.TruthInit) -> NoiseProfile:
+        """The filter's sigmas: a profile, else the sim's (sim/truth/init), else low; each --sigma-* overrides."""
+        base = NOISE_PROFILES[self.noise] if self.noise else (init.noise or NOISE_PROFILES["low"])
+        return replace(base, **{s: getattr(self, s) for s in SIGMAS if getattr(self, s) is not None})
+
+    def kind_options(self, kind: str, init: P.TruthInit) -> dict[str, Any]:
+        """The constructor options given for ``kind`` (a kind with an association option associates by
+        nearest neighbour when the sim hides ids, unless told otherwise)."""
+        names = [f.name for f in dataclasses.fields(FILTERS[kind].Options)]
+        out = {n: getattr(self, n) for n in names if getattr(self, n, None) is not None}
+        if "association" in names and "association" not in out and init.hide_ids:
+            out["association"] = "nearest"
+        return out
 
 
-def _names(args: argparse.Namespace) -> list[tuple[str, str]]:
-    kinds = [k.strip() for k in args.type.split(",") if k.strip()]
+def _kind_fields(kind: str) -> list[tuple[str, Any, dataclasses.Field]]:
+    cls = FILTERS[kind].Options
+    hints = typing.get_type_hints(cls)
+    return [(f.name, hints[f.name], f) for f in dataclasses.fields(cls)]
+
+
+@functools.lru_cache(maxsize=64)
+def _options_with(kinds: tuple[str, ...]) -> type:
+    """FilterOptions plus every option of ``kinds`` (each ``None`` by default: the kind's own default)."""
+    owners: dict[str, list[str]] = {}
+    decl: dict[str, tuple[Any, dataclasses.Field]] = {}
     for k in kinds:
-        if k not in FILTERS:
-            raise UsageError(f"unknown filter type {k!r} (choose from {', '.join(FILTERS)})")
-    names = [n.strip() for n in args.name.split(",")] if args.name else kinds
-    if len(names) != len(kinds):
-        raise UsageError("--name needs one name per --type")
-    if len(set(names)) != len(names):
-        raise UsageError("filter names must be unique; give --name")
-    for n in names:
-        if not n or any(c in n for c in "/*$?#"):
-            raise UsageError(f"bad filter name {n!r}")
-    return list(zip(kinds, names, strict=True))
+        for name, hint, f in _kind_fields(k):
+            owners.setdefault(name, []).append(k)
+            decl.setdefault(name, (hint, f))
+    if not decl:
+        return FilterOptions
+    extra = []
+    for name, (hint, f) in decl.items():
+        base = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
+        default = f.default if f.default is not dataclasses.MISSING else None
+        extra.append((name, base | None, opt(None, f"{f.metadata.get('help', '')} ({', '.join(owners[name])}; "
+                                                   f"default {default})", choices=f.metadata.get("choices"))))
+    return dataclasses.make_dataclass(f"FilterOptions_{'_'.join(kinds)}", extra, bases=(FilterOptions,),
+                                      frozen=True)
 
 
-def _noise(args: argparse.Namespace, init: P.TruthInit) -> tuple[np.ndarray, np.ndarray]:
-    if args.noise:
-        base = vars(NOISE_PROFILES[args.noise])
-    elif init.noise:
-        base = dict(init.noise)
+def options_for(given: list[str] | dict[str, Any]) -> type:
+    """The options type for the kinds named by ``--type`` in ``given`` (argv or a launch-file table).
+
+    An option of some registered kind that none of these kinds has is an error, not ignored.
+    """
+    if isinstance(given, dict):
+        type_ = given.get("type", DEFAULT_KIND)
+        names = set(given)
     else:
-        base = vars(NOISE_PROFILES["low"])
-    s = {k: (getattr(args, k) if getattr(args, k) is not None else base[k])
-         for k in ("sigma_fwd", "sigma_ang", "sigma_range", "sigma_bearing")}
-    V = np.diag([s["sigma_fwd"] ** 2, s["sigma_ang"] ** 2])
-    W = np.diag([s["sigma_range"] ** 2, s["sigma_bearing"] ** 2])
-    return V, W
+        pre = argparse.ArgumentParser(add_help=False)
+        pre.add_argument("--type", default=DEFAULT_KIND)
+        type_ = pre.parse_known_args(given)[0].type
+        names = {t[2:].split("=")[0].replace("-", "_") for t in given if t.startswith("--")}
+    kinds = tuple(k.strip() for k in str(type_).split(",") if k.strip() in FILTERS)
+    cls = _options_with(kinds)
+    have = {f.name for f in dataclasses.fields(cls)}
+    for n in sorted(names - have):
+        owners = [k for k in FILTERS if n in {f.name for f in dataclasses.fields(FILTERS[k].Options)}]
+        if owners:
+            raise OptionError(f"--{n.replace('_', '-')} is not an option of {', '.join(kinds) or type_} "
+                              f"(it is one of {', '.join(owners)})")
+    return cls
 
 
 class FilterRunner:
     """Holds the filters and the ordering logic; the node feeds it decoded messages."""
 
-    def __init__(self, specs: list[tuple[str, str]], args: argparse.Namespace, init: P.TruthInit) -> None:
-        V, W = _noise(args, init)
-        self.filters = []
-        for kind, name in specs:
-            opts = {}
-            if kind == "ekf_slam":
-                opts["association"] = args.association or ("nearest" if init.hide_ids else "known")
-                if args.gate is not None:
-                    opts["gate"] = args.gate
-                if args.confirm is not None:
-                    opts["confirm"] = args.confirm
-            self.filters.append((name, make_filter(kind, init.pose, V, W, **opts)))
+    def __init__(self, o: FilterOptions, init: P.TruthInit) -> None:
+        V, W = noise_covariances(o.noise_model(init))
+        self.filters = [(name, make_filter(kind, init.pose, V, W, **o.kind_options(kind, init)))
+                        for kind, name in o.specs()]
         self.next_step = 1
         self.pending: dict[int, P.Meas] = {}
         self.truth_poses: dict[int, np.ndarray] = {}
@@ -100,10 +157,7 @@ class FilterRunner:
         self.gaps = 0
 
     def states(self, step: int, t: float) -> list[tuple[str, P.FilterState]]:
-        out = []
-        for name, f in self.filters:
-            out.append((name, f.estimate().to_filter_state(step, t, name)))
-        return out
+        return [(name, f.estimate().to_filter_state(step, t, name)) for name, f in self.filters]
 
     def set_landmarks(self, msg: P.TruthLandmarks) -> None:
         self.truth_landmarks = msg
@@ -117,6 +171,10 @@ class FilterRunner:
             return f"dropped sim/meas for step {m.step}: already processed (next is {self.next_step})"
         self.pending[m.step] = m
         return None
+
+    def add_truth_pose(self, m: P.TruthPose) -> None:
+        if m.step >= self.next_step:
+            self.truth_poses[m.step] = m.pose
 
     def ready(self, now: float, log_gap) -> list[P.Meas]:
         """The measurements that can be processed now, in step order."""
@@ -155,84 +213,80 @@ class FilterRunner:
             del self.truth_poses[s]
 
 
-class _Node:
-    """The filter process's state machine. Subscriber callbacks run on Zenoh threads, one per key:
-    every entry point takes ``lock``, so the filters see one message at a time, in arrival order,
-    with no hand-off to another thread on the measurement's critical path."""
+class FilterLogic(LogicBase):
+    """The filter process: waits for ``sim/truth/init``, then processes steps in order."""
 
-    def __init__(self, specs: list[tuple[str, str]], args: argparse.Namespace, bus: Bus) -> None:
-        self.specs, self.args, self.bus = specs, args, bus
-        self.lock = threading.Lock()
-        self.pubs = {name: bus.publisher(f"{P.FILTER_STATE}/{name}") for _, name in specs}
+    def __init__(self, o: FilterOptions) -> None:
+        self.o = o
         self.runner: FilterRunner | None = None
-        self.early: deque[tuple[str, object]] = deque(maxlen=REORDER_WINDOW * 64)  # before init arrives
+        self.early: deque[tuple[str, Any]] = deque(maxlen=REORDER_WINDOW * 64)  # before init arrives
         self.processed = 0
 
-    def on_message(self, key: str, msg) -> None:
-        with self.lock:
-            if key == P.TRUTH_INIT:
-                if self.runner is None:
-                    self._start(msg)
-                return
-            if self.runner is None:
-                self.early.append((key, msg))
-                return
-            _feed(self.runner, key, msg, self.bus)
-            self._drain()
+    def start(self, ctx, now: float) -> list[Out]:
+        super().start(ctx, now)
+        ctx.log.info("filters %s waiting for sim/truth/init", ", ".join(f"{n} ({k})" for k, n in self.o.specs()))
+        return []
 
-    def tick(self) -> None:
-        """Periodic: a gap in steps that did not fill in time is skipped (and logged) here."""
-        with self.lock:
-            if self.runner is not None:
-                self._drain()
+    def handle(self, key: str, msg: Any, now: float) -> list[Out]:
+        if key == P.TRUTH_INIT:
+            return self._start(msg, now) if self.runner is None else []
+        if self.runner is None:
+            self.early.append((key, msg))
+            return []
+        self._feed(key, msg)
+        return self._drain(now)
 
-    def _start(self, init: P.TruthInit) -> None:
-        self.runner = FilterRunner(self.specs, self.args, init)
-        log.info("initialised at pose %s", np.round(init.pose, 3).tolist())
-        for name, st in self.runner.states(0, 0.0):
-            self.pubs[name].put(st)
+    def tick(self, now: float) -> list[Out]:
+        """A gap in steps that did not fill in time is skipped (and logged) here."""
+        return self._drain(now) if self.runner is not None else []
+
+    def status(self) -> str:
+        if self.runner is None:
+            return "waiting for sim/truth/init"
+        return f"processed {self.processed} steps (next {self.runner.next_step}), {self.runner.gaps} gap(s)"
+
+    def _start(self, init: P.TruthInit, now: float) -> list[Out]:
+        self.runner = FilterRunner(self.o, init)
+        self.ctx.log.info("initialised at pose %s", np.round(init.pose, 3).tolist())
+        out = self._publish(0, 0.0)
         for key, msg in self.early:
-            _feed(self.runner, key, msg, self.bus)
+            self._feed(key, msg)
         self.early.clear()
-        self._drain()
+        return out + self._drain(now)
 
-    def _drain(self) -> None:
-        for m in self.runner.ready(time.monotonic(), lambda s: self.bus.warn("gap", s)):
+    def _feed(self, key: str, msg: Any) -> None:
+        if key == P.MEAS:
+            warn = self.runner.add_meas(msg)
+            if warn:
+                self.ctx.warn("stale", warn)
+        elif key == P.TRUTH_LANDMARKS:
+            self.runner.set_landmarks(msg)
+        elif key == P.TRUTH_POSE:
+            self.runner.add_truth_pose(msg)
+
+    def _publish(self, step: int, t: float) -> list[Out]:
+        return [(f"{P.FILTER_STATE}/{name}", st) for name, st in self.runner.states(step, t)]
+
+    def _drain(self, now: float) -> list[Out]:
+        out: list[Out] = []
+        for m in self.runner.ready(now, lambda s: self.ctx.warn("gap", s)):
             self.runner.process(m)
-            for name, st in self.runner.states(m.step, m.t):
-                self.pubs[name].put(st)
+            out += self._publish(m.step, m.t)
             self.processed += 1
+        return out
 
 
-def run(args: argparse.Namespace) -> int:
-    specs = _names(args)
-    with Bus(bus_config_from_args(args), "filter-" + "-".join(n for _, n in specs), log) as bus:
-        node = _Node(specs, args, bus)
-        bus.subscribe(P.TRUTH_INIT, node.on_message, latched=True)
-        bus.subscribe(P.TRUTH_LANDMARKS, node.on_message, latched=True)
-        bus.subscribe(P.MEAS, node.on_message)
-        if any(FILTERS[k].needs_truth_pose for k, _ in specs):
-            bus.subscribe(P.TRUTH_POSE, node.on_message)
-        bus.announce()
-        reported, t_report = 0, time.monotonic()
-        log.info("filters %s waiting for sim/truth/init", ", ".join(f"{n} ({k})" for k, n in specs))
-        while True:
-            time.sleep(0.2)
-            node.tick()
-            now = time.monotonic()
-            if now - t_report >= 10.0 and node.processed != reported and node.runner is not None:
-                log.info("processed %d steps (next %d), %d gap(s), %s", node.processed, node.runner.next_step,
-                         node.runner.gaps, bus.error_summary())
-                t_report, reported = now, node.processed
+def _inputs(o: FilterOptions) -> tuple[Port, ...]:
+    ports = [Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.MEAS)]
+    if any(FILTERS[k].needs_truth_pose for k in o.kinds()):
+        ports.append(Port(P.TRUTH_POSE))
+    return tuple(ports)
 
 
-def _feed(runner: FilterRunner, key: str, msg, bus: Bus) -> None:
-    if key == P.MEAS:
-        warn = runner.add_meas(msg)
-        if warn:
-            bus.warn("stale", warn)
-    elif key == P.TRUTH_LANDMARKS:
-        runner.set_landmarks(msg)
-    elif key == P.TRUTH_POSE:
-        if msg.step >= runner.next_step:
-            runner.truth_poses[msg.step] = msg.pose
+NODE = NodeDef(
+    command="filter", summary=f"run one or more filters ({', '.join(FILTERS)})", options=FilterOptions,
+    inputs=_inputs,
+    outputs=lambda o: tuple(Port(f"{P.FILTER_STATE}/{name}") for _, name in o.specs()),
+    make=FilterLogic,
+    name=lambda o: "filter-" + "-".join(n for _, n in o.specs()),
+    options_for=options_for)

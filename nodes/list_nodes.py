@@ -5,26 +5,28 @@ Each line is ``NAME HOST PID`` (and the namespace with --all-namespaces).
 
 from __future__ import annotations
 
-import argparse
 import logging
+import time
+from dataclasses import dataclass
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, bus_config_from_args
+from lmsim_zenoh.bus import Bus, BusConfig
+from lmsim_zenoh.node import Tool
+from lmsim_zenoh.options import opt
 
 log = logging.getLogger("lmsim.nodes")
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for answers; default %(default)s")
-    p.add_argument("--all-namespaces", action="store_true", help="list nodes in every namespace")
+@dataclass(frozen=True)
+class NodesOptions:
+    timeout: float = opt(1.0, "seconds to wait for answers")
+    all_namespaces: bool = opt(False, "list nodes in every namespace")
 
 
-def run(args: argparse.Namespace) -> int:
-    with Bus(bus_config_from_args(args), "nodes", log) as bus:
-        import time
-
-        time.sleep(min(0.5, args.timeout))  # let the session learn its neighbours' tokens
-        keys = bus.list_nodes(args.timeout, args.all_namespaces)
+def run(o: NodesOptions, bc: BusConfig) -> int:
+    with Bus(bc, "nodes", log) as bus:
+        time.sleep(min(0.5, o.timeout))  # let the session learn its neighbours' tokens
+        keys = bus.list_nodes(o.timeout, o.all_namespaces)
     rows = []
     for k in keys:
         head, _, tail = k.partition(P.NODES + "/")
@@ -36,5 +38,8 @@ def run(args: argparse.Namespace) -> int:
         print("no nodes found")
         return 1
     for ns, name, host, pid in sorted(rows):
-        print(f"{name:24s} {host:20s} {pid:>8s}" + (f"  {ns}" if args.all_namespaces else ""))
+        print(f"{name:24s} {host:20s} {pid:>8s}" + (f"  {ns}" if o.all_namespaces else ""))
     return 0
+
+
+TOOL = Tool("nodes", "list the running nodes (liveliness)", NodesOptions, run)

@@ -8,26 +8,28 @@ node connects by default. For other machines: on machine A
 
 from __future__ import annotations
 
-import argparse
 import logging
 import threading
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
-from lmsim_zenoh.bus import Bus, bus_config_from_args
+from lmsim_zenoh.bus import DEFAULT_ROUTER, Bus, BusConfig
+from lmsim_zenoh.node import Tool
 
 log = logging.getLogger("lmsim.router")
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.set_defaults(mode="router")
+@dataclass(frozen=True)
+class RouterOptions:
+    """Only the Zenoh flags (--listen, --connect, --zenoh-config, ...)."""
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = bus_config_from_args(args)
-    cfg = replace(cfg, mode=cfg.mode or "router")
-    with Bus(cfg, "router", log) as bus:
+def run(o: RouterOptions, bc: BusConfig) -> int:
+    bc = replace(bc, mode=bc.mode or "router")
+    with Bus(bc, "router", log) as bus:
         bus.announce()
-        log.info("Zenoh router %s listening on %s", bus.session.info.zid(),
-                 ", ".join(cfg.listen) or "tcp/127.0.0.1:7447")
+        log.info("Zenoh router %s listening on %s", bus.session.info.zid(), ", ".join(bc.listen) or DEFAULT_ROUTER)
         threading.Event().wait()  # until Ctrl-C / SIGTERM
     return 0
+
+
+TOOL = Tool("router", "run a Zenoh router so nodes on other machines can join", RouterOptions, run)

@@ -7,88 +7,124 @@ control, no sleeps), so nothing is lost however slow the simulator is.
 
 from __future__ import annotations
 
-import argparse
-import logging
-import threading
-import time
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, UsageError, bus_config_from_args
 from lmsim_zenoh.motion import Constraints
+from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.options import opt
 from lmsim_zenoh.trajectory import Tour, TourConfig
 
-log = logging.getLogger("lmsim.trajectory")
+DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
+STALL_WARN_S = 5.0
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--steps", type=int, default=1000, help="number of commands (num_iterations); default %(default)s")
-    p.add_argument("--seed", type=int, default=0, help="seed of the noisy landmark copy; default %(default)s")
-    p.add_argument("--fast", action="store_true", help="as fast as the pipeline allows instead of 1/dt in real time")
-    p.add_argument("--window", type=int, default=8,
-                   help="--fast: commands allowed ahead of the last sim/meas received; default %(default)s")
-    p.add_argument("--landmark-noise", type=float, default=0.2, help="uniform +- noise on the map copy (m)")
-    p.add_argument("--visitation-threshold", type=float, default=3.0, help="distance that counts as visited (m)")
-    p.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the simulator; default %(default)s")
+@dataclass(frozen=True)
+class TrajectoryOptions:
+    steps: int = opt(1000, "number of commands (num_iterations)", run="steps")
+    seed: int = opt(0, "seed of the noisy landmark copy", run="seed")
+    fast: bool = opt(False, "as fast as the pipeline allows instead of 1/dt in real time", run="fast")
+    window: int = opt(8, "--fast: commands allowed ahead of the last sim/meas received")
+    landmark_noise: float = opt(0.2, "uniform +- noise on the map copy (m)")
+    visitation_threshold: float = opt(3.0, "distance that counts as visited (m)")
+    wait: float = opt(30.0, "seconds to wait for the simulator")
+
+    def check(self) -> None:
+        if self.steps < 0 or self.window < 1:
+            raise ValueError("--steps must be >= 0 and --window >= 1")
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.steps < 0 or args.window < 1:
-        raise UsageError("--steps must be >= 0 and --window >= 1")
-    latest: dict[str, object] = {}
-    got = threading.Condition()
-    last_meas = [0]
+class TrajectoryLogic(LogicBase):
+    """Builds the tour from the latched init and map, then sends its commands (paced or flow-controlled)."""
 
-    def on_latched(key: str, msg: object) -> None:
-        with got:
-            latest[key] = msg
-            got.notify_all()
+    def __init__(self, o: TrajectoryOptions) -> None:
+        self.o = o
+        self.init: P.TruthInit | None = None
+        self.landmarks: P.TruthLandmarks | None = None
+        self.last_meas = 0
+        self.commands = None  # iterator over the tour, once built
+        self.start_step = 0  # the sim may already have run steps (restart)
+        self.sent = 0
+        self.t0 = self.t_started = self.t_progress = 0.0
+        self.t_done: float | None = None
 
-    def on_meas(key: str, msg: P.Meas) -> None:
-        with got:
-            last_meas[0] = max(last_meas[0], msg.step)
-            got.notify_all()
+    def start(self, ctx, now: float) -> list[Out]:
+        super().start(ctx, now)
+        self.t_started = now
+        return []
 
-    with Bus(bus_config_from_args(args), "trajectory", log) as bus:
-        bus.subscribe(P.TRUTH_INIT, on_latched, latched=True)
-        bus.subscribe(P.TRUTH_LANDMARKS, on_latched, latched=True)
-        bus.subscribe(P.MEAS, on_meas)
-        pub = bus.publisher(P.CMD)
-        bus.announce()
-        with got:
-            if not got.wait_for(lambda: P.TRUTH_INIT in latest and P.TRUTH_LANDMARKS in latest, args.wait):
-                log.error("no simulator: sim/truth/init and sim/truth/landmarks not received in %.0f s", args.wait)
-                return 1
-        init: P.TruthInit = latest[P.TRUTH_INIT]  # type: ignore[assignment]
-        lms: P.TruthLandmarks = latest[P.TRUTH_LANDMARKS]  # type: ignore[assignment]
-        if not pub.wait_matched(args.wait):
-            log.error("no subscriber on sim/cmd after %.0f s", args.wait)
-            return 1
-        c = init.constraints or {}
-        constraints = Constraints(**c) if c else Constraints()
-        tour = Tour(lms.xy, init.pose, constraints,
-                    TourConfig(args.landmark_noise, args.visitation_threshold, args.steps),
-                    np.random.default_rng(args.seed))
-        with got:
-            start_step = last_meas[0]  # the sim may already have run steps (restart)
-        log.info("tour over %d landmarks, %d steps, %s", len(lms.ids), args.steps,
-                 "fast" if args.fast else f"real time at {1 / init.dt:.0f} Hz")
-        t0 = time.monotonic()
-        for k, (fwd, ang) in enumerate(tour, start=1):
-            if args.fast:
-                with got:
-                    while k - (last_meas[0] - start_step) > args.window:
-                        if not got.wait(5.0):
-                            log.warning("no sim/meas for 5 s (last step %d); still waiting", last_meas[0])
-            else:
-                delay = t0 + (k - 1) * init.dt - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            pub.put(P.Cmd(fwd, ang, start_step + k))
-        # Let the last measurements arrive before leaving, so the pipeline drains.
-        with got:
-            got.wait_for(lambda: last_meas[0] - start_step >= args.steps, 10.0)
-        wall = time.monotonic() - t0
-        log.info("sent %d commands in %.2f s (%.0f steps/s)", args.steps, wall, args.steps / max(wall, 1e-9))
-    return 0
+    def handle(self, key: str, msg, now: float) -> list[Out]:
+        if key == P.TRUTH_INIT:
+            self.init = msg
+        elif key == P.TRUTH_LANDMARKS:
+            self.landmarks = msg
+        elif key == P.MEAS and msg.step > self.last_meas:
+            self.last_meas, self.t_progress = msg.step, now
+        return self._pump(now)
+
+    def tick(self, now: float) -> list[Out]:
+        return self._pump(now)
+
+    def deadline(self) -> float:
+        if self.commands is not None and not self.o.fast and self.sent < self.o.steps:
+            return self.t0 + self.sent * self.init.dt
+        return math.inf
+
+    def _build(self, now: float) -> None:
+        o, init, lms = self.o, self.init, self.landmarks
+        tour = Tour(lms.xy, init.pose, init.constraints or Constraints(),
+                    TourConfig(o.landmark_noise, o.visitation_threshold, o.steps), np.random.default_rng(o.seed))
+        self.commands = iter(tour)
+        self.start_step, self.t0, self.t_progress = self.last_meas, now, now
+        self.ctx.log.info("tour over %d landmarks, %d steps, %s", len(lms.ids), o.steps,
+                          "fast" if o.fast else f"real time at {1 / init.dt:.0f} Hz")
+
+    def _pump(self, now: float) -> list[Out]:
+        o = self.o
+        if self.commands is None:
+            if self.init is None or self.landmarks is None:
+                if now - self.t_started > o.wait:
+                    return list(self.fail(f"no simulator: sim/truth/init and sim/truth/landmarks not received "
+                                          f"in {o.wait:.0f} s"))
+                return []
+            if not self.ctx.matched(P.CMD):
+                if now - self.t_started > o.wait:
+                    return list(self.fail(f"no subscriber on sim/cmd after {o.wait:.0f} s"))
+                return []
+            self._build(now)
+        out: list[Out] = []
+        while self.sent < o.steps:
+            k = self.sent + 1
+            if o.fast and k - (self.last_meas - self.start_step) > o.window:
+                if now - self.t_progress > STALL_WARN_S:
+                    self.ctx.warn("stall", f"no sim/meas for {STALL_WARN_S:.0f} s (last step {self.last_meas}); "
+                                  "still waiting")
+                break
+            if not o.fast and now < self.t0 + (k - 1) * self.init.dt:
+                break
+            fwd, ang = next(self.commands)
+            out.append((P.CMD, P.Cmd(fwd, ang, self.start_step + k)))
+            self.sent = k
+        if self.sent >= o.steps:
+            self.t_done = self.t_done or now
+            # Let the last measurements arrive before leaving, so the pipeline drains.
+            if self.last_meas - self.start_step >= o.steps or now - self.t_done > DRAIN_S:
+                wall = now - self.t0
+                self.ctx.log.info("sent %d commands in %.2f s (%.0f steps/s)", o.steps, wall,
+                                  o.steps / max(wall, 1e-9))
+                self.finished = True
+        return out
+
+    def status(self) -> str:
+        return f"sent {self.sent}/{self.o.steps} commands, last sim/meas step {self.last_meas}"
+
+
+NODE = NodeDef(
+    command="trajectory", summary="publish the nearest-neighbour landmark tour on sim/cmd",
+    options=TrajectoryOptions,
+    inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.MEAS)),
+    outputs=lambda o: (Port(P.CMD),),
+    make=TrajectoryLogic)

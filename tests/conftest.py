@@ -102,8 +102,9 @@ def wait_for(cond, timeout: float = 10.0, what: str = "condition") -> None:
 
 
 def schema_for(rel_key: str) -> dict:
-    name = "filter_state" if rel_key.startswith("filter/state/") else rel_key.replace("/", "_")
-    return json.loads((SCHEMAS / f"{name}.json").read_text())
+    from lmsim_zenoh import protocol as P
+
+    return json.loads((SCHEMAS / P.key_spec(rel_key).schema).read_text())
 
 
 @pytest.fixture

@@ -12,13 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmsim_zenoh import metrics, motion, sensing
-from lmsim_zenoh.config import NoiseProfile, SimConfig, WorldConfig
+from lmsim_zenoh.config import NOISE_PROFILES, NoiseProfile, SimConfig, WorldConfig
 from lmsim_zenoh.filters import Filter, noise_covariances
 from lmsim_zenoh.geometry import wrap
 from lmsim_zenoh.simulator import Simulator
 from lmsim_zenoh.world import LandmarkMap
 
-LOW_NOISE = (0.01, 0.001, 0.01, 0.01)  # sigma_fwd, sigma_ang, sigma_range, sigma_bearing
 CONSTRAINTS = motion.Constraints(0.1, 0.0546)
 LIMITS = sensing.SensorLimits(3.0, -1.57, 1.57)
 
@@ -29,26 +28,26 @@ class Run:
     poses: np.ndarray  # (T+1, 3) true poses, poses[0] = initial pose
     cmds: np.ndarray  # (T, 2) executed (clipped) commands
     meas: list[tuple[np.ndarray, np.ndarray, np.ndarray]]  # per step (ids, ranges, bearings)
-    noise: tuple[float, float, float, float]
+    noise: NoiseProfile
 
     @property
     def V(self) -> np.ndarray:
-        return noise_covariances(*self.noise)[0]
+        return noise_covariances(self.noise)[0]
 
     @property
     def W(self) -> np.ndarray:
-        return noise_covariances(*self.noise)[1]
+        return noise_covariances(self.noise)[1]
 
     def seen_ids(self) -> set[int]:
         return {int(i) for ids, _, _ in self.meas for i in ids if i >= 0}
 
 
 def simulate(seed: int = 0, steps: int = 1000, num_landmarks: int = 20, bound: float = 5.0,
-             min_sep: float = 1.0, noise: tuple[float, float, float, float] = LOW_NOISE,
+             min_sep: float = 1.0, noise: NoiseProfile = NOISE_PROFILES["low"],
              world: LandmarkMap | None = None) -> Run:
     """Drive the real simulator core (no bus) with a closed-loop policy on the true pose."""
     cfg = SimConfig(world=WorldConfig(num_landmarks=num_landmarks, bound=bound, min_sep=min_sep),
-                    constraints=CONSTRAINTS, sensor=LIMITS, noise=NoiseProfile(*noise), seed=seed)
+                    constraints=CONSTRAINTS, sensor=LIMITS, noise=noise, seed=seed)
     sim = Simulator(cfg, landmarks=world)
     world = sim.landmarks
     poses, cmds, meas = [sim.pose.copy()], [], []

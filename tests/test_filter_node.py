@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import pytest
 
 from lmsim_zenoh import protocol as P
-from nodes.filter import REORDER_WAIT_S, FilterRunner
+from nodes.filter import REORDER_WAIT_S, FilterOptions, FilterRunner
 
 
-def _args() -> argparse.Namespace:
-    return argparse.Namespace(noise=None, sigma_fwd=None, sigma_ang=None, sigma_range=None, sigma_bearing=None,
-                              association=None, gate=None, confirm=None)
+def _args() -> FilterOptions:
+    return FilterOptions(type="naive")
 
 
 def _meas(step: int, fwd: float = 0.1) -> P.Meas:
@@ -21,7 +18,7 @@ def _meas(step: int, fwd: float = 0.1) -> P.Meas:
 
 
 def test_steps_in_order_gap_logged_stale_dropped():
-    r = FilterRunner([("naive", "naive")], _args(), P.TruthInit(np.zeros(3), 0.05))
+    r = FilterRunner(_args(), P.TruthInit(np.zeros(3), 0.05))
     gaps: list[str] = []
     for k in (2, 1, 4, 5):  # 2 arrives before 1; 3 never arrives
         assert r.add_meas(_meas(k)) is None
@@ -34,7 +31,7 @@ def test_steps_in_order_gap_logged_stale_dropped():
 
 
 def test_each_step_is_predicted_with_its_own_command():
-    r = FilterRunner([("naive", "naive")], _args(), P.TruthInit(np.zeros(3), 0.05))
+    r = FilterRunner(_args(), P.TruthInit(np.zeros(3), 0.05))
     for k, fwd in ((1, 0.1), (2, 0.05), (3, 0.02)):
         r.add_meas(_meas(k, fwd))
     for m in r.ready(0.0, lambda s: None):

@@ -14,6 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lmsim_zenoh import protocol as P
+from lmsim_zenoh.config import NoiseProfile
+from lmsim_zenoh.motion import Constraints
+from lmsim_zenoh.sensing import SensorLimits
 
 
 def samples() -> list[tuple[str, object]]:
@@ -27,9 +30,8 @@ def samples() -> list[tuple[str, object]]:
         (P.TRUTH_POSE, P.TruthPose(4, 0.2, np.array([1.0, 2.0, -3.0]), collisions=2)),
         (P.TRUTH_LANDMARKS, lms),
         (P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05)),
-        (P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, {"sigma_fwd": 0.01, "sigma_ang": 0.001, "sigma_range": 0.01,
-                                                        "sigma_bearing": 0.01}, {"d_max": 0.1, "th_max": 0.05},
-                                   {"range_max": 3.0, "fov_min": -1.5, "fov_max": 1.5}, True, 10.0)),
+        (P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, NoiseProfile(0.01, 0.001, 0.01, 0.01), Constraints(0.1, 0.05),
+                                   SensorLimits(3.0, -1.5, 1.5), True, 10.0)),
         ("filter/state/ekf_slam", P.FilterState(3, 0.15, "ekf_slam", np.array([0.0, 1.0, 0.5]), np.eye(3) * 0.01,
                                                 np.array([4, 9]), np.array([[1.0, 2.0], [3.0, 4.0]]),
                                                 np.stack([np.eye(2) * 0.1] * 2))),
@@ -46,9 +48,8 @@ def wire_json(payload: bytes) -> dict:
 
 
 def test_one_schema_per_key():
-    names = {p.stem for p in SCHEMAS.glob("*.json")}
-    assert names == {"sim_cmd", "sim_meas", "sim_truth_pose", "sim_truth_landmarks", "sim_truth_init", "sim_grid",
-                     "filter_state", "plan_goal", "plan_path"}
+    names = {p.name for p in SCHEMAS.glob("*.json")}
+    assert names == {spec.schema for spec in P.KEYS.values()}
     for p in SCHEMAS.glob("*.json"):
         jsonschema.Draft202012Validator.check_schema(json.loads(p.read_text()))
 

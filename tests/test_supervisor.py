@@ -14,9 +14,11 @@ import time
 import pytest
 from conftest import wait_for
 
+from lmsim_zenoh import protocol as P
 from lmsim_zenoh.config import ConfigError
 from lmsim_zenoh.metrics import read_tum
 from lmsim_zenoh.supervisor import NodeSpec, Supervisor, load_launch
+from nodes import launch_options
 
 
 def _py(code: str) -> list[str]:
@@ -86,17 +88,46 @@ def test_launch_file_errors(tmp_path):
     f = tmp_path / "l.toml"
     f.write_text('[[node]]\nname = "a"\ncommand = "sim"\nrestart = "always"\n')
     with pytest.raises(ConfigError, match="restart must be"):
-        load_launch(f)
+        load_launch(f, launch_options)
     f.write_text('[[node]]\nname = "a"\ncommand = "sim"\nwait_for = ["zz"]\n')
     with pytest.raises(ConfigError, match="unknown node"):
-        load_launch(f)
+        load_launch(f, launch_options)
     f.write_text('[[node]]\nname = "a"\ncommand = "sim"\ncolour = 1\n')
     with pytest.raises(ConfigError, match="unknown key"):
-        load_launch(f)
+        load_launch(f, launch_options)
     f.write_text('[[node]]\nname = "a"\nexec = ["no-such-program-xyz"]\n')
     with pytest.raises(ConfigError, match="program not found"):
-        load_launch(f)
-    assert [n.name for n in load_launch("ekf_demo.toml").nodes] == ["sim", "filters", "viewer", "trajectory"]
+        load_launch(f, launch_options)
+    assert [n.name for n in load_launch("ekf_demo.toml", launch_options).nodes] == [
+        "sim", "filters", "viewer", "trajectory"]
+
+
+@pytest.mark.parametrize("node,needle", [
+    ('command = "sim"\noptions = { seeed = 3 }', "unknown option(s) seeed"),
+    ('command = "sim"\noptions = { seed = "three" }', "option 'seed': expected an integer"),
+    ('command = "filter"\nargs = ["--type", "naive"]\noptions = { gate = 4.0 }',
+     "--gate is not an option of naive"),
+    ('command = "filter"\noptions = { type = "ekf_loc", association = "nearest" }',
+     "--association is not an option of ekf_loc"),
+    ('command = "trajectory"\noptions = { steps = -4 }', "--steps must be >= 0"),
+    ('command = "planner"\nargs = ["--plan-mode", "fly"]', "invalid choice: 'fly'"),
+    ('command = "nosuch"', "unknown command 'nosuch'"),
+])
+def test_launch_file_options_are_checked_by_the_node_declaration(tmp_path, node, needle):
+    f = tmp_path / "l.toml"
+    f.write_text(f'[[node]]\nname = "a"\n{node}\n')
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        load_launch(f, launch_options)
+
+
+def test_launch_file_options_table_and_args_agree(tmp_path):
+    f = tmp_path / "l.toml"
+    f.write_text('[[node]]\nname = "a"\ncommand = "filter"\nargs = ["--type", "ekf_slam,naive", "--gate", "5"]\n'
+                 '[[node]]\nname = "b"\ncommand = "filter"\noptions = { type = "ekf_slam,naive", gate = 5.0 }\n')
+    a, b = load_launch(f, launch_options).nodes
+    assert a.options == b.options
+    assert a.options.kind_options("ekf_slam", P.TruthInit([0, 0, 0], 0.05)) == {"gate": 5.0}
+    assert a.options.kind_options("naive", P.TruthInit([0, 0, 0], 0.05)) == {}
 
 
 def _demo(*args: str, cwd) -> subprocess.Popen:

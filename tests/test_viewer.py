@@ -85,24 +85,25 @@ def test_ellipse_strips_are_n_sigma_and_rotated() -> None:
     assert np.allclose(m, 4.0)
 
 
-def test_connect_is_split_by_value() -> None:
-    from nodes.viewer import grpc_url, split_connect
+def test_rerun_url_and_zenoh_endpoints_are_separate_flags(tmp_path: Path) -> None:
+    from nodes.viewer import grpc_url
 
-    url, eps = split_connect(["tcp/10.0.0.1:7447", "rerun+http://10.0.0.2:9876/proxy", "udp/1.2.3.4:1"])
-    assert url == "rerun+http://10.0.0.2:9876/proxy" and eps == ["tcp/10.0.0.1:7447", "udp/1.2.3.4:1"]
     assert grpc_url("http://host:9090/?url=rerun+http://host:9876/proxy") == "rerun+http://host:9876/proxy"
     assert grpc_url("http://host:9876") == "rerun+http://host:9876/proxy"
     assert grpc_url("rerun+https://example.org/proxy") == "rerun+https://example.org/proxy"
-    from lmsim_zenoh.bus import UsageError
-
-    with pytest.raises(UsageError):
-        split_connect(["rerun+http://a:1/proxy", "http://b:2"])
+    for argv, needle in ((["--connect", "rerun+http://127.0.0.1:9876/proxy"], "--rerun-connect"),
+                         (["--rerun-connect", "tcp/127.0.0.1:7447"], "expected a Rerun URL")):
+        p = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "viewer", *argv], capture_output=True, text=True,
+                           timeout=30, cwd=tmp_path)
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], p.stderr
 
 
 def test_unreachable_viewer_url_is_an_error_at_start(tmp_path: Path) -> None:
     port = free_port()  # nothing listens there
     t0 = time.monotonic()
-    p = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "viewer", "--connect", f"rerun+http://127.0.0.1:{port}/proxy"],
+    p = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "viewer", "--rerun-connect",
+                        f"rerun+http://127.0.0.1:{port}/proxy"],
                        capture_output=True, text=True, timeout=30, cwd=tmp_path)
     assert p.returncode == 2, p.stderr
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
@@ -244,11 +245,12 @@ def test_malformed_payloads_on_every_key_do_not_crash_it(procs: Procs, router: s
             P.PLAN_GOAL]
     with Bus(BusConfig(connect=(router,), mode="client"), "test") as bus:
         pubs = {k: bus.publisher(k) for k in keys}
+        raw = {k: bus.session.declare_publisher(k) for k in keys}  # bytes as they are, no encoding
         for pub in pubs.values():
             pub.wait_matched(5.0)
-        for k, pub in pubs.items():
+        for k, pub in raw.items():
             for payload in _garbage_for(k):
-                pub.put_raw(payload)
+                pub.put(payload)
         time.sleep(1.0)
         assert viewer.poll() is None, procs.log(viewer)
         # Valid data afterwards is still logged.

@@ -1,5 +1,11 @@
 """Data association helpers for hidden landmark ids.
 
+* :func:`gated_nearest` - the pipeline every associating filter uses: innovations
+  of each reading against each candidate's predicted reading (bearing wrapped),
+  squared Mahalanobis distances with the candidates' innovation covariances S,
+  then :func:`greedy_assign` (and optionally :func:`drop_ambiguous`).
+* :func:`in_reach` - the range prefilter: the candidates within reach of a step's readings.
+
 * :func:`greedy_assign` - mutually exclusive gated nearest neighbour: all
   (detection, landmark) pairs inside the chi-square gate are taken in order of
   increasing Mahalanobis distance, each detection and each landmark at most once.
@@ -15,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lmsim_zenoh.geometry import wrap_angle
+
 CHI2_2DOF_99 = 9.21  # 99% gate for a 2-D innovation
 
 
@@ -25,6 +33,32 @@ def mahalanobis2(nu: np.ndarray, S: np.ndarray) -> np.ndarray:
     nu = np.broadcast_to(nu, (*shape, 2))
     sol = np.linalg.solve(np.broadcast_to(S, (*shape, 2, 2)), nu[..., None])[..., 0]
     return np.einsum("...i,...i->...", nu, sol)
+
+
+def in_reach(pose: np.ndarray, xy: np.ndarray, ranges: np.ndarray, margin: float) -> np.ndarray:
+    """Indices of the rows of ``xy`` within ``max(ranges) + margin`` of ``pose`` (the only ones worth testing)."""
+    if ranges.size == 0 or xy.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    reach = float(ranges.max()) + margin
+    return np.flatnonzero(np.sum((xy - pose[:2]) ** 2, axis=1) <= reach * reach)
+
+
+def gated_nearest(ranges: np.ndarray, bearings: np.ndarray, zhat: np.ndarray, S: np.ndarray, gate: float,
+                  ambiguity: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Gated, mutually exclusive nearest-neighbour association of m readings to c candidates.
+
+    ``zhat`` (c, 2) are the candidates' predicted (range, bearing), ``S`` (c, 2, 2) their
+    innovation covariances. Returns (candidate index of each reading or -1, the (m, c) squared
+    Mahalanobis distances). With ``ambiguity``, matches with a close rival are dropped
+    (:func:`drop_ambiguous`).
+    """
+    nu = np.stack([ranges, bearings], axis=1)[:, None, :] - zhat[None]
+    nu[..., 1] = wrap_angle(nu[..., 1])
+    d2 = mahalanobis2(nu, S[None])
+    a = greedy_assign(d2, gate)
+    if ambiguity is not None:
+        a = drop_ambiguous(d2, a, gate, ambiguity)
+    return a, d2
 
 
 def greedy_assign(d2: np.ndarray, gate: float) -> np.ndarray:

@@ -21,6 +21,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from lmsim_zenoh.config import NoiseProfile
 from lmsim_zenoh.protocol import FilterState
 
 
@@ -43,10 +44,10 @@ class Estimate:
                            self.landmark_cov, self.id_source)
 
 
-def noise_covariances(sigma_fwd: float, sigma_ang: float, sigma_range: float,
-                      sigma_bearing: float) -> tuple[np.ndarray, np.ndarray]:
+def noise_covariances(noise: NoiseProfile) -> tuple[np.ndarray, np.ndarray]:
     """(V, W): process-noise covariance of the command and measurement-noise covariance of a reading."""
-    return np.diag([sigma_fwd**2, sigma_ang**2]), np.diag([sigma_range**2, sigma_bearing**2])
+    return (np.diag([noise.sigma_fwd**2, noise.sigma_ang**2]),
+            np.diag([noise.sigma_range**2, noise.sigma_bearing**2]))
 
 
 def _as_cov(M, what: str) -> np.ndarray:
@@ -71,13 +72,20 @@ def as_readings(ids, ranges, bearings) -> tuple[np.ndarray, np.ndarray, np.ndarr
 class Filter(abc.ABC):
     """Base class of every estimator.
 
-    Subclasses set ``name`` (the filter kind, e.g. ``"ekf_slam"``) and implement
-    :meth:`predict`, :meth:`update` and :meth:`estimate`. ``V`` is the 2x2
+    Subclasses set ``name`` (the filter kind, e.g. ``"ekf_slam"``), declare their constructor's
+    keyword options in a nested frozen dataclass ``Options`` (fields made with
+    :func:`lmsim_zenoh.options.opt`: the CLI flags and launch-file options of the kind come from
+    it), and implement :meth:`predict`, :meth:`update` and :meth:`estimate`. ``V`` is the 2x2
     covariance of the command noise (fwd, ang), ``W`` the 2x2 covariance of a
     reading's noise (range, bearing).
     """
 
     name: ClassVar[str] = ""
+
+    @dataclass(frozen=True)
+    class Options:
+        """The kind's constructor options (none here)."""
+
     needs_truth_landmarks: ClassVar[bool] = False  # wants set_true_landmarks() once
     needs_truth_pose: ClassVar[bool] = False  # wants set_true_pose() before every update()
 

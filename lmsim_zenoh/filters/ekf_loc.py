@@ -16,12 +16,15 @@ map is set, ``update`` does nothing (the filter dead-reckons).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from lmsim_zenoh import motion, sensing
-from lmsim_zenoh.filters.association import CHI2_2DOF_99, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
-from lmsim_zenoh.geometry import wrap, wrap_angle
+from lmsim_zenoh.geometry import wrap
+from lmsim_zenoh.options import opt
 
 
 class EkfLoc(Filter):
@@ -29,6 +32,11 @@ class EkfLoc(Filter):
 
     name = "ekf_loc"
     needs_truth_landmarks = True
+
+    @dataclass(frozen=True)
+    class Options:
+        gate: float = opt(CHI2_2DOF_99, "hidden ids: chi-square gate of a match to a true landmark (2 DOF)")
+        prefilter_margin: float = opt(2.0, "hidden ids: true landmarks within max(range) + this (m) are tested")
 
     def __init__(self, init_pose, V, W, gate: float = CHI2_2DOF_99, prefilter_margin: float = 2.0,
                  P0=None) -> None:
@@ -54,10 +62,9 @@ class EkfLoc(Filter):
         """Index into the true map of each reading, or -1."""
         idx = np.array([self._index.get(int(i), -1) for i in ids], dtype=np.int64)
         hidden = np.flatnonzero(ids < 0)
-        if hidden.size == 0 or self._map_xy.shape[0] == 0:
+        if hidden.size == 0:
             return idx
-        reach = ranges[hidden].max() + self.prefilter_margin
-        cand = np.flatnonzero(np.sum((self._map_xy - self.x[:2]) ** 2, axis=1) <= reach * reach)
+        cand = in_reach(self.x, self._map_xy, ranges[hidden], self.prefilter_margin)
         cand = np.setdiff1d(cand, idx[idx >= 0])  # a landmark already seen by id is not available
         if cand.size == 0:
             return idx
@@ -66,9 +73,7 @@ class EkfLoc(Filter):
         for k, c in enumerate(cand):
             zhat[k], Hx, _ = sensing.observation_jacobians(self.x, self._map_xy[c])
             S[k] = Hx @ self.P @ Hx.T + self.W
-        nu = np.stack([ranges[hidden], bearings[hidden]], axis=1)[:, None, :] - zhat[None]
-        nu[..., 1] = wrap_angle(nu[..., 1])
-        a = greedy_assign(mahalanobis2(nu, S[None]), self.gate)
+        a, _ = gated_nearest(ranges[hidden], bearings[hidden], zhat, S, self.gate)
         idx[hidden[a >= 0]] = cand[a[a >= 0]]
         return idx
 

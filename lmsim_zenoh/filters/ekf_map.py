@@ -21,12 +21,15 @@ the filter then publishes its own ids 0, 1, 2, ...
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from lmsim_zenoh import sensing
-from lmsim_zenoh.filters.association import CHI2_2DOF_99, CandidateTracker, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, CandidateTracker, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
-from lmsim_zenoh.geometry import wrap, wrap_angle
+from lmsim_zenoh.geometry import wrap
+from lmsim_zenoh.options import opt
 
 
 class EkfMap(Filter):
@@ -34,6 +37,15 @@ class EkfMap(Filter):
 
     name = "ekf_map"
     needs_truth_pose = True
+
+    @dataclass(frozen=True)
+    class Options:
+        gate: float = opt(CHI2_2DOF_99, "hidden ids: chi-square gate of a match (2 DOF)")
+        new_gate: float | None = opt(None, "hidden ids: a reading farther than this from every landmark is new "
+                                     "(default 4 x gate)")
+        confirm: int = opt(3, "hidden ids: sightings before a candidate becomes a landmark")
+        candidate_ttl: int = opt(10, "hidden ids: steps a candidate survives unseen")
+        prefilter_margin: float = opt(2.0, "hidden ids: landmarks within max(range) + this (m) are tested")
 
     def __init__(self, init_pose, V, W, gate: float = CHI2_2DOF_99, new_gate: float | None = None,
                  confirm: int = 3, candidate_ttl: int = 10, prefilter_margin: float = 2.0,
@@ -103,22 +115,16 @@ class EkfMap(Filter):
         m = ranges.size
         match = np.full(m, -1, dtype=np.int64)
         near = np.zeros(m, dtype=bool)
-        if self._n:
-            lms = self._l[: self._n]
-            reach = ranges.max() + self.prefilter_margin
-            cand = np.flatnonzero(np.sum((lms - self.pose[:2]) ** 2, axis=1) <= reach * reach)
-            if cand.size:
-                zhat = np.zeros((cand.size, 2))
-                S = np.zeros((cand.size, 2, 2))
-                for j, c in enumerate(cand):
-                    zhat[j], _, Hl = sensing.observation_jacobians(self.pose, lms[c])
-                    S[j] = Hl @ self._P[c] @ Hl.T + self.W
-                nu = np.stack([ranges, bearings], axis=1)[:, None, :] - zhat[None]
-                nu[..., 1] = wrap_angle(nu[..., 1])
-                d2 = mahalanobis2(nu, S[None])
-                a = greedy_assign(d2, self.gate)
-                match[a >= 0] = cand[a[a >= 0]]
-                near = d2.min(axis=1) < self.new_gate
+        cand = in_reach(self.pose, self._l[: self._n], ranges, self.prefilter_margin)
+        if cand.size:
+            zhat = np.zeros((cand.size, 2))
+            S = np.zeros((cand.size, 2, 2))
+            for j, c in enumerate(cand):
+                zhat[j], _, Hl = sensing.observation_jacobians(self.pose, self._l[c])
+                S[j] = Hl @ self._P[c] @ Hl.T + self.W
+            a, d2 = gated_nearest(ranges, bearings, zhat, S, self.gate)
+            match[a >= 0] = cand[a[a >= 0]]
+            near = d2.min(axis=1) < self.new_gate
         for i in np.flatnonzero(match >= 0):
             self._correct(int(match[i]), ranges[i], bearings[i])
         free = np.flatnonzero((match < 0) & ~near)

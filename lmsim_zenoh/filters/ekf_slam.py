@@ -48,18 +48,34 @@ Association:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from lmsim_zenoh import motion, sensing
-from lmsim_zenoh.filters.association import CHI2_2DOF_99, drop_ambiguous, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
-from lmsim_zenoh.geometry import wrap, wrap_angle
+from lmsim_zenoh.geometry import wrap
+from lmsim_zenoh.options import opt
 
 
 class EkfSlam(Filter):
     """EKF-SLAM with known ids or gated nearest-neighbour association (see the module docstring)."""
 
     name = "ekf_slam"
+
+    @dataclass(frozen=True)
+    class Options:
+        association: str = opt("known", "data association: known ids, or Mahalanobis nearest neighbour "
+                               "(the node picks nearest when the sim hides ids)", choices=("known", "nearest"))
+        gate: float = opt(CHI2_2DOF_99, "nearest: chi-square gate of a match (2 DOF)")
+        new_gate: float | None = opt(None, "nearest: a reading farther than this from every landmark is new "
+                                     "(default 4 x gate)")
+        confirm: int = opt(3, "nearest: sightings before a tentative landmark is confirmed")
+        candidate_ttl: int = opt(10, "nearest: steps a tentative landmark survives unseen")
+        ambiguity: float = opt(6.0, "nearest: drop a match whose rival is less than this farther (squared "
+                               "Mahalanobis units)")
+        prefilter_margin: float = opt(2.0, "nearest: landmarks within max(range) + this (m) are tested")
 
     def __init__(self, init_pose, V, W, association: str = "known", gate: float = CHI2_2DOF_99,
                  new_gate: float | None = None, confirm: int = 3, candidate_ttl: int = 10,
@@ -186,19 +202,12 @@ class EkfSlam(Filter):
             return
         match = np.full(m, -1, dtype=np.int64)
         near = np.zeros(m, dtype=bool)  # inside new_gate of some landmark
-        if self._n:
-            pose = self._x[:3]
-            lms = self._x[3 : self.dim].reshape(-1, 2)
-            reach = ranges.max() + self.prefilter_margin
-            cand = np.flatnonzero(np.sum((lms - pose[:2]) ** 2, axis=1) <= reach * reach)
-            if cand.size:
-                zhat, S = self._predicted_readings(cand)
-                nu = np.stack([ranges, bearings], axis=1)[:, None, :] - zhat[None]
-                nu[..., 1] = wrap_angle(nu[..., 1])
-                d2 = mahalanobis2(nu, S[None])
-                a = drop_ambiguous(d2, greedy_assign(d2, self.gate), self.gate, self.ambiguity)
-                match[a >= 0] = cand[a[a >= 0]]
-                near = d2.min(axis=1) < self.new_gate
+        cand = in_reach(self._x[:3], self._x[3 : self.dim].reshape(-1, 2), ranges, self.prefilter_margin)
+        if cand.size:
+            zhat, S = self._predicted_readings(cand)
+            a, d2 = gated_nearest(ranges, bearings, zhat, S, self.gate, self.ambiguity)
+            match[a >= 0] = cand[a[a >= 0]]
+            near = d2.min(axis=1) < self.new_gate
         hit = match >= 0
         self._batch_update(match[hit], ranges[hit], bearings[hit])
         self._sighted(match[hit])

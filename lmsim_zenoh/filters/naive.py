@@ -8,6 +8,8 @@ are estimated. This is the baseline every comparison shows.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from lmsim_zenoh import motion
@@ -19,6 +21,10 @@ class Naive(Filter):
     """Dead reckoning from the executed commands (pose only)."""
 
     name = "naive"
+
+    @dataclass(frozen=True)
+    class Options:
+        """No options."""
 
     def __init__(self, init_pose, V, W, P0=None) -> None:
         super().__init__(init_pose, V, W)

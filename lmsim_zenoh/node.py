@@ -1,0 +1,240 @@
+"""Declared node interfaces (as dora's node-hub): a node states its options, its input and output
+keys and a step logic that knows nothing of Zenoh. Everything else is derived from that:
+
+* ``lmsim <command>`` flags (:mod:`lmsim_zenoh.options`), the ``[node.options]`` tables of launch
+  files and the argv the supervisor passes;
+* the subscriptions and publishers the bus adapter (:mod:`lmsim_zenoh.adapter`) declares;
+* the in-process wiring (:class:`LocalBus`), which drives the same logic by direct calls.
+
+A logic object has three entry points, all called from one thread at a time with the current
+monotonic time; each returns the messages to publish as ``(relative key, message)`` pairs::
+
+    start(ctx, now)            once, before the inputs are subscribed (ring buffers excepted)
+    handle(key, msg, now)      one decoded input message
+    tick(now)                  periodically (timeouts, real-time pacing); ``deadline()`` says when next
+
+``finished`` (and ``exit_code``) end the node; ``status()`` is its periodic progress line.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from lmsim_zenoh import protocol as P
+
+Out = tuple[str, Any]
+
+
+@dataclass(frozen=True)
+class Port:
+    """One input or output key of a node (relative to the namespace; inputs may be wildcards).
+
+    ``observe``: an input delivered through a ring buffer read by the node's own thread, so a slow
+    node never pushes back on the publishers (the viewer); it may lose the oldest samples instead.
+    Latched-ness comes from the protocol's key table.
+    """
+
+    key: str
+    observe: bool = False
+
+    @property
+    def latched(self) -> bool:
+        return P.is_latched(self.key)
+
+
+class Context(Protocol):
+    """What a logic may ask of whatever runs it (the bus adapter or :class:`LocalBus`)."""
+
+    log: logging.Logger
+
+    def matched(self, key: str) -> bool:
+        """Whether some subscriber listens on output ``key`` (always true in-process)."""
+
+    def warn(self, topic: str, msg: str) -> None:
+        """A warning rate-limited per topic."""
+
+    def decode_errors(self) -> dict[str, int]:
+        """Malformed payloads dropped so far, per key."""
+
+
+class Logic(Protocol):
+    finished: bool
+    exit_code: int
+
+    def start(self, ctx: Context, now: float) -> Iterable[Out]: ...
+    def handle(self, key: str, msg: Any, now: float) -> Iterable[Out]: ...
+    def tick(self, now: float) -> Iterable[Out]: ...
+    def deadline(self) -> float: ...
+    def status(self) -> str: ...
+
+
+class LogicBase:
+    """Defaults for the optional parts of :class:`Logic`."""
+
+    finished = False
+    exit_code = 0
+    ctx: Context
+
+    def start(self, ctx: Context, now: float) -> Iterable[Out]:
+        self.ctx = ctx
+        return ()
+
+    def tick(self, now: float) -> Iterable[Out]:
+        return ()
+
+    def deadline(self) -> float:
+        return math.inf
+
+    def status(self) -> str:
+        return ""
+
+    def close(self) -> None:
+        """Called once when the node stops (flush files, final drawing)."""
+
+    def fail(self, msg: str) -> tuple[Out, ...]:
+        """End the node with exit status 1 and one error line."""
+        self.ctx.log.error("%s", msg)
+        self.finished, self.exit_code = True, 1
+        return ()
+
+
+@dataclass(frozen=True)
+class NodeDef:
+    """Everything that defines a node kind. ``inputs``/``outputs`` may depend on the options
+    (the filter node's state keys are named by its options)."""
+
+    command: str
+    summary: str
+    options: type
+    inputs: Callable[[Any], tuple[Port, ...]]
+    outputs: Callable[[Any], tuple[Port, ...]]
+    make: Callable[[Any], Any]  # options -> logic
+    name: Callable[[Any], str] = field(default=lambda o: "")  # default liveliness name from the options
+    options_for: Callable[[list[str] | dict[str, Any]], type] | None = None  # options type from argv / table
+
+    def options_type(self, given: list[str] | dict[str, Any] | None = None) -> type:
+        return self.options_for(given or []) if self.options_for is not None else self.options
+
+
+@dataclass(frozen=True)
+class Tool:
+    """A command that is not a pipeline node (the supervisor, the router, echo, ...): declared options
+    and a ``run(options, bus_config) -> exit status``."""
+
+    command: str
+    summary: str
+    options: type
+    run: Callable[[Any, Any], int]
+
+    def options_type(self, given: list[str] | dict[str, Any] | None = None) -> type:
+        return self.options
+
+
+def matches(pattern: str, key: str) -> bool:
+    """Key-expression match for the patterns nodes declare: ``*`` is one chunk, ``**`` any chunks."""
+    return _match(pattern.split("/"), key.split("/"))
+
+
+def _match(p: list[str], k: list[str]) -> bool:
+    if not p:
+        return not k
+    if p[0] == "**":
+        return any(_match(p[1:], k[i:]) for i in range(len(k) + 1))
+    if not k:
+        return False
+    return (p[0] == "*" or p[0] == k[0]) and _match(p[1:], k[1:])
+
+
+class _LocalContext:
+    def __init__(self, log: logging.Logger) -> None:
+        self.log = log
+
+    def matched(self, key: str) -> bool:
+        return True
+
+    def warn(self, topic: str, msg: str) -> None:
+        self.log.debug("%s", msg)
+
+    def decode_errors(self) -> dict[str, int]:
+        return {}  # nothing is decoded in-process
+
+
+class LocalBus:
+    """Several node logics wired by direct calls in one process, no Zenoh and no serialisation.
+
+    Messages are delivered in publication order (a FIFO, not recursion), each to every logic whose
+    inputs match its key; latched keys are kept and given to logics added later. ``clock`` is the
+    time the logics see (a counter by default, so runs are deterministic).
+    """
+
+    def __init__(self, clock: Callable[[], float] | None = None) -> None:
+        self._nodes: list[tuple[Any, tuple[Port, ...], _LocalContext]] = []
+        self._queue: deque[Out] = deque()
+        self._latched: dict[str, Any] = {}
+        self._t = 0.0
+        self._clock = clock
+        self.published: dict[str, int] = {}
+        self.taps: list[Callable[[str, Any], None]] = []  # see every message (recorders)
+
+    def now(self) -> float:
+        if self._clock is not None:
+            return self._clock()
+        self._t += 1e-6
+        return self._t
+
+    def add(self, logic: Any, inputs: Iterable[Port], name: str = "node") -> Any:
+        ports = tuple(inputs)
+        ctx = _LocalContext(logging.getLogger(f"lmsim.{name}"))
+        self._nodes.append((logic, ports, ctx))
+        self._emit(logic.start(ctx, self.now()))
+        for key, msg in list(self._latched.items()):
+            if any(matches(p.key, key) for p in ports):
+                self._emit(logic.handle(key, msg, self.now()))
+        return logic
+
+    def add_node(self, nd: NodeDef, opts: Any) -> Any:
+        return self.add(nd.make(opts), nd.inputs(opts), nd.command)
+
+    def _emit(self, outs: Iterable[Out] | None) -> None:
+        for key, msg in outs or ():
+            self._queue.append((key, msg))
+
+    def run(self, until: Callable[[], bool] | None = None, max_ticks: int = 1_000_000) -> None:
+        """Deliver queued messages and tick every logic until all finished, ``until()`` holds, or
+        nothing is left to do (no message queued and ticks produce none ``max_ticks`` times)."""
+        idle = 0
+        while idle < max_ticks:
+            if until is not None and until():
+                return
+            if self._queue:
+                idle = 0
+                self._deliver(*self._queue.popleft())
+                continue
+            if all(lg.finished for lg, _, _ in self._nodes):
+                return
+            for lg, _, _ in self._nodes:
+                if not lg.finished:
+                    self._emit(lg.tick(self.now()))
+            if not self._queue:
+                idle += 1
+
+    def _deliver(self, key: str, msg: Any) -> None:
+        self.published[key] = self.published.get(key, 0) + 1
+        if P.is_latched(key):
+            self._latched[key] = msg
+        for tap in self.taps:
+            tap(key, msg)
+        for lg, ports, _ in self._nodes:
+            if not lg.finished and any(matches(p.key, key) for p in ports):
+                self._emit(lg.handle(key, msg, self.now()))
+
+    def close(self) -> None:
+        for lg, _, _ in self._nodes:
+            close = getattr(lg, "close", None)
+            if close is not None:
+                close()

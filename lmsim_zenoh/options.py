@@ -1,0 +1,222 @@
+"""Declared options: one frozen dataclass per node (and per filter) is the single source of its
+command-line flags, its launch-file ``[node.options]`` table and the argv the supervisor passes.
+
+A field is declared with :func:`opt`::
+
+    @dataclass(frozen=True)
+    class Options:
+        steps: int = opt(1000, "number of commands", run="steps")
+        fast: bool = opt(False, "as fast as the pipeline allows", run="fast")
+
+Supported field types: ``bool``, ``int``, ``float``, ``str`` (each optionally ``| None``) and
+``tuple[tuple[float, float], ...]`` (a repeatable pair, e.g. ``--goal X Y``). ``run`` names the
+run-wide value the supervisor fills in when the launch file leaves the option unset (seed, steps,
+fast, scenario, goal, save). A dataclass may define ``check(self)`` raising ``ValueError`` with
+the reason: a bad value on the command line is then a usage error, in a launch file a config error.
+No Zenoh here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import MISSING, dataclass, field
+from typing import Any
+
+PAIRS = tuple[tuple[float, float], ...]
+
+
+class OptionError(ValueError):
+    """An option has an unknown name, a wrong type or a bad value; ``str(e)`` says which."""
+
+
+def opt(default: Any, help: str, *, choices: Iterable[Any] | None = None, metavar: str | None = None,  # noqa: A002
+        run: str | None = None, positional: bool = False, flag: str | None = None, short: str | None = None) -> Any:
+    """A declared option: its default, one line of help and how it appears on the command line
+    (``--field-name`` unless ``flag`` says otherwise; ``short`` adds e.g. ``-n``)."""
+    meta = {"help": help, "choices": tuple(choices) if choices is not None else None, "metavar": metavar,
+            "run": run, "positional": positional, "flag": flag, "short": short}
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class Spec:
+    """One option as the CLI and the launch files see it."""
+
+    name: str
+    type: type  # bool, int, float, str or tuple (pairs)
+    optional: bool  # None is a valid value (the default means "decided elsewhere")
+    default: Any
+    help: str
+    choices: tuple[Any, ...] | None
+    metavar: str | None
+    run: str | None
+    positional: bool
+    flag: str
+    short: str | None
+
+    @property
+    def dest(self) -> str:
+        return self.name
+
+
+def specs(cls: type) -> tuple[Spec, ...]:
+    """The option specs of a declared options dataclass, in field order."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        base, optional = _unwrap(hints[f.name])
+        m = f.metadata
+        default = f.default if f.default is not MISSING else None
+        out.append(Spec(f.name, base, optional, default, m.get("help", ""), m.get("choices"), m.get("metavar"),
+                        m.get("run"), bool(m.get("positional")), m.get("flag") or "--" + f.name.replace("_", "-"),
+                        m.get("short")))
+    return tuple(out)
+
+
+def _unwrap(tp: Any) -> tuple[type, bool]:
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) in (types.UnionType, typing.Union):
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) != 1:
+            raise TypeError(f"unsupported option type {tp!r}")
+        return _unwrap(rest[0])[0], True
+    if tp in (bool, int, float, str):
+        return tp, False
+    if typing.get_origin(tp) is tuple:
+        return tuple, False
+    raise TypeError(f"unsupported option type {tp!r}")
+
+
+# --------------------------------------------------------------------------- command line
+
+def add_to_parser(p: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type) -> None:
+    """Add one flag (or positional argument) per declared option."""
+    for s in specs(cls):
+        kw: dict[str, Any] = {"help": _help(s)}
+        if s.positional:
+            p.add_argument(s.name, type=s.type, metavar=s.metavar, **kw)
+            continue
+        kw["dest"] = s.name
+        if s.type is bool:
+            if s.optional:
+                kw["action"] = argparse.BooleanOptionalAction
+                kw["default"] = None
+            else:
+                kw["action"] = "store_true"
+                kw["default"] = s.default
+        elif s.type is tuple:
+            kw.update(nargs=2, type=float, action="append", default=None,
+                      metavar=tuple((s.metavar or "A B").split()))
+        else:
+            kw.update(type=s.type, default=s.default, metavar=s.metavar)
+            if s.choices is not None:
+                kw["choices"] = s.choices
+        p.add_argument(*((s.short,) if s.short else ()), s.flag, **kw)
+
+
+def _help(s: Spec) -> str:
+    h = s.help
+    if s.default not in (None, False, ()) and s.type is not tuple:
+        h += f"; default {s.default}"
+    return h.replace("%", "%%")
+
+
+def from_namespace(cls: type, ns: argparse.Namespace) -> Any:
+    """The options dataclass from parsed arguments (checked)."""
+    values = {}
+    for s in specs(cls):
+        v = getattr(ns, s.name, s.default)
+        if s.type is tuple:
+            v = tuple((float(a), float(b)) for a, b in (v or ()))
+        values[s.name] = v
+    return _checked(cls(**values))
+
+
+def from_table(cls: type, table: Mapping[str, Any], base: Any = None) -> Any:
+    """The options dataclass from a launch-file table, over ``base`` (default: the declared defaults).
+
+    Raises :class:`OptionError` for an unknown option, a wrong type or a value ``check`` rejects.
+    """
+    by_name = {s.name: s for s in specs(cls)}
+    unknown = sorted(set(table) - set(by_name))
+    if unknown:
+        raise OptionError(f"unknown option(s) {', '.join(unknown)} (options: {', '.join(by_name) or 'none'})")
+    values = {k: _coerce(by_name[k], v) for k, v in table.items()}
+    obj = dataclasses.replace(base, **values) if base is not None else cls(**values)
+    return _checked(obj)
+
+
+def _coerce(s: Spec, v: Any) -> Any:
+    what = f"option {s.name!r}"
+    if s.type is bool:
+        if not isinstance(v, bool):
+            raise OptionError(f"{what}: expected true or false, got {v!r}")
+    elif s.type is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise OptionError(f"{what}: expected an integer, got {v!r}")
+    elif s.type is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise OptionError(f"{what}: expected a number, got {v!r}")
+        v = float(v)
+    elif s.type is str:
+        if not isinstance(v, str):
+            raise OptionError(f"{what}: expected a string, got {v!r}")
+    elif s.type is tuple:
+        try:
+            v = tuple((float(a), float(b)) for a, b in v)
+        except (TypeError, ValueError):
+            raise OptionError(f"{what}: expected a list of [x, y] pairs, got {v!r}") from None
+    if s.choices is not None and v not in s.choices:
+        raise OptionError(f"{what}: {v!r} is not one of {', '.join(map(str, s.choices))}")
+    return v
+
+
+def _checked(obj: Any) -> Any:
+    check = getattr(obj, "check", None)
+    if check is not None:
+        try:
+            check()
+        except ValueError as e:
+            raise OptionError(str(e)) from None
+    return obj
+
+
+class _RaisingParser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise OptionError(message)
+
+
+def parse_argv(cls: type, argv: list[str], prog: str = "options") -> Any:
+    """The options dataclass from command-line words (e.g. a launch file's ``args``)."""
+    p = _RaisingParser(prog=prog, add_help=False)
+    add_to_parser(p, cls)
+    return from_namespace(cls, p.parse_args(argv))
+
+
+def to_argv(obj: Any) -> list[str]:
+    """The command-line arguments that parse back into ``obj`` (options left at their default are omitted)."""
+    out: list[str] = []
+    for s in specs(type(obj)):
+        v = getattr(obj, s.name)
+        if s.positional:
+            out.append(str(v))
+            continue
+        if v == s.default:
+            continue
+        if s.type is bool:
+            out.append(s.flag if v else "--no-" + s.flag[2:])
+        elif s.type is tuple:
+            for a, b in v:
+                out += [s.flag, repr(float(a)), repr(float(b))]
+        elif v is not None:
+            out += [s.flag, repr(v) if isinstance(v, float) else str(v)]
+    return out
+
+
+def explicit(obj: Any) -> set[str]:
+    """The names of the options of ``obj`` that differ from their declared default."""
+    return {s.name for s in specs(type(obj)) if getattr(obj, s.name) != s.default}
