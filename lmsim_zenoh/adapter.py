@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
 import threading
 import time
 from collections.abc import Iterable
@@ -69,9 +70,12 @@ def run_node(nd: NodeDef, opts: Any, bc: BusConfig) -> int:
             elif not p.observe:
                 bus.subscribe(p.key, on_message, latched=p.latched)
         bus.announce()
+        stop = threading.Event()
+        restore = _stop_on_signals(stop)
         try:
-            _main_loop(logic, lock, publish, rings, on_message, bus, log)
+            _main_loop(logic, lock, publish, rings, on_message, bus, log, stop)
         finally:
+            restore()
             _linger(logic, lock, rings)
             with lock:
                 logic.finished = True
@@ -105,9 +109,20 @@ def _linger(logic, lock, rings) -> None:
         time.sleep(OBSERVE_PERIOD_S)
 
 
-def _main_loop(logic, lock, publish, rings, on_message, bus: Bus, log: logging.Logger) -> None:
+def _stop_on_signals(stop: threading.Event):
+    """SIGINT, SIGTERM and SIGHUP set ``stop`` (the main loop waits on it) instead of raising somewhere in
+    the middle of a step or of a library call; returns the function that puts the old handlers back."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    sigs = [s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None]
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in sigs}
+    return lambda: [signal.signal(s, h) for s, h in old.items()]
+
+
+def _main_loop(logic, lock, publish, rings, on_message, bus: Bus, log: logging.Logger,
+               stop: threading.Event) -> None:
     t_report, last_status = time.monotonic(), ""
-    while True:
+    while not stop.is_set():
         with lock:
             if logic.finished:
                 return
@@ -116,8 +131,8 @@ def _main_loop(logic, lock, publish, rings, on_message, bus: Bus, log: logging.L
         wait = min(TICK_MAX_S, max(0.0, deadline - now) if math.isfinite(deadline) else TICK_MAX_S)
         if rings:
             wait = min(wait, OBSERVE_PERIOD_S)
-        if wait > 0:
-            time.sleep(wait)
+        if wait > 0 and stop.wait(wait):
+            return
         for ring in rings:
             for key, msg in ring.drain():
                 on_message(key, msg)

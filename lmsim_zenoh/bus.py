@@ -34,6 +34,7 @@ from typing import Any
 import zenoh
 
 from lmsim_zenoh import protocol
+from lmsim_zenoh.options import UsageError
 
 DEFAULT_PORT = 7447
 DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -84,10 +85,6 @@ def bus_config_from_args(a: argparse.Namespace) -> BusConfig:
     if name is not None and not protocol.valid_name(name):
         raise UsageError(f"bad --node-name {name!r}: use {protocol.NAME_CHARS}")
     return BusConfig(tuple(a.connect), tuple(a.listen), a.mode, ns, a.zenoh_config, name)
-
-
-class UsageError(Exception):
-    """A user mistake on the command line: reported as one line, exit status 2."""
 
 
 def zenoh_config(bc: BusConfig) -> zenoh.Config:

@@ -29,6 +29,10 @@ from typing import Any
 PAIRS = tuple[tuple[float, float], ...]
 
 
+class UsageError(Exception):
+    """A user mistake on the command line: reported as one line, exit status 2."""
+
+
 class OptionError(ValueError):
     """An option has an unknown name, a wrong type or a bad value; ``str(e)`` says which."""
 

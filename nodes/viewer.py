@@ -30,9 +30,8 @@ from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import UsageError
 from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
-from lmsim_zenoh.options import opt
+from lmsim_zenoh.options import UsageError, opt
 
 log = logging.getLogger("lmsim.viewer")
 RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://", "http://", "https://")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmsim_zenoh import motion
-from lmsim_zenoh.filters.base import Estimate, Filter, empty_landmarks
+from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
 from lmsim_zenoh.geometry import wrap
 
 
@@ -36,7 +36,8 @@ class Naive(Filter):
         self.x, self.P = motion.propagate(self.x, self.P, fwd, ang, self.V)
 
     def update(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
-        """Detections are ignored."""
+        """Detections are ignored (but must be well-formed, as for every filter)."""
+        as_readings(ids, ranges, bearings)
 
     def estimate(self) -> Estimate:
         return Estimate(self.x.copy(), self.P.copy(), *empty_landmarks())

@@ -1,0 +1,108 @@
+"""The contract every registered filter keeps, checked for each kind in the registry (a new filter
+gets these tests without edits): declared options, estimate shapes, SPD covariance, a state payload
+that validates against the schema, empty and malformed readings."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import re
+from pathlib import Path
+
+import jsonschema
+import msgpack
+import numpy as np
+import pytest
+from conftest import ROOT, schema_for
+from filter_sim import run_filter, simulate
+
+from lmsim_zenoh import protocol as P
+from lmsim_zenoh.filters import FILTERS, Filter, make_filter, noise_covariances
+from lmsim_zenoh.options import specs
+from nodes.filter import FilterOptions, options_for
+
+KINDS = sorted(FILTERS)
+V, W = noise_covariances(P.NoiseProfile())
+
+
+@pytest.fixture(scope="module")
+def run():
+    return simulate(seed=3, steps=150)
+
+
+def _make(kind: str, run) -> Filter:
+    f = make_filter(kind, run.poses[0], V, W)
+    if f.needs_truth_landmarks:
+        f.set_true_landmarks(run.world.ids, run.world.xy)
+    return f
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_declared_options_are_the_constructor_keywords(kind):
+    cls = FILTERS[kind]
+    assert issubclass(cls, Filter) and cls.name == kind
+    params = inspect.signature(cls.__init__).parameters
+    for s in specs(cls.Options):  # every option is a keyword of the constructor with the same default
+        assert s.name in params, s.name
+        assert params[s.name].default == s.default, s.name
+        assert s.help, f"{kind}.{s.name} has no help"
+    # The filter node exposes exactly these options for this kind.
+    node_opts = {f.name for f in dataclasses.fields(options_for(["--type", kind]))}
+    base = {f.name for f in dataclasses.fields(FilterOptions)}
+    assert node_opts - base == {s.name for s in specs(cls.Options)}
+
+
+def test_an_option_shared_by_kinds_has_one_type():
+    seen: dict[str, type] = {}
+    for kind in KINDS:
+        for s in specs(FILTERS[kind].Options):
+            assert seen.setdefault(s.name, s.type) is s.type, (kind, s.name)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_estimate_shapes_spd_and_schema(kind, run):
+    f = _make(kind, run)
+    res = run_filter(f, run)
+    est = res.final
+    n = len(est.ids)
+    assert est.pose.shape == (3,) and est.pose_cov.shape == (3, 3)
+    assert est.landmarks.shape == (n, 2) and est.landmark_cov.shape == (n, 2, 2)
+    assert est.ids.dtype == np.int64 and len(set(est.ids.tolist())) == n
+    assert np.all(np.isfinite(est.pose)) and np.all(np.isfinite(est.pose_cov))
+    assert np.allclose(est.pose_cov, est.pose_cov.T)
+    assert np.linalg.eigvalsh(est.pose_cov).min() >= -1e-12
+    for c in est.landmark_cov:
+        assert np.allclose(c, c.T) and np.linalg.eigvalsh(c).min() > 0
+    assert np.nanmedian(res.pos_err) < 1.0  # on the true path's scale, not lost
+    payload = P.encode(est.to_filter_state(150, 7.5, kind))
+    jsonschema.validate(P.to_json_compatible(msgpack.unpackb(payload, raw=False)), schema_for(f"filter/state/{kind}"))
+    assert P.encode(P.decode(f"filter/state/{kind}", payload)) == payload
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_empty_readings_change_nothing_but_the_prediction(kind, run):
+    f, g = _make(kind, run), _make(kind, run)
+    for _ in range(5):
+        f.predict(0.1, 0.01)
+        g.predict(0.1, 0.01)
+        f.update(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    a, b = f.estimate(), g.estimate()
+    assert np.array_equal(a.pose, b.pose) and np.array_equal(a.pose_cov, b.pose_cov)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_malformed_readings_raise_and_leave_the_state(kind, run):
+    f = _make(kind, run)
+    f.predict(0.1, 0.0)
+    before = f.estimate()
+    with pytest.raises(ValueError):
+        f.update(np.array([1, 2]), np.array([1.0]), np.array([0.1, 0.2]))  # lengths differ
+    after = f.estimate()
+    assert np.array_equal(before.pose, after.pose) and np.array_equal(before.pose_cov, after.pose_cov)
+
+
+def test_docs_list_the_registered_kinds():
+    """README's and docs/filters.md's filter tables name exactly the registered kinds."""
+    for doc in (ROOT / "README.md", ROOT / "docs" / "filters.md"):
+        rows = re.findall(r"^\| `([a-z_]+)` +\|", Path(doc).read_text(), flags=re.M)
+        assert sorted(rows) == KINDS, doc
