@@ -135,7 +135,7 @@ def from_namespace(cls: type, ns: argparse.Namespace) -> Any:
     for s in specs(cls):
         v = getattr(ns, s.name, s.default)
         if s.type is tuple:
-            v = tuple((float(a), float(b)) for a, b in (v or ()))
+            v = _pairs(v or ())
         values[s.name] = v
     return _checked(cls(**values))
 
@@ -154,26 +154,28 @@ def from_table(cls: type, table: Mapping[str, Any], base: Any = None) -> Any:
     return _checked(obj)
 
 
+def _pairs(v: Any) -> tuple[tuple[float, float], ...]:
+    return tuple((float(a), float(b)) for a, b in v)
+
+
+# type -> (what a launch file must give, accepts(value), conversion)
+_TOML_TYPES: dict[type, tuple[str, Any, Any]] = {
+    bool: ("true or false", lambda v: isinstance(v, bool), bool),
+    int: ("an integer", lambda v: isinstance(v, int) and not isinstance(v, bool), int),
+    float: ("a number", lambda v: isinstance(v, int | float) and not isinstance(v, bool), float),
+    str: ("a string", lambda v: isinstance(v, str), str),
+    tuple: ("a list of [x, y] pairs", lambda v: isinstance(v, list | tuple), _pairs),
+}
+
+
 def _coerce(s: Spec, v: Any) -> Any:
-    what = f"option {s.name!r}"
-    if s.type is bool:
-        if not isinstance(v, bool):
-            raise OptionError(f"{what}: expected true or false, got {v!r}")
-    elif s.type is int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise OptionError(f"{what}: expected an integer, got {v!r}")
-    elif s.type is float:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise OptionError(f"{what}: expected a number, got {v!r}")
-        v = float(v)
-    elif s.type is str:
-        if not isinstance(v, str):
-            raise OptionError(f"{what}: expected a string, got {v!r}")
-    elif s.type is tuple:
-        try:
-            v = tuple((float(a), float(b)) for a, b in v)
-        except (TypeError, ValueError):
-            raise OptionError(f"{what}: expected a list of [x, y] pairs, got {v!r}") from None
+    what, accepts, convert = _TOML_TYPES[s.type]
+    try:
+        if not accepts(v):
+            raise TypeError
+        v = convert(v)
+    except (TypeError, ValueError):
+        raise OptionError(f"option {s.name!r}: expected {what}, got {v!r}") from None
     if s.choices is not None and v not in s.choices:
         raise OptionError(f"{what}: {v!r} is not one of {', '.join(map(str, s.choices))}")
     return v

@@ -107,13 +107,7 @@ def _node_spec(p: Path, i: int, nd: dict[str, Any], resolve: OptionsResolver) ->
     if "name" not in nd or ("command" in nd) == ("exec" in nd):
         raise ConfigError(f"{p}: node #{i + 1} needs a name and either a command or an exec")
     name = str(nd["name"])
-    argv = tuple(str(a) for a in nd.get("exec", ()))
-    if "exec" in nd and not argv:
-        raise ConfigError(f"{p}: node {name!r}: exec must be a non-empty list")
-    if len(argv) > 1 and not Path(argv[1]).is_absolute() and (p.parent / argv[1]).exists():
-        argv = (argv[0], str(p.parent / argv[1]), *argv[2:])  # a script next to the launch file
-    if argv and shutil.which(argv[0]) is None:
-        raise ConfigError(f"{p}: node {name!r}: program not found: {argv[0]}")
+    argv = _exec_argv(p, name, nd)
     options, given = None, frozenset()
     if "command" in nd:
         table = nd.get("options", {})
@@ -136,6 +130,17 @@ def _node_spec(p: Path, i: int, nd: dict[str, Any], resolve: OptionsResolver) ->
     if spec.when not in ("always", "live", "headless"):
         raise ConfigError(f"{p}: node {spec.name!r}: when must be always, live or headless")
     return spec
+
+
+def _exec_argv(p: Path, name: str, nd: dict[str, Any]) -> tuple[str, ...]:
+    argv = tuple(str(a) for a in nd.get("exec", ()))
+    if "exec" in nd and not argv:
+        raise ConfigError(f"{p}: node {name!r}: exec must be a non-empty list")
+    if len(argv) > 1 and not Path(argv[1]).is_absolute() and (p.parent / argv[1]).exists():
+        argv = (argv[0], str(p.parent / argv[1]), *argv[2:])  # a script next to the launch file
+    if argv and shutil.which(argv[0]) is None:
+        raise ConfigError(f"{p}: node {name!r}: program not found: {argv[0]}")
+    return argv
 
 
 def _flag_names(args) -> frozenset[str]:

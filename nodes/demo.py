@@ -68,6 +68,14 @@ def node_options(spec: NodeSpec, values: dict[str, Any]) -> Any:
     return replace(spec.options, **fill)
 
 
+def selected_nodes(launch: LaunchSpec, o: DemoOptions, steps: int | None) -> list[NodeSpec]:
+    """The nodes this run starts (by ``when``; the viewer headless only with --rrd), with the run's values."""
+    mode = "headless" if o.headless else "live"
+    values = run_values(o, launch, steps)
+    return [replace(n, options=node_options(n, values)) if n.options is not None else n for n in launch.nodes
+            if n.when in ("always", mode) and not (n.command == "viewer" and o.headless and not o.rrd)]
+
+
 def filter_names(spec: NodeSpec) -> list[str]:
     """The filter/state/<name> keys a node publishes (its declared outputs, or an exec node's list)."""
     if spec.exec:
@@ -77,6 +85,23 @@ def filter_names(spec: NodeSpec) -> list[str]:
     return [p.key[len(prefix):] for p in d.outputs(spec.options) if p.key.startswith(prefix)]
 
 
+class AliveNodes:
+    """The node names with a liveliness token (what ``wait_for`` waits for); fed by the liveliness watch."""
+
+    def __init__(self) -> None:
+        self._names: set[str] = set()
+        self._lock = threading.Lock()
+
+    def on_node(self, key: str, is_alive: bool) -> None:
+        name = key.split(P.NODES + "/", 1)[-1].split("/")[0]
+        with self._lock:
+            (self._names.add if is_alive else self._names.discard)(name)
+
+    def ready(self, names: tuple[str, ...]) -> bool:
+        with self._lock:
+            return all(n in self._names for n in names)
+
+
 def run(o: DemoOptions, bc: BusConfig) -> int:
     launch = load_launch(o.config, launch_options)
     if o.scenario:
@@ -84,12 +109,9 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
     steps = o.steps if o.steps is not None else (1000 if o.headless else None)
     if o.goal and not any(n.command == "planner" for n in launch.nodes):
         raise UsageError(f"--goal needs a planner node; {launch.path.name} has none")
-    mode = "headless" if o.headless else "live"
-    values = run_values(o, launch, steps)
-    specs = [replace(n, options=node_options(n, values)) if n.options is not None else n for n in launch.nodes
-             if n.when in ("always", mode) and not (n.command == "viewer" and o.headless and not o.rrd)]
+    specs = selected_nodes(launch, o, steps)
+    out_dir = Path(o.out or Path("out") / launch.path.stem)
     if o.headless:
-        out_dir = Path(o.out or Path("out") / launch.path.stem)
         out_dir.mkdir(parents=True, exist_ok=True)
     # The default router port when it is free, so `lmsim goal`, `echo`, `nodes` and extra filters
     # reach a running demo without flags; otherwise any free port (printed below).
@@ -98,20 +120,9 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
     router_cfg = replace(bc, listen=(endpoint, *bc.listen), mode="router", node_name=bc.node_name or "demo")
     expected_filters = sum(len(filter_names(n)) for n in specs)
     rec = Recorder()
-    alive: set[str] = set()
-    alive_lock = threading.Lock()
-
-    def on_node(key: str, is_alive: bool) -> None:
-        name = key.split(P.NODES + "/", 1)[-1].split("/")[0]
-        with alive_lock:
-            (alive.add if is_alive else alive.discard)(name)
-
-    def ready(names: tuple[str, ...]) -> bool:
-        with alive_lock:
-            return all(n in alive for n in names)
-
+    alive = AliveNodes()
     with Bus(router_cfg, "demo", log) as bus:
-        bus.watch_nodes(on_node)
+        bus.watch_nodes(alive.on_node)
         for port_ in Recorder.INPUTS:
             bus.subscribe(port_.key, rec.on_message, latched=port_.latched)
         bus.announce()
@@ -128,17 +139,22 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
             return lmsim_argv(s.command, *O.to_argv(s.options), *child_bus, "--node-name", s.name)
 
         env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace}
-        sup = Supervisor(specs, argv_for, ready=ready, env=env)
+        sup = Supervisor(specs, argv_for, ready=alive.ready, env=env)
         rc = _supervise(sup, rec, o, steps, expected_filters)
         if o.headless and rc == 0:
-            seed = o.seed if o.seed is not None else (
-                load_sim_config(launch.scenario).seed if launch.scenario else None)
-            summary = rec.write(out_dir, steps, seed, extra={"config": launch.path.name})
-            write_summary_png(rec, out_dir / "summary.png")
-            log.info("wrote %s: %.0f steps/s, %s", out_dir, summary["steps_per_s"] or 0,
-                     ", ".join(f"{n} ate_rmse={m['ate_rmse']:.3f} m" for n, m in summary["filters"].items()
-                               if m.get("ate_rmse") is not None))
+            _write_outputs(rec, out_dir, steps, o.seed, launch)
     return rc
+
+
+def _write_outputs(rec: Recorder, out_dir: Path, steps: int, seed: int | None, launch: LaunchSpec) -> None:
+    """A headless run's TUM files, summary.json and summary.png."""
+    if seed is None and launch.scenario:
+        seed = load_sim_config(launch.scenario).seed
+    summary = rec.write(out_dir, steps, seed, extra={"config": launch.path.name})
+    write_summary_png(rec, out_dir / "summary.png")
+    log.info("wrote %s: %.0f steps/s, %s", out_dir, summary["steps_per_s"] or 0,
+             ", ".join(f"{n} ate_rmse={m['ate_rmse']:.3f} m" for n, m in summary["filters"].items()
+                       if m.get("ate_rmse") is not None))
 
 
 def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, steps: int | None, expected_filters: int) -> int:

@@ -82,19 +82,35 @@ class TrajectoryLogic(LogicBase):
         self.ctx.log.info("tour over %d landmarks, %d steps, %s", len(lms.ids), o.steps,
                           "fast" if o.fast else f"real time at {1 / init.dt:.0f} Hz")
 
+    def _waiting(self, now: float) -> str | None:
+        """Why the tour cannot start yet (None: it can)."""
+        if self.init is None or self.landmarks is None:
+            return f"no simulator: sim/truth/init and sim/truth/landmarks not received in {self.o.wait:.0f} s"
+        if not self.ctx.matched(P.CMD):
+            return f"no subscriber on sim/cmd after {self.o.wait:.0f} s"
+        return None
+
     def _pump(self, now: float) -> list[Out]:
         o = self.o
         if self.commands is None:
-            if self.init is None or self.landmarks is None:
-                if now - self.t_started > o.wait:
-                    return list(self.fail(f"no simulator: sim/truth/init and sim/truth/landmarks not received "
-                                          f"in {o.wait:.0f} s"))
-                return []
-            if not self.ctx.matched(P.CMD):
-                if now - self.t_started > o.wait:
-                    return list(self.fail(f"no subscriber on sim/cmd after {o.wait:.0f} s"))
-                return []
+            why = self._waiting(now)
+            if why is not None:
+                return list(self.fail(why)) if now - self.t_started > o.wait else []
             self._build(now)
+        out = self._next_commands(now)
+        if self.sent >= o.steps:
+            self.t_done = self.t_done or now
+            # Let the last measurements arrive before leaving, so the pipeline drains.
+            if self.last_meas - self.start_step >= o.steps or now - self.t_done > DRAIN_S:
+                wall = now - self.t0
+                self.ctx.log.info("sent %d commands in %.2f s (%.0f steps/s)", o.steps, wall,
+                                  o.steps / max(wall, 1e-9))
+                self.finished = True
+        return out
+
+    def _next_commands(self, now: float) -> list[Out]:
+        """The commands due now: within the window ahead of the last measurement (fast) or by the clock."""
+        o = self.o
         out: list[Out] = []
         while self.sent < o.steps:
             k = self.sent + 1
@@ -108,14 +124,6 @@ class TrajectoryLogic(LogicBase):
             fwd, ang = next(self.commands)
             out.append((P.CMD, P.Cmd(fwd, ang, self.start_step + k)))
             self.sent = k
-        if self.sent >= o.steps:
-            self.t_done = self.t_done or now
-            # Let the last measurements arrive before leaving, so the pipeline drains.
-            if self.last_meas - self.start_step >= o.steps or now - self.t_done > DRAIN_S:
-                wall = now - self.t0
-                self.ctx.log.info("sent %d commands in %.2f s (%.0f steps/s)", o.steps, wall,
-                                  o.steps / max(wall, 1e-9))
-                self.finished = True
         return out
 
     def status(self) -> str:

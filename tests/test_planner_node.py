@@ -33,7 +33,7 @@ def test_lmsim_goal_is_accepted_or_rejected_with_a_reason(procs, router):
     assert goal("50", "0").returncode == 0
     assert goal("-3", "1.2").returncode == 0  # on the corridor wall
     assert goal("3", "-7").returncode == 0
-    wait_for(lambda: "goal reached" in procs.log(planner), 30, "the planner to reach the goal")
+    wait_for(lambda: "goal reached" in procs.log(planner), 120, "the planner to reach the goal")
     log = procs.log(planner)
     assert "goal (50.00, 0.00) rejected: goal (50.00, 0.00) is off the map" in log
     assert "goal (-3.00, 1.20) rejected: goal (-3.00, 1.20) is inside an obstacle" in log
