@@ -107,3 +107,25 @@ def run_filter(f: Filter, run: Run, meas: list | None = None) -> Result:
         covs.append(est.pose_cov)
     pos_err, _ = metrics.pose_errors(run.poses[1:], np.array(est_poses))
     return Result(pos_err, metrics.nees(run.poses[1:], np.array(est_poses), np.array(covs)), est)
+
+
+def simulate_tour(seed: int = 0, steps: int = 1000, noise: str = "low",
+                  scenario: str = "scenarios/default.toml") -> Run:
+    """The headless demo's run without the bus: the scenario's world and noise profile, driven open-loop by
+    the nearest-neighbour :class:`~lmsim_zenoh.trajectory.Tour` seeded with ``seed`` (as ``lmsim trajectory``)."""
+    from lmsim_zenoh.config import load_sim_config
+    from lmsim_zenoh.trajectory import Tour, TourConfig
+
+    cfg = load_sim_config(scenario, noise=noise, seed=seed)
+    sim = Simulator(cfg)
+    tour = Tour(sim.landmarks.xy, sim.pose, cfg.constraints, TourConfig(num_iterations=steps),
+                np.random.default_rng(seed))
+    poses, cmds, meas = [sim.pose.copy()], [], []
+    for fwd, ang in tour:
+        r = sim.step(fwd, ang)
+        poses.append(r.pose)
+        cmds.append(r.cmd)
+        meas.append((r.ids.astype(np.int64), r.ranges, r.bearings))
+    n = cfg.noise
+    return Run(sim.landmarks, np.array(poses), np.array(cmds), meas,
+               (n.sigma_fwd, n.sigma_ang, n.sigma_range, n.sigma_bearing))

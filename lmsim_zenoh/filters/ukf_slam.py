@@ -1,0 +1,345 @@
+"""UKF-SLAM: joint pose + landmark-map unscented Kalman filter (marginal / augmented formulation).
+
+State ``mean`` = [x, y, theta, l0x, l0y, l1x, l1y, ...] (N = 3 + 2n), ``cov`` = P (N x N),
+the same layout and conventions as :class:`~lmsim_zenoh.filters.ekf_slam.EkfSlam`.
+
+Model (see :mod:`lmsim_zenoh.motion` and :mod:`lmsim_zenoh.sensing`):
+
+    predict   x' = move(x, u + v),  v ~ N(0, V)        sigma points over (pose, v): 5-D, 11 points
+              P_xx = UT covariance,  P_xm = A P_xm,  A = P_{x'x} P_xx^+   (the statistical linearisation)
+    observe   z_j = h(x, l_j) + w,  w ~ N(0, W)        sigma points over (pose, observed landmarks)
+    update    S = P_zz + W_stack,  P_{:z} = P_{:a} P_aa^+ P_az,  K = P_{:z} S^-1,
+              mean += K nu,  P -= K S K^T                (a = pose + the landmarks read this step)
+    insert    l = g(x, z + w)                         sigma points over (pose, w): 5-D, 11 points
+              P_ll = UT covariance,  P_l: = B P_x:,  B = P_{lx} P_xx^+
+
+The unscented transforms use Van der Merwe's scaled sigma points
+(:mod:`~lmsim_zenoh.filters.unscented`): ``alpha`` sets their spread,
+``beta`` the centre covariance weight (2 is optimal for Gaussians), ``kappa`` the
+secondary scaling. Means of angles (the heading, the bearings) are circular
+means (atan2 of the weighted sums of sin and cos) and their residuals are wrapped.
+
+Only the pose, the noise and the landmarks observed in the step get sigma
+points; the rest of the state follows through its cross-covariances with
+them, which is exact for the unobserved landmarks (they enter neither model)
+up to the statistical linearisation that defines the UKF's cross-covariance.
+Cost per step, n landmarks and m readings: predict O(n) (11 points, one 3 x 2n
+product), update O(m^3 + n m + n^2 m) (2(3 + 2m) + 1 points, the rank-2m
+downdate of P dominates), insertion O(n) per new landmark plus one O(n^2)
+re-layout of P: O(n^2) per step, as EKF-SLAM.
+
+Association is EkfSlam's (see its module docstring for ``gate``, ``new_gate``,
+``ambiguity``, ``confirm``, ``candidate_ttl``, ``prefilter_margin``): ``"known"``
+requires ids; ``"nearest"`` gates each detection on the Mahalanobis distance
+with the unscented innovation covariance of each candidate landmark (sigma points
+over its pose + landmark block), takes the greedy mutually exclusive nearest
+neighbours, drops ambiguous ones, and adds tentative landmarks confirmed on
+their ``confirm``-th sighting; only confirmed landmarks are published, with the
+filter's own ids 0, 1, 2, ... in order of confirmation (``id_source`` "filter").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lmsim_zenoh import motion
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, drop_ambiguous, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
+from lmsim_zenoh.filters.unscented import (
+    marginal_update,
+    merwe_weights,
+    moments,
+    residuals,
+    sigma_points,
+    sqrt_psd,
+    unscented_transform,
+    weighted_mean,
+)
+from lmsim_zenoh.geometry import wrap, wrap_angle
+
+_SIGMA_HELP = {
+    "alpha": "sigma-point spread (small: close to the EKF linearisation; 1: unscaled)",
+    "beta": "prior knowledge of the distribution in the centre weight (2: Gaussian)",
+    "kappa": "secondary sigma-point scaling (0, or 3 - n)",
+}
+
+
+def move_points(X: np.ndarray, fwd: float, ang: float) -> np.ndarray:
+    """motion.move on sigma points X (k, 5) = (x, y, theta, v_fwd, v_ang); returns (k, 3)."""
+    d = fwd + X[:, 3]
+    th = X[:, 2]
+    return np.stack([X[:, 0] + d * np.cos(th), X[:, 1] + d * np.sin(th), th + ang + X[:, 4]], axis=1)
+
+
+def observe_points(X: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Stacked (r, beta) readings of the landmarks at columns ``cols`` (and cols + 1) from the pose X[:, :3]."""
+    dx = X[:, cols] - X[:, 0:1]
+    dy = X[:, cols + 1] - X[:, 1:2]
+    Z = np.empty((X.shape[0], 2 * cols.size))
+    Z[:, 0::2] = np.hypot(dx, dy)
+    Z[:, 1::2] = wrap_angle(np.arctan2(dy, dx) - X[:, 2:3])
+    return Z
+
+
+class UkfSlam(Filter):
+    """UKF-SLAM with known ids or gated nearest-neighbour association (see the module docstring)."""
+
+    name = "ukf_slam"
+
+    @dataclass(frozen=True)
+    class Options:
+        association: str = field(default="known", metadata={
+            "help": "data association: the simulator's ids, or gated nearest neighbour",
+            "choices": ("known", "nearest")})
+        alpha: float = field(default=1.0, metadata={"help": _SIGMA_HELP["alpha"]})
+        beta: float = field(default=2.0, metadata={"help": _SIGMA_HELP["beta"]})
+        kappa: float = field(default=0.0, metadata={"help": _SIGMA_HELP["kappa"]})
+        gate: float = field(default=CHI2_2DOF_99, metadata={"help": "nearest: chi-square gate (2 DOF)"})
+        new_gate: float | None = field(default=None, metadata={
+            "help": "nearest: a detection closer than this to a landmark is not a new one (default 4 x gate)"})
+        confirm: int = field(default=3, metadata={"help": "nearest: sightings before a landmark is published"})
+        candidate_ttl: int = field(default=10, metadata={
+            "help": "nearest: steps a tentative landmark may go unseen before it is dropped"})
+        ambiguity: float = field(default=6.0, metadata={
+            "help": "nearest: drop a match with a rival less than this farther (squared Mahalanobis)"})
+        prefilter_margin: float = field(default=2.0, metadata={
+            "help": "nearest: only landmarks within max range + this (m) are candidates"})
+        P0: np.ndarray | None = field(default=None, metadata={
+            "help": "initial 3x3 pose covariance (default zero: the map frame is the initial pose)"})
+
+    def __init__(self, init_pose, V, W, association: str = "known", alpha: float = 1.0, beta: float = 2.0,
+                 kappa: float = 0.0, gate: float = CHI2_2DOF_99, new_gate: float | None = None, confirm: int = 3,
+                 candidate_ttl: int = 10, ambiguity: float = 6.0, prefilter_margin: float = 2.0,
+                 P0=None) -> None:
+        super().__init__(init_pose, V, W)
+        if association not in ("known", "nearest"):
+            raise ValueError(f"association must be 'known' or 'nearest', got {association!r}")
+        if gate <= 0 or confirm < 1 or candidate_ttl < 0:
+            raise ValueError("gate must be > 0, confirm >= 1, candidate_ttl >= 0")
+        if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0:
+            raise ValueError("alpha must be > 0 and alpha^2 (3 + kappa) > 0")
+        self.options = self.Options(association, alpha, beta, kappa, gate, new_gate, confirm, candidate_ttl,
+                                    ambiguity, prefilter_margin, P0)
+        self.association = association
+        self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
+        self.gate = float(gate)
+        self.new_gate = float(new_gate) if new_gate is not None else 4.0 * self.gate
+        self.confirm = int(confirm)
+        self.candidate_ttl = int(candidate_ttl)
+        self.ambiguity = float(ambiguity)
+        self.prefilter_margin = float(prefilter_margin)
+        self.x = self.init_pose.copy()
+        self.x[2] = wrap(self.x[2])
+        self.P = np.zeros((3, 3))
+        if P0 is not None:
+            P0 = np.array(P0, dtype=float)
+            if P0.shape != (3, 3):
+                raise ValueError("P0 must be 3x3")
+            self.P[:, :] = 0.5 * (P0 + P0.T)
+        self._ids = np.zeros(0, dtype=np.int64)  # per slot; -1 while tentative ("nearest" mode)
+        self._hits = np.zeros(0, dtype=np.int64)
+        self._last_seen = np.zeros(0, dtype=np.int64)
+        self._slot: dict[int, int] = {}  # landmark id -> slot k (state rows 3+2k, 4+2k), "known" mode
+        self._next_id = 0
+        self._steps = 0
+
+    # ------------------------------------------------------------------ state views
+
+    @property
+    def n(self) -> int:
+        return self._ids.size
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.x
+
+    @property
+    def cov(self) -> np.ndarray:
+        return self.P
+
+    @property
+    def landmark_ids(self) -> np.ndarray:
+        return self._ids.copy()
+
+    @property
+    def _sigma(self) -> tuple[float, float, float]:
+        return self.alpha, self.beta, self.kappa
+
+    # ------------------------------------------------------------------ predict
+
+    def predict(self, fwd: float, ang: float) -> None:
+        if motion.is_stop(fwd, ang):
+            return  # the vehicle stood still: no motion, no process noise
+        x, P = self.x, self.P
+        Pa = np.zeros((5, 5))
+        Pa[:3, :3] = P[:3, :3]
+        Pa[3:, 3:] = self.V
+        t = unscented_transform(lambda X: move_points(X, fwd, ang), np.concatenate([x[:3], [0.0, 0.0]]), Pa,
+                                *self._sigma, angles_out=(2,))
+        x[:3] = t.mean
+        P[:3, :3] = t.cov
+        if self.n:
+            A = t.gain[:3].T  # P_{x'x} P_xx^+ (3 x 3)
+            Pxm = A @ P[:3, 3:]
+            P[:3, 3:] = Pxm
+            P[3:, :3] = Pxm.T
+
+    # ------------------------------------------------------------------ update
+
+    def update(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        ids, ranges, bearings = as_readings(ids, ranges, bearings)
+        self._steps += 1
+        if self.association == "known":
+            self._update_known(ids, ranges, bearings)
+        else:
+            self._update_nearest(ranges, bearings)
+
+    def _update_known(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        if ids.size and ids.min() < 0:
+            raise ValueError("association='known' needs landmark ids; got id -1 (use association='nearest')")
+        slots = np.array([self._slot.get(int(i), -1) for i in ids], dtype=np.int64)
+        known = slots >= 0
+        self._batch_update(slots[known], ranges[known], bearings[known])
+        new_idx = np.flatnonzero(~known)
+        if new_idx.size == 0:
+            return
+        _, first = np.unique(ids[new_idx], return_index=True)
+        first = np.sort(new_idx[first])
+        self._insert(ids[first], ranges[first], bearings[first])
+        again = np.setdiff1d(new_idx, first)  # further readings of an id inserted in this step
+        if again.size:
+            self._batch_update(np.array([self._slot[int(i)] for i in ids[again]], dtype=np.int64),
+                               ranges[again], bearings[again])
+
+    def _update_nearest(self, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        m = ranges.size
+        if m == 0:
+            return
+        match = np.full(m, -1, dtype=np.int64)
+        near = np.zeros(m, dtype=bool)
+        if self.n:
+            lms = self.x[3:].reshape(-1, 2)
+            reach = ranges.max() + self.prefilter_margin
+            cand = np.flatnonzero(np.sum((lms - self.x[:2]) ** 2, axis=1) <= reach * reach)
+            if cand.size:
+                zhat, S = self._predicted_readings(cand)
+                nu = np.stack([ranges, bearings], axis=1)[:, None, :] - zhat[None]
+                nu[..., 1] = wrap_angle(nu[..., 1])
+                d2 = mahalanobis2(nu, S[None])
+                a = drop_ambiguous(d2, greedy_assign(d2, self.gate), self.gate, self.ambiguity)
+                match[a >= 0] = cand[a[a >= 0]]
+                near = d2.min(axis=1) < self.new_gate
+        hit = match >= 0
+        self._batch_update(match[hit], ranges[hit], bearings[hit])
+        self._sighted(match[hit])
+        free = np.flatnonzero(~hit & ~near)
+        if free.size:
+            first = self.n
+            self._insert(np.full(free.size, -1, dtype=np.int64), ranges[free], bearings[free])
+            self._sighted(np.arange(first, self.n))
+        self._prune_tentative()
+
+    def _sighted(self, slots: np.ndarray) -> None:
+        """Count sightings; a tentative landmark seen ``confirm`` times gets its public id."""
+        self._hits[slots] += 1
+        self._last_seen[slots] = self._steps
+        for s in slots[(self._ids[slots] < 0) & (self._hits[slots] >= self.confirm)]:
+            self._ids[s] = self._next_id
+            self._next_id += 1
+
+    def _prune_tentative(self) -> None:
+        """Marginalise out tentative landmarks not seen for ``candidate_ttl`` steps (drop their rows)."""
+        stale = (self._ids < 0) & (self._steps - self._last_seen > self.candidate_ttl)
+        if not stale.any():
+            return
+        keep_slot = ~stale
+        keep = np.concatenate([np.ones(3, bool), np.repeat(keep_slot, 2)])
+        self.x = self.x[keep]
+        self.P = np.ascontiguousarray(self.P[np.ix_(keep, keep)])
+        self._ids, self._hits, self._last_seen = (a[keep_slot] for a in (self._ids, self._hits, self._last_seen))
+
+    def _predicted_readings(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unscented predicted (r, beta) (c,2) and innovation covariances S (c,2,2) of the landmarks in ``slots``."""
+        c = slots.size
+        idx = np.concatenate([np.broadcast_to(np.arange(3), (c, 3)), 3 + 2 * slots[:, None] + np.arange(2)], axis=1)
+        mu = self.x[idx]  # (c, 5)
+        Pa = self.P[idx[:, :, None], idx[:, None, :]]  # (c, 5, 5)
+        w = merwe_weights(5, *self._sigma)
+        L, _ = sqrt_psd(Pa)
+        X = sigma_points(mu, L, w.gamma)  # (c, 11, 5)
+        Z = observe_points(X.reshape(-1, 5), np.array([3])).reshape(c, 11, 2)
+        zhat = weighted_mean(Z, w.Wm, (1,))
+        S, _ = moments(residuals(Z, zhat, (1,)), w)
+        return zhat, S + self.W
+
+    def _batch_update(self, slots: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        """One unscented update with the m readings of the landmarks in ``slots`` (duplicates allowed)."""
+        m = slots.size
+        if m == 0:
+            return
+        uniq, pos = np.unique(slots, return_inverse=True)
+        a = np.concatenate([np.arange(3), (3 + 2 * uniq[:, None] + np.arange(2)).ravel()])
+        cols = 3 + 2 * pos.reshape(-1)  # column of each reading's landmark among the sigma-point components
+        z = np.stack([ranges, bearings], axis=1).ravel()
+        Wz = np.zeros((2 * m, 2 * m))
+        k = np.arange(m)
+        Wz.reshape(m, 2, m, 2)[k, :, k, :] = self.W
+        marginal_update(self.x, self.P, a, lambda X: observe_points(X, cols), z, Wz, *self._sigma,
+                        angles_z=np.arange(1, 2 * m, 2), angles_x=(2,))
+
+    # ------------------------------------------------------------------ insertion
+
+    def _insert(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        """Append landmarks from readings at the current pose, one unscented inverse observation each."""
+        k = ids.size
+        if k == 0:
+            return
+        N0 = self.x.size
+        x = np.zeros(N0 + 2 * k)
+        x[:N0] = self.x
+        P = np.zeros((N0 + 2 * k, N0 + 2 * k))
+        P[:N0, :N0] = self.P
+        Pa = np.zeros((5, 5))
+        Pa[:3, :3] = P[:3, :3]
+        Pa[3:, 3:] = self.W
+        mu = np.concatenate([x[:3], [0.0, 0.0]])
+        for i in range(k):
+            r, b = float(ranges[i]), float(bearings[i])
+
+            def g(X, r=r, b=b):
+                a = X[:, 2] + b + X[:, 4]
+                return np.stack([X[:, 0] + (r + X[:, 3]) * np.cos(a), X[:, 1] + (r + X[:, 3]) * np.sin(a)], axis=1)
+
+            t = unscented_transform(g, mu, Pa, *self._sigma)
+            j = N0 + 2 * i
+            Plx = t.gain[:3].T @ P[:3, :j]  # B P_x: (2 x j): with the pose and every earlier landmark
+            P[j : j + 2, :j] = Plx
+            P[:j, j : j + 2] = Plx.T
+            P[j : j + 2, j : j + 2] = t.cov
+            x[j : j + 2] = t.mean
+        self.x, self.P = x, P
+        n0 = self._ids.size
+        self._ids = np.concatenate([self._ids, ids.astype(np.int64)])
+        self._hits = np.concatenate([self._hits, np.zeros(k, dtype=np.int64)])
+        self._last_seen = np.concatenate([self._last_seen, np.full(k, self._steps, dtype=np.int64)])
+        for i, lid in enumerate(ids):
+            if lid >= 0:
+                self._slot[int(lid)] = n0 + i
+
+    # ------------------------------------------------------------------ output
+
+    def estimate(self) -> Estimate:
+        P = self.P
+        slots = np.flatnonzero(self._ids >= 0)  # confirmed landmarks only, in id order
+        slots = slots[np.argsort(self._ids[slots], kind="stable")]
+        i = 3 + 2 * slots
+        lcov = np.empty((slots.size, 2, 2))
+        lcov[:, 0, 0] = P[i, i]
+        lcov[:, 1, 1] = P[i + 1, i + 1]
+        lcov[:, 0, 1] = lcov[:, 1, 0] = 0.5 * (P[i, i + 1] + P[i + 1, i])
+        Pxx = P[:3, :3]
+        return Estimate(self.x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots].copy(),
+                        self.x[3:].reshape(-1, 2)[slots].copy(), lcov,
+                        "filter" if self.association == "nearest" else "truth")
