@@ -59,7 +59,7 @@ from lmsim_zenoh.filters.unscented import (
 )
 from lmsim_zenoh.geometry import wrap, wrap_angle
 
-_SIGMA_HELP = {
+SIGMA_HELP = {
     "alpha": "sigma-point spread (small: close to the EKF linearisation; 1: unscaled)",
     "beta": "prior knowledge of the distribution in the centre weight (2: Gaussian)",
     "kappa": "secondary sigma-point scaling (0, or 3 - n)",
@@ -93,9 +93,9 @@ class UkfSlam(Filter):
         association: str = field(default="known", metadata={
             "help": "data association: the simulator's ids, or gated nearest neighbour",
             "choices": ("known", "nearest")})
-        alpha: float = field(default=1.0, metadata={"help": _SIGMA_HELP["alpha"]})
-        beta: float = field(default=2.0, metadata={"help": _SIGMA_HELP["beta"]})
-        kappa: float = field(default=0.0, metadata={"help": _SIGMA_HELP["kappa"]})
+        alpha: float = field(default=1.0, metadata={"help": SIGMA_HELP["alpha"]})
+        beta: float = field(default=2.0, metadata={"help": SIGMA_HELP["beta"]})
+        kappa: float = field(default=0.0, metadata={"help": SIGMA_HELP["kappa"]})
         gate: float = field(default=CHI2_2DOF_99, metadata={"help": "nearest: chi-square gate (2 DOF)"})
         new_gate: float | None = field(default=None, metadata={
             "help": "nearest: a detection closer than this to a landmark is not a new one (default 4 x gate)"})

@@ -1,0 +1,142 @@
+"""UKF localization on the true map.
+
+State: the pose x = (x, y, theta) and its 3x3 covariance P.
+
+    predict   x' = move(x, u + v),  v ~ N(0, V): unscented transform over (x, v), 5-D, 11 sigma points
+    update    z = [h(x, l_j)]_j + w,  w ~ N(0, W_stack),  l_j the TRUE landmarks (set_true_landmarks):
+              unscented transform of h over N(x, P) (3-D, 7 points): zbar, P_zz, P_xz
+              S = P_zz + W_stack,  K = P_xz S^-1,  x += K nu,  P -= K S K^T
+
+Scaled sigma points (``alpha``, ``beta``, ``kappa``; see
+:mod:`~lmsim_zenoh.filters.unscented`); the heading and the bearings are
+averaged as circular means and their residuals wrapped. A stop command
+(:func:`~lmsim_zenoh.motion.is_stop`) skips the prediction.
+
+Association is EkfLoc's: all of a step's readings are fused in one batched
+update, readings with an id not in the true map are skipped, and with hidden ids
+(-1) a reading is associated to the nearest true landmark inside the chi-square
+``gate`` (mutually exclusive, :func:`~lmsim_zenoh.filters.association.greedy_assign`),
+here with the unscented innovation covariance of each candidate. Until the map
+is set, ``update`` does nothing (the filter dead-reckons).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lmsim_zenoh import motion
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
+from lmsim_zenoh.filters.ukf_slam import SIGMA_HELP, move_points
+from lmsim_zenoh.filters.unscented import unscented_transform
+from lmsim_zenoh.geometry import wrap, wrap_angle
+
+
+def observe_map(X: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Stacked (r, beta) of the fixed landmarks ``xy`` (m, 2) from the poses X (k, 3); returns (k, 2m)."""
+    dx = xy[None, :, 0] - X[:, 0:1]
+    dy = xy[None, :, 1] - X[:, 1:2]
+    Z = np.empty((X.shape[0], 2 * xy.shape[0]))
+    Z[:, 0::2] = np.hypot(dx, dy)
+    Z[:, 1::2] = wrap_angle(np.arctan2(dy, dx) - X[:, 2:3])
+    return Z
+
+
+class UkfLoc(Filter):
+    """Pose-only UKF using the true landmark positions."""
+
+    name = "ukf_loc"
+    needs_truth_landmarks = True
+
+    @dataclass(frozen=True)
+    class Options:
+        alpha: float = field(default=1.0, metadata={"help": SIGMA_HELP["alpha"]})
+        beta: float = field(default=2.0, metadata={"help": SIGMA_HELP["beta"]})
+        kappa: float = field(default=0.0, metadata={"help": SIGMA_HELP["kappa"]})
+        gate: float = field(default=CHI2_2DOF_99, metadata={"help": "hidden ids: chi-square gate (2 DOF)"})
+        prefilter_margin: float = field(default=2.0, metadata={
+            "help": "hidden ids: only true landmarks within max range + this (m) are candidates"})
+        P0: np.ndarray | None = field(default=None, metadata={"help": "initial 3x3 pose covariance (default zero)"})
+
+    def __init__(self, init_pose, V, W, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
+                 gate: float = CHI2_2DOF_99, prefilter_margin: float = 2.0, P0=None) -> None:
+        super().__init__(init_pose, V, W)
+        if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0 or gate <= 0:
+            raise ValueError("alpha must be > 0, alpha^2 (3 + kappa) > 0 and gate > 0")
+        self.options = self.Options(alpha, beta, kappa, gate, prefilter_margin, P0)
+        self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
+        self.gate = float(gate)
+        self.prefilter_margin = float(prefilter_margin)
+        self.x = self.init_pose.copy()
+        self.x[2] = wrap(self.x[2])
+        self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)
+        self._map_ids = np.zeros(0, dtype=np.int64)
+        self._map_xy = np.zeros((0, 2))
+        self._index: dict[int, int] = {}
+
+    @property
+    def _sigma(self) -> tuple[float, float, float]:
+        return self.alpha, self.beta, self.kappa
+
+    def set_true_landmarks(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        self._map_ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
+        self._map_xy = np.asarray(xy, dtype=float).reshape(-1, 2).copy()
+        self._index = {int(i): k for k, i in enumerate(self._map_ids)}
+
+    def predict(self, fwd: float, ang: float) -> None:
+        if motion.is_stop(fwd, ang):
+            return
+        Pa = np.zeros((5, 5))
+        Pa[:3, :3] = self.P
+        Pa[3:, 3:] = self.V
+        t = unscented_transform(lambda X: move_points(X, fwd, ang), np.concatenate([self.x, [0.0, 0.0]]), Pa,
+                                *self._sigma, angles_out=(2,))
+        self.x, self.P = t.mean, t.cov
+
+    def _associate(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> np.ndarray:
+        """Index into the true map of each reading, or -1."""
+        idx = np.array([self._index.get(int(i), -1) for i in ids], dtype=np.int64)
+        hidden = np.flatnonzero(ids < 0)
+        if hidden.size == 0 or self._map_xy.shape[0] == 0:
+            return idx
+        reach = ranges[hidden].max() + self.prefilter_margin
+        cand = np.flatnonzero(np.sum((self._map_xy - self.x[:2]) ** 2, axis=1) <= reach * reach)
+        cand = np.setdiff1d(cand, idx[idx >= 0])  # a landmark already seen by id is not available
+        if cand.size == 0:
+            return idx
+        t = unscented_transform(lambda X: observe_map(X, self._map_xy[cand]), self.x, self.P, *self._sigma,
+                                angles_out=np.arange(1, 2 * cand.size, 2))
+        zhat = t.mean.reshape(-1, 2)
+        k = np.arange(cand.size)
+        S = t.cov.reshape(cand.size, 2, cand.size, 2)[k, :, k, :] + self.W  # per-candidate 2x2 blocks
+        nu = np.stack([ranges[hidden], bearings[hidden]], axis=1)[:, None, :] - zhat[None]
+        nu[..., 1] = wrap_angle(nu[..., 1])
+        a = greedy_assign(mahalanobis2(nu, S[None]), self.gate)
+        idx[hidden[a >= 0]] = cand[a[a >= 0]]
+        return idx
+
+    def update(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        ids, ranges, bearings = as_readings(ids, ranges, bearings)
+        if self._map_xy.shape[0] == 0 or ids.size == 0:
+            return
+        idx = self._associate(ids, ranges, bearings)
+        use = np.flatnonzero(idx >= 0)
+        m = use.size
+        if m == 0:
+            return
+        xy = self._map_xy[idx[use]]
+        t = unscented_transform(lambda X: observe_map(X, xy), self.x, self.P, *self._sigma,
+                                angles_out=np.arange(1, 2 * m, 2))
+        S = t.cov + np.kron(np.eye(m), self.W)
+        nu = np.stack([ranges[use], bearings[use]], axis=1).ravel() - t.mean
+        nu[1::2] = wrap_angle(nu[1::2])
+        K = np.linalg.solve(S, t.cross.T).T  # S symmetric: K = P_xz S^-1
+        self.x = self.x + K @ nu
+        self.x[2] = wrap(self.x[2])
+        P = self.P - K @ S @ K.T
+        self.P = 0.5 * (P + P.T)
+
+    def estimate(self) -> Estimate:
+        return Estimate(self.x.copy(), self.P.copy(), *empty_landmarks())
