@@ -64,7 +64,8 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> SigmaWeigh
 def sqrt_psd(P: np.ndarray, rtol: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
     """(L, R) with L L^T = P and R = P^+ L, for a (batch of) symmetric positive semi-definite P.
 
-    L is the Cholesky factor when P is positive definite; otherwise (e.g. the
+    L is the Cholesky factor when P is positive definite (every pivot above ``rtol`` times the
+    largest variance); otherwise (e.g. the
     zero pose covariance of a filter anchored at its initial pose) L = U sqrt(Lambda)
     from the eigendecomposition, eigenvalues below ``rtol`` times the largest
     (or negative rounding) treated as zero, and R = U Lambda^(-1/2) on the others.
@@ -72,7 +73,10 @@ def sqrt_psd(P: np.ndarray, rtol: float = 1e-12) -> tuple[np.ndarray, np.ndarray
     P = np.asarray(P, dtype=float)
     try:
         L = np.linalg.cholesky(P)
-        return L, np.swapaxes(np.linalg.inv(L), -1, -2)
+        d2 = np.diagonal(L, axis1=-2, axis2=-1) ** 2
+        scale = np.diagonal(P, axis1=-2, axis2=-1).max(axis=-1, keepdims=True)
+        if np.all(d2 > rtol * scale):  # else singular up to rounding: the inverse would blow up
+            return L, np.swapaxes(np.linalg.inv(L), -1, -2)
     except np.linalg.LinAlgError:
         pass
     lam, U = np.linalg.eigh(0.5 * (P + np.swapaxes(P, -1, -2)))
