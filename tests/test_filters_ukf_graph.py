@@ -55,8 +55,9 @@ def test_sqrt_psd_pseudo_inverse_factor():
         np.testing.assert_allclose(R, np.linalg.pinv(P) @ L, atol=1e-8)
 
 
+@pytest.mark.parametrize("iterations", [1, 3])
 @pytest.mark.parametrize("sigma", SIGMA_SETS)
-def test_marginal_update_equals_kalman_on_a_linear_measurement(sigma):
+def test_marginal_update_equals_kalman_on_a_linear_measurement(sigma, iterations):
     """z = H_a x[a] + w with a subset a of the state: the marginal UKF update is the Kalman update."""
     rng = np.random.default_rng(3)
     N, a = 9, np.array([0, 1, 2, 5, 6])
@@ -70,10 +71,25 @@ def test_marginal_update_equals_kalman_on_a_linear_measurement(sigma):
     K = P @ H.T @ np.linalg.inv(S)
     x_kf, P_kf = x + K @ (z - H @ x), P - K @ S @ K.T
     xu, Pu = x.copy(), P.copy()
-    nu, Su = marginal_update(xu, Pu, a, lambda X: X @ Ha.T, z, R, **sigma)
+    nu, Su = marginal_update(xu, Pu, a, lambda X: X @ Ha.T, z, R, **sigma, iterations=iterations)
     np.testing.assert_allclose(Su, S, rtol=1e-8, atol=1e-8)
     np.testing.assert_allclose(xu, x_kf, atol=1e-8)
     np.testing.assert_allclose(Pu, P_kf, atol=1e-8)
+
+
+def test_iterated_update_converges_to_the_posterior_linearisation():
+    """z = x + x^2/2 (root 1 for z = 1.5) from N(0, 1): one pass is the UKF on the wide prior; the iterations
+    relinearise on the tightening posterior and converge to the root, with variance R / h'(1)^2."""
+    h = lambda X: X + 0.5 * X**2  # noqa: E731
+    z, R = np.array([1.5]), np.array([[1e-6]])
+    out = {}
+    for it in (1, 8):
+        x, P = np.zeros(1), np.eye(1)
+        marginal_update(x, P, np.arange(1), h, z, R, iterations=it)
+        out[it] = (float(x[0]), float(P[0, 0]))
+    assert abs(out[1][0] - 1.0) > 0.2
+    assert abs(out[8][0] - 1.0) < 1e-5
+    assert out[8][1] == pytest.approx(R[0, 0] / 4.0, rel=1e-3)
 
 
 def test_circular_mean_across_the_branch_cut():

@@ -6,6 +6,7 @@ State: the pose x = (x, y, theta) and its 3x3 covariance P.
     update    z = [h(x, l_j)]_j + w,  w ~ N(0, W_stack),  l_j the TRUE landmarks (set_true_landmarks):
               unscented transform of h over N(x, P) (3-D, 7 points): zbar, P_zz, P_xz
               S = P_zz + W_stack,  K = P_xz S^-1,  x += K nu,  P -= K S K^T
+              (``iterations`` > 1: iterated posterior linearisation, see unscented.marginal_update)
 
 Scaled sigma points (``alpha``, ``beta``, ``kappa``; see
 :mod:`~lmsim_zenoh.filters.unscented`); the heading and the bearings are
@@ -30,7 +31,7 @@ from lmsim_zenoh import motion
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, greedy_assign, mahalanobis2
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
 from lmsim_zenoh.filters.ukf_slam import SIGMA_HELP, move_points
-from lmsim_zenoh.filters.unscented import unscented_transform
+from lmsim_zenoh.filters.unscented import marginal_update, unscented_transform
 from lmsim_zenoh.geometry import wrap, wrap_angle
 
 
@@ -55,18 +56,21 @@ class UkfLoc(Filter):
         alpha: float = field(default=1.0, metadata={"help": SIGMA_HELP["alpha"]})
         beta: float = field(default=2.0, metadata={"help": SIGMA_HELP["beta"]})
         kappa: float = field(default=0.0, metadata={"help": SIGMA_HELP["kappa"]})
+        iterations: int = field(default=1, metadata={
+            "help": "update passes: 1 the UKF, more the iterated posterior linearisation filter"})
         gate: float = field(default=CHI2_2DOF_99, metadata={"help": "hidden ids: chi-square gate (2 DOF)"})
         prefilter_margin: float = field(default=2.0, metadata={
             "help": "hidden ids: only true landmarks within max range + this (m) are candidates"})
         P0: np.ndarray | None = field(default=None, metadata={"help": "initial 3x3 pose covariance (default zero)"})
 
     def __init__(self, init_pose, V, W, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
-                 gate: float = CHI2_2DOF_99, prefilter_margin: float = 2.0, P0=None) -> None:
+                 iterations: int = 1, gate: float = CHI2_2DOF_99, prefilter_margin: float = 2.0, P0=None) -> None:
         super().__init__(init_pose, V, W)
-        if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0 or gate <= 0:
-            raise ValueError("alpha must be > 0, alpha^2 (3 + kappa) > 0 and gate > 0")
-        self.options = self.Options(alpha, beta, kappa, gate, prefilter_margin, P0)
+        if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0 or gate <= 0 or iterations < 1:
+            raise ValueError("alpha must be > 0, alpha^2 (3 + kappa) > 0, gate > 0 and iterations >= 1")
+        self.options = self.Options(alpha, beta, kappa, iterations, gate, prefilter_margin, P0)
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
+        self.iterations = int(iterations)
         self.gate = float(gate)
         self.prefilter_margin = float(prefilter_margin)
         self.x = self.init_pose.copy()
@@ -127,16 +131,9 @@ class UkfLoc(Filter):
         if m == 0:
             return
         xy = self._map_xy[idx[use]]
-        t = unscented_transform(lambda X: observe_map(X, xy), self.x, self.P, *self._sigma,
-                                angles_out=np.arange(1, 2 * m, 2))
-        S = t.cov + np.kron(np.eye(m), self.W)
-        nu = np.stack([ranges[use], bearings[use]], axis=1).ravel() - t.mean
-        nu[1::2] = wrap_angle(nu[1::2])
-        K = np.linalg.solve(S, t.cross.T).T  # S symmetric: K = P_xz S^-1
-        self.x = self.x + K @ nu
-        self.x[2] = wrap(self.x[2])
-        P = self.P - K @ S @ K.T
-        self.P = 0.5 * (P + P.T)
+        z = np.stack([ranges[use], bearings[use]], axis=1).ravel()
+        marginal_update(self.x, self.P, np.arange(3), lambda X: observe_map(X, xy), z, np.kron(np.eye(m), self.W),
+                        *self._sigma, angles_z=np.arange(1, 2 * m, 2), angles_x=(2,), iterations=self.iterations)
 
     def estimate(self) -> Estimate:
         return Estimate(self.x.copy(), self.P.copy(), *empty_landmarks())

@@ -10,6 +10,7 @@ Model (see :mod:`lmsim_zenoh.motion` and :mod:`lmsim_zenoh.sensing`):
     observe   z_j = h(x, l_j) + w,  w ~ N(0, W)        sigma points over (pose, observed landmarks)
     update    S = P_zz + W_stack,  P_{:z} = P_{:a} P_aa^+ P_az,  K = P_{:z} S^-1,
               mean += K nu,  P -= K S K^T                (a = pose + the landmarks read this step)
+              (``iterations`` > 1: iterated posterior linearisation, see unscented.marginal_update)
     insert    l = g(x, z + w)                         sigma points over (pose, w): 5-D, 11 points
               P_ll = UT covariance,  P_l: = B P_x:,  B = P_{lx} P_xx^+
 
@@ -96,6 +97,8 @@ class UkfSlam(Filter):
         alpha: float = field(default=1.0, metadata={"help": SIGMA_HELP["alpha"]})
         beta: float = field(default=2.0, metadata={"help": SIGMA_HELP["beta"]})
         kappa: float = field(default=0.0, metadata={"help": SIGMA_HELP["kappa"]})
+        iterations: int = field(default=1, metadata={
+            "help": "update passes: 1 the UKF, more the iterated posterior linearisation filter"})
         gate: float = field(default=CHI2_2DOF_99, metadata={"help": "nearest: chi-square gate (2 DOF)"})
         new_gate: float | None = field(default=None, metadata={
             "help": "nearest: a detection closer than this to a landmark is not a new one (default 4 x gate)"})
@@ -110,20 +113,22 @@ class UkfSlam(Filter):
             "help": "initial 3x3 pose covariance (default zero: the map frame is the initial pose)"})
 
     def __init__(self, init_pose, V, W, association: str = "known", alpha: float = 1.0, beta: float = 2.0,
-                 kappa: float = 0.0, gate: float = CHI2_2DOF_99, new_gate: float | None = None, confirm: int = 3,
-                 candidate_ttl: int = 10, ambiguity: float = 6.0, prefilter_margin: float = 2.0,
+                 kappa: float = 0.0, iterations: int = 1, gate: float = CHI2_2DOF_99,
+                 new_gate: float | None = None, confirm: int = 3, candidate_ttl: int = 10,
+                 ambiguity: float = 6.0, prefilter_margin: float = 2.0,
                  P0=None) -> None:
         super().__init__(init_pose, V, W)
         if association not in ("known", "nearest"):
             raise ValueError(f"association must be 'known' or 'nearest', got {association!r}")
         if gate <= 0 or confirm < 1 or candidate_ttl < 0:
             raise ValueError("gate must be > 0, confirm >= 1, candidate_ttl >= 0")
-        if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0:
-            raise ValueError("alpha must be > 0 and alpha^2 (3 + kappa) > 0")
-        self.options = self.Options(association, alpha, beta, kappa, gate, new_gate, confirm, candidate_ttl,
-                                    ambiguity, prefilter_margin, P0)
+        if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0 or iterations < 1:
+            raise ValueError("alpha must be > 0, alpha^2 (3 + kappa) > 0 and iterations >= 1")
+        self.options = self.Options(association, alpha, beta, kappa, iterations, gate, new_gate, confirm,
+                                    candidate_ttl, ambiguity, prefilter_margin, P0)
         self.association = association
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
+        self.iterations = int(iterations)
         self.gate = float(gate)
         self.new_gate = float(new_gate) if new_gate is not None else 4.0 * self.gate
         self.confirm = int(confirm)
@@ -287,7 +292,7 @@ class UkfSlam(Filter):
         k = np.arange(m)
         Wz.reshape(m, 2, m, 2)[k, :, k, :] = self.W
         marginal_update(self.x, self.P, a, lambda X: observe_points(X, cols), z, Wz, *self._sigma,
-                        angles_z=np.arange(1, 2 * m, 2), angles_x=(2,))
+                        angles_z=np.arange(1, 2 * m, 2), angles_x=(2,), iterations=self.iterations)
 
     # ------------------------------------------------------------------ insertion
 

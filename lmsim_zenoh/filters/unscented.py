@@ -150,7 +150,8 @@ def unscented_transform(f: Callable[[np.ndarray], np.ndarray], mu: np.ndarray, P
 
 def marginal_update(x: np.ndarray, P: np.ndarray, a: np.ndarray, h: Callable[[np.ndarray], np.ndarray],
                     z: np.ndarray, Wz: np.ndarray, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
-                    angles_z: Sequence[int] = (), angles_x: Sequence[int] = ()) -> tuple[np.ndarray, np.ndarray]:
+                    angles_z: Sequence[int] = (), angles_x: Sequence[int] = (),
+                    iterations: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """UKF update of the whole state (x, P) with z = h(x[a]) + w, w ~ N(0, Wz), in place; returns (nu, S).
 
     Only the components ``a`` (the ones h reads) get sigma points; the cross-covariance
@@ -159,23 +160,52 @@ def marginal_update(x: np.ndarray, P: np.ndarray, a: np.ndarray, h: Callable[[np
         zbar, P_zz, P_az = UT of h over N(x[a], P[a, a]),   S = P_zz + Wz,   nu = z - zbar (angles wrapped)
         P_xz = P[:, a] P_aa^+ P_az,   K = P_xz S^-1,   x += K nu,   P -= K S K^T
 
-    Cost: O(|a|^3 + N |a| m + N^2 m) for an N-dimensional state and m measurements.
+    With ``iterations`` > 1 the update is the iterated posterior linearisation filter
+    (Garcia-Fernandez et al. 2015): the statistical linear regression of h,
+    z ~ A x[a] + b + e, e ~ N(0, Omega), A = P_az^T P_aa^+, Omega = P_zz - A P_aa A^T, is
+    recomputed over the current posterior's (x[a], P[a, a]) and the prior is updated
+    with it again (S = A P_aa A^T + Omega + Wz, K = P[:, a] A^T S^-1); the first pass is
+    the update above. Intermediate passes touch only the rows ``a``.
+
+    Cost: O(iterations |a|^3 + N |a| m + N^2 m) for an N-dimensional state and m measurements.
     """
     a = np.asarray(a, dtype=np.int64)
-    t = unscented_transform(h, x[a], P[np.ix_(a, a)], alpha, beta, kappa, angles_z)
-    S = t.cov + Wz
-    S = 0.5 * (S + S.T)
-    nu = np.asarray(z, dtype=float).reshape(-1) - t.mean
+    z = np.asarray(z, dtype=float).reshape(-1)
     az = np.asarray(angles_z, dtype=np.int64)
-    if az.size:
-        nu[az] = wrap_angle(nu[az])
-    Pxz = P[:, a] @ t.gain
-    Lc = np.linalg.cholesky(S)
-    A = np.linalg.solve(Lc, Pxz.T)  # K S K^T = A^T A,  K nu = A^T Lc^-1 nu
-    x += A.T @ np.linalg.solve(Lc, nu)
-    ax = np.asarray(angles_x, dtype=np.int64)
-    if ax.size:
-        x[ax] = wrap_angle(x[ax])
-    P -= A.T @ A
-    P[...] = 0.5 * (P + P.T)
-    return nu, S
+    ang_a = np.flatnonzero(np.isin(a, np.asarray(angles_x, dtype=np.int64)))  # angle components within a
+    x0a, P0a = x[a].copy(), P[np.ix_(a, a)].copy()
+    mu, Pa = x0a, P0a
+    for it in range(max(1, int(iterations))):
+        t = unscented_transform(h, mu, Pa, alpha, beta, kappa, angles_z)
+        A = t.gain.T  # (m x |a|)
+        d = x0a - mu
+        d[ang_a] = wrap_angle(d[ang_a])
+        nu = z - t.mean
+        if az.size:
+            nu[az] = wrap_angle(nu[az])
+        nu -= A @ d  # innovation of the prior under the linearisation at mu
+        if it == 0:
+            S = t.cov + Wz
+        else:
+            Omega = t.cov - A @ Pa @ A.T
+            S = A @ P0a @ A.T + 0.5 * (Omega + Omega.T) + Wz
+        S = 0.5 * (S + S.T)
+        Lc = np.linalg.cholesky(S)
+        last = it == max(1, int(iterations)) - 1
+        rows = slice(None) if last else a
+        Pxz = P[rows][:, a] @ A.T  # P_{rows, a} A^T (= P_xz on the first pass)
+        B = np.linalg.solve(Lc, Pxz.T)  # K S K^T = B^T B,  K nu = B^T Lc^-1 nu
+        dx = B.T @ np.linalg.solve(Lc, nu)
+        if last:
+            x += dx
+            ax = np.asarray(angles_x, dtype=np.int64)
+            if ax.size:
+                x[ax] = wrap_angle(x[ax])
+            P -= B.T @ B
+            P[...] = 0.5 * (P + P.T)
+            return nu, S
+        mu = x0a + dx
+        mu[ang_a] = wrap_angle(mu[ang_a])
+        Pa = P0a - B.T @ B
+        Pa = 0.5 * (Pa + Pa.T)
+    raise AssertionError("unreachable")
