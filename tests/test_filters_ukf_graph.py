@@ -216,6 +216,29 @@ def test_graph_stop_factorizations_and_propagated_pose_covariance():
         outs["qr"].update(np.array([-1]), np.array([1.0]), np.array([0.0]))
 
 
+def test_graph_falls_back_to_qr_when_cholesky_fails():
+    run = simulate(seed=2, steps=120, noise=HIGH)
+
+    class Indeterminant:
+        def update(self, *args):
+            raise RuntimeError("Indeterminant linear system detected")
+
+    auto, qr = GraphSlam(run.poses[0], run.V, run.W), GraphSlam(run.poses[0], run.V, run.W, factorization="qr")
+    for k, (c, m) in enumerate(zip(run.cmds, run.meas, strict=True)):
+        if k == 60:
+            auto.isam = Indeterminant()  # the next update fails as Cholesky would on an indeterminant system
+        for g in (auto, qr):
+            g.predict(*c)
+            g.update(*m)
+    assert auto._qr and auto.isam.params().getFactorization() == qr.isam.params().getFactorization()
+    np.testing.assert_allclose(auto.estimate().pose, qr.estimate().pose, atol=1e-2)  # other relinearisations
+    np.testing.assert_allclose(auto.smoothed_trajectory(), qr.smoothed_trajectory(), atol=1e-4)  # LM tolerance
+    with pytest.raises(RuntimeError):
+        strict = GraphSlam(run.poses[0], run.V, run.W, factorization="cholesky")
+        strict.isam = Indeterminant()
+        strict.update(np.array([0]), np.array([1.0]), np.array([0.0]))
+
+
 # ---------------------------------------------------------------------- options
 
 

@@ -220,8 +220,7 @@ class GraphSlam(Filter):
         order = np.argsort(np.array(self._lm_ids, dtype=np.int64), kind="stable")
         return Estimate(np.array([self._pose.x(), self._pose.y(), self._pose.theta()]), self._pose_cov.copy(),
                         np.array(self._lm_ids, dtype=np.int64)[order], self._lm_xy[order].copy(),
-                        self._lm_cov[order].copy() if len(self._lm_cov) == len(order) else np.zeros((0, 2, 2)),
-                        "truth")
+                        self._lm_cov[order].copy(), "truth")
 
     # ------------------------------------------------------------------ smoothing
 
