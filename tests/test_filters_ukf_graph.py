@@ -17,8 +17,12 @@ from lmsim_zenoh.filters.ukf_slam import UkfSlam
 from lmsim_zenoh.filters.unscented import marginal_update, sqrt_psd, unscented_transform, weighted_mean
 from lmsim_zenoh.geometry import wrap_angle
 
-gtsam = pytest.importorskip("gtsam")
-from lmsim_zenoh.filters.graph_slam import GraphSlam  # noqa: E402
+try:  # graph_slam needs gtsam; the UKF tests run without it
+    from lmsim_zenoh.filters.graph_slam import GraphSlam
+except ImportError:
+    GraphSlam = None
+needs_gtsam = pytest.mark.skipif(GraphSlam is None, reason="gtsam is not installed")
+GRAPH = ("graph_slam",) if GraphSlam is not None else ()
 
 HIGH = (0.03, 0.005, 0.1, 0.05)
 SIGMA_SETS = [dict(alpha=1.0, beta=2.0, kappa=0.0), dict(alpha=1e-3, beta=2.0, kappa=0.0),
@@ -156,6 +160,7 @@ def test_ukf_slam_stop_skips_prediction_and_known_needs_ids():
 # ---------------------------------------------------------------------- graph SLAM: closed form
 
 
+@needs_gtsam
 def test_graph_two_poses_one_landmark_equals_the_closed_form():
     """Noise-free readings: the MAP is the truth; the marginals are the inverse of the information matrix."""
     V = np.diag([0.02, 0.004]) ** 2
@@ -191,6 +196,7 @@ def test_graph_two_poses_one_landmark_equals_the_closed_form():
     np.testing.assert_allclose(g.smoothed_trajectory(), [x0, x1], atol=1e-9)
 
 
+@needs_gtsam
 def test_graph_stop_factorizations_and_propagated_pose_covariance():
     run = simulate(seed=1, steps=150, noise=HIGH)
     cmds = run.cmds.copy()
@@ -216,6 +222,7 @@ def test_graph_stop_factorizations_and_propagated_pose_covariance():
         outs["qr"].update(np.array([-1]), np.array([1.0]), np.array([0.0]))
 
 
+@needs_gtsam
 def test_graph_falls_back_to_qr_when_cholesky_fails():
     run = simulate(seed=2, steps=120, noise=HIGH)
 
@@ -242,7 +249,7 @@ def test_graph_falls_back_to_qr_when_cholesky_fails():
 # ---------------------------------------------------------------------- options
 
 
-@pytest.mark.parametrize("cls", [UkfSlam, UkfLoc, GraphSlam])
+@pytest.mark.parametrize("cls", [UkfSlam, UkfLoc, pytest.param(GraphSlam, marks=needs_gtsam)])
 def test_options_dataclass_mirrors_the_constructor(cls):
     params = list(inspect.signature(cls.__init__).parameters.values())
     assert [p.name for p in params[:4]] == ["self", "init_pose", "V", "W"]
@@ -283,15 +290,16 @@ def _result(seed: int, noise: str, kind: str, hidden: bool = False, **opts):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_low_noise_against_truth(seed):
     run = _run(seed, "low")
-    for kind in ("ukf_slam", "graph_slam"):
+    for kind in ("ukf_slam", *GRAPH):
         res, _ = _result(seed, "low", kind)
         assert res.ate < 0.05, kind
         assert res.pos_err.max() < 0.1, kind
         assert set(res.final.ids.tolist()) == run.seen_ids(), kind
         assert np.hypot(*(res.final.landmarks - run.world.xy[res.final.ids]).T).max() < 0.15, kind
         assert res.final.landmark_cov.shape == (len(res.final.ids), 2, 2)
-    _, smoothed = _result(seed, "low", "graph_slam")
-    assert smoothed < 1.05 * _result(seed, "low", "graph_slam")[0].ate  # the gauge (initial heading) error is shared
+    if GRAPH:
+        _, smoothed = _result(seed, "low", "graph_slam")
+        assert smoothed < 1.05 * _result(seed, "low", "graph_slam")[0].ate  # the gauge error is shared
     loc, _ = _result(seed, "low", "ukf_loc")
     assert np.median(loc.pos_err) < 0.015
     hid, _ = _result(seed, "low", "ukf_loc", True)
@@ -334,8 +342,9 @@ def _med(kind: str, what: str = "ate", noise: str = "high", seeds=SEEDS_HIGH) ->
 def test_high_noise_accuracy_against_ekf():
     ekf = _med("ekf_slam")
     assert _med("ukf_slam") <= 1.1 * ekf
-    assert _med("graph_slam") <= 1.1 * ekf
-    assert _med("graph_slam", "smoothed") <= 0.85 * ekf
+    if GRAPH:
+        assert _med("graph_slam") <= 1.1 * ekf
+        assert _med("graph_slam", "smoothed") <= 0.85 * ekf
     assert _med("ukf_loc") <= 1.05 * _med("ekf_loc")
     assert _med("ukf_loc") < 0.5 * _med("ukf_slam")  # the true map helps
 
@@ -343,7 +352,7 @@ def test_high_noise_accuracy_against_ekf():
 @pytest.mark.parametrize("noise", ["low", "high"])
 def test_nees_consistency_over_seeds(noise):
     seeds = (0, 1, 2) if noise == "low" else SEEDS_HIGH
-    for kind in ("ukf_slam", "ukf_loc", "graph_slam"):
+    for kind in ("ukf_slam", "ukf_loc", *GRAPH):
         per_seed = [float(np.nanmean(_result(s, noise, kind)[0].nees)) for s in seeds]
         assert 1.0 <= float(np.median(per_seed)) <= 4.5, (kind, per_seed)
         if kind != "ukf_slam":
