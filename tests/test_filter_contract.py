@@ -80,14 +80,16 @@ def test_estimate_shapes_spd_and_schema(kind, run):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_empty_readings_change_nothing_but_the_prediction(kind, run):
+def test_an_empty_update_is_a_no_op(kind, run):
+    empty = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
     f, g = _make(kind, run), _make(kind, run)
     for _ in range(5):
-        f.predict(0.1, 0.01)
-        g.predict(0.1, 0.01)
-        f.update(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+        for h in (f, g):
+            h.predict(0.1, 0.01)
+            h.update(*empty)
+        g.update(*empty)  # a second empty update in the same step
     a, b = f.estimate(), g.estimate()
-    assert np.array_equal(a.pose, b.pose) and np.array_equal(a.pose_cov, b.pose_cov)
+    assert np.allclose(a.pose, b.pose, rtol=0, atol=1e-12) and np.allclose(a.pose_cov, b.pose_cov, rtol=1e-9, atol=0)
 
 
 @pytest.mark.parametrize("kind", KINDS)

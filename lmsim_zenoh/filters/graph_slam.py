@@ -87,8 +87,6 @@ class GraphSlam(Filter):
 
     @dataclass(frozen=True)
     class Options:
-        prior_sigmas: tuple[float, float, float] = field(default=(1e-6, 1e-6, 1e-6), metadata={
-            "help": "std devs (m, m, rad) of the prior on the initial pose (tight: the map frame)"})
         odom_floor: float = field(default=1e-4, metadata={
             "help": "std dev (m, rad) added to each odometry axis so its covariance is positive definite"})
         relinearize_threshold: float = field(default=0.05, metadata={
@@ -117,8 +115,6 @@ class GraphSlam(Filter):
             raise ValueError(f"factorization must be auto, cholesky or qr, got {factorization!r}")
         if pose_marginal not in ("every", "propagate"):
             raise ValueError(f"pose_marginal must be 'every' or 'propagate', got {pose_marginal!r}")
-        self.options = self.Options(prior_sigmas, odom_floor, relinearize_threshold, relinearize_skip,
-                                    factorization, marginals_every, pose_marginal)
         self.odom_floor = float(odom_floor)
         self.marginals_every = int(marginals_every)
         self.pose_marginal = pose_marginal

@@ -15,10 +15,13 @@ from lmsim_zenoh.filters.base import Filter
 from lmsim_zenoh.filters.ekf_loc import EkfLoc
 from lmsim_zenoh.filters.ekf_map import EkfMap
 from lmsim_zenoh.filters.ekf_slam import EkfSlam
+from lmsim_zenoh.filters.graph_slam import GraphSlam
 from lmsim_zenoh.filters.naive import Naive
+from lmsim_zenoh.filters.ukf_loc import UkfLoc
+from lmsim_zenoh.filters.ukf_slam import UkfSlam
 
 FILTERS: MappingProxyType[str, type[Filter]] = MappingProxyType(
-    {cls.name: cls for cls in (EkfSlam, Naive, EkfLoc, EkfMap)})
+    {cls.name: cls for cls in (EkfSlam, Naive, EkfLoc, EkfMap, UkfSlam, UkfLoc, GraphSlam)})
 
 
 def filter_class(kind: str) -> type[Filter]:

@@ -61,14 +61,12 @@ class UkfLoc(Filter):
         gate: float = field(default=CHI2_2DOF_99, metadata={"help": "hidden ids: chi-square gate (2 DOF)"})
         prefilter_margin: float = field(default=2.0, metadata={
             "help": "hidden ids: only true landmarks within max range + this (m) are candidates"})
-        P0: np.ndarray | None = field(default=None, metadata={"help": "initial 3x3 pose covariance (default zero)"})
 
     def __init__(self, init_pose, V, W, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
                  iterations: int = 1, gate: float = CHI2_2DOF_99, prefilter_margin: float = 2.0, P0=None) -> None:
         super().__init__(init_pose, V, W)
         if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0 or gate <= 0 or iterations < 1:
             raise ValueError("alpha must be > 0, alpha^2 (3 + kappa) > 0, gate > 0 and iterations >= 1")
-        self.options = self.Options(alpha, beta, kappa, iterations, gate, prefilter_margin, P0)
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
         self.iterations = int(iterations)
         self.gate = float(gate)

@@ -109,8 +109,6 @@ class UkfSlam(Filter):
             "help": "nearest: drop a match with a rival less than this farther (squared Mahalanobis)"})
         prefilter_margin: float = field(default=2.0, metadata={
             "help": "nearest: only landmarks within max range + this (m) are candidates"})
-        P0: np.ndarray | None = field(default=None, metadata={
-            "help": "initial 3x3 pose covariance (default zero: the map frame is the initial pose)"})
 
     def __init__(self, init_pose, V, W, association: str = "known", alpha: float = 1.0, beta: float = 2.0,
                  kappa: float = 0.0, iterations: int = 1, gate: float = CHI2_2DOF_99,
@@ -124,8 +122,6 @@ class UkfSlam(Filter):
             raise ValueError("gate must be > 0, confirm >= 1, candidate_ttl >= 0")
         if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0 or iterations < 1:
             raise ValueError("alpha must be > 0, alpha^2 (3 + kappa) > 0 and iterations >= 1")
-        self.options = self.Options(association, alpha, beta, kappa, iterations, gate, new_gate, confirm,
-                                    candidate_ttl, ambiguity, prefilter_margin, P0)
         self.association = association
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
         self.iterations = int(iterations)
