@@ -125,6 +125,4 @@ def simulate_tour(seed: int = 0, steps: int = 1000, noise: str = "low",
         poses.append(r.pose)
         cmds.append(r.cmd)
         meas.append((r.ids.astype(np.int64), r.ranges, r.bearings))
-    n = cfg.noise
-    return Run(sim.landmarks, np.array(poses), np.array(cmds), meas,
-               (n.sigma_fwd, n.sigma_ang, n.sigma_range, n.sigma_bearing))
+    return Run(sim.landmarks, np.array(poses), np.array(cmds), meas, cfg.noise)

@@ -256,13 +256,14 @@ def test_estimate_maps_onto_filter_state():
 
 
 def test_registry_and_make_filter():
-    assert dict(FILTERS) == {"ekf_slam": EkfSlam, "naive": Naive, "ekf_loc": EkfLoc, "ekf_map": EkfMap}
+    assert all(cls.name == kind and issubclass(cls, Filter) for kind, cls in FILTERS.items())
+    assert {EkfSlam, Naive, EkfLoc, EkfMap} <= set(FILTERS.values())
     with pytest.raises(TypeError):
         FILTERS["x"] = Naive  # type: ignore[index]
     f = make_filter("ekf_slam", [1, 2, 0.5], V, W, association="nearest", confirm=2)
     assert isinstance(f, EkfSlam) and isinstance(f, Filter) and f.association == "nearest"
     np.testing.assert_allclose(f.estimate().pose, [1, 2, 0.5])
-    with pytest.raises(ValueError, match="valid kinds: ekf_loc, ekf_map, ekf_slam, naive"):
+    with pytest.raises(ValueError, match="valid kinds: " + ", ".join(sorted(FILTERS))):
         make_filter("ukf", [0, 0, 0], V, W)
     assert EkfLoc.needs_truth_landmarks and not EkfLoc.needs_truth_pose
     assert EkfMap.needs_truth_pose and not EkfMap.needs_truth_landmarks

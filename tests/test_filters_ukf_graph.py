@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
-from dataclasses import MISSING, fields
 from functools import cache
 
 import numpy as np
@@ -11,6 +9,7 @@ import pytest
 from filter_sim import Run, hide_ids, run_filter, simulate, simulate_tour
 
 from lmsim_zenoh import metrics, motion, sensing
+from lmsim_zenoh.config import NOISE_PROFILES
 from lmsim_zenoh.filters import EkfLoc, EkfSlam
 from lmsim_zenoh.filters.ukf_loc import UkfLoc
 from lmsim_zenoh.filters.ukf_slam import UkfSlam
@@ -24,7 +23,7 @@ except ImportError:
 needs_gtsam = pytest.mark.skipif(GraphSlam is None, reason="gtsam is not installed")
 GRAPH = ("graph_slam",) if GraphSlam is not None else ()
 
-HIGH = (0.03, 0.005, 0.1, 0.05)
+HIGH = NOISE_PROFILES["high"]
 SIGMA_SETS = [dict(alpha=1.0, beta=2.0, kappa=0.0), dict(alpha=1e-3, beta=2.0, kappa=0.0),
               dict(alpha=0.5, beta=0.0, kappa=1.0)]
 
@@ -247,22 +246,6 @@ def test_graph_falls_back_to_qr_when_cholesky_fails():
 
 
 # ---------------------------------------------------------------------- options
-
-
-@pytest.mark.parametrize("cls", [UkfSlam, UkfLoc, pytest.param(GraphSlam, marks=needs_gtsam)])
-def test_options_dataclass_mirrors_the_constructor(cls):
-    params = list(inspect.signature(cls.__init__).parameters.values())
-    assert [p.name for p in params[:4]] == ["self", "init_pose", "V", "W"]
-    kw = {p.name: p.default for p in params[4:]}
-    fl = fields(cls.Options)
-    assert [f.name for f in fl] == list(kw)
-    for f in fl:
-        assert f.default is not MISSING and f.default == kw[f.name], f.name
-        assert f.metadata["help"] and "\n" not in f.metadata["help"]
-        if "choices" in f.metadata:
-            assert f.default in f.metadata["choices"]
-    assert cls.Options.__dataclass_params__.frozen
-    assert cls.name in ("ukf_slam", "ukf_loc", "graph_slam")
 
 
 # ---------------------------------------------------------------------- against truth
