@@ -48,7 +48,8 @@ def run_node(nd: NodeDef, opts: Any, bc: BusConfig) -> int:
     logic = nd.make(opts)
     lock = threading.Lock()
     with Bus(bc, nd.name(opts) or nd.command, log) as bus:
-        pubs = {p.key: bus.publisher(p.key, latched=p.latched) for p in nd.outputs(opts)}
+        pubs = {p.key: bus.publisher(p.key, latched=p.latched, history=p.history, cache=p.cache)
+                for p in nd.outputs(opts)}
 
         def publish(outs: Iterable[Out] | None) -> None:
             for key, msg in outs or ():
@@ -68,7 +69,8 @@ def run_node(nd: NodeDef, opts: Any, bc: BusConfig) -> int:
             if p.key.startswith(P.NODES):
                 bus.watch_nodes(on_message)
             elif not p.observe:
-                bus.subscribe(p.key, on_message, latched=p.latched)
+                bus.subscribe(p.key, on_message, latched=p.latched, history=p.history,
+                              on_miss=lambda key, n: on_message(f"{P.MISSED}/{key}", n))
         bus.announce()
         stop = threading.Event()
         restore = _stop_on_signals(stop)

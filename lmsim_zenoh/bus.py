@@ -10,6 +10,13 @@ calls for latched keys live in :func:`_latched_publisher` and
 * Latched keys (``sim/truth/landmarks``, ``sim/truth/init``, ``sim/grid``) use an
   advanced publisher with a one-sample cache, and subscribers ask for history, so
   a node started later still gets the last value.
+* Keys with history (``sim/meas``, ``sim/truth/pose``: every step; ``filter/state/*``: the
+  newest) use an advanced publisher whose cache keeps the last N samples, with sample-miss
+  heartbeats; their subscribers ask for the history and recover what they missed. So a filter
+  that starts late or restarts replays every step from 1, and one that was cut off gets the
+  steps it missed once the link is back. The per-step keys are published with
+  ``CongestionControl.DROP``: a subscriber cut off from the network never stalls the
+  simulation, it recovers the dropped samples from the cache instead.
 * Every received payload is decoded by the key's codec; a malformed one is
   counted, logged (rate-limited, with the key and the reason) and dropped.
 """
@@ -37,6 +44,8 @@ from lmsim_zenoh import protocol
 from lmsim_zenoh.options import UsageError
 
 DEFAULT_PORT = 7447
+
+HEARTBEAT_S = 0.2  # sample-miss heartbeat of publishers with history
 DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 log = logging.getLogger("lmsim.bus")
 
@@ -265,11 +274,15 @@ class Bus:
         return key[len(ns) + 1:] if ns and key.startswith(ns + "/") else key
 
     # -- publishing
-    def publisher(self, rel: str, *, latched: bool = False, lossless: bool = True,
-                  express: bool = False) -> Publisher:
+    def publisher(self, rel: str, *, latched: bool = False, lossless: bool = True, express: bool = False,
+                  history: str = "", cache: int | None = None) -> Publisher:
+        """``history`` "full" or "last" (see the module docstring); ``cache`` overrides the samples kept."""
         key = self.key(rel)
         if latched:
             zpub = _latched_publisher(self.session, key)
+        elif history:
+            n = cache if cache is not None else (protocol.DEFAULT_HISTORY if history == "full" else 1)
+            zpub = _history_publisher(self.session, key, n, drop=history == "full")
         else:
             cc = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
             zpub = self.session.declare_publisher(key, congestion_control=cc, express=express)
@@ -277,7 +290,8 @@ class Bus:
         return Publisher(zpub, key)
 
     # -- subscribing
-    def subscribe(self, rel: str, handler: Handler, *, latched: bool = False) -> None:
+    def subscribe(self, rel: str, handler: Handler, *, latched: bool = False, history: str = "",
+                  on_miss: Callable[[str, int], None] | None = None) -> None:
         """Call ``handler(rel_key, message)`` for each valid payload on ``rel`` (may be a wildcard).
 
         The handler runs on a Zenoh thread, one per subscription and in arrival order: handlers of a
@@ -298,6 +312,10 @@ class Bus:
 
         if latched:
             sub = _latched_subscriber(self.session, key, on_sample)
+        elif history:
+            sub = _history_subscriber(self.session, key, on_sample, last_only=history == "last")
+            if on_miss is not None:
+                sub.sample_miss_listener(lambda miss: on_miss(rel, int(miss.nb)))
         else:
             sub = self.session.declare_subscriber(key, on_sample)
         self._decls.append(sub)
@@ -376,6 +394,25 @@ def _latched_subscriber(session: zenoh.Session, key: str, cb: Callable) -> Any:
 
     return zx.declare_advanced_subscriber(
         session, key, cb, history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1))
+
+
+def _history_publisher(session: zenoh.Session, key: str, cache: int, drop: bool) -> Any:
+    import zenoh.ext as zx
+
+    cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
+    return zx.declare_advanced_publisher(
+        session, key, cache=zx.CacheConfig(max_samples=max(1, cache)),
+        sample_miss_detection=zx.MissDetectionConfig(heartbeat=HEARTBEAT_S), publisher_detection=True,
+        congestion_control=cc)
+
+
+def _history_subscriber(session: zenoh.Session, key: str, cb: Callable, last_only: bool) -> Any:
+    import zenoh.ext as zx
+
+    hist = zx.HistoryConfig(detect_late_publishers=True, max_samples=1) if last_only else \
+        zx.HistoryConfig(detect_late_publishers=True)
+    return zx.declare_advanced_subscriber(session, key, cb, history=hist, recovery=zx.RecoveryConfig(heartbeat=True),
+                                          subscriber_detection=True)
 
 
 class Mailbox:

@@ -41,10 +41,16 @@ class Port:
 
     key: str
     observe: bool = False
+    cache: int | None = None  # outputs of a key with history: samples kept for late joiners (default 1 or
+    # DEFAULT_HISTORY, by the key's history kind)
 
     @property
     def latched(self) -> bool:
         return P.is_latched(self.key)
+
+    @property
+    def history(self) -> str:
+        return P.history_of(self.key)
 
 
 class Context(Protocol):

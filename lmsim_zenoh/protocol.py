@@ -29,6 +29,7 @@ VERSION = 1
 MAX_ITEMS = 100_000  # longest array any payload may carry (landmarks, detections, path points)
 MAX_GRID_CELLS = 4096 * 4096
 MAX_DT = 1e3  # seconds per step
+DEFAULT_HISTORY = 100_000  # samples of each per-step key a publisher keeps for late joiners and recovery
 
 # Relative keys of the protocol.
 CMD = "sim/cmd"
@@ -41,6 +42,8 @@ FILTER_STATE = "filter/state"  # + "/<name>"
 PLAN_GOAL = "plan/goal"
 PLAN_PATH = "plan/path"
 NODES = "lmsim/nodes"  # liveliness tokens: lmsim/nodes/<name>/<host>/<pid>
+MISSED = "lmsim/missed"  # not on the wire: the adapter reports samples of <key> that history could not recover
+# as a logic input "lmsim/missed/<key>" whose message is their number
 
 
 class DecodeError(ValueError):
@@ -174,6 +177,22 @@ def _same_len(**arrays: np.ndarray) -> None:
         raise DecodeError("length mismatch: " + ", ".join(f"{k}={n}" for k, n in lens.items()))
 
 
+def _run(d: dict) -> str | None:
+    """The optional run id: the simulator's random id of one run, stamped on its per-step payloads."""
+    r = d.get("run")
+    if r is None:
+        return None
+    if not isinstance(r, str) or not 1 <= len(r) <= 32 or any(c not in "0123456789abcdef" for c in r):
+        raise DecodeError("'run' must be 1-32 lowercase hex digits")
+    return r
+
+
+def _with_run(d: dict, run: str | None) -> dict:
+    if run is not None:
+        d["run"] = run
+    return d
+
+
 def _pack(d: dict) -> bytes:
     return msgpack.packb(d, use_bin_type=True)
 
@@ -186,26 +205,35 @@ def _fl(a) -> list:
 
 @dataclass(frozen=True)
 class Cmd:
-    """``sim/cmd``: commanded motion for one step (metres, radians)."""
+    """``sim/cmd``: commanded motion for one step (metres, radians).
+
+    ``step`` (optional): the step this command makes (the sim executes step k+1 only, holds a few
+    early ones and drops stale ones); ``run`` (optional): the run it is meant for (the sim drops
+    commands for another run).
+    """
 
     fwd: float
     ang: float
     step: int | None = None
+    run: str | None = None
 
     def to_wire(self) -> dict:
         d = {"v": VERSION, "fwd": float(self.fwd), "ang": float(self.ang)}
         if self.step is not None:
             d["step"] = int(self.step)
-        return d
+        return _with_run(d, self.run)
 
     @classmethod
     def from_wire(cls, d: dict) -> Cmd:
-        return cls(_num(d, "fwd"), _num(d, "ang"), _int(d, "step", default=None))
+        return cls(_num(d, "fwd"), _num(d, "ang"), _int(d, "step", default=None), _run(d))
 
 
 @dataclass(frozen=True)
 class Meas:
-    """``sim/meas``: executed (clipped, noise-free) command and detections at one step."""
+    """``sim/meas``: executed (clipped, noise-free) command and detections at one step.
+
+    ``run`` (optional): the id of the simulator's run (see :class:`TruthInit`).
+    """
 
     step: int
     t: float
@@ -213,11 +241,12 @@ class Meas:
     ids: np.ndarray
     ranges: np.ndarray
     bearings: np.ndarray
+    run: str | None = None
 
     def to_wire(self) -> dict:
-        return {"v": VERSION, "step": int(self.step), "t": float(self.t), "cmd": _fl(self.cmd),
-                "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "ranges": _fl(self.ranges),
-                "bearings": _fl(self.bearings)}
+        return _with_run({"v": VERSION, "step": int(self.step), "t": float(self.t), "cmd": _fl(self.cmd),
+                          "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "ranges": _fl(self.ranges),
+                          "bearings": _fl(self.bearings)}, self.run)
 
     @classmethod
     def from_wire(cls, d: dict) -> Meas:
@@ -228,7 +257,7 @@ class Meas:
         _same_len(ids=ids, ranges=ranges, bearings=bearings)
         if ranges.size and ranges.min() < 0:
             raise DecodeError("'ranges' must be >= 0")
-        return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])), ids, ranges, bearings)
+        return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])), ids, ranges, bearings, _run(d))
 
 
 @dataclass(frozen=True)
@@ -236,22 +265,25 @@ class TruthPose:
     """``sim/truth/pose``: the true pose after a step.
 
     ``collisions`` (optional): steps so far whose true pose lay in an occupied cell.
+    ``run`` (optional): the id of the simulator's run.
     """
 
     step: int
     t: float
     pose: np.ndarray
     collisions: int | None = None
+    run: str | None = None
 
     def to_wire(self) -> dict:
         d = {"v": VERSION, "step": int(self.step), "t": float(self.t), "pose": _fl(self.pose)}
         if self.collisions is not None:
             d["collisions"] = int(self.collisions)
-        return d
+        return _with_run(d, self.run)
 
     @classmethod
     def from_wire(cls, d: dict) -> TruthPose:
-        return cls(_int(d, "step"), _num(d, "t"), _pose(_req(d, "pose")), _int(d, "collisions", default=None))
+        return cls(_int(d, "step"), _num(d, "t"), _pose(_req(d, "pose"), bounded=True),
+                   _int(d, "collisions", default=None), _run(d))
 
 
 @dataclass(frozen=True)
@@ -283,6 +315,8 @@ class TruthInit:
     :class:`~lmsim_zenoh.sensing.SensorLimits`); on the wire each is a map of its fields. They are
     optional so that a filter can default to the simulator's models when they are there. Every
     value is range-checked like a scenario file (positive dt and sigmas, finite bounded pose).
+    ``run`` (optional): a random id of this run, stamped on every per-step payload of the sim, so
+    that filters and the planner follow one run and drop payloads of another.
     """
 
     pose: np.ndarray
@@ -292,6 +326,7 @@ class TruthInit:
     sensor: SensorLimits | None = None
     hide_ids: bool = False
     bound: float | None = None
+    run: str | None = None
 
     _GROUPS: ClassVar[dict[str, type]] = {"noise": NoiseProfile, "constraints": Constraints, "sensor": SensorLimits}
 
@@ -304,7 +339,7 @@ class TruthInit:
                 d[g] = {f.name: float(getattr(val, f.name)) for f in fields(val)}
         if self.bound is not None:
             d["bound"] = float(self.bound)
-        return d
+        return _with_run(d, self.run)
 
     @classmethod
     def from_wire(cls, d: dict) -> TruthInit:
@@ -332,7 +367,7 @@ class TruthInit:
         if bound is not None and not 0 < bound <= MAX_COORD:
             raise DecodeError(f"'bound' must be in (0, {MAX_COORD:g}], got {bound}")
         return cls(_pose(_req(d, "pose"), bounded=True), dt, groups["noise"], groups["constraints"],
-                   groups["sensor"], hide, bound)
+                   groups["sensor"], hide, bound, _run(d))
 
 
 @dataclass(frozen=True)
@@ -343,6 +378,9 @@ class FilterState:
     ``id_source`` (optional, default "truth") says whether ``ids`` are the
     simulator's landmark ids or ids the filter assigned itself ("filter", when
     it associates hidden-id detections on its own).
+    ``lost`` (optional, default false): the filter missed steps it could not recover (the history
+    did not cover them), so this estimate is not the filter's answer to the whole run; from the
+    first lost step on every state says so. ``run`` (optional): the run the filter follows.
     """
 
     step: int
@@ -354,6 +392,8 @@ class FilterState:
     landmarks: np.ndarray  # n x 2
     landmark_cov: np.ndarray  # n x 2 x 2
     id_source: str = "truth"
+    lost: bool = False
+    run: str | None = None
 
     def to_wire(self) -> dict:
         d = {"v": VERSION, "step": int(self.step), "t": float(self.t), "filter": self.filter,
@@ -363,7 +403,9 @@ class FilterState:
              "landmark_cov": _fl(np.asarray(self.landmark_cov).reshape(-1, 4))}
         if self.id_source != "truth":
             d["id_source"] = self.id_source
-        return d
+        if self.lost:
+            d["lost"] = True
+        return _with_run(d, self.run)
 
     @classmethod
     def from_wire(cls, d: dict) -> FilterState:
@@ -374,9 +416,12 @@ class FilterState:
         src = d.get("id_source", "truth")
         if src not in ("truth", "filter"):
             raise DecodeError("'id_source' must be 'truth' or 'filter'")
+        lost = d.get("lost", False)
+        if not isinstance(lost, bool):
+            raise DecodeError("'lost' must be a boolean")
         return cls(_int(d, "step"), _num(d, "t"), _str(d, "filter"), _pose(_req(d, "pose")),
                    _floats(_req(d, "pose_cov"), "pose_cov", 9).reshape(3, 3), ids, lms,
-                   lcov.reshape(-1, 2, 2), src)
+                   lcov.reshape(-1, 2, 2), src, lost, _run(d))
 
 
 @dataclass(frozen=True)
@@ -500,11 +545,17 @@ class Codec:
 
 @dataclass(frozen=True)
 class KeySpec:
-    """One key of the protocol: its message class, whether it is latched, its schema file."""
+    """One key of the protocol: its message class, whether it is latched, its history, its schema file.
+
+    ``history``: "" none; "full" the publisher caches every sample (up to its history size) and
+    subscribers fetch what they missed (late joiners, restarts, partitions); "last" only the newest
+    sample is cached (a restarted follower resumes from it).
+    """
 
     key: str
     cls: type
     latched: bool = False
+    history: str = ""
 
     @property
     def schema(self) -> str:
@@ -514,9 +565,9 @@ class KeySpec:
 
 # The protocol's keys, in one place: codecs, latched-ness and schema files all come from here.
 KEYS: MappingProxyType[str, KeySpec] = MappingProxyType({k.key: k for k in (
-    KeySpec(CMD, Cmd), KeySpec(MEAS, Meas), KeySpec(TRUTH_POSE, TruthPose),
+    KeySpec(CMD, Cmd), KeySpec(MEAS, Meas, history="full"), KeySpec(TRUTH_POSE, TruthPose, history="full"),
     KeySpec(TRUTH_LANDMARKS, TruthLandmarks, latched=True), KeySpec(TRUTH_INIT, TruthInit, latched=True),
-    KeySpec(GRID, Grid, latched=True), KeySpec(FILTER_STATE, FilterState), KeySpec(PLAN_GOAL, PlanGoal),
+    KeySpec(GRID, Grid, latched=True), KeySpec(FILTER_STATE, FilterState, history="last"), KeySpec(PLAN_GOAL, PlanGoal),
     KeySpec(PLAN_PATH, PlanPath))})
 CODECS: MappingProxyType[str, Codec] = MappingProxyType({k: Codec(k, spec.cls) for k, spec in KEYS.items()})
 LATCHED: tuple[str, ...] = tuple(k for k, spec in KEYS.items() if spec.latched)
@@ -534,6 +585,13 @@ def key_spec(rel_key: str) -> KeySpec:
 
 def is_latched(rel_key: str) -> bool:
     return rel_key in KEYS and KEYS[rel_key].latched
+
+
+def history_of(rel_key: str) -> str:
+    """The history kind of a relative key or key pattern ("" for wildcards over several keys)."""
+    if rel_key.startswith(FILTER_STATE + "/"):
+        return KEYS[FILTER_STATE].history
+    return KEYS[rel_key].history if rel_key in KEYS else ""
 
 
 def codec_for(rel_key: str) -> Codec:

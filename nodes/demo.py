@@ -124,7 +124,7 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
     with Bus(router_cfg, "demo", log) as bus:
         bus.watch_nodes(alive.on_node)
         for port_ in Recorder.INPUTS:
-            bus.subscribe(port_.key, rec.on_message, latched=port_.latched)
+            bus.subscribe(port_.key, rec.on_message, latched=port_.latched, history=port_.history)
         bus.announce()
         log.info("%s: %s; %d nodes, router on %s%s%s", launch.path.name, launch.description or "no description",
                  len(specs), endpoint, f", {steps} steps" if steps else "",

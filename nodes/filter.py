@@ -15,7 +15,7 @@ import argparse
 import dataclasses
 import functools
 import typing
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -26,9 +26,12 @@ from lmsim_zenoh.config import NOISE_PROFILES, NoiseProfile
 from lmsim_zenoh.filters import FILTERS, make_filter, noise_covariances
 from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
 from lmsim_zenoh.options import OptionError, opt
+from lmsim_zenoh.plausibility import meas_problem, pose_problem
 
 REORDER_WINDOW = 64  # measurements held while waiting for a missing step
 REORDER_WAIT_S = 1.0
+MAX_AHEAD = 1024  # a measurement further ahead of the next step than this is held aside (forged or a jump)
+JUMP_MIN = 16  # consecutive far-ahead steps that make a jump (the history did not cover what was missed)
 DEFAULT_KIND = "ekf_slam"
 SIGMAS = tuple(f.name for f in dataclasses.fields(NoiseProfile))
 
@@ -141,56 +144,111 @@ def options_for(given: list[str] | dict[str, Any]) -> type:
 
 
 class FilterRunner:
-    """Holds the filters and the ordering logic; the node feeds it decoded messages."""
+    """Holds the filters and the ordering logic; the node feeds it decoded messages.
+
+    It follows one run (the ``run`` of the ``sim/truth/init`` it started from) and takes a
+    measurement only when it is plausible (:mod:`lmsim_zenoh.plausibility`) and within
+    ``MAX_AHEAD`` steps of the next one; every dropped message is counted by reason. Steps are
+    processed strictly in order. A gap that does not fill within ``REORDER_WAIT_S`` means steps
+    that neither the live stream nor the history delivered: the filter skips them and is *lost*
+    from then on (every state says so), instead of publishing a confident estimate.
+    """
 
     def __init__(self, o: FilterOptions, init: P.TruthInit) -> None:
         V, W = noise_covariances(o.noise_model(init))
+        self.init = init
+        self.run = init.run
         self.filters = [(name, make_filter(kind, init.pose, V, W, **o.kind_options(kind, init)))
                         for kind, name in o.specs()]
         self.next_step = 1
         self.pending: dict[int, P.Meas] = {}
+        self.ahead: dict[int, P.Meas] = {}  # beyond MAX_AHEAD: kept aside, taken only as a sustained jump
         self.truth_poses: dict[int, np.ndarray] = {}
         self.truth_landmarks: P.TruthLandmarks | None = None
+        self.map_ids: frozenset[int] | None = None
         self.need_pose = any(f.needs_truth_pose for _, f in self.filters)
         self.need_map = any(f.needs_truth_landmarks for _, f in self.filters)
         self.gap_since: float | None = None
         self.gaps = 0
+        self.missed = 0  # steps skipped over
+        self.lost_at: int | None = None  # first step processed after steps were lost
+        self.dropped: Counter[str] = Counter()
+
+    @property
+    def lost(self) -> bool:
+        return self.lost_at is not None
 
     def states(self, step: int, t: float) -> list[tuple[str, P.FilterState]]:
-        return [(name, f.estimate().to_filter_state(step, t, name)) for name, f in self.filters]
+        return [(name, f.estimate().to_filter_state(step, t, name, self.lost, self.run)) for name, f in self.filters]
 
     def set_landmarks(self, msg: P.TruthLandmarks) -> None:
         self.truth_landmarks = msg
+        self.map_ids = frozenset(int(i) for i in msg.ids)
         for _, f in self.filters:
             if f.needs_truth_landmarks:
                 f.set_true_landmarks(msg.ids, msg.xy)
 
-    def add_meas(self, m: P.Meas) -> str | None:
-        """Queue a measurement; returns a warning for a stale one."""
+    def _other_run(self, run: str | None) -> bool:
+        return run is not None and self.run is not None and run != self.run
+
+    def add_meas(self, m: P.Meas) -> tuple[str, str] | None:
+        """Queue a measurement; for a dropped one, (reason, message)."""
+        if self._other_run(m.run):
+            return "other-run", f"dropped sim/meas of run {m.run}: following run {self.run}"
         if m.step < self.next_step or m.step in self.pending:
-            return f"dropped sim/meas for step {m.step}: already processed (next is {self.next_step})"
+            return "duplicate", f"dropped sim/meas for step {m.step}: already processed (next is {self.next_step})"
+        why = meas_problem(m, self.init, self.map_ids)
+        if why is not None:
+            return "implausible", f"dropped sim/meas for step {m.step}: {why}"
+        if m.step >= self.next_step + MAX_AHEAD:
+            if len(self.ahead) < REORDER_WINDOW:
+                self.ahead[m.step] = m
+            return "far-ahead", f"held sim/meas for step {m.step} aside: next is {self.next_step}"
         self.pending[m.step] = m
         return None
 
-    def add_truth_pose(self, m: P.TruthPose) -> None:
-        if m.step >= self.next_step:
+    def add_truth_pose(self, m: P.TruthPose) -> tuple[str, str] | None:
+        if self._other_run(m.run):
+            return "other-run", f"dropped sim/truth/pose of run {m.run}: following run {self.run}"
+        why = pose_problem(m, self.init)
+        if why is not None:
+            return "implausible", f"dropped sim/truth/pose for step {m.step}: {why}"
+        if self.next_step <= m.step < self.next_step + MAX_AHEAD:
             self.truth_poses[m.step] = m.pose
+        return None
+
+    def _jump(self) -> bool:
+        """A sustained run of consecutive steps beyond the window (the history did not cover a gap)."""
+        if self.pending or len(self.ahead) < JUMP_MIN:
+            return False
+        steps = sorted(self.ahead)
+        if steps[-1] - steps[0] + 1 != len(steps):
+            self.ahead.clear()  # scattered far-ahead steps: not a stream, drop them
+            return False
+        self.pending, self.ahead = self.ahead, {}
+        return True
 
     def ready(self, now: float, log_gap) -> list[P.Meas]:
         """The measurements that can be processed now, in step order."""
         out = []
-        while self.pending:
+        while self.pending or self.ahead:
             m = self.pending.get(self.next_step)
             if m is None:
-                first = min(self.pending)
                 if self.gap_since is None:
                     self.gap_since = now
-                if len(self.pending) < REORDER_WINDOW and now - self.gap_since < REORDER_WAIT_S:
+                if now - self.gap_since < REORDER_WAIT_S and len(self.pending) < REORDER_WINDOW:
                     break
+                if not self.pending and not self._jump():
+                    break
+                first = min(self.pending)
                 log_gap(f"step gap: expected step {self.next_step}, next received is {first} "
-                        f"({first - self.next_step} step(s) missing); continuing from {first}")
+                        f"({first - self.next_step} step(s) missing, not in the history either); continuing "
+                        f"from {first}, the estimate is marked lost")
                 self.gaps += 1
+                self.missed += first - self.next_step
                 self.next_step = first
+                if self.lost_at is None:
+                    self.lost_at = first
                 continue
             if self.need_pose and m.step not in self.truth_poses:
                 break  # mapping filters wait for the true pose of this step
@@ -199,6 +257,8 @@ class FilterRunner:
             self.gap_since = None
             out.append(self.pending.pop(self.next_step))
             self.next_step += 1
+        if out and self.ahead:
+            self.ahead.clear()  # the stream goes on within the window: what was held aside was no jump
         return out
 
     def process(self, m: P.Meas) -> None:
@@ -229,7 +289,16 @@ class FilterLogic(LogicBase):
 
     def handle(self, key: str, msg: Any, now: float) -> list[Out]:
         if key == P.TRUTH_INIT:
-            return self._start(msg, now) if self.runner is None else []
+            if self.runner is None:
+                return self._start(msg, now)
+            if msg.run != self.runner.run:
+                self.ctx.warn("other-run", f"ignoring sim/truth/init of run {msg.run}: this filter follows run "
+                              f"{self.runner.run} (restart it to follow the new run)")
+            return []
+        if key.startswith(P.MISSED + "/"):
+            self.ctx.warn("missed", f"{msg} sample(s) of {key[len(P.MISSED) + 1:]} could not be recovered "
+                          "from the history")
+            return []
         if self.runner is None:
             self.early.append((key, msg))
             return []
@@ -241,9 +310,13 @@ class FilterLogic(LogicBase):
         return self._drain(now) if self.runner is not None else []
 
     def status(self) -> str:
-        if self.runner is None:
+        r = self.runner
+        if r is None:
             return "waiting for sim/truth/init"
-        return f"processed {self.processed} steps (next {self.runner.next_step}), {self.runner.gaps} gap(s)"
+        dropped = ", ".join(f"{k} {n}" for k, n in sorted(r.dropped.items()))
+        return (f"processed {self.processed} steps (next {r.next_step}), {r.gaps} gap(s)"
+                + (f", {r.missed} step(s) missed, LOST since step {r.lost_at}" if r.lost else "")
+                + (f", dropped: {dropped}" if dropped else ""))
 
     def _start(self, init: P.TruthInit, now: float) -> list[Out]:
         self.runner = FilterRunner(self.o, init)
@@ -255,14 +328,19 @@ class FilterLogic(LogicBase):
         return out + self._drain(now)
 
     def _feed(self, key: str, msg: Any) -> None:
+        r = self.runner
+        dropped = None
         if key == P.MEAS:
-            warn = self.runner.add_meas(msg)
-            if warn:
-                self.ctx.warn("stale", warn)
+            dropped = r.add_meas(msg)
         elif key == P.TRUTH_LANDMARKS:
-            self.runner.set_landmarks(msg)
+            r.set_landmarks(msg)
         elif key == P.TRUTH_POSE:
-            self.runner.add_truth_pose(msg)
+            dropped = r.add_truth_pose(msg)
+        if dropped is not None:
+            why, text = dropped
+            r.dropped[why] += 1
+            if why != "duplicate":  # duplicates are normal after a sim restart or a history replay
+                self.ctx.warn(why, text)
 
     def _publish(self, step: int, t: float) -> list[Out]:
         return [(f"{P.FILTER_STATE}/{name}", st) for name, st in self.runner.states(step, t)]

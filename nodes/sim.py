@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import secrets
 import time
+from collections import Counter
 from dataclasses import dataclass, replace
 
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.config import NOISE_PROFILES, ConfigError, SimConfig, load_sim_config
+from lmsim_zenoh.journal import Journal, config_digest
 from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
 from lmsim_zenoh.options import opt
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
@@ -24,6 +27,14 @@ class SimOptions:
     landmarks: str | None = opt(None, "landmark file (id,x,y) instead of the scenario's world", metavar="CSV")
     map: str | None = opt(None, "occupancy map image (PNG/JPG) published on sim/grid (overrides the scenario's "
                           "occ_map)", metavar="IMAGE")
+    journal: str | None = opt(None, "record the executed commands in FILE; a sim started on an existing journal "
+                              "replays it and continues the same run (what `lmsim demo` does on a restart)",
+                              metavar="FILE", run="journal")
+    history: int = opt(P.DEFAULT_HISTORY, "steps of sim/meas and sim/truth/pose kept for late or restarted filters")
+
+    def check(self) -> None:
+        if self.history < 1:
+            raise ValueError("--history must be >= 1")
 
 
 def sim_config(o: SimOptions) -> SimConfig:
@@ -47,8 +58,18 @@ def load_grid(cfg: SimConfig) -> OccupancyGrid | None:
         raise ConfigError(f"occupancy map {w.occ_map}: {e}") from None
 
 
+CMD_WINDOW = 64  # commands held while an earlier step's command is still on its way
+
+
 class SimLogic(LogicBase):
-    """Owns the :class:`~lmsim_zenoh.simulator.Simulator`: one step per command, in order."""
+    """Owns the :class:`~lmsim_zenoh.simulator.Simulator`: one step per command, in order.
+
+    A command with a step number is executed only as the next step: up to ``CMD_WINDOW`` early ones
+    wait, stale ones (already executed: a command source re-sending after a fault) are dropped
+    quietly, commands for another run or far ahead are dropped with a warning. With a journal, a
+    sim that restarts replays the executed commands (publishing their steps again, so its history
+    covers the whole run) and continues where the run was.
+    """
 
     def __init__(self, o: SimOptions) -> None:
         cfg = sim_config(o)
@@ -58,6 +79,12 @@ class SimLogic(LogicBase):
         except (OSError, UnicodeDecodeError, ValueError) as e:  # a bad landmark file or an impossible world
             raise ConfigError(f"world: {e}") from None
         self.cfg = cfg
+        self.run = secrets.token_hex(8)
+        self.journal = Journal(o.journal, config_digest(cfg), self.run) if o.journal else None
+        if self.journal is not None:
+            self.run = self.journal.run
+        self.held: dict[int, P.Cmd] = {}
+        self.dropped: Counter[str] = Counter()
         self._rate = (time.monotonic(), 0)
 
     def start(self, ctx, now: float) -> list[Out]:
@@ -67,34 +94,69 @@ class SimLogic(LogicBase):
                      len(sim.landmarks), cfg.world.kind, cfg.seed, n.sigma_fwd, n.sigma_ang, n.sigma_range,
                      n.sigma_bearing, f", grid {self.grid.rows}x{self.grid.cols}" if self.grid else "")
         init = P.TruthInit(sim.pose.copy(), cfg.dt, noise=n, constraints=cfg.constraints, sensor=cfg.sensor,
-                           hide_ids=cfg.hide_ids, bound=cfg.world.bound)
+                           hide_ids=cfg.hide_ids, bound=cfg.world.bound, run=self.run)
         out: list[Out] = [(P.TRUTH_INIT, init), (P.TRUTH_LANDMARKS, P.TruthLandmarks(sim.landmarks.ids,
                                                                                       sim.landmarks.xy))]
         if self.grid is not None:
             out.append((P.GRID, self.grid.to_msg()))
+        if self.journal is not None and len(self.journal):
+            ctx.log.info("resuming run %s from %s: replaying %d steps", self.run, self.journal.path,
+                         len(self.journal))
+            for fwd, ang in self.journal.commands:
+                out += self._step(fwd, ang, record=False)
         return out
 
     def handle(self, key: str, cmd: P.Cmd, now: float) -> list[Out]:
-        sim = self.sim
-        if cmd.step is not None and cmd.step <= sim.step_count:
-            self.ctx.warn("stale-cmd", f"dropped sim/cmd for step {cmd.step}: already at step {sim.step_count}")
+        count = self.sim.step_count
+        if cmd.run is not None and cmd.run != self.run:
+            return self._drop("other-run", f"dropped sim/cmd for run {cmd.run}: this is run {self.run}")
+        if cmd.step is None:
+            return self._step(cmd.fwd, cmd.ang)
+        if cmd.step <= count:
+            self.dropped["stale"] += 1  # a re-sent command already executed: normal after a fault
             return []
-        r = sim.step(cmd.fwd, cmd.ang)
-        if r.collided:
+        if cmd.step > count + CMD_WINDOW:
+            return self._drop("far-ahead", f"dropped sim/cmd for step {cmd.step}: at step {count} (window "
+                              f"{CMD_WINDOW})")
+        self.held[cmd.step] = cmd
+        out: list[Out] = []
+        while (nxt := self.held.pop(self.sim.step_count + 1, None)) is not None:
+            out += self._step(nxt.fwd, nxt.ang)
+        return out
+
+    def _drop(self, why: str, msg: str) -> list[Out]:
+        self.dropped[why] += 1
+        self.ctx.warn(why, msg)
+        return []
+
+    def _step(self, fwd: float, ang: float, record: bool = True) -> list[Out]:
+        sim = self.sim
+        r = sim.step(fwd, ang)
+        if record and self.journal is not None:
+            self.journal.append(*r.cmd)  # before publishing: a step seen by anyone is in the journal
+        if r.collided and record:
             self.ctx.warn("collision", f"step {r.step}: true pose {r.pose[:2].round(2).tolist()} in an occupied cell")
         # The measurement first: the filters wait for it (a mapping filter pairs the pose by step).
-        return [(P.MEAS, P.Meas(r.step, r.t, r.cmd, r.ids, r.ranges, r.bearings)),
-                (P.TRUTH_POSE, P.TruthPose(r.step, r.t, r.pose, sim.collisions if self.grid is not None else None))]
+        return [(P.MEAS, P.Meas(r.step, r.t, r.cmd, r.ids, r.ranges, r.bearings, self.run)),
+                (P.TRUTH_POSE, P.TruthPose(r.step, r.t, r.pose, sim.collisions if self.grid is not None else None,
+                                           self.run))]
+
+    def close(self) -> None:
+        if self.journal is not None:
+            self.journal.close()
 
     def status(self) -> str:
         now, steps = time.monotonic(), self.sim.step_count
         t0, s0 = self._rate
         self._rate = (now, steps)
-        return f"step {steps} ({(steps - s0) / max(now - t0, 1e-9):.0f} steps/s), collisions {self.sim.collisions}"
+        dropped = ", ".join(f"{k} {n}" for k, n in sorted(self.dropped.items()))
+        return (f"step {steps} ({(steps - s0) / max(now - t0, 1e-9):.0f} steps/s), collisions {self.sim.collisions}"
+                + (f", commands dropped: {dropped}" if dropped else ""))
 
 
 NODE = NodeDef(
     command="sim", summary="run the simulator", options=SimOptions,
     inputs=lambda o: (Port(P.CMD),),
-    outputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.GRID), Port(P.MEAS), Port(P.TRUTH_POSE)),
+    outputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.GRID), Port(P.MEAS, cache=o.history),
+                       Port(P.TRUTH_POSE, cache=o.history)),
     make=SimLogic)

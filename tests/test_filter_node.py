@@ -1,4 +1,5 @@
-"""The filter node's step ordering: in order, early steps held briefly, gaps logged, never mis-paired."""
+"""The filter node's step ordering and its defences: in order, early steps held briefly, gaps marked
+lost, never mis-paired; forged or implausible measurements dropped by reason, the state untouched."""
 
 from __future__ import annotations
 
@@ -6,35 +7,92 @@ import numpy as np
 import pytest
 
 from lmsim_zenoh import protocol as P
-from nodes.filter import REORDER_WAIT_S, FilterOptions, FilterRunner
+from lmsim_zenoh.config import NOISE_PROFILES
+from lmsim_zenoh.motion import Constraints
+from lmsim_zenoh.plausibility import MAX_DETECTIONS
+from lmsim_zenoh.sensing import SensorLimits
+from nodes.filter import JUMP_MIN, MAX_AHEAD, REORDER_WAIT_S, FilterOptions, FilterRunner
+
+RUN = "abc123"
+INIT = P.TruthInit(np.zeros(3), 0.05, NOISE_PROFILES["low"], Constraints(), SensorLimits(), False, 10.0, RUN)
 
 
-def _args() -> FilterOptions:
-    return FilterOptions(type="naive")
+def _runner(kind: str = "naive") -> FilterRunner:
+    r = FilterRunner(FilterOptions(type=kind), INIT)
+    r.set_landmarks(P.TruthLandmarks(np.arange(5), np.array([[1.0, 0.0], [2, 0], [0, 2], [5, 5], [-1, -1]])))
+    return r
 
 
-def _meas(step: int, fwd: float = 0.1) -> P.Meas:
-    return P.Meas(step, step * 0.05, (fwd, 0.0), np.zeros(0, int), np.zeros(0), np.zeros(0))
+def _meas(step: int, fwd: float = 0.1, ids=(), ranges=(), bearings=(), run: str | None = RUN) -> P.Meas:
+    return P.Meas(step, step * 0.05, (fwd, 0.0), np.array(ids, dtype=np.int64), np.array(ranges, dtype=float),
+                  np.array(bearings, dtype=float), run)
 
 
-def test_steps_in_order_gap_logged_stale_dropped():
-    r = FilterRunner(_args(), P.TruthInit(np.zeros(3), 0.05))
+def test_steps_in_order_gap_marked_lost_duplicate_dropped():
+    r = _runner()
     gaps: list[str] = []
     for k in (2, 1, 4, 5):  # 2 arrives before 1; 3 never arrives
         assert r.add_meas(_meas(k)) is None
     assert [m.step for m in r.ready(0.0, gaps.append)] == [1, 2]
     assert r.ready(REORDER_WAIT_S / 2, gaps.append) == []  # 4 and 5 wait for 3
+    assert not r.lost
     assert [m.step for m in r.ready(REORDER_WAIT_S * 2, gaps.append)] == [4, 5]
     assert r.gaps == 1 and len(gaps) == 1 and "expected step 3" in gaps[0] and "1 step(s) missing" in gaps[0]
-    assert "already processed" in r.add_meas(_meas(4))  # a duplicate is dropped with a reason
+    assert r.lost and r.lost_at == 4 and r.missed == 1
+    (_, st), = r.states(5, 0.25)
+    assert st.lost and st.run == RUN and P.decode("filter/state/naive", P.encode(st)).lost
+    why, text = r.add_meas(_meas(4))  # a duplicate is dropped with a reason
+    assert why == "duplicate" and "already processed" in text
     assert r.next_step == 6
 
 
 def test_each_step_is_predicted_with_its_own_command():
-    r = FilterRunner(_args(), P.TruthInit(np.zeros(3), 0.05))
+    r = _runner()
     for k, fwd in ((1, 0.1), (2, 0.05), (3, 0.02)):
         r.add_meas(_meas(k, fwd))
     for m in r.ready(0.0, lambda s: None):
         r.process(m)
     (_, st), = r.states(3, 0.15)
-    assert st.pose[0] == pytest.approx(0.17, abs=1e-12)
+    assert st.pose[0] == pytest.approx(0.17, abs=1e-12) and not st.lost
+
+
+@pytest.mark.parametrize("meas,why", [
+    (_meas(1, run="ffff"), "other-run"),
+    (_meas(10**15), "far-ahead"),
+    (_meas(2**63 - 1), "far-ahead"),
+    (_meas(1, ids=[3], ranges=[1e9], bearings=[100.0 % 3]), "implausible"),
+    (_meas(1, ids=[0], ranges=[1.0], bearings=[3.0]), "implausible"),  # behind the vehicle: outside the FOV
+    (_meas(1, ids=[99], ranges=[1.0], bearings=[0.0]), "implausible"),  # not in the map
+    (_meas(1, ids=[0, 0], ranges=[1.0, 1.0], bearings=[0.0, 0.0]), "implausible"),  # an id twice
+    (_meas(1, ids=[-1], ranges=[1.0], bearings=[0.0]), "implausible"),  # hidden although shown
+    (_meas(1, ids=list(range(MAX_DETECTIONS + 1)), ranges=[1.0] * (MAX_DETECTIONS + 1),
+           bearings=[0.0] * (MAX_DETECTIONS + 1)), "implausible"),
+    (_meas(1, fwd=5.0), "implausible"),  # executed command beyond d_max
+    (P.Meas(1, 99.0, (0.1, 0.0), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), RUN), "implausible"),  # t
+])
+def test_forged_measurements_are_dropped_and_the_genuine_one_still_taken(meas, why):
+    r = _runner("ekf_slam")
+    got = r.add_meas(meas)
+    assert got is not None and got[0] == why, got
+    assert r.add_meas(_meas(1, ids=[0], ranges=[1.0], bearings=[0.0])) is None  # the real step 1
+    assert [m.step for m in r.ready(0.0, lambda s: None)] == [1]
+    assert not r.lost and not r.ahead.get(10**15)
+
+
+def test_a_sustained_jump_beyond_the_window_is_taken_and_marked_lost():
+    r = _runner()
+    first = 5 + MAX_AHEAD
+    for k in range(first, first + JUMP_MIN):  # e.g. a filter restarted past the end of the history
+        assert r.add_meas(_meas(k))[0] == "far-ahead"
+    assert r.ready(0.0, lambda s: None) == []
+    got = r.ready(2 * REORDER_WAIT_S, lambda s: None)
+    assert [m.step for m in got] == list(range(first, first + JUMP_MIN))
+    assert r.lost and r.missed == first - 1
+
+
+def test_one_forged_far_ahead_step_never_moves_the_filter():
+    r = _runner()
+    r.add_meas(_meas(10**15))
+    for t in (0.0, 5.0, 50.0):
+        assert r.ready(t, lambda s: None) == []
+    assert r.next_step == 1 and not r.lost

@@ -39,9 +39,10 @@ class Estimate:
     landmark_cov: np.ndarray  # (n, 2, 2)
     id_source: str = "truth"  # "filter" when the ids are the filter's own (unknown data association)
 
-    def to_filter_state(self, step: int, t: float, filter_name: str) -> FilterState:
+    def to_filter_state(self, step: int, t: float, filter_name: str, lost: bool = False,
+                        run: str | None = None) -> FilterState:
         return FilterState(step, t, filter_name, self.pose, self.pose_cov, self.ids, self.landmarks,
-                           self.landmark_cov, self.id_source)
+                           self.landmark_cov, self.id_source, lost, run)
 
 
 def noise_covariances(noise: NoiseProfile) -> tuple[np.ndarray, np.ndarray]:
