@@ -17,6 +17,7 @@ calls for latched keys live in :func:`_latched_publisher` and
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import logging
 import os
@@ -96,7 +97,9 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
         text = Path(bc.zenoh_config).read_text()
     else:
         conf, text = zenoh.Config(), ""
-    mode = bc.mode or ("" if '"mode"' in text or re.search(r"\bmode\s*:", text) else "peer")
+    # peer, or client when the way out is another machine (see default_mode).
+    mode = bc.mode or ("" if '"mode"' in text or re.search(r"\bmode\s*:", text) else default_mode(
+        list(bc.connect) or _endpoints(conf, "connect") or [DEFAULT_ROUTER], bool(bc.listen) or "listen" in text))
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
     effective_mode = mode or json.loads(conf.get_json("mode"))
@@ -114,10 +117,66 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
             ["tcp/127.0.0.1:0"] if effective_mode == "peer" else [])
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
+    remote = [e for e in _endpoints(conf, "connect") if not is_local_endpoint(e)]
+    if effective_mode == "peer" and remote and all(is_local_endpoint(e, listening=True)
+                                                    for e in _endpoints(conf, "listen")):
+        log.warning("peer mode, connecting to %s on another machine but listening on loopback only: nothing from "
+                    "peers there will arrive (Zenoh routers do not relay between peers); use --mode client or "
+                    "--listen tcp/<this machine's address>:0", " ".join(remote))
     if effective_mode == "client" and "timeout_ms" not in text:
         # A client waits for its router instead of failing at once (the router may start later).
         conf.insert_json5("connect/timeout_ms", "-1")
     return conf
+
+
+def split_endpoint(ep: str) -> tuple[str, str, int | None]:
+    """``tcp/10.0.0.5:7447#iface=eth0`` -> ``("tcp", "10.0.0.5", 7447)``; ``[::1]`` -> ``"::1"``."""
+    proto, _, addr = ep.partition("/")
+    addr = re.split(r"[#?]", addr, maxsplit=1)[0]
+    host, sep, port = addr.rpartition(":")
+    if not sep or not port.isdigit():
+        return proto, addr.strip("[]"), None
+    return proto, host.strip("[]"), int(port)
+
+
+def is_local_endpoint(ep: str, listening: bool = False) -> bool:
+    """True for an endpoint on this machine: loopback, ``localhost``, a local socket, or (connecting, not
+    ``listening``) the wildcard address."""
+    proto, host, _ = split_endpoint(ep)
+    if proto in ("unixsock-stream", "unixpipe"):
+        return True
+    if host == "localhost":
+        return True
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return False  # a host name: assume another machine
+    return ip.is_loopback or (ip.is_unspecified and not listening)
+
+
+def default_mode(connect: list[str], listen_given: bool) -> str:
+    """``peer``, except ``client`` when a connect endpoint is on another machine and the user gave no
+    listen endpoint.
+
+    In Zenoh 1.10 a router does not relay between peers: the peers connected to it form one region,
+    assumed fully meshed, and the gateway never forwards within a region. Peers mesh by dialling the
+    locators gossiped to them, and ours listen on loopback only, so a peer meets peers on its own machine
+    only. A node on machine B connecting to a router on A must be that router's client to exchange
+    anything with A's peers.
+    """
+    if not listen_given and not all(is_local_endpoint(e) for e in connect):
+        return "client"
+    return "peer"
+
+
+def _endpoints(conf: zenoh.Config, key: str) -> list[str]:
+    """The endpoints set at ``key`` (``connect`` or ``listen``), flattening mode-dependent values."""
+    try:
+        v = json.loads(conf.get_json(f"{key}/endpoints"))
+    except Exception:
+        return []
+    vals = v.values() if isinstance(v, dict) else [v]
+    return [e for x in vals for e in (x if isinstance(x, list) else [x] if isinstance(x, str) else [])]
 
 
 def port_is_free(port: int) -> bool:
