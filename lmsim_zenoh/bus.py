@@ -124,8 +124,8 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
                     "peers there will arrive (Zenoh routers do not relay between peers); use --mode client or "
                     "--listen tcp/<this machine's address>:0", " ".join(remote))
     if effective_mode == "client" and "timeout_ms" not in text:
-        # A client waits for its router instead of failing at once (the router may start later).
-        conf.insert_json5("connect/timeout_ms", "-1")
+        # A client waits for its router (the router may start later): Bus retries bounded attempts.
+        conf.insert_json5("connect/timeout_ms", "2000")
     return conf
 
 
@@ -275,13 +275,13 @@ class Bus:
         self._session: zenoh.Session | None = None
         self._decls: list[Any] = []
         self._token: Any = None
+        self._watch: ReachWatch | None = None
 
     # -- lifecycle
     def __enter__(self) -> Bus:
-        try:
-            self._session = zenoh.open(zenoh_config(self.cfg))
-        except Exception as e:
-            raise UsageError(f"cannot open Zenoh session: {e}") from None
+        conf = zenoh_config(self.cfg)
+        self._session = open_session(conf, self.log)
+        self._watch = ReachWatch.start_for(conf, self._session, self.log)
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -293,6 +293,9 @@ class Bus:
         self._token = self.session.liveliness().declare_token(key)
 
     def close(self) -> None:
+        if self._watch:
+            self._watch.stop()
+            self._watch = None
         if self._session is None:
             return
         for d in reversed(self._decls):
@@ -419,6 +422,98 @@ class Bus:
             return "no malformed payloads"
         return "malformed payloads dropped: " + ", ".join(
             f"{k}={n}" for k, n in sorted(self.stats.decode_errors.items()))
+
+
+REACH_FIRST_S, REACH_EVERY_S = 3.0, 5.0  # "cannot reach ..." after this long, then this often
+
+
+def open_session(conf: zenoh.Config, logger: logging.Logger) -> zenoh.Session:
+    """``zenoh.open``; a client whose endpoints do not answer retries, saying so every few seconds.
+
+    Each attempt is bounded (``connect/timeout_ms``), so Ctrl-C and SIGTERM work while waiting. An
+    endpoint that accepts TCP but refuses the Zenoh session (TLS, user/password) fails after 3 attempts.
+    """
+    client = json.loads(conf.get_json("mode")) == "client"
+    eps = _endpoints(conf, "connect")
+    next_log, refused = time.monotonic() + REACH_FIRST_S, 0
+    while True:
+        try:
+            return zenoh.open(conf)
+        except Exception as e:
+            if not (client and eps and "Unable to connect" in str(e)):
+                raise UsageError(f"cannot open Zenoh session: {e}") from None
+        why = {ep: _why_unreachable(ep) for ep in eps}
+        refused = refused + 1 if all(w is None for w in why.values()) else 0
+        if refused >= 3:
+            raise UsageError(f"{', '.join(eps)} accepts connections but refuses the Zenoh session "
+                             "(TLS, user/password, access control or a different Zenoh version?)")
+        if time.monotonic() >= next_log:
+            logger.warning("cannot reach %s; still trying (every %.0f s)", _reasons(why), REACH_EVERY_S)
+            next_log = time.monotonic() + REACH_EVERY_S
+        time.sleep(0.5)
+
+
+class ReachWatch:
+    """After ``open``: one line every few seconds while the session reaches neither router nor peer.
+
+    Zenoh retries a peer's connect endpoints (and a client's lost router) silently.
+    """
+
+    def __init__(self, session: zenoh.Session, endpoints: list[str], logger: logging.Logger) -> None:
+        self.session, self.endpoints, self.log = session, endpoints, logger
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="lmsim-reach", daemon=True)
+
+    @classmethod
+    def start_for(cls, conf: zenoh.Config, session: zenoh.Session, logger: logging.Logger) -> ReachWatch | None:
+        eps = _endpoints(conf, "connect")
+        if not eps or json.loads(conf.get_json("mode")) == "router":
+            return None
+        w = cls(session, eps, logger)
+        w._thread.start()
+        return w
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+
+    def connected(self) -> bool:
+        try:
+            info = self.session.info
+            return any(True for _ in info.routers_zid()) or any(True for _ in info.peers_zid())
+        except Exception:  # closing
+            return True
+
+    def _run(self) -> None:
+        if self._stop.wait(REACH_FIRST_S):
+            return
+        warned = False
+        while not self._stop.is_set():
+            if not self.connected():
+                self.log.warning("cannot reach %s; still trying (every %.0f s)",
+                                 _reasons({ep: _why_unreachable(ep) for ep in self.endpoints}), REACH_EVERY_S)
+                warned = True
+            elif warned:
+                self.log.info("reached %s", " ".join(self.endpoints))
+                warned = False
+            self._stop.wait(REACH_EVERY_S)
+
+
+def _why_unreachable(ep: str) -> str | None:
+    """Why a TCP connect to ``ep`` fails, or None when it succeeds."""
+    proto, host, port = split_endpoint(ep)
+    if proto not in ("tcp", "tls") or port is None:
+        return "no answer"
+    try:
+        with socket.create_connection((host, port), timeout=2.0):
+            return None
+    except OSError as e:
+        return (e.strerror or str(e) or type(e).__name__).lower()
+
+
+def _reasons(why: dict[str, str | None]) -> str:
+    return "; ".join(f"{ep}: {w or 'accepts TCP but no Zenoh session'}" for ep, w in why.items())
 
 
 def _chunk(s: str) -> str:
