@@ -29,7 +29,9 @@ from lmsim_zenoh.bus import (
     UsageError,
     bus_config_from_args,
     free_tcp_port,
+    is_local_endpoint,
     port_is_free,
+    split_endpoint,
 )
 from lmsim_zenoh.config import load_sim_config, resolve_path
 from lmsim_zenoh.recorder import Recorder
@@ -54,6 +56,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="goal for the planner (repeatable: goals queue)")
     p.add_argument("--stall-timeout", type=float, default=STALL_S,
                    help="headless: seconds without progress before giving up; default %(default)s")
+
+
+def _local_listen(listen: tuple[str, ...]) -> str | None:
+    """Where this machine's nodes connect when a TCP listen endpoint with a fixed port covers loopback
+    (``tcp/0.0.0.0:7447`` -> ``tcp/127.0.0.1:7447``); None when none does."""
+    for ep in listen:
+        proto, host, port = split_endpoint(ep)
+        if proto == "tcp" and port and is_local_endpoint(ep):
+            return f"tcp/127.0.0.1:{port}" if host in ("0.0.0.0", "::", "localhost") else ep
+    return None
 
 
 def _filter_names(spec: NodeSpec) -> list[str]:
@@ -104,11 +116,18 @@ def run(args: argparse.Namespace) -> int:
         out_dir = Path(args.out or Path("out") / launch.path.stem)
         out_dir.mkdir(parents=True, exist_ok=True)
     bc = bus_config_from_args(args)
-    # The default router port when it is free, so `lmsim goal`, `echo`, `nodes` and extra filters
-    # reach a running demo without flags; otherwise any free port (printed below).
-    port = DEFAULT_PORT if port_is_free(DEFAULT_PORT) else free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    router_cfg = BusConfig(connect=bc.connect, listen=(endpoint, *bc.listen), mode="router",
+    # A --listen on every address (tcp/0.0.0.0:7447) or on loopback with a fixed port is where this
+    # machine's nodes connect: binding 127.0.0.1 on that port as well would fail ("Address already in use").
+    endpoint = _local_listen(bc.listen)
+    if endpoint:
+        listen, port = bc.listen, split_endpoint(endpoint)[2]
+    else:
+        # The default router port when it is free, so `lmsim goal`, `echo`, `nodes` and extra filters
+        # reach a running demo without flags; otherwise any free port (printed below).
+        port = DEFAULT_PORT if port_is_free(DEFAULT_PORT) else free_tcp_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        listen = (endpoint, *bc.listen)
+    router_cfg = BusConfig(connect=bc.connect, listen=listen, mode="router",
                            namespace=bc.namespace, zenoh_config=bc.zenoh_config, node_name=bc.node_name or "demo")
     expected_filters = sum(len(_filter_names(n)) for n in specs)
     rec = Recorder()
@@ -131,9 +150,10 @@ def run(args: argparse.Namespace) -> int:
         for key in (P.TRUTH_POSE, f"{P.FILTER_STATE}/*", P.PLAN_PATH):
             bus.subscribe(key, rec.on_message)
         bus.announce()
-        log.info("%s: %d nodes, router on %s%s%s", launch.path.name, len(specs), endpoint,
+        log.info("%s: %d nodes, router on %s%s%s", launch.path.name, len(specs), " ".join(listen),
                  f", {steps} steps" if steps else "",
-                 "" if port == DEFAULT_PORT else f" ({DEFAULT_PORT} is busy: give other nodes --connect {endpoint})")
+                 "" if port == DEFAULT_PORT or listen == bc.listen else
+                 f" ({DEFAULT_PORT} is busy: give other nodes --connect {endpoint})")
         def argv_for(s: NodeSpec) -> list[str]:
             if s.exec:
                 return list(s.exec)
