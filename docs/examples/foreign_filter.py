@@ -6,6 +6,11 @@ binding and msgpack. Run it next to a simulation:
 
     python docs/examples/foreign_filter.py --connect tcp/127.0.0.1:7447 --name foreign
 
+On another machine, ``--connect tcp/A:7447`` (A runs ``lmsim router --listen tcp/0.0.0.0:7447`` or
+``lmsim demo --listen tcp/0.0.0.0:7447``). Like the ``lmsim`` nodes it is a Zenoh peer when the
+endpoint is on this machine and a client of the router otherwise: Zenoh routers do not relay between
+peers, and a peer listening on loopback only meets the peers of its own machine.
+
 What it relies on (see schemas/):
   * NS/sim/truth/init  (latched: ask for history) -> initial pose, dt, noise sigmas
   * NS/sim/meas        -> one message per step: step, t, cmd = [fwd, ang] executed
@@ -18,12 +23,15 @@ What it relies on (see schemas/):
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import math
 import os
 import queue
 import signal
 import socket
+import sys
+import time
 
 import msgpack
 import zenoh
@@ -35,19 +43,37 @@ def main() -> int:
     ap.add_argument("--connect", default=os.environ.get("LMSIM_CONNECT", "tcp/127.0.0.1:7447"))
     ap.add_argument("--namespace", default=os.environ.get("LMSIM_NAMESPACE", ""))
     ap.add_argument("--name", default=os.environ.get("LMSIM_NODE_NAME", "foreign"))
+    ap.add_argument("--mode", choices=("peer", "client"), default=os.environ.get("LMSIM_MODE") or None,
+                    help="default: peer when --connect is on this machine, else client")
+    ap.add_argument("--listen", default=os.environ.get("LMSIM_LISTEN") or None,
+                    help="peer: endpoint to listen on (default tcp/127.0.0.1:0, loopback only)")
     a = ap.parse_args()
     ns = a.namespace.strip("/")
     key = (lambda k: f"{ns}/{k}") if ns else (lambda k: k)
+    mode = a.mode or ("peer" if a.listen or is_local(a.connect) else "client")
 
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("connect/endpoints", json.dumps([a.connect]))
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    if mode == "peer":
+        conf.insert_json5("listen/endpoints", json.dumps([a.listen or "tcp/127.0.0.1:0"]))
+    else:
+        conf.insert_json5("connect/timeout_ms", "2000")  # wait for the router, in bounded attempts
     conf.insert_json5("scouting/multicast/enabled", "false")
     inbox: queue.Queue = queue.Queue()
-    signal.signal(signal.SIGTERM, lambda *_: inbox.put(None))
+    stopping = []
+    signal.signal(signal.SIGTERM, lambda *_: (stopping.append(1), inbox.put(None)))
 
-    with zenoh.open(conf) as s:
+    while True:  # a client whose router is not up yet retries, saying so
+        try:
+            session = zenoh.open(conf)
+            break
+        except zenoh.ZError as e:
+            if stopping:
+                return 0
+            print(f"foreign_filter: cannot reach {a.connect} ({e}); retrying", file=sys.stderr, flush=True)
+            time.sleep(3.0)
+    with session as s:
         init_sub = zx.declare_advanced_subscriber(
             s, key("sim/truth/init"), lambda smp: inbox.put(("init", smp.payload.to_bytes())),
             history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1))
@@ -89,6 +115,18 @@ def main() -> int:
         meas_sub.undeclare()
         init_sub.undeclare()
     return 0
+
+
+def is_local(endpoint: str) -> bool:
+    """tcp/127.0.0.1:7447, tcp/localhost:7447, tcp/[::1]:7447, tcp/0.0.0.0:7447: an endpoint on this machine."""
+    host = endpoint.split("/", 1)[-1].split("#")[0].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return False  # a host name: assume another machine
+    return ip.is_loopback or ip.is_unspecified
 
 
 def publish(pub, name, step, t, x, P) -> None:
