@@ -61,7 +61,8 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (repeatable; default tcp/127.0.0.1:0 for peers: loopback only)")
     g.add_argument("--mode", choices=("peer", "client", "router"), default=None,
-                   help="Zenoh session mode (default: peer, or the --zenoh-config file's)")
+                   help="Zenoh session mode (default: the --zenoh-config file's, else peer; client when a "
+                        "--connect endpoint is on another machine and no --listen is given)")
     g.add_argument("--namespace", default="", metavar="NS",
                    help="prefix of every key, so several simulations share one network (NS/sim/cmd, ...)")
     g.add_argument("--zenoh-config", default=None, metavar="FILE",
