@@ -99,6 +99,14 @@ class Proc:
                                      f"log:\n{text[-3000:]}")
             time.sleep(0.05)
 
+    def wait(self, timeout: float = 30.0) -> int:
+        """Wait for the process to exit on its own; returns its exit status."""
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{self.name} still running after {timeout:.0f} s; "
+                                 f"log:\n{self.log()[-3000:]}") from None
+
     def stop(self, timeout: float = 5.0) -> int:
         """SIGTERM to its process group, SIGKILL after ``timeout``; returns the exit status."""
         if self.popen.poll() is None:
