@@ -22,7 +22,17 @@ from typing import Any
 
 from lmsim_zenoh import options as O
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import DEFAULT_PORT, Bus, BusConfig, Shutdown, UsageError, free_tcp_port, port_is_free
+from lmsim_zenoh.bus import (
+    DEFAULT_PORT,
+    Bus,
+    BusConfig,
+    Shutdown,
+    UsageError,
+    free_tcp_port,
+    is_local_endpoint,
+    port_is_free,
+    split_endpoint,
+)
 from lmsim_zenoh.config import NOISE_PROFILES, load_sim_config, resolve_path
 from lmsim_zenoh.node import Tool
 from lmsim_zenoh.recorder import Recorder
@@ -76,6 +86,16 @@ def selected_nodes(launch: LaunchSpec, o: DemoOptions, steps: int | None) -> lis
             if n.when in ("always", mode) and not (n.command == "viewer" and o.headless and not o.rrd)]
 
 
+def _local_listen(listen: tuple[str, ...]) -> str | None:
+    """Where this machine's nodes connect when a TCP listen endpoint with a fixed port covers loopback
+    (``tcp/0.0.0.0:7447`` -> ``tcp/127.0.0.1:7447``); None when none does."""
+    for ep in listen:
+        proto, host, port = split_endpoint(ep)
+        if proto == "tcp" and port and is_local_endpoint(ep):
+            return f"tcp/127.0.0.1:{port}" if host in ("0.0.0.0", "::", "localhost") else ep
+    return None
+
+
 def filter_names(spec: NodeSpec) -> list[str]:
     """The filter/state/<name> keys a node publishes (its declared outputs, or an exec node's list)."""
     if spec.exec:
@@ -113,11 +133,18 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
     out_dir = Path(o.out or Path("out") / launch.path.stem)
     if o.headless:
         out_dir.mkdir(parents=True, exist_ok=True)
-    # The default router port when it is free, so `lmsim goal`, `echo`, `nodes` and extra filters
-    # reach a running demo without flags; otherwise any free port (printed below).
-    port = DEFAULT_PORT if port_is_free(DEFAULT_PORT) else free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    router_cfg = replace(bc, listen=(endpoint, *bc.listen), mode="router", node_name=bc.node_name or "demo")
+    # A --listen on every address (tcp/0.0.0.0:7447) or on loopback with a fixed port is where this
+    # machine's nodes connect: binding 127.0.0.1 on that port as well would fail ("Address already in use").
+    endpoint = _local_listen(bc.listen)
+    if endpoint:
+        listen, port = bc.listen, split_endpoint(endpoint)[2]
+    else:
+        # The default router port when it is free, so `lmsim goal`, `echo`, `nodes` and extra filters
+        # reach a running demo without flags; otherwise any free port (printed below).
+        port = DEFAULT_PORT if port_is_free(DEFAULT_PORT) else free_tcp_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        listen = (endpoint, *bc.listen)
+    router_cfg = replace(bc, listen=listen, mode="router", node_name=bc.node_name or "demo")
     expected_filters = sum(len(filter_names(n)) for n in specs)
     rec = Recorder()
     alive = AliveNodes()
@@ -127,8 +154,9 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
             bus.subscribe(port_.key, rec.on_message, latched=port_.latched, history=port_.history)
         bus.announce()
         log.info("%s: %s; %d nodes, router on %s%s%s", launch.path.name, launch.description or "no description",
-                 len(specs), endpoint, f", {steps} steps" if steps else "",
-                 "" if port == DEFAULT_PORT else f" ({DEFAULT_PORT} is busy: give other nodes --connect {endpoint})")
+                 len(specs), " ".join(listen), f", {steps} steps" if steps else "",
+                 "" if port == DEFAULT_PORT or listen == bc.listen else
+                 f" ({DEFAULT_PORT} is busy: give other nodes --connect {endpoint})")
         child_bus = ["--connect", endpoint, "--log-level", logging.getLevelName(log.getEffectiveLevel()).lower()]
         if bc.namespace:
             child_bus += ["--namespace", bc.namespace]
