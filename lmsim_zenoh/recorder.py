@@ -19,12 +19,17 @@ from lmsim_zenoh import protocol as P
 from lmsim_zenoh.node import Port
 from lmsim_zenoh.sensing import SensorLimits, range_bearing, visible
 
+LATE_S = 1.0  # a filter's first state for a step this long after the step's truth counts as late
+
 
 @dataclass
 class _Track:
     poses: dict[int, np.ndarray] = field(default_factory=dict)
     covs: dict[int, np.ndarray] = field(default_factory=dict)
     last: P.FilterState | None = None
+    late: int = 0  # steps whose first state came LATE_S or more after their truth (caught up from history)
+    lost_steps: int = 0  # steps whose state was marked lost
+    lost_from: int | None = None
 
 
 def laps_around(xy: np.ndarray, centre: tuple[float, float] = (0.0, 0.0)) -> float:
@@ -47,6 +52,7 @@ class Recorder:
         self.landmarks: P.TruthLandmarks | None = None
         self.grid: P.Grid | None = None
         self.truth: dict[int, np.ndarray] = {}
+        self.truth_time: dict[int, float] = {}  # when each step's truth arrived (first time)
         self.collisions = 0
         self.filters: dict[str, _Track] = {}
         self.first_time: float | None = None
@@ -75,11 +81,18 @@ class Recorder:
         if self.first_time is None:
             self.first_time = now
         self.truth[msg.step] = msg.pose
+        self.truth_time.setdefault(msg.step, now)
         if msg.collisions is not None:
             self.collisions = max(self.collisions, msg.collisions)
 
     def _on_state(self, msg: P.FilterState, now: float) -> None:
         tr = self.filters.setdefault(msg.filter, _Track())
+        if msg.step > 0 and msg.step not in tr.poses:  # the first state for this step
+            if now - self.truth_time.get(msg.step, now) >= LATE_S:
+                tr.late += 1
+            if msg.lost:
+                tr.lost_steps += 1
+                tr.lost_from = msg.step if tr.lost_from is None else min(tr.lost_from, msg.step)
         if msg.step > 0:
             tr.poses[msg.step] = msg.pose
             tr.covs[msg.step] = msg.pose_cov
@@ -127,7 +140,10 @@ class Recorder:
                 truth = np.array([self.truth[s] for s in common]).reshape(-1, 3)
                 est = np.array([tr.poses[s] for s in common]).reshape(-1, 3)
                 cov = np.array([tr.covs[s] for s in common]).reshape(-1, 3, 3)
-                m: dict[str, Any] = {"steps": len(common), **metrics.summarize(truth, est, cov)}
+                m: dict[str, Any] = {"steps": len(common), **metrics.summarize(truth, est, cov),
+                                     "late_steps": tr.late, "missing_steps": len(truth_steps) - len(common),
+                                     "lost": tr.lost_from is not None, "lost_steps": tr.lost_steps,
+                                     "lost_from_step": tr.lost_from}
                 last = tr.last
                 m["landmarks_seen"] = int(len(last.ids)) if last is not None else 0
                 m["landmark_rmse"] = None

@@ -187,7 +187,9 @@ class Supervisor:
         env = dict(os.environ if self._env is None else self._env)
         env.setdefault("PYTHONUNBUFFERED", "1")
         env["LMSIM_NODE_NAME"] = p.spec.name
-        p.popen = subprocess.Popen(p.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        # The guard arms the parent-death signal, then execs the node: it dies with us, even on kill -9.
+        argv = [sys.executable, "-m", "lmsim_zenoh.guard", str(os.getpid()), *p.argv]
+        p.popen = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                    env=env, start_new_session=True, text=True, bufsize=1, errors="replace")
         t = threading.Thread(target=self._pump, args=(p.spec.name, p.popen.stdout), daemon=True)
         t.start()
@@ -239,6 +241,10 @@ class Supervisor:
             if p.spec.required:
                 fatal = fatal or f"required node {p.spec.name} failed (exit {rc})"
         return fatal
+
+    def restarts(self) -> dict[str, int]:
+        """Restarts per node so far."""
+        return {p.spec.name: p.restarts for p in self.procs}
 
     def finished(self, name: str) -> bool:
         return any(p.spec.name == name and p.exited_ok for p in self.procs)

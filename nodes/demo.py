@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -65,10 +66,10 @@ class DemoOptions:
             raise ValueError("--steps must be >= 1")
 
 
-def run_values(o: DemoOptions, launch: LaunchSpec, steps: int | None) -> dict[str, Any]:
+def run_values(o: DemoOptions, launch: LaunchSpec, steps: int | None, run_dir: Path) -> dict[str, Any]:
     """The run-wide values the supervisor gives every node whose options declare them (``opt(run=...)``)."""
     return {"seed": o.seed, "steps": steps, "fast": True if o.headless else None, "scenario": launch.scenario,
-            "noise": o.noise, "goal": o.goal or None, "save": o.rrd}
+            "noise": o.noise, "goal": o.goal or None, "save": o.rrd, "journal": str(run_dir / "sim.journal")}
 
 
 def node_options(spec: NodeSpec, values: dict[str, Any]) -> Any:
@@ -78,10 +79,10 @@ def node_options(spec: NodeSpec, values: dict[str, Any]) -> Any:
     return replace(spec.options, **fill)
 
 
-def selected_nodes(launch: LaunchSpec, o: DemoOptions, steps: int | None) -> list[NodeSpec]:
+def selected_nodes(launch: LaunchSpec, o: DemoOptions, steps: int | None, run_dir: Path) -> list[NodeSpec]:
     """The nodes this run starts (by ``when``; the viewer headless only with --rrd), with the run's values."""
     mode = "headless" if o.headless else "live"
-    values = run_values(o, launch, steps)
+    values = run_values(o, launch, steps, run_dir)
     return [replace(n, options=node_options(n, values)) if n.options is not None else n for n in launch.nodes
             if n.when in ("always", mode) and not (n.command == "viewer" and o.headless and not o.rrd)]
 
@@ -129,10 +130,18 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
     steps = o.steps if o.steps is not None else (1000 if o.headless else None)
     if o.goal and not any(n.command == "planner" for n in launch.nodes):
         raise UsageError(f"--goal needs a planner node; {launch.path.name} has none")
-    specs = selected_nodes(launch, o, steps)
     out_dir = Path(o.out or Path("out") / launch.path.stem)
-    if o.headless:
-        out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="lmsim-demo-") as tmp:
+        # The sim's journal lives for this run only: a restarted sim resumes it, a new demo starts afresh.
+        run_dir = out_dir if o.headless else Path(tmp)
+        if o.headless:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            (out_dir / "sim.journal").unlink(missing_ok=True)
+        return _run(o, bc, launch, steps, selected_nodes(launch, o, steps, run_dir), out_dir)
+
+
+def _run(o: DemoOptions, bc: BusConfig, launch: LaunchSpec, steps: int | None, specs: list[NodeSpec],
+         out_dir: Path) -> int:
     # A --listen on every address (tcp/0.0.0.0:7447) or on loopback with a fixed port is where this
     # machine's nodes connect: binding 127.0.0.1 on that port as well would fail ("Address already in use").
     endpoint = _local_listen(bc.listen)
@@ -170,15 +179,17 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
         sup = Supervisor(specs, argv_for, ready=alive.ready, env=env)
         rc = _supervise(sup, rec, o, steps, expected_filters)
         if o.headless and rc == 0:
-            _write_outputs(rec, out_dir, steps, o.seed, launch)
+            _write_outputs(rec, out_dir, steps, o.seed, launch, sup.restarts())
     return rc
 
 
-def _write_outputs(rec: Recorder, out_dir: Path, steps: int, seed: int | None, launch: LaunchSpec) -> None:
+def _write_outputs(rec: Recorder, out_dir: Path, steps: int, seed: int | None, launch: LaunchSpec,
+                   restarts: dict[str, int]) -> None:
     """A headless run's TUM files, summary.json and summary.png."""
     if seed is None and launch.scenario:
         seed = load_sim_config(launch.scenario).seed
-    summary = rec.write(out_dir, steps, seed, extra={"config": launch.path.name})
+    summary = rec.write(out_dir, steps, seed, extra={"config": launch.path.name,
+                                                     "nodes": {n: {"restarts": k} for n, k in restarts.items()}})
     write_summary_png(rec, out_dir / "summary.png")
     log.info("wrote %s: %.0f steps/s, %s", out_dir, summary["steps_per_s"] or 0,
              ", ".join(f"{n} ate_rmse={m['ate_rmse']:.3f} m" for n, m in summary["filters"].items()

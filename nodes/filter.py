@@ -169,6 +169,7 @@ class FilterRunner:
         self.need_pose = any(f.needs_truth_pose for _, f in self.filters)
         self.need_map = any(f.needs_truth_landmarks for _, f in self.filters)
         self.gap_since: float | None = None
+        self.t_last_step: float | None = None  # when a step was last processed
         self.gaps = 0
         self.missed = 0  # steps skipped over
         self.lost_at: int | None = None  # first step processed after steps were lost
@@ -217,9 +218,11 @@ class FilterRunner:
             self.truth_poses[m.step] = m.pose
         return None
 
-    def _jump(self) -> bool:
-        """A sustained run of consecutive steps beyond the window (the history did not cover a gap)."""
-        if self.pending or len(self.ahead) < JUMP_MIN:
+    def _jump(self, now: float) -> bool:
+        """A run of consecutive steps beyond the window while nothing else comes (a filter restarted past
+        the end of the history): taken at once, so the rest of the run falls inside the window."""
+        stalled = self.t_last_step is None or now - self.t_last_step >= REORDER_WAIT_S
+        if self.pending or len(self.ahead) < JUMP_MIN or not stalled:
             return False
         steps = sorted(self.ahead)
         if steps[-1] - steps[0] + 1 != len(steps):
@@ -234,12 +237,14 @@ class FilterRunner:
         while self.pending or self.ahead:
             m = self.pending.get(self.next_step)
             if m is None:
-                if self.gap_since is None:
-                    self.gap_since = now
-                if now - self.gap_since < REORDER_WAIT_S and len(self.pending) < REORDER_WINDOW:
-                    break
-                if not self.pending and not self._jump():
-                    break
+                if not self.pending:
+                    if not self._jump(now):
+                        break
+                else:
+                    if self.gap_since is None:
+                        self.gap_since = now
+                    if now - self.gap_since < REORDER_WAIT_S and len(self.pending) < REORDER_WINDOW:
+                        break
                 first = min(self.pending)
                 log_gap(f"step gap: expected step {self.next_step}, next received is {first} "
                         f"({first - self.next_step} step(s) missing, not in the history either); continuing "
@@ -257,7 +262,8 @@ class FilterRunner:
             self.gap_since = None
             out.append(self.pending.pop(self.next_step))
             self.next_step += 1
-        if out and self.ahead:
+        if out:
+            self.t_last_step = now
             self.ahead.clear()  # the stream goes on within the window: what was held aside was no jump
         return out
 

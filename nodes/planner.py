@@ -22,6 +22,7 @@ from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.planning.planner import MODES, Planner, PlannerParams
 
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
+RESEND_S = 1.0  # no filter state for the last command this long: send it again (lost in a fault)
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,9 @@ class PlannerLogic(LogicBase):
         self.t0: float | None = None  # wall time of the first command (real-time pacing)
         self.held: list[Out] = []  # real time: the next command and path, until their time comes
         self.last_status = ""
+        self.last_cmd: P.Cmd | None = None
+        self.t_cmd = 0.0  # when the last command went out (or was last re-sent)
+        self.resent = 0
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -114,14 +118,23 @@ class PlannerLogic(LogicBase):
                 self.follow = msg.filter
                 self.ctx.log.info("following filter/state/%s", self.follow)
             if msg.filter == self.follow and self.planner is not None and msg.step >= self.last_cmd_step \
-                    and not self.held:
+                    and not self.held and (self.init is None or msg.run in (None, self.init.run)):
                 return self._command(msg.step, msg.pose, now)
         return []
 
     def tick(self, now: float) -> list[Out]:
         if self.held and now >= self.deadline():
             out, self.held = self.held, []
+            self.t_cmd = now
             return out
+        if self.last_cmd is not None and not self.held and not self.finished and now - self.t_cmd > RESEND_S:
+            # No state for the last command: the command or the state was lost (a sim, filter or router
+            # restart). The sim drops a command it already executed, so sending it again is safe.
+            self.t_cmd = now
+            self.resent += 1
+            self.ctx.warn("resend", f"no filter state for step {self.last_cmd.step} after {RESEND_S:.0f} s: "
+                          "sending its command again")
+            return [(P.CMD, self.last_cmd)]
         if self.planner is None and self.init is None and now - self.t_started > self.o.wait:
             return list(self.fail(f"no sim/truth/init after {self.o.wait:.0f} s: is the simulator running?"))
         if self.planner is None and self.init is not None and self.ready_since is not None \
@@ -141,7 +154,9 @@ class PlannerLogic(LogicBase):
             self.finished = True
             return []
         fwd, ang, changed = self.planner.step(pose)
-        out: list[Out] = [(P.CMD, P.Cmd(fwd, ang, step + 1))]
+        self.last_cmd = P.Cmd(fwd, ang, step + 1, self.init.run)
+        self.t_cmd = now
+        out: list[Out] = [(P.CMD, self.last_cmd)]
         self.last_cmd_step = step + 1
         self.sent += 1
         if changed:
@@ -165,7 +180,8 @@ class PlannerLogic(LogicBase):
 
     def status(self) -> str:
         reached = self.planner.goals_reached if self.planner else 0
-        return f"sent {self.sent} commands; goals reached {reached}"
+        resent = f", {self.resent} re-sent" if self.resent else ""
+        return f"sent {self.sent} commands; goals reached {reached}{resent}"
 
 
 NODE = NodeDef(

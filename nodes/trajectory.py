@@ -20,6 +20,7 @@ from lmsim_zenoh.trajectory import Tour, TourConfig
 
 DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
 STALL_WARN_S = 5.0
+RESEND_S = 1.0  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
 
 
 @dataclass(frozen=True)
@@ -48,8 +49,10 @@ class TrajectoryLogic(LogicBase):
         self.commands = None  # iterator over the tour, once built
         self.start_step = 0  # the sim may already have run steps (restart)
         self.sent = 0
-        self.t0 = self.t_started = self.t_progress = 0.0
+        self.t0 = self.t_started = self.t_progress = self.t_resend = 0.0
         self.t_done: float | None = None
+        self.unanswered: dict[int, P.Cmd] = {}  # sent, no sim/meas for that step yet
+        self.resent = 0
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -61,12 +64,24 @@ class TrajectoryLogic(LogicBase):
             self.init = msg
         elif key == P.TRUTH_LANDMARKS:
             self.landmarks = msg
-        elif key == P.MEAS and msg.step > self.last_meas:
+        elif key == P.MEAS and msg.step > self.last_meas and (self.init is None or msg.run == self.init.run):
             self.last_meas, self.t_progress = msg.step, now
+            for s in [s for s in self.unanswered if s <= msg.step]:
+                del self.unanswered[s]
         return self._pump(now)
 
     def tick(self, now: float) -> list[Out]:
-        return self._pump(now)
+        return self._pump(now) + self._resend(now)
+
+    def _resend(self, now: float) -> list[Out]:
+        """Commands lost in flight (a sim restart, a router restart) are sent again, not waited for."""
+        if not self.unanswered or now - self.t_progress < RESEND_S or now - self.t_resend < RESEND_S:
+            return []
+        self.t_resend = now
+        self.resent += len(self.unanswered)
+        self.ctx.warn("resend", f"no sim/meas for {now - self.t_progress:.1f} s: sending {len(self.unanswered)} "
+                      f"command(s) from step {min(self.unanswered)} again")
+        return [(P.CMD, c) for _, c in sorted(self.unanswered.items())]
 
     def deadline(self) -> float:
         if self.commands is not None and not self.o.fast and self.sent < self.o.steps:
@@ -101,7 +116,7 @@ class TrajectoryLogic(LogicBase):
         if self.sent >= o.steps:
             self.t_done = self.t_done or now
             # Let the last measurements arrive before leaving, so the pipeline drains.
-            if self.last_meas - self.start_step >= o.steps or now - self.t_done > DRAIN_S:
+            if self.last_meas - self.start_step >= o.steps or now - self.t_progress > DRAIN_S:
                 wall = now - self.t0
                 self.ctx.log.info("sent %d commands in %.2f s (%.0f steps/s)", o.steps, wall,
                                   o.steps / max(wall, 1e-9))
@@ -122,12 +137,15 @@ class TrajectoryLogic(LogicBase):
             if not o.fast and now < self.t0 + (k - 1) * self.init.dt:
                 break
             fwd, ang = next(self.commands)
-            out.append((P.CMD, P.Cmd(fwd, ang, self.start_step + k)))
+            cmd = P.Cmd(fwd, ang, self.start_step + k, self.init.run)
+            self.unanswered[cmd.step] = cmd
+            out.append((P.CMD, cmd))
             self.sent = k
         return out
 
     def status(self) -> str:
-        return f"sent {self.sent}/{self.o.steps} commands, last sim/meas step {self.last_meas}"
+        return (f"sent {self.sent}/{self.o.steps} commands, last sim/meas step {self.last_meas}"
+                + (f", {self.resent} re-sent" if self.resent else ""))
 
 
 NODE = NodeDef(

@@ -82,12 +82,26 @@ def test_forged_measurements_are_dropped_and_the_genuine_one_still_taken(meas, w
 def test_a_sustained_jump_beyond_the_window_is_taken_and_marked_lost():
     r = _runner()
     first = 5 + MAX_AHEAD
-    for k in range(first, first + JUMP_MIN):  # e.g. a filter restarted past the end of the history
+    for k in range(first, first + JUMP_MIN - 1):  # e.g. a filter restarted past the end of the history
         assert r.add_meas(_meas(k))[0] == "far-ahead"
-    assert r.ready(0.0, lambda s: None) == []
-    got = r.ready(2 * REORDER_WAIT_S, lambda s: None)
+        assert r.ready(0.0, lambda s: None) == []
+    r.add_meas(_meas(first + JUMP_MIN - 1))
+    got = r.ready(0.0, lambda s: None)
     assert [m.step for m in got] == list(range(first, first + JUMP_MIN))
     assert r.lost and r.missed == first - 1
+    assert r.add_meas(_meas(first + JUMP_MIN)) is None  # the rest of the run is within the window now
+
+
+def test_no_jump_while_the_stream_goes_on():
+    r = _runner()
+    for k in (1, 2):
+        r.add_meas(_meas(k))
+    assert len(r.ready(10.0, lambda s: None)) == 2
+    for k in range(5000, 5000 + JUMP_MIN):  # a forged burst while genuine steps flow
+        r.add_meas(_meas(k))
+    assert r.ready(10.1, lambda s: None) == [] and not r.lost
+    r.add_meas(_meas(3))
+    assert [m.step for m in r.ready(10.2, lambda s: None)] == [3] and not r.ahead
 
 
 def test_one_forged_far_ahead_step_never_moves_the_filter():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -116,7 +117,12 @@ def _run_pipeline(procs, router, zsession, garbage: bool) -> tuple[bytes, str]:
     for p in (sim, filt):
         assert procs.stop(p) == 0
     cap.close()
-    return final[-1], procs.log(filt) + procs.log(sim)
+    return without_run(final[-1]), procs.log(filt) + procs.log(sim)
+
+
+def without_run(payload: bytes, key: str = "filter/state/ekf_slam") -> bytes:
+    """The payload with its run id taken out (a random id per sim start): what must be bit-identical."""
+    return P.encode(dataclasses.replace(P.decode(key, payload), run=None))
 
 
 def test_malformed_payloads_leave_nodes_running_with_state_intact(procs, router, zsession):

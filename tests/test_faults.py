@@ -1,0 +1,176 @@
+"""Faults on one machine, each against an uninterrupted run of the same seed: kill -9 of the filter, of
+the sim and of the router mid-run, a filter restarted past the end of the history, kill -9 of the
+supervisor itself."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+from conftest import free_port, wait_for
+
+STEPS = 4000
+
+
+class Demo:
+    """``lmsim demo --headless`` on a fixed loopback port, with the PIDs of the nodes it starts."""
+
+    def __init__(self, tmp: Path, name: str, *args: str) -> None:
+        self.port = free_port()
+        self.out = tmp / name
+        self.log: list[str] = []
+        self.pids: dict[str, int] = {}
+        self.p = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh", "demo", "--headless", "--out", str(self.out),
+                                   "--listen", f"tcp/127.0.0.1:{self.port}", *args],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                                  text=True, cwd=tmp, start_new_session=True)
+        self._t = threading.Thread(target=self._pump, daemon=True)
+        self._t.start()
+
+    def _pump(self) -> None:
+        for line in self.p.stderr:
+            self.log.append(line)
+            m = re.search(r"started (\S+) \(pid (\d+)\)", line)
+            if m:
+                self.pids[m.group(1)] = int(m.group(2))
+
+    def text(self) -> str:
+        return "".join(self.log)
+
+    def wait(self, timeout: float = 240) -> int:
+        rc = self.p.wait(timeout)
+        self._t.join(5)
+        return rc
+
+    def summary(self) -> dict:
+        return json.loads((self.out / "summary.json").read_text())
+
+    def kill(self) -> None:
+        if self.p.poll() is None:
+            os.killpg(self.p.pid, signal.SIGKILL)
+            self.p.wait(10)
+
+
+class StepWatch:
+    """A raw client session on the demo's router that calls ``at_step`` once a key reaches a step."""
+
+    def __init__(self, endpoint: str, key: str, step: int, at_step) -> None:
+        import zenoh
+
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        self.session = zenoh.open(c)
+        self.fired = threading.Event()
+
+        def cb(sample) -> None:
+            if not self.fired.is_set() and msgpack.unpackb(sample.payload.to_bytes())["step"] >= step:
+                self.fired.set()
+                at_step()
+
+        self.sub = self.session.declare_subscriber(key, cb)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory) -> Path:
+    """The uninterrupted run every fault is compared with."""
+    tmp = tmp_path_factory.mktemp("clean")
+    d = Demo(tmp, "clean", "--steps", str(STEPS), "--seed", "3")
+    assert d.wait() == 0, d.text()[-3000:]
+    return d.out
+
+
+def _kill_at(tmp: Path, node: str, step: int, *args: str) -> Demo:
+    d = Demo(tmp, f"kill-{node}", "--steps", str(STEPS), "--seed", "3", *args)
+    try:
+        wait_for(lambda: "started trajectory" in d.text(), 60, "the demo to start its nodes")
+        w = StepWatch(f"tcp/127.0.0.1:{d.port}", "filter/state/ekf_slam", step,
+                      lambda: os.kill(d.pids[node], signal.SIGKILL))
+        try:
+            assert d.wait() == 0, d.text()[-3000:]
+            assert w.fired.is_set()
+        finally:
+            w.close()
+    finally:
+        d.kill()
+    return d
+
+
+def _same_tum(a: Path, b: Path) -> None:
+    for name in ("truth", "ekf_slam", "naive"):
+        x, y = (a / f"{name}.tum").read_bytes(), (b / f"{name}.tum").read_bytes()
+        assert len(x.splitlines()) == STEPS and x == y, name
+
+
+@pytest.mark.parametrize("node", ["filters", "sim"])
+def test_kill_9_of_a_node_mid_run_ends_bit_identical(tmp_path, clean, node):
+    d = _kill_at(tmp_path, node, 1200)
+    assert f"{node} failed (exit -9); restart 1/2" in d.text()
+    _same_tum(clean, d.out)
+    s = d.summary()
+    assert s["nodes"][node]["restarts"] == 1
+    for name in ("ekf_slam", "naive"):
+        f = s["filters"][name]
+        assert f["steps"] == STEPS and f["missing_steps"] == 0 and not f["lost"], f
+    if node == "sim":
+        assert "resuming run" in d.text() and "replaying" in d.text()
+
+
+def test_a_filter_restarted_past_the_history_marks_itself_lost(tmp_path):
+    launch = tmp_path / "short_history.toml"
+    launch.write_text('scenario = "scenarios/default.toml"\n'
+                      '[[node]]\nname = "sim"\ncommand = "sim"\noptions = { history = 300 }\n'
+                      '[[node]]\nname = "filters"\ncommand = "filter"\nargs = ["--type", "ekf_slam,naive"]\n'
+                      'restart = "on-failure"\n'
+                      '[[node]]\nname = "trajectory"\ncommand = "trajectory"\nwait_for = ["sim", "filters"]\n')
+    d = _kill_at(tmp_path, "filters", 1500, "--config", str(launch))
+    s = d.summary()
+    assert s["nodes"]["filters"]["restarts"] == 1
+    for name in ("ekf_slam", "naive"):
+        f = s["filters"][name]
+        assert f["lost"] and f["lost_from_step"] > 1500 and f["lost_steps"] > 0, f
+        assert f["missing_steps"] > 0 and f["steps"] + f["missing_steps"] == STEPS, f
+
+
+def test_kill_9_of_the_demo_leaves_no_process(tmp_path):
+    d = Demo(tmp_path, "orphans", "--steps", "200000", "--seed", "1")
+    try:
+        wait_for(lambda: {"sim", "filters", "trajectory"} <= set(d.pids), 60, "the nodes to start")
+        children = dict(d.pids)
+        os.kill(d.p.pid, signal.SIGKILL)
+        end = time.monotonic() + 5.0
+        alive = set(children)
+        while alive and time.monotonic() < end:
+            alive = {n for n in alive if _alive(children[n])}
+            time.sleep(0.05)
+        assert not alive, f"left running: {alive}"
+    finally:
+        d.kill()
+        for pid in d.pids.values():
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is gone for our purpose
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
