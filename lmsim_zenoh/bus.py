@@ -14,9 +14,10 @@ calls for latched keys live in :func:`_latched_publisher` and
   newest) use an advanced publisher whose cache keeps the last N samples, with sample-miss
   heartbeats; their subscribers ask for the history and recover what they missed. So a filter
   that starts late or restarts replays every step from 1, and one that was cut off gets the
-  steps it missed once the link is back. The per-step keys are published with
-  ``CongestionControl.DROP``: a subscriber cut off from the network never stalls the
-  simulation, it recovers the dropped samples from the cache instead.
+  steps it missed once the link is back. They are lossless (``CongestionControl.BLOCK``: a slow
+  subscriber slows the sim), and a link that stays blocked for ``BLOCKED_LINK_S`` is closed
+  (Zenoh's default is 5 s), so a subscriber cut off from the network stalls the simulation for
+  less than a second; it reconnects when the network is back and recovers the rest from the cache.
 * Every received payload is decoded by the key's codec; a malformed one is
   counted, logged (rate-limited, with the key and the reason) and dropped.
 """
@@ -45,8 +46,9 @@ from lmsim_zenoh import protocol
 from lmsim_zenoh.options import UsageError
 
 DEFAULT_PORT = 7447
-
 HEARTBEAT_S = 0.2  # sample-miss heartbeat of publishers with history
+BLOCKED_LINK_S = 0.8  # a link whose queue stays full this long is closed (its peer recovers from history)
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}  # reconnect within ~1 s
 DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 log = logging.getLogger("lmsim.bus")
 
@@ -134,6 +136,12 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
         log.warning("peer mode, connecting to %s on another machine but listening on loopback only: nothing from "
                     "peers there will arrive (Zenoh routers do not relay between peers); use --mode client or "
                     "--listen tcp/<this machine's address>:0", " ".join(remote))
+    if not user_set("transport/link/tx/queue/congestion_control/block/wait_before_close"):
+        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                          str(int(BLOCKED_LINK_S * 1e6)))
+    if not user_set("connect/retry"):
+        # Reconnect within a second of a router's return (Zenoh's default backs off to 4 s).
+        conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     if effective_mode == "client" and not user_set("connect/timeout_ms"):
         # A client waits for its router (the router may start later): Bus retries bounded attempts.
         conf.insert_json5("connect/timeout_ms", "2000")
@@ -346,7 +354,7 @@ class Bus:
             zpub = _latched_publisher(self.session, key)
         elif history:
             n = cache if cache is not None else (protocol.DEFAULT_HISTORY if history == "full" else 1)
-            zpub = _history_publisher(self.session, key, n, drop=history == "full")
+            zpub = _history_publisher(self.session, key, n)
         else:
             cc = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
             zpub = self.session.declare_publisher(key, congestion_control=cc, express=express)
@@ -552,14 +560,13 @@ def _latched_subscriber(session: zenoh.Session, key: str, cb: Callable) -> Any:
         session, key, cb, history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1))
 
 
-def _history_publisher(session: zenoh.Session, key: str, cache: int, drop: bool) -> Any:
+def _history_publisher(session: zenoh.Session, key: str, cache: int) -> Any:
     import zenoh.ext as zx
 
-    cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
     return zx.declare_advanced_publisher(
         session, key, cache=zx.CacheConfig(max_samples=max(1, cache)),
         sample_miss_detection=zx.MissDetectionConfig(heartbeat=HEARTBEAT_S), publisher_detection=True,
-        congestion_control=cc)
+        congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 def _history_subscriber(session: zenoh.Session, key: str, cb: Callable, last_only: bool) -> Any:

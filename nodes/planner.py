@@ -22,7 +22,7 @@ from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.planning.planner import MODES, Planner, PlannerParams
 
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
-RESEND_S = 1.0  # no filter state for the last command this long: send it again (lost in a fault)
+RESEND_S = 0.5  # no filter state for the last command this long: send it again (lost in a fault)
 
 
 @dataclass(frozen=True)
@@ -132,7 +132,7 @@ class PlannerLogic(LogicBase):
             # restart). The sim drops a command it already executed, so sending it again is safe.
             self.t_cmd = now
             self.resent += 1
-            self.ctx.warn("resend", f"no filter state for step {self.last_cmd.step} after {RESEND_S:.0f} s: "
+            self.ctx.warn("resend", f"no filter state for step {self.last_cmd.step} after {RESEND_S:.1f} s: "
                           "sending its command again")
             return [(P.CMD, self.last_cmd)]
         if self.planner is None and self.init is None and now - self.t_started > self.o.wait:

@@ -20,7 +20,7 @@ from lmsim_zenoh.trajectory import Tour, TourConfig
 
 DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
 STALL_WARN_S = 5.0
-RESEND_S = 1.0  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
+RESEND_S = 0.5  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
 
 
 @dataclass(frozen=True)

@@ -174,3 +174,82 @@ def _alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
     except OSError:
         return False
+
+
+def _client_pipeline(procs, ep: str, steps: int, kill_router_at: int | None, router_down_s: float = 5.0):
+    """Router, sim, filter and trajectory, all clients of one standalone router; optionally kill -9 the
+    router when the filter reaches a step and start it again ``router_down_s`` later. Returns the final
+    ekf_slam state (without its run id), the filter's log, and how long after the router's return
+    (its port answering) the first new state came."""
+    from conftest import wait_port
+    from test_nodes import without_run
+
+    port = int(ep.rsplit(":", 1)[1])
+    client = ["--mode", "client", "--connect", ep]
+    router = procs.start("router", "--listen", ep, name="router")
+    wait_port(port)
+    procs.start("sim", *client, "--seed", "2", name="sim")
+    filt = procs.start("filter", *client, "--type", "ekf_slam,naive", name="filter")
+    states: dict[int, tuple[float, bytes]] = {}
+    lock = threading.Lock()
+
+    def on_state(step: int, payload: bytes) -> None:
+        with lock:
+            states.setdefault(step, (time.monotonic(), payload))
+
+    w = _Watch(ep, "filter/state/ekf_slam", on_state)
+    try:
+        wait_for(lambda: 0 in states, 30, "the filter's initial state")
+        traj = procs.start("trajectory", *client, "--steps", str(steps), "--fast", "--seed", "2", name="traj")
+        t_back = None
+        if kill_router_at is not None:
+            wait_for(lambda: max(states) >= kill_router_at, 60, f"step {kill_router_at}")
+            os.kill(router.pid, signal.SIGKILL)
+            router.wait(5)
+            time.sleep(router_down_s)  # the outage itself (not a wait for an event)
+            procs.start("router", "--listen", ep, name="router2")
+            wait_port(port)
+            t_back = time.monotonic()
+        assert traj.wait(120) == 0, procs.log(traj)
+        wait_for(lambda: steps in states, 30, "the final state")
+        with lock:
+            after = min((t for t, _ in states.values() if t_back is not None and t > t_back), default=None)
+            final = without_run(states[steps][1])
+        assert procs.stop(filt) == 0  # its last line reports the steps processed and the gaps
+        return final, procs.log(filt), (after - t_back) if t_back is not None and after is not None else None
+    finally:
+        w.close()
+
+
+class _Watch:
+    """Every new filter state (step, payload) on a client session that reconnects quickly."""
+
+    def __init__(self, ep: str, key: str, on_state) -> None:
+        import zenoh
+        import zenoh.ext as zx
+
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", json.dumps([ep]))
+        c.insert_json5("connect/timeout_ms", "-1")
+        c.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000}))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        self.session = zenoh.open(c)
+        self.sub = zx.declare_advanced_subscriber(
+            self.session, key, lambda s: on_state(msgpack.unpackb(s.payload.to_bytes())["step"], s.payload.to_bytes()),
+            history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1),
+            recovery=zx.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def test_router_kill_9_and_restart_all_clients(procs):
+    steps = 2500
+    clean, _, _ = _client_pipeline(procs, f"tcp/127.0.0.1:{free_port()}", steps, None)
+    procs.close()
+    final, log, resumed = _client_pipeline(procs, f"tcp/127.0.0.1:{free_port()}", steps, 700)
+    assert final == clean  # the same final estimate as without the fault
+    assert f"processed {steps} steps" in log and "0 gap(s)" in log.split(f"processed {steps} steps")[-1][:40], log
+    assert resumed is not None and resumed < 2.0, resumed

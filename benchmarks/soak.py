@@ -1,0 +1,78 @@
+"""Soak: RSS of every process of a long headless run, from 10% in to the end (issue 9: < 10% growth).
+
+    python benchmarks/soak.py                      # 100,000 steps, default launch file
+    python benchmarks/soak.py --steps 20000 --config filters_demo.toml
+
+Samples /proc/PID/status (VmRSS) of lmsim demo and of each node it starts, once a second, and prints
+per process the RSS at 10% of the steps, at the end, and the growth between them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+
+def rss_kib(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=100_000)
+    ap.add_argument("--config", default="ekf_demo.toml")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    out = Path(tempfile.mkdtemp(prefix="lmsim-soak-"))
+    demo = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh", "demo", "--headless", "--config", a.config,
+                             "--steps", str(a.steps), "--seed", str(a.seed), "--out", str(out)],
+                            stderr=subprocess.PIPE, text=True)
+    pids = {"demo": demo.pid}
+    step = [0]
+
+    def pump() -> None:
+        log = open(out / "demo.log", "w")  # noqa: SIM115 - closed with the process
+        for line in demo.stderr:
+            log.write(line)
+            m = re.search(r"started (\S+) \(pid (\d+)\)", line)
+            if m:
+                pids[m.group(1)] = int(m.group(2))
+            m = re.search(r"step (\d+)/", line)
+            if m:
+                step[0] = int(m.group(1))
+
+    threading.Thread(target=pump, daemon=True).start()
+    at10: dict[str, int] = {}
+    last: dict[str, int] = {}
+    while demo.poll() is None:
+        for name, pid in list(pids.items()):
+            r = rss_kib(pid)
+            if r is None:
+                continue
+            last[name] = r
+            if step[0] >= a.steps // 10 and name not in at10:
+                at10[name] = r
+        time.sleep(1.0)
+    print(f"{a.steps} steps, exit {demo.returncode}, output in {out}")
+    print(f"{'process':12s} {'RSS at 10% (MiB)':>17s} {'at the end':>11s} {'growth':>8s}")
+    for name in pids:
+        if name in at10 and name in last:
+            print(f"{name:12s} {at10[name] / 1024:17.1f} {last[name] / 1024:11.1f} "
+                  f"{100 * (last[name] - at10[name]) / at10[name]:7.1f}%")
+    return demo.returncode
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
