@@ -34,6 +34,7 @@ from typing import Any
 import zenoh
 
 from lmsim_zenoh import protocol
+from lmsim_zenoh.session import DEFAULT_CONNECT_TIMEOUT, SessionError, close_with_deadline, open_session
 
 DEFAULT_PORT = 7447
 DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -50,6 +51,7 @@ class BusConfig:
     namespace: str = ""
     zenoh_config: str | None = None
     node_name: str | None = None  # name in `lmsim nodes`; default: the command's
+    connect_timeout: float = DEFAULT_CONNECT_TIMEOUT  # seconds to reach the router (inf: for ever)
 
 
 def add_bus_args(p: argparse.ArgumentParser) -> None:
@@ -68,6 +70,9 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
                         "command-line endpoints and mode override it")
     g.add_argument("--node-name", default=None, metavar="NAME",
                    help="this node's name in `lmsim nodes` (default: the command's name)")
+    g.add_argument("--connect-timeout", type=float, default=DEFAULT_CONNECT_TIMEOUT, metavar="S",
+                   help="give up (exit 1) when no router accepted us within S seconds (inf: wait for ever); "
+                        "default %(default)s")
 
 
 def bus_config_from_args(a: argparse.Namespace) -> BusConfig:
@@ -82,7 +87,10 @@ def bus_config_from_args(a: argparse.Namespace) -> BusConfig:
     name = a.node_name
     if name is not None and not re.fullmatch(r"[A-Za-z0-9_\-.]+", name):
         raise UsageError(f"bad --node-name {name!r}: use letters, digits, '_', '-' and '.'")
-    return BusConfig(tuple(a.connect), tuple(a.listen), a.mode, ns, a.zenoh_config, name)
+    timeout = getattr(a, "connect_timeout", DEFAULT_CONNECT_TIMEOUT)
+    if not timeout >= 0:
+        raise UsageError(f"bad --connect-timeout {timeout}: expected seconds >= 0 (or inf)")
+    return BusConfig(tuple(a.connect), tuple(a.listen), a.mode, ns, a.zenoh_config, name, timeout)
 
 
 class UsageError(Exception):
@@ -220,13 +228,15 @@ class Bus:
     # -- lifecycle
     def __enter__(self) -> Bus:
         try:
-            self._session = zenoh.open(zenoh_config(self.cfg))
+            self._session = open_session(zenoh_config(self.cfg), self.cfg.connect_timeout, self.log)
+        except (SessionError, Shutdown):
+            raise
         except Exception as e:
             raise UsageError(f"cannot open Zenoh session: {e}") from None
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        self.close()
+        close_with_deadline(self.close, self.log)
 
     def announce(self) -> None:
         """Declare the liveliness token; call it once the node's subscribers are in place."""

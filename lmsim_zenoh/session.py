@@ -1,0 +1,372 @@
+"""Opening and closing Zenoh sessions so that a node never hangs.
+
+``zenoh.open`` and ``Session.close`` block in Rust with the GIL released and never look at
+signals: a client told to wait for its router (``connect/timeout_ms: -1``) sat in ``open()``
+forever, deaf to SIGINT and SIGTERM. So here:
+
+* :func:`open_session` runs ``zenoh.open`` on a helper thread while the main thread waits in
+  short, signal-interruptible steps. A client retries one quick attempt at a time (logging
+  "still waiting for ..." every few seconds) and gives up after ``--connect-timeout`` seconds
+  with :class:`SessionError` (one line, exit status 1). A peer, which Zenoh opens without any
+  link, waits the same way for its first link. When the endpoint accepts TCP connections but
+  the session is refused twice in a row, it fails at once and says why it probably was
+  (missing or wrong user/password, TLS): Zenoh's own error says only "Unable to connect".
+* :func:`close_with_deadline` closes on a helper thread and stops waiting after a deadline.
+* :func:`install_stop_deadline` (the ``lmsim`` command only): once SIGINT, SIGTERM or SIGHUP
+  arrived, the process is gone within :data:`STOP_DEADLINE_S` whatever the main thread is
+  stuck in (a blocking put, a close, a callback). It watches the signal wakeup fd from a
+  thread, so it works even when the main thread cannot run Python.
+* :func:`exit_process` ends the process with ``os._exit`` after joining threads and running
+  atexit handlers, within a deadline: interpreter teardown with Zenoh objects alive can hang.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, NoReturn
+
+import zenoh
+
+DEFAULT_CONNECT_TIMEOUT = 10.0
+STOP_DEADLINE_S = 1.5  # after a stop signal; lmsim demo raises it (its children need up to 5 s)
+CLOSE_DEADLINE_S = 1.0
+EXIT_DEADLINE_S = 1.5  # joining threads and atexit handlers in exit_process
+WAIT_LOG_EVERY_S = 3.0
+RETRY_EVERY_S = 0.5
+
+_STOP_SIGNALS = {int(signal.SIGINT), int(signal.SIGTERM)} | (
+    {int(signal.SIGHUP)} if hasattr(signal, "SIGHUP") else set())
+_stop_deadline = [STOP_DEADLINE_S]
+_keep: list[Any] = []  # the wakeup socketpair lives as long as the process
+
+
+class SessionError(Exception):
+    """The router is unreachable or refused us: reported as one line, exit status 1."""
+
+
+# -- opening
+
+def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
+                 log: logging.Logger | None = None) -> zenoh.Session:
+    """Open a session within ``connect_timeout`` seconds (``inf``: wait for ever, ``0``: one try).
+
+    Raises :class:`SessionError` when no endpoint to connect to could be reached in time or the
+    session was refused; other Zenoh errors (a bad config, a busy listen port) propagate as they
+    are. KeyboardInterrupt and signal exceptions raised while waiting propagate at once; a session
+    that opens after we stopped waiting is closed by its helper thread.
+    """
+    log = log or logging.getLogger("lmsim.session")
+    mode = _get(conf, "mode") or "peer"
+    endpoints = _endpoints(_get(conf, "connect/endpoints"), mode)
+    t0 = time.monotonic()
+    deadline = t0 + connect_timeout
+    wait = _WaitLog(log, endpoints, connect_timeout, t0)
+    if mode == "router" or not endpoints:
+        return _open_once(conf, None)
+    if mode == "client":
+        # One quick attempt at a time: we retry, log and give up ourselves.
+        conf.insert_json5("connect/timeout_ms", "0")
+        conf.insert_json5("connect/exit_on_failure", "true")
+        refused = 0
+        while True:
+            try:
+                return _open_once(conf, max(deadline, t0 + 0.5))  # --connect-timeout 0: one try
+            except _OpenTimeout:
+                raise SessionError(_failure_msg(endpoints, connect_timeout, conf)) from None
+            except Exception as e:
+                if not _is_connect_error(e):
+                    raise
+            listening = [ep for ep in endpoints if _listens(ep)]
+            refused = refused + 1 if listening else 0
+            if refused >= 2:  # up, reachable, and it said no twice: retrying will not help
+                raise SessionError(_refused_msg(listening[0], conf))
+            if refused == 1:
+                continue  # the router may have come up between our attempt and the probe
+            if time.monotonic() >= deadline:
+                raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
+            wait.tick()
+            _sleep_until(min(deadline, time.monotonic() + RETRY_EVERY_S))
+    # peer: Zenoh opens it without any link and keeps trying in the background
+    session = _open_once(conf, max(deadline, time.monotonic() + 5.0))
+    try:
+        while not _linked(session):
+            if time.monotonic() >= deadline:
+                raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
+            wait.tick()
+            _sleep_until(min(deadline, time.monotonic() + 0.1))
+    except BaseException:
+        close_with_deadline(session.close, log)
+        raise
+    return session
+
+
+class _OpenTimeout(Exception):
+    pass
+
+
+def _open_once(conf: zenoh.Config, deadline: float | None) -> zenoh.Session:
+    """``zenoh.open(conf)`` on a helper thread; the caller waits interruptibly until ``deadline``."""
+    lock = threading.Lock()
+    done = threading.Event()
+    box: dict[str, Any] = {}
+
+    def opener() -> None:
+        try:
+            s, err = zenoh.open(conf), None
+        except BaseException as e:  # noqa: BLE001 - handed to the waiting thread
+            s, err = None, e
+        with lock:
+            if box.get("abandoned"):
+                if s is not None:
+                    _quiet_close(s)
+                return
+            box["session"], box["error"] = s, err
+            done.set()
+
+    threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
+    try:
+        while not done.wait(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic()))):
+            if deadline is not None and time.monotonic() >= deadline:
+                raise _OpenTimeout()
+    except BaseException:
+        with lock:
+            if done.is_set():
+                if box["session"] is not None:
+                    _quiet_close(box["session"])
+            else:
+                box["abandoned"] = True
+        raise
+    if box["error"] is not None:
+        raise box["error"]
+    return box["session"]
+
+
+def _quiet_close(s: zenoh.Session) -> None:
+    try:
+        s.close()
+    except Exception:
+        pass
+
+
+def _sleep_until(t: float) -> None:
+    while True:  # time.sleep is interrupted by signals: their handlers run, and may raise
+        left = t - time.monotonic()
+        if left <= 0:
+            return
+        time.sleep(min(left, 0.1))
+
+
+def _linked(s: zenoh.Session) -> bool:
+    info = s.info
+    return bool(list(info.routers_zid()) or list(info.peers_zid()))
+
+
+def _is_connect_error(e: BaseException) -> bool:
+    return "Unable to connect" in str(e)
+
+
+class _WaitLog:
+    def __init__(self, log: logging.Logger, endpoints: list[str], timeout: float, t0: float) -> None:
+        self.log, self.eps, self.timeout, self.t0, self.next = log, ", ".join(endpoints), timeout, t0, t0
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now < self.next:
+            return
+        limit = "no time limit" if math.isinf(self.timeout) else f"giving up after {self.timeout:g} s"
+        if self.next == self.t0:
+            self.log.warning("waiting for %s (%s; --connect-timeout)", self.eps, limit)
+        else:
+            self.log.warning("still waiting for %s (%.0f s, %s)", self.eps, now - self.t0, limit)
+        self.next = now + WAIT_LOG_EVERY_S
+
+
+# -- what went wrong
+
+def _get(conf: zenoh.Config, key: str) -> Any:
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:
+        return None
+
+
+def _endpoints(value: Any, mode: str) -> list[str]:
+    """The connect endpoints as strings (Zenoh also accepts a per-mode map and locator groups)."""
+    if isinstance(value, dict) and mode in value:
+        value = value[mode]
+    out: list[str] = []
+
+    def walk(v: Any) -> None:
+        if isinstance(v, str):
+            out.append(v)
+        elif isinstance(v, list):
+            for x in v:
+                walk(x)
+        elif isinstance(v, dict):
+            walk(v.get("locators", []))
+
+    walk(value)
+    return out
+
+
+def _host_port(ep: str) -> tuple[str, int] | None:
+    proto, _, addr = ep.partition("/")
+    if proto not in ("tcp", "tls", "ws"):
+        return None
+    addr = addr.split("#", 1)[0].split("?", 1)[0]
+    host, _, port = addr.rpartition(":")
+    host = host.strip("[]")
+    try:
+        return host, int(port)
+    except ValueError:
+        return None
+
+
+def _listens(ep: str) -> bool:
+    """True when ``ep`` accepts a TCP connection (for tcp/, tls/ and ws/ endpoints)."""
+    hp = _host_port(ep)
+    if hp is None:
+        return False
+    try:
+        with socket.create_connection(hp, timeout=1.0):
+            return True
+    except OSError:
+        return False
+
+
+def _failure_msg(endpoints: list[str], timeout: float, conf: zenoh.Config) -> str:
+    """Why no session opened in time: refused when an endpoint listens, else unreachable."""
+    listening = [ep for ep in endpoints if _listens(ep)]
+    if listening:
+        return _refused_msg(listening[0], conf)
+    eps = ", ".join(endpoints)
+    why = ("nothing accepts connections there" if any(_host_port(ep) for ep in endpoints)
+           else "no link could be established")
+    return f"cannot reach a Zenoh router at {eps}: {why} (gave up after {timeout:g} s; see --connect-timeout)"
+
+
+def _refused_msg(ep: str, conf: zenoh.Config) -> str:
+    user = _get(conf, "transport/auth/usrpwd/user")
+    tls = ep.startswith("tls/")
+    if user:
+        why = (f"refused the session of user {user!r}: probably a wrong user name or password "
+               "(transport/auth/usrpwd in the --zenoh-config file)"
+               + (", or a TLS certificate problem (root_ca_certificate, the certificate's host name)" if tls else ""))
+    elif tls:
+        why = ("refused the session: a TLS certificate problem (root_ca_certificate, the certificate's "
+               "host name), or the router requires a user and password (transport/auth/usrpwd)")
+    else:
+        why = ("refused the session: it probably requires a user and password (give --zenoh-config with "
+               "transport/auth/usrpwd user and password), or it speaks TLS (connect to tls/...)")
+    return f"the Zenoh router at {ep} {why}"
+
+
+# -- closing and stopping
+
+def close_with_deadline(close: Callable[[], None], log: logging.Logger | None = None,
+                        deadline: float = CLOSE_DEADLINE_S) -> bool:
+    """Run ``close()`` on a helper thread; True when it finished within ``deadline`` seconds."""
+    done = threading.Event()
+
+    def run() -> None:
+        try:
+            close()
+        except Exception as e:
+            (log or logging.getLogger("lmsim.session")).warning("closing the Zenoh session: %s", e)
+        finally:
+            done.set()
+
+    threading.Thread(target=run, name="zenoh-close", daemon=True).start()
+    end = time.monotonic() + deadline
+    while not done.wait(max(0.0, min(0.1, end - time.monotonic()))):
+        if time.monotonic() >= end:
+            (log or logging.getLogger("lmsim.session")).warning(
+                "closing the Zenoh session takes more than %.1f s; leaving it", deadline)
+            return False
+    return True
+
+
+def set_stop_deadline(seconds: float) -> None:
+    """How long a process may take to stop after a stop signal (see :func:`install_stop_deadline`)."""
+    _stop_deadline[0] = seconds
+
+
+def install_stop_deadline() -> None:
+    """After SIGINT, SIGTERM or SIGHUP, ``os._exit(0)`` once the stop deadline has passed.
+
+    Call from the main thread of a command-line process (not a test runner: it ends the process).
+    Python's C-level signal handler writes each signal number to the wakeup fd whichever thread
+    received it and whatever the main thread is blocked in; a daemon thread reads it.
+    """
+    if threading.current_thread() is not threading.main_thread() or _keep:
+        return
+    r, w = socket.socketpair()
+    w.setblocking(False)
+    try:
+        signal.set_wakeup_fd(w.fileno(), warn_on_full_buffer=False)
+    except (ValueError, OSError):
+        r.close()
+        w.close()
+        return
+    _keep.extend((r, w))
+    threading.Thread(target=_watch_stop, args=(r,), name="lmsim-stop-deadline", daemon=True).start()
+
+
+def _watch_stop(r: socket.socket) -> None:
+    while True:
+        try:
+            data = r.recv(64)
+        except OSError:
+            return
+        if not data:
+            return
+        if any(b in _STOP_SIGNALS for b in data):
+            break
+    time.sleep(_stop_deadline[0])
+    _force_exit(0, f"still stopping {_stop_deadline[0]:g} s after the signal; exiting now")
+
+
+def _force_exit(code: int, why: str) -> NoReturn:
+    name = os.path.basename(sys.argv[0]) if sys.argv else "lmsim"
+    try:  # os.write: a logging or stream lock may be held by the stuck thread
+        os.write(2, f"{time.strftime('%H:%M:%S')} WARNING lmsim ({name} {os.getpid()}): {why}\n".encode())
+    except OSError:
+        pass
+    os._exit(code)
+
+
+def exit_process(code: int) -> NoReturn:
+    """End the process with ``code``: join threads, run atexit handlers, flush, ``os._exit``.
+
+    Skips the interpreter teardown (which can hang with Zenoh objects or threads alive); all
+    within :data:`EXIT_DEADLINE_S`, after which the process exits anyway.
+    """
+    def backstop() -> None:
+        time.sleep(EXIT_DEADLINE_S)
+        _force_exit(code, f"threads or atexit handlers still busy {EXIT_DEADLINE_S:g} s after the end; exiting now")
+
+    threading.Thread(target=backstop, name="lmsim-exit-deadline", daemon=True).start()
+    me = threading.current_thread()
+    for t in threading.enumerate():
+        if t is not me and not t.daemon:
+            t.join()
+    try:
+        atexit._run_exitfuncs()
+    except BaseException:  # noqa: BLE001 - the process is ending either way
+        pass
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # a closed pipe (``lmsim echo ... | head``)
+            pass
+    os._exit(code)
