@@ -1,3 +1,3 @@
-from lmsim_zenoh.cli import main
+from lmsim_zenoh.cli import entry
 
-raise SystemExit(main())
+entry()

@@ -14,6 +14,7 @@ import sys
 from lmsim_zenoh import __version__
 from lmsim_zenoh.bus import Shutdown, UsageError, add_bus_args, bus_config_from_args, install_signal_handlers
 from lmsim_zenoh.config import ConfigError
+from lmsim_zenoh.session import SessionError, exit_process, install_stop_deadline
 
 # subcommand -> (module, help); modules live in nodes/ (processes) and are imported lazily.
 COMMANDS: tuple[tuple[str, str, str], ...] = (
@@ -74,5 +75,15 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, ConfigError, FileNotFoundError) as e:
         print(f"lmsim {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except SessionError as e:  # no router, or it refused us
+        print(f"lmsim {args.command}: error: {e}", file=sys.stderr)
+        return 1
     except (KeyboardInterrupt, Shutdown):
         return 0
+
+
+def entry() -> None:
+    """The ``lmsim`` program: :func:`main`, stopping within a deadline once signalled, then ``os._exit``
+    (interpreter teardown with Zenoh objects alive can hang; see :mod:`lmsim_zenoh.session`)."""
+    install_stop_deadline()
+    exit_process(main())
