@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import threading
 
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     done = threading.Event()
     count = [0]
     lock = threading.Lock()
+    closed = [False]  # stdout's reader went away (`lmsim echo KEY | head -n 2`)
 
     def on_payload(key: str, payload: bytes) -> None:
         try:
@@ -55,7 +57,12 @@ def run(args: argparse.Namespace) -> int:
         with lock:
             if done.is_set():
                 return
-            print(line, flush=True)
+            try:
+                print(line, flush=True)
+            except BrokenPipeError:
+                closed[0] = True
+                done.set()
+                return
             count[0] += 1
             if args.count and count[0] >= args.count:
                 done.set()
@@ -69,5 +76,8 @@ def run(args: argparse.Namespace) -> int:
         for k in latched:
             bus.subscribe_raw_latched(k, on_payload)
         bus.subscribe_raw(args.key, lambda k, p: None if k in latched else on_payload(k, p))
-        done.wait()
+        while not done.wait(0.5):  # timed: signals are handled whichever thread they hit
+            pass
+    if closed[0]:  # a closed pipe is a normal end: no traceback at the final flush, status 0
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
