@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-import threading
+import time
 from dataclasses import replace
 
 from lmsim_zenoh.bus import Bus, bus_config_from_args
@@ -29,5 +29,6 @@ def run(args: argparse.Namespace) -> int:
         bus.announce()
         log.info("Zenoh router %s listening on %s", bus.session.info.zid(),
                  ", ".join(cfg.listen) or "tcp/127.0.0.1:7447")
-        threading.Event().wait()  # until Ctrl-C / SIGTERM
+        while True:  # until Ctrl-C / SIGTERM; timed, so a signal never waits for a wake-up
+            time.sleep(0.5)
     return 0
