@@ -261,7 +261,8 @@ def _refused_msg(ep: str, conf: zenoh.Config) -> str:
     if user:
         why = (f"refused the session of user {user!r}: probably a wrong user name or password "
                "(transport/auth/usrpwd in the --zenoh-config file)"
-               + (", or a TLS certificate problem (root_ca_certificate, the certificate's host name)" if tls else ""))
+               + (", or a TLS certificate problem (root_ca_certificate, the certificate's host name)" if tls
+                  else ", or it speaks TLS there (connect to tls/...)"))
     elif tls:
         why = ("refused the session: a TLS certificate problem (root_ca_certificate, the certificate's "
                "host name), or the router requires a user and password (transport/auth/usrpwd)")
