@@ -72,7 +72,9 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
     deadline = t0 + connect_timeout
     wait = _WaitLog(log, endpoints, connect_timeout, t0)
     if mode == "router" or not endpoints:
-        return _open_once(conf, None)
+        session = _open_once(conf, None)
+        log.debug("Zenoh session open (%s)", mode)
+        return session
     if mode == "client":
         # One quick attempt at a time: we retry, log and give up ourselves.
         conf.insert_json5("connect/timeout_ms", "0")
@@ -80,7 +82,9 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
         refused = 0
         while True:
             try:
-                return _open_once(conf, max(deadline, t0 + 0.5))  # --connect-timeout 0: one try
+                session = _open_once(conf, max(deadline, t0 + 0.5))  # --connect-timeout 0: one try
+                wait.done(mode)
+                return session
             except _OpenTimeout:
                 raise SessionError(_failure_msg(endpoints, connect_timeout, conf)) from None
             except Exception as e:
@@ -107,6 +111,7 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
     except BaseException:
         close_with_deadline(session.close, log)
         raise
+    wait.done(mode)
     return session
 
 
@@ -189,6 +194,13 @@ class _WaitLog:
         else:
             self.log.warning("still waiting for %s (%.0f s, %s)", self.eps, now - self.t0, limit)
         self.next = now + WAIT_LOG_EVERY_S
+
+    def done(self, mode: str) -> None:
+        waited = time.monotonic() - self.t0
+        if self.next != self.t0:  # we said we were waiting: say it is over
+            self.log.info("connected to %s after %.1f s", self.eps, waited)
+        else:
+            self.log.debug("Zenoh session open (%s) to %s in %.2f s", mode, self.eps, waited)
 
 
 # -- what went wrong
