@@ -98,15 +98,27 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
                 continue  # the router may have come up between our attempt and the probe
             if time.monotonic() >= deadline:
                 raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
-            wait.tick()
+            wait.tick("nothing listens there")
             _sleep_until(min(deadline, time.monotonic() + RETRY_EVERY_S))
-    # peer: Zenoh opens it without any link and keeps trying in the background
+    # peer: Zenoh opens it without any link and keeps trying in the background, at most
+    # connect/retry/period_max_ms apart: an endpoint that listened all that time and still has
+    # no link with us refused us.
+    retry_max = (_get(conf, "connect/retry/period_max_ms") or 4000) / 1000.0
     session = _open_once(conf, max(deadline, time.monotonic() + 5.0))
     try:
+        listening_since: float | None = None
+        next_probe = 0.0
         while not _linked(session):
-            if time.monotonic() >= deadline:
+            now = time.monotonic()
+            if now >= next_probe:
+                listening = [ep for ep in endpoints if _listens(ep)]
+                listening_since = (listening_since or now) if listening else None
+                next_probe = now + 1.0
+                if listening_since is not None and now - listening_since > retry_max + 1.0:
+                    raise SessionError(_refused_msg(listening[0], conf))
+            if now >= deadline:
                 raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
-            wait.tick()
+            wait.tick("it accepts connections, not our session yet" if listening_since else "nothing listens there")
             _sleep_until(min(deadline, time.monotonic() + 0.1))
     except BaseException:
         close_with_deadline(session.close, log)
@@ -184,15 +196,15 @@ class _WaitLog:
     def __init__(self, log: logging.Logger, endpoints: list[str], timeout: float, t0: float) -> None:
         self.log, self.eps, self.timeout, self.t0, self.next = log, ", ".join(endpoints), timeout, t0, t0
 
-    def tick(self) -> None:
+    def tick(self, why: str) -> None:
         now = time.monotonic()
         if now < self.next:
             return
         limit = "no time limit" if math.isinf(self.timeout) else f"giving up after {self.timeout:g} s"
         if self.next == self.t0:
-            self.log.warning("waiting for %s (%s; --connect-timeout)", self.eps, limit)
+            self.log.warning("waiting for %s: %s (%s; --connect-timeout)", self.eps, why, limit)
         else:
-            self.log.warning("still waiting for %s (%.0f s, %s)", self.eps, now - self.t0, limit)
+            self.log.warning("still waiting for %s: %s (%.0f s, %s)", self.eps, why, now - self.t0, limit)
         self.next = now + WAIT_LOG_EVERY_S
 
     def done(self, mode: str) -> None:

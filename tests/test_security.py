@@ -77,7 +77,7 @@ def test_no_or_wrong_credentials_refused_with_one_line_and_exit_1(procs, zdir):
     cases = [
         ("client, no credentials", ["nodes", "--mode", "client"], "requires a user and password"),
         ("client, wrong password", ["nodes", "--zenoh-config", str(wrong)], "refused the session of user 'driver'"),
-        ("peer, no credentials", ["sim", "--connect-timeout", "3"], "requires a user and password"),
+        ("peer, no credentials", ["sim"], "requires a user and password"),  # before its 10 s
     ]
     for what, argv, needle in cases:
         rc, err, dt = lmsim(*argv, "--connect", ep, cwd=zdir)
