@@ -34,6 +34,7 @@ from lmsim_zenoh.bus import (
 from lmsim_zenoh.config import load_sim_config, resolve_path
 from lmsim_zenoh.recorder import Recorder
 from lmsim_zenoh.report import write_summary_png
+from lmsim_zenoh.session import set_stop_deadline
 from lmsim_zenoh.supervisor import LaunchSpec, NodeSpec, Supervisor, lmsim_argv, load_launch
 
 log = logging.getLogger("lmsim.demo")
@@ -54,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="goal for the planner (repeatable: goals queue)")
     p.add_argument("--stall-timeout", type=float, default=STALL_S,
                    help="headless: seconds without progress before giving up; default %(default)s")
+    p.add_argument("--node-zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh config file for every node (given as --zenoh-config, or LMSIM_ZENOH_CONFIG to exec "
+                        "nodes), e.g. configs/zenoh/driver.json5; --zenoh-config is the embedded router's")
 
 
 def _filter_names(spec: NodeSpec) -> list[str]:
@@ -89,6 +93,10 @@ def _inject(spec: NodeSpec, launch: LaunchSpec, args: argparse.Namespace, endpoi
 
 
 def run(args: argparse.Namespace) -> int:
+    set_stop_deadline(8.0)  # the supervisor's own stop takes up to 5 s
+    node_cfg = args.node_zenoh_config and str(Path(args.node_zenoh_config).resolve())
+    if node_cfg and not Path(node_cfg).is_file():
+        raise UsageError(f"--node-zenoh-config: no such file: {args.node_zenoh_config}")
     launch = load_launch(args.config)
     if args.scenario:
         launch = replace(launch, scenario=str(resolve_path(args.scenario)))
@@ -137,9 +145,11 @@ def run(args: argparse.Namespace) -> int:
         def argv_for(s: NodeSpec) -> list[str]:
             if s.exec:
                 return list(s.exec)
-            return lmsim_argv(s.command, *s.args, *_inject(s, launch, args, endpoint, bc.namespace, steps))
+            own = ["--zenoh-config", node_cfg] if node_cfg and "--zenoh-config" not in s.args else []
+            return lmsim_argv(s.command, *s.args, *_inject(s, launch, args, endpoint, bc.namespace, steps), *own)
 
-        env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace}
+        env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace,
+               **({"LMSIM_ZENOH_CONFIG": node_cfg} if node_cfg else {})}
         sup = Supervisor(specs, argv_for, ready=ready, env=env)
         rc = 0
         t0 = time.monotonic()
