@@ -66,6 +66,7 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
     that opens after we stopped waiting is closed by its helper thread.
     """
     log = log or logging.getLogger("lmsim.session")
+    _check_files(conf)
     mode = _get(conf, "mode") or "peer"
     endpoints = _endpoints(_get(conf, "connect/endpoints"), mode)
     t0 = time.monotonic()
@@ -129,6 +130,21 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
 
 class _OpenTimeout(Exception):
     pass
+
+
+_FILE_KEYS = ("transport/auth/usrpwd/dictionary_file",) + tuple(
+    f"transport/link/tls/{k}" for k in ("root_ca_certificate", "listen_certificate", "listen_private_key",
+                                        "connect_certificate", "connect_private_key"))
+
+
+def _check_files(conf: zenoh.Config) -> None:
+    """A missing key or certificate file named in the config, said plainly (Zenoh's error does not
+    name the file, and these paths are relative to the working directory, not to the config file)."""
+    for key in _FILE_KEYS:
+        path = _get(conf, key)
+        if isinstance(path, str) and path and not os.path.isfile(path):
+            where = "" if os.path.isabs(path) else f" (relative to the working directory {os.getcwd()})"
+            raise ValueError(f"{key}: no such file: {path}{where}")
 
 
 def _open_once(conf: zenoh.Config, deadline: float | None) -> zenoh.Session:

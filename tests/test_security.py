@@ -85,9 +85,14 @@ def test_no_or_wrong_credentials_refused_with_one_line_and_exit_1(procs, zdir):
         assert rc == 1, err
         assert len(error_lines(err)) == 1 and needle in error_lines(err)[0] and ep in err, err
         assert "Traceback" not in err
-        assert dt < (8.0 if "peer" in what else 5.0)
+        assert dt < (10.0 + 2.5 if "peer" in what else 5.0)  # within the default --connect-timeout
     rc, out_err, _ = lmsim("nodes", "--zenoh-config", "configs/zenoh/observer.json5", "--connect", ep, cwd=zdir)
     assert rc == 0, out_err  # the right password gets in
+    # Run from elsewhere, the relative paths in the files do not resolve: said plainly, exit 2.
+    (zdir / "elsewhere").mkdir()
+    rc, err, _ = lmsim("router", "--zenoh-config", str(zdir / "configs/zenoh/router-acl.json5"),
+                       "--listen", f"tcp/127.0.0.1:{free_port()}", cwd=zdir / "elsewhere")
+    assert rc == 2 and "dictionary_file: no such file: configs/zenoh/users.txt (relative to the working" in err, err
 
 
 def test_unreachable_router_exits_1_within_connect_timeout_and_a_late_router_is_awaited(procs, zdir):
