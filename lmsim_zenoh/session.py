@@ -105,7 +105,10 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
     # connect/retry/period_max_ms apart: an endpoint that listened all that time and still has
     # no link with us refused us.
     retry_max = (_get(conf, "connect/retry/period_max_ms") or 4000) / 1000.0
-    session = _open_once(conf, max(deadline, time.monotonic() + 5.0))
+    try:
+        session = _open_once(conf, max(deadline, time.monotonic() + 5.0))
+    except _OpenTimeout:
+        raise SessionError(_failure_msg(endpoints, connect_timeout, conf)) from None
     try:
         listening_since: float | None = None
         next_probe = 0.0
