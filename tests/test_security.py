@@ -232,3 +232,33 @@ def test_tls_router_and_nodes_run_a_pipeline(procs, zdir):
     # Without the CA a node does not accept the router, and says so in one line.
     rc, err, _ = lmsim("nodes", "--zenoh-config", "configs/zenoh/driver.json5", "--connect", ep, cwd=zdir)
     assert rc == 1 and "TLS certificate problem" in err and len(error_lines(err)) == 1, err
+
+
+STUCK = """
+import json, zenoh
+from lmsim_zenoh.bus import install_signal_handlers
+from lmsim_zenoh.session import install_stop_deadline
+install_signal_handlers(); install_stop_deadline()
+c = zenoh.Config()
+c.insert_json5("mode", '"client"'); c.insert_json5("connect/endpoints", json.dumps([%r]))
+c.insert_json5("scouting/multicast/enabled", "false"); c.insert_json5("connect/timeout_ms", "-1")
+print("stuck in zenoh.open on the main thread", flush=True)
+zenoh.open(c)  # in Rust, GIL released, never runs Python signal handlers
+"""
+
+
+def test_stop_deadline_ends_a_process_whose_main_thread_is_stuck_in_zenoh(tmp_path):
+    p = subprocess.Popen([sys.executable, "-c", STUCK % f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert "stuck" in p.stdout.readline()
+        time.sleep(1.0)  # into zenoh.open (nothing to wait for: it prints nothing)
+        rc, dt = sigterm_timed(p)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(5)
+    print(f"main thread stuck in zenoh.open: SIGTERM -> exit {rc} after {dt:.3f} s")
+    err = p.stderr.read()
+    assert rc == 0 and 1.4 < dt < STOP_LIMIT_S, (rc, dt, err)
+    assert "still stopping 1.5 s after the signal" in err
