@@ -44,6 +44,7 @@ import zenoh
 
 from lmsim_zenoh import protocol
 from lmsim_zenoh.options import UsageError
+from lmsim_zenoh.session import DEFAULT_CONNECT_TIMEOUT, SessionError, close_with_deadline, open_session
 
 DEFAULT_PORT = 7447
 HEARTBEAT_S = 0.2  # sample-miss heartbeat of publishers with history
@@ -63,6 +64,7 @@ class BusConfig:
     namespace: str = ""
     zenoh_config: str | None = None
     node_name: str | None = None  # name in `lmsim nodes`; default: the command's
+    connect_timeout: float = DEFAULT_CONNECT_TIMEOUT  # seconds to reach the router (inf: for ever)
 
 
 def add_bus_args(p: argparse.ArgumentParser) -> None:
@@ -82,6 +84,9 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
                         "command-line endpoints and mode override it")
     g.add_argument("--node-name", default=None, metavar="NAME",
                    help="this node's name in `lmsim nodes` (default: the command's name)")
+    g.add_argument("--connect-timeout", type=float, default=DEFAULT_CONNECT_TIMEOUT, metavar="S",
+                   help="give up (exit 1) when no router accepted us within S seconds (inf: wait for ever); "
+                        "default %(default)s")
 
 
 def bus_config_from_args(a: argparse.Namespace) -> BusConfig:
@@ -97,7 +102,10 @@ def bus_config_from_args(a: argparse.Namespace) -> BusConfig:
     name = a.node_name
     if name is not None and not protocol.valid_name(name):
         raise UsageError(f"bad --node-name {name!r}: use {protocol.NAME_CHARS}")
-    return BusConfig(tuple(a.connect), tuple(a.listen), a.mode, ns, a.zenoh_config, name)
+    timeout = getattr(a, "connect_timeout", DEFAULT_CONNECT_TIMEOUT)
+    if not timeout >= 0:
+        raise UsageError(f"bad --connect-timeout {timeout}: expected seconds >= 0 (or inf)")
+    return BusConfig(tuple(a.connect), tuple(a.listen), a.mode, ns, a.zenoh_config, name, timeout)
 
 
 def zenoh_config(bc: BusConfig) -> zenoh.Config:
@@ -296,12 +304,17 @@ class Bus:
     # -- lifecycle
     def __enter__(self) -> Bus:
         conf = zenoh_config(self.cfg)
-        self._session = open_session(conf, self.log)
+        try:
+            self._session = open_session(conf, self.cfg.connect_timeout, self.log)
+        except (SessionError, Shutdown):
+            raise
+        except Exception as e:
+            raise UsageError(f"cannot open Zenoh session: {e}") from None
         self._watch = ReachWatch.start_for(conf, self._session, self.log)
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        self.close()
+        close_with_deadline(self.close, self.log)
 
     def announce(self) -> None:
         """Declare the liveliness token; call it once the node's subscribers are in place."""
@@ -450,32 +463,6 @@ class Bus:
 
 
 REACH_FIRST_S, REACH_EVERY_S = 3.0, 5.0  # "cannot reach ..." after this long, then this often
-
-
-def open_session(conf: zenoh.Config, logger: logging.Logger) -> zenoh.Session:
-    """``zenoh.open``; a client whose endpoints do not answer retries, saying so every few seconds.
-
-    Each attempt is bounded (``connect/timeout_ms``), so Ctrl-C and SIGTERM work while waiting. An
-    endpoint that accepts TCP but refuses the Zenoh session (TLS, user/password) fails after 3 attempts.
-    """
-    client = json.loads(conf.get_json("mode")) == "client"
-    eps = _endpoints(conf, "connect")
-    next_log, refused = time.monotonic() + REACH_FIRST_S, 0
-    while True:
-        try:
-            return zenoh.open(conf)
-        except Exception as e:
-            if not (client and eps and "Unable to connect" in str(e)):
-                raise UsageError(f"cannot open Zenoh session: {e}") from None
-        why = {ep: _why_unreachable(ep) for ep in eps}
-        refused = refused + 1 if all(w is None for w in why.values()) else 0
-        if refused >= 3:
-            raise UsageError(f"{', '.join(eps)} accepts connections but refuses the Zenoh session "
-                             "(TLS, user/password, access control or a different Zenoh version?)")
-        if time.monotonic() >= next_log:
-            logger.warning("cannot reach %s; still trying (every %.0f s)", _reasons(why), REACH_EVERY_S)
-            next_log = time.monotonic() + REACH_EVERY_S
-        time.sleep(0.5)
 
 
 class ReachWatch:

@@ -38,6 +38,7 @@ from lmsim_zenoh.config import NOISE_PROFILES, load_sim_config, resolve_path
 from lmsim_zenoh.node import Tool
 from lmsim_zenoh.recorder import Recorder
 from lmsim_zenoh.report import write_summary_png
+from lmsim_zenoh.session import set_stop_deadline
 from lmsim_zenoh.supervisor import LaunchSpec, NodeSpec, Supervisor, lmsim_argv, load_launch
 from nodes import definition, launch_options
 
@@ -60,6 +61,9 @@ class DemoOptions:
                                  "scenarios/grid.toml)", metavar="FILE")
     goal: O.PAIRS = O.opt((), "goal for the planner (repeatable: goals queue)", metavar="X Y")
     stall_timeout: float = O.opt(STALL_S, "headless: seconds without progress before giving up")
+    node_zenoh_config: str | None = O.opt(None, "Zenoh config file for every node (given as --zenoh-config, or "
+                                          "LMSIM_ZENOH_CONFIG to exec nodes), e.g. configs/zenoh/driver.json5; "
+                                          "--zenoh-config is the embedded router's", metavar="FILE")
 
     def check(self) -> None:
         if self.steps is not None and self.steps < 1:
@@ -124,6 +128,9 @@ class AliveNodes:
 
 
 def run(o: DemoOptions, bc: BusConfig) -> int:
+    set_stop_deadline(8.0)  # the supervisor's own stop takes up to 5 s
+    if o.node_zenoh_config and not Path(o.node_zenoh_config).is_file():
+        raise UsageError(f"--node-zenoh-config: no such file: {o.node_zenoh_config}")
     launch = load_launch(o.config, launch_options)
     if o.scenario:
         launch = replace(launch, scenario=str(resolve_path(o.scenario)))
@@ -169,13 +176,17 @@ def _run(o: DemoOptions, bc: BusConfig, launch: LaunchSpec, steps: int | None, s
         child_bus = ["--connect", endpoint, "--log-level", logging.getLevelName(log.getEffectiveLevel()).lower()]
         if bc.namespace:
             child_bus += ["--namespace", bc.namespace]
+        node_cfg = str(Path(o.node_zenoh_config).resolve()) if o.node_zenoh_config else None
+        if node_cfg:  # the children's credentials / TLS; the router's own file is --zenoh-config
+            child_bus += ["--zenoh-config", node_cfg]
 
         def argv_for(s: NodeSpec) -> list[str]:
             if s.exec:
                 return list(s.exec)
             return lmsim_argv(s.command, *O.to_argv(s.options), *child_bus, "--node-name", s.name)
 
-        env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace}
+        env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace,
+               **({"LMSIM_ZENOH_CONFIG": node_cfg} if node_cfg else {})}
         sup = Supervisor(specs, argv_for, ready=alive.ready, env=env)
         rc = _supervise(sup, rec, o, steps, expected_filters)
         if o.headless and rc == 0:

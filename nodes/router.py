@@ -8,11 +8,12 @@ node connects by default. For other machines: on machine A
 
 from __future__ import annotations
 
+import json
 import logging
-import threading
+import time
 from dataclasses import dataclass, replace
 
-from lmsim_zenoh.bus import DEFAULT_ROUTER, Bus, BusConfig
+from lmsim_zenoh.bus import Bus, BusConfig, zenoh_config
 from lmsim_zenoh.node import Tool
 
 log = logging.getLogger("lmsim.router")
@@ -27,9 +28,24 @@ def run(o: RouterOptions, bc: BusConfig) -> int:
     bc = replace(bc, mode=bc.mode or "router")
     with Bus(bc, "router", log) as bus:
         bus.announce()
-        log.info("Zenoh router %s listening on %s", bus.session.info.zid(), ", ".join(bc.listen) or DEFAULT_ROUTER)
-        threading.Event().wait()  # until Ctrl-C / SIGTERM
-    return 0
+        listen = bc.listen or _endpoints(json.loads(zenoh_config(bc).get_json("listen/endpoints")))
+        log.info("Zenoh router %s listening on %s", bus.session.info.zid(), ", ".join(listen))
+        while True:  # until Ctrl-C / SIGTERM; timed, so a signal never waits for a wake-up
+            time.sleep(0.5)
+
+
+def _endpoints(v: object) -> list[str]:
+    """Listen endpoints from a config value (a list, or a map per mode)."""
+    if isinstance(v, dict):
+        v = v.get("router", [])
+    return [e for e in v if isinstance(e, str)] if isinstance(v, list) else []
+
+
+def _endpoints(v: object) -> list[str]:
+    """Listen endpoints from a config value (a list, or a map per mode)."""
+    if isinstance(v, dict):
+        v = v.get("router", [])
+    return [e for e in v if isinstance(e, str)] if isinstance(v, list) else []
 
 
 TOOL = Tool("router", "run a Zenoh router so nodes on other machines can join", RouterOptions, run)

@@ -80,10 +80,10 @@ def test_readme_two_machines(two_hosts: TwoHosts, tmp_path: Path, variant: str) 
     on_a = ["--connect", "tcp/127.0.0.1:7447", *fa]
     on_b = ["--connect", f"tcp/{A.addr}:7447", *fb]
 
-    # B's filter first, as a user might: it says it cannot reach the router, then joins it.
-    filt = B.lmsim("filter", "--type", "ekf_slam", *on_b, name="filter")
+    # B's filter first, as a user might: told to wait for its router, it says it is waiting, then joins it.
+    filt = B.lmsim("filter", "--type", "ekf_slam", *on_b, "--connect-timeout", "inf", name="filter")
     if variant == "default":
-        filt.wait_log(f"cannot reach tcp/{A.addr}:7447: connection refused", 20)
+        filt.wait_log(f"waiting for tcp/{A.addr}:7447: nothing listens there", 20)
     router = A.lmsim("router", "--listen", "tcp/0.0.0.0:7447", name="router")
     router.wait_log("listening on tcp/0.0.0.0:7447", 20)
     filt.wait_log("waiting for sim/truth/init", 30)
@@ -154,8 +154,8 @@ def test_unreachable_router_is_said_in_one_line_and_sigterm_ends_the_wait(two_ho
     A, B = two_hosts.a, two_hosts.b
     B.link_down()
     echo = B.lmsim("echo", "sim/truth/init", "-n", "1", "--connect", f"tcp/{A.addr}:7447", name="echo")
-    echo.wait_log(f"cannot reach tcp/{A.addr}:7447: network is unreachable; still trying", 20)
-    echo.wait_log(lambda log: log.count("cannot reach") >= 2, 20, "the line repeated")
+    echo.wait_log(f"waiting for tcp/{A.addr}:7447: nothing listens there", 20)
+    echo.wait_log(lambda log: log.count("still waiting for") >= 2, 20, "the line repeated")
     t0 = time.monotonic()
     assert echo.stop(timeout=10) == 0, echo.log()
     assert time.monotonic() - t0 < 5
