@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import signal
 import threading
 import time
@@ -24,7 +23,6 @@ from lmsim_zenoh import protocol as P
 from lmsim_zenoh.bus import Bus, BusConfig, Publisher
 from lmsim_zenoh.node import NodeDef, Out
 
-STOP_DEADLINE_S = 1.5  # after SIGTERM/SIGINT the node is gone within this, clean or not
 TICK_MAX_S = 0.2  # the main thread looks at the logic at least this often
 OBSERVE_PERIOD_S = 0.02  # how often observed inputs are drained
 REPORT_S = 10.0
@@ -115,28 +113,14 @@ def _linger(logic, lock, rings) -> None:
 
 def _stop_on_signals(stop: threading.Event):
     """SIGINT, SIGTERM and SIGHUP set ``stop`` (the main loop waits on it) instead of raising somewhere in
-    the middle of a step or of a library call, and arm a deadline: a node whose clean stop hangs (a
-    publisher blocked on a link that died with the router) still exits within ``STOP_DEADLINE_S``.
+    the middle of a step or of a library call. (A clean stop that hangs, e.g. a publisher blocked on a
+    link that died with the router, is cut short by :func:`lmsim_zenoh.session.install_stop_deadline`.)
     Returns the function that puts the old handlers back."""
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-
-    def on_signal(signum: int, frame: Any) -> None:
-        if not stop.is_set():
-            stop.set()
-            t = threading.Timer(STOP_DEADLINE_S, _hard_exit, args=(signal.Signals(signum).name,))
-            t.daemon = True
-            t.start()
-
     sigs = [s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None]
-    old = {s: signal.signal(s, on_signal) for s in sigs}
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in sigs}
     return lambda: [signal.signal(s, h) for s, h in old.items()]
-
-
-def _hard_exit(signame: str) -> None:
-    logging.getLogger("lmsim").warning("clean stop after %s took over %.1f s: exiting now", signame, STOP_DEADLINE_S)
-    logging.shutdown()
-    os._exit(0)  # a requested stop: the node did what it was asked
 
 
 def _main_loop(logic, lock, publish, rings, on_message, bus: Bus, log: logging.Logger,

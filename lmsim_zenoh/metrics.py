@@ -69,7 +69,11 @@ def landmark_rmse(true_ids, true_xy, est_ids, est_xy, by_id: bool = True) -> flo
 
 def summarize(truth: np.ndarray, est: np.ndarray, cov: np.ndarray) -> dict[str, float | None]:
     pos, yaw = pose_errors(truth, est)
-    n = nees(truth, est, cov)
+    return summarize_errors(pos, yaw, nees(truth, est, cov))
+
+
+def summarize_errors(pos: np.ndarray, yaw: np.ndarray, n: np.ndarray) -> dict[str, float | None]:
+    """The summary metrics from per-step position errors, heading errors and NEES (NaN: not defined)."""
     ok = np.isfinite(n)
     return {"ate_rmse": float(np.sqrt(np.mean(pos ** 2))) if len(pos) else None,
             "mean_pos_err": float(np.mean(pos)) if len(pos) else None,
@@ -81,10 +85,16 @@ def summarize(truth: np.ndarray, est: np.ndarray, cov: np.ndarray) -> dict[str, 
 def write_tum(path: str | Path, t: np.ndarray, poses: np.ndarray) -> None:
     """TUM trajectory: ``t x y z qx qy qz qw`` per line (planar: z = 0, rotation about z)."""
     poses = np.asarray(poses, float).reshape(-1, 3)
-    half = poses[:, 2] / 2.0
     with open(path, "w") as fh:
-        for tk, (x, y, _), h in zip(np.asarray(t, float), poses, half, strict=True):
-            fh.write(f"{tk:.6f} {x:.9f} {y:.9f} 0 0 0 {np.sin(h):.9f} {np.cos(h):.9f}\n")
+        for tk, pose in zip(np.asarray(t, float), poses, strict=True):
+            fh.write(tum_line(tk, pose))
+
+
+def tum_line(t: float, pose: np.ndarray) -> str:
+    """One TUM line for a planar pose (the same text whether a file is written at once or as a run goes)."""
+    x, y, yaw = (float(v) for v in pose)
+    h = yaw / 2.0
+    return f"{float(t):.6f} {x:.9f} {y:.9f} 0 0 0 {np.sin(h):.9f} {np.cos(h):.9f}\n"
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

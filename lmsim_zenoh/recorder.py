@@ -20,16 +20,100 @@ from lmsim_zenoh.node import Port
 from lmsim_zenoh.sensing import SensorLimits, range_bearing, visible
 
 LATE_S = 1.0  # a filter's first state for a step this long after the step's truth counts as late
+MAX_STEP_JUMP = 1024  # a step further than this beyond the newest truth is not recorded (forged)
+
+
+class StepArray:
+    """One row of ``width`` values per step, in a growable numpy array with a mask of the steps present:
+    a few bytes a step where a dict of arrays costs hundreds (a 100,000-step run stays small)."""
+
+    def __init__(self, width: int, dtype: type = np.float64) -> None:
+        self._a = np.zeros((1024, width), dtype)
+        self._has = np.zeros(1024, bool)
+        self._n = 0
+        self._top = 0
+
+    def __setitem__(self, step: int, row: Any) -> None:
+        if step >= len(self._has):
+            cap = max(2 * len(self._has), step + 1)
+            a = np.zeros((cap, self._a.shape[1]), self._a.dtype)
+            a[: len(self._a)] = self._a
+            has = np.zeros(cap, bool)
+            has[: len(self._has)] = self._has
+            self._a, self._has = a, has
+        self._n += not self._has[step]
+        self._top = max(self._top, step)
+        self._a[step] = row
+        self._has[step] = True
+
+    def __getitem__(self, step: int) -> np.ndarray:
+        if step not in self:
+            raise KeyError(step)
+        return self._a[step]
+
+    def __contains__(self, step: object) -> bool:
+        return isinstance(step, int | np.integer) and 0 <= step < len(self._has) and bool(self._has[step])
+
+    def __len__(self) -> int:
+        return self._n
+
+    def steps(self) -> np.ndarray:
+        return np.flatnonzero(self._has)
+
+    def keys(self) -> list[int]:
+        return self.steps().tolist()
+
+    def __iter__(self):
+        return iter(self.keys())
+
+    def rows(self, steps: np.ndarray) -> np.ndarray:
+        return self._a[np.asarray(steps, dtype=np.int64)].astype(np.float64)
+
+    def top(self) -> int:
+        """The highest step present (0 when none)."""
+        return self._top
 
 
 @dataclass
 class _Track:
-    poses: dict[int, np.ndarray] = field(default_factory=dict)
-    covs: dict[int, np.ndarray] = field(default_factory=dict)
+    """One filter's record: its poses, and per step its errors against the truth (position, heading,
+    NEES: what the summary averages), computed when both are in. When its TUM file is written as the run
+    goes, the poses kept are float32 (for the plot only)."""
+
+    poses: StepArray
+    errors: StepArray = field(default_factory=lambda: StepArray(3))
+    waiting: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # state before its truth
+    tum: TumStream | None = None
     last: P.FilterState | None = None
     late: int = 0  # steps whose first state came LATE_S or more after their truth (caught up from history)
     lost_steps: int = 0  # steps whose state was marked lost
     lost_from: int | None = None
+
+
+class TumStream:
+    """A TUM file written as the run goes: one line per step in step order (a step that comes early waits
+    for the ones before it; a repeated step is skipped), up to ``max_step``."""
+
+    def __init__(self, path: Path, dt: float, max_step: int) -> None:
+        self._fh = open(path, "w")  # noqa: SIM115 - closed by close()
+        self._dt, self._max = dt, max_step
+        self._next = 1
+        self._early: dict[int, np.ndarray] = {}
+
+    def add(self, step: int, pose: np.ndarray) -> None:
+        if step < self._next or step > self._max:
+            return
+        self._early[step] = pose
+        while (p := self._early.pop(self._next, None)) is not None:
+            self._fh.write(metrics.tum_line(self._next * self._dt, p))
+            self._next += 1
+
+    def close(self) -> None:
+        """Write what still waits (after a step that never came), in order, and close."""
+        for step in sorted(self._early):
+            self._fh.write(metrics.tum_line(step * self._dt, self._early[step]))
+        self._early.clear()
+        self._fh.close()
 
 
 def laps_around(xy: np.ndarray, centre: tuple[float, float] = (0.0, 0.0)) -> float:
@@ -46,13 +130,17 @@ class Recorder:
     INPUTS: tuple[Port, ...] = (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.GRID), Port(P.TRUTH_POSE),
                                 Port(f"{P.FILTER_STATE}/*"), Port(P.PLAN_PATH))
 
-    def __init__(self) -> None:
+    def __init__(self, out_dir: str | Path | None = None, steps: int | None = None) -> None:
+        """With ``out_dir`` (and the run's ``steps``), TUM files are written there as the run goes."""
         self._lock = threading.Lock()
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.steps_max = steps
         self.init: P.TruthInit | None = None
         self.landmarks: P.TruthLandmarks | None = None
         self.grid: P.Grid | None = None
-        self.truth: dict[int, np.ndarray] = {}
-        self.truth_time: dict[int, float] = {}  # when each step's truth arrived (first time)
+        self.truth = StepArray(3)
+        self.truth_time = StepArray(1)  # when each step's truth arrived (first time)
+        self.truth_tum: TumStream | None = None
         self.collisions = 0
         self.filters: dict[str, _Track] = {}
         self.first_time: float | None = None
@@ -73,31 +161,74 @@ class Recorder:
 
     def _handler_table(self) -> dict[str, Any]:
         return {P.TRUTH_POSE: self._on_truth, P.FILTER_STATE: self._on_state, P.PLAN_PATH: self._on_path,
-                P.TRUTH_INIT: lambda m, _: setattr(self, "init", m),
+                P.TRUTH_INIT: self._on_init,
                 P.TRUTH_LANDMARKS: lambda m, _: setattr(self, "landmarks", m),
                 P.GRID: lambda m, _: setattr(self, "grid", m)}
 
+    def _on_init(self, msg: P.TruthInit, now: float) -> None:
+        if self.init is None or msg.run == self.init.run:  # follow one run (a restarted sim resumes it)
+            self.init = msg
+
+    def _foreign(self, run: str | None, step: int) -> bool:
+        """A payload of another run, or a step far beyond the newest truth (not to be recorded)."""
+        other = run is not None and self.init is not None and self.init.run is not None and run != self.init.run
+        return other or step > self.truth.top() + MAX_STEP_JUMP
+
+    def _tum(self, name: str) -> TumStream | None:
+        if self.out_dir is None or self.steps_max is None or self.init is None:
+            return None
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        return TumStream(self.out_dir / f"{name}.tum", self.init.dt, self.steps_max)
+
     def _on_truth(self, msg: P.TruthPose, now: float) -> None:
+        if self._foreign(msg.run, msg.step):
+            return
         if self.first_time is None:
             self.first_time = now
+        first = msg.step not in self.truth
         self.truth[msg.step] = msg.pose
-        self.truth_time.setdefault(msg.step, now)
+        if first:
+            self.truth_time[msg.step] = now
+            if self.truth_tum is None:
+                self.truth_tum = self._tum("truth")
+                for s in self.truth.steps().tolist() if self.truth_tum is not None else ():
+                    self.truth_tum.add(s, self.truth[s])  # what came before sim/truth/init did
+            elif self.truth_tum is not None:
+                self.truth_tum.add(msg.step, msg.pose)
+            for tr in self.filters.values():  # states that came before their truth
+                if msg.step in tr.waiting:
+                    self._score(tr, msg.step, *tr.waiting.pop(msg.step))
         if msg.collisions is not None:
             self.collisions = max(self.collisions, msg.collisions)
 
     def _on_state(self, msg: P.FilterState, now: float) -> None:
-        tr = self.filters.setdefault(msg.filter, _Track())
+        if self._foreign(msg.run, msg.step):
+            return
+        tr = self.filters.get(msg.filter)
+        if tr is None:
+            tum = self._tum(msg.filter)
+            tr = self.filters[msg.filter] = _Track(StepArray(3, np.float32 if tum is not None else np.float64),
+                                                   tum=tum)
         if msg.step > 0 and msg.step not in tr.poses:  # the first state for this step
-            if now - self.truth_time.get(msg.step, now) >= LATE_S:
+            if msg.step in self.truth_time and now - float(self.truth_time[msg.step][0]) >= LATE_S:
                 tr.late += 1
             if msg.lost:
                 tr.lost_steps += 1
                 tr.lost_from = msg.step if tr.lost_from is None else min(tr.lost_from, msg.step)
-        if msg.step > 0:
             tr.poses[msg.step] = msg.pose
-            tr.covs[msg.step] = msg.pose_cov
+            if tr.tum is not None:
+                tr.tum.add(msg.step, msg.pose)
+            if msg.step in self.truth:
+                self._score(tr, msg.step, msg.pose, msg.pose_cov)
+            else:
+                tr.waiting[msg.step] = (msg.pose, msg.pose_cov)
         if tr.last is None or msg.step >= tr.last.step:
             tr.last = msg
+
+    def _score(self, tr: _Track, step: int, pose: np.ndarray, cov: np.ndarray) -> None:
+        truth = self.truth[step]
+        pos, yaw = metrics.pose_errors(truth, pose)
+        tr.errors[step] = (pos[0], yaw[0], metrics.nees(truth, pose, cov)[0])
 
     def _on_path(self, msg: P.PlanPath, now: float) -> None:
         self.plan_paths += 1
@@ -110,7 +241,7 @@ class Recorder:
     def progress(self) -> tuple[int, dict[str, int]]:
         """Highest truth step and each filter's highest step."""
         with self._lock:
-            return (max(self.truth, default=0),
+            return (self.truth.top(),
                     {n: (t.last.step if t.last else 0) for n, t in self.filters.items()})
 
     def complete(self, steps: int, expected_filters: int = 0) -> bool:
@@ -123,25 +254,23 @@ class Recorder:
             return None
         lim = self.init.sensor or SensorLimits()
         seen = np.zeros(len(self.landmarks.ids), bool)
-        for pose in self.truth.values():
+        for pose in self.truth.rows(self.truth.steps()):
             r, b = range_bearing(pose, self.landmarks.xy)
             seen |= visible(r, b, lim)
         return int(seen.sum())
 
     def summary(self, steps: int, seed: int | None, extra: dict | None = None) -> dict:
         with self._lock:
-            truth_steps = sorted(s for s in self.truth if 1 <= s <= steps)
+            truth_steps = [s for s in self.truth.steps().tolist() if 1 <= s <= steps]
             wall = (self.last_time - self.first_time) if self.first_time and self.last_time else 0.0
             out: dict[str, Any] = {"steps": len(truth_steps), "seed": seed, "wall_s": round(wall, 4),
                                    "steps_per_s": round(len(truth_steps) / wall, 1) if wall > 0 else None,
                                    "filters": {}}
             for name, tr in sorted(self.filters.items()):
-                common = [s for s in truth_steps if s in tr.poses]
-                truth = np.array([self.truth[s] for s in common]).reshape(-1, 3)
-                est = np.array([tr.poses[s] for s in common]).reshape(-1, 3)
-                cov = np.array([tr.covs[s] for s in common]).reshape(-1, 3, 3)
-                m: dict[str, Any] = {"steps": len(common), **metrics.summarize(truth, est, cov),
-                                     "late_steps": tr.late, "missing_steps": len(truth_steps) - len(common),
+                scored = tr.errors.steps()
+                err = tr.errors.rows(scored[(scored >= 1) & (scored <= steps)])
+                m: dict[str, Any] = {"steps": len(err), **metrics.summarize_errors(err[:, 0], err[:, 1], err[:, 2]),
+                                     "late_steps": tr.late, "missing_steps": len(truth_steps) - len(err),
                                      "lost": tr.lost_from is not None, "lost_steps": tr.lost_steps,
                                      "lost_from_step": tr.lost_from}
                 last = tr.last
@@ -156,7 +285,8 @@ class Recorder:
         if self.grid is not None:
             out["collisions"] = self.collisions
         with self._lock:
-            truth = np.array([self.truth[s] for s in sorted(self.truth) if s <= steps]).reshape(-1, 3)
+            ts = self.truth.steps()
+            truth = self.truth.rows(ts[ts <= steps]).reshape(-1, 3)
             if self.init is not None and len(truth):
                 truth = np.vstack([self.init.pose, truth])
             out["laps"] = round(laps_around(truth[:, :2]), 3) if len(truth) else 0.0
@@ -174,17 +304,26 @@ class Recorder:
         return out
 
     def write(self, out_dir: str | Path, steps: int, seed: int | None, extra: dict | None = None) -> dict:
-        """Write truth.tum, <filter>.tum and summary.json into ``out_dir``; returns the summary."""
+        """Finish truth.tum and <filter>.tum in ``out_dir`` (written as the run went when the recorder was
+        made with that directory, else now), write summary.json; returns the summary."""
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
         dt = self.init.dt if self.init else 0.05
         with self._lock:
-            truth_steps = sorted(s for s in self.truth if 1 <= s <= steps)
-            metrics.write_tum(d / "truth.tum", np.array(truth_steps) * dt,
-                              np.array([self.truth[s] for s in truth_steps]))
+            streamed = self.out_dir is not None and self.out_dir.resolve() == d.resolve()
+            if streamed:
+                for stream in [self.truth_tum, *(tr.tum for tr in self.filters.values())]:
+                    if stream is not None:
+                        stream.close()
+            if not streamed or self.truth_tum is None:
+                ts = self.truth.steps()
+                ts = ts[(ts >= 1) & (ts <= steps)]
+                metrics.write_tum(d / "truth.tum", ts * dt, self.truth.rows(ts))
             for name, tr in self.filters.items():
-                st = sorted(s for s in tr.poses if 1 <= s <= steps)
-                metrics.write_tum(d / f"{name}.tum", np.array(st) * dt, np.array([tr.poses[s] for s in st]))
+                if not streamed or tr.tum is None:  # kept in float64 then: the same text as a stream
+                    st = tr.poses.steps()
+                    st = st[(st >= 1) & (st <= steps)]
+                    metrics.write_tum(d / f"{name}.tum", st * dt, tr.poses.rows(st))
         summary = self.summary(steps, seed, extra)
         (d / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         return summary

@@ -261,7 +261,7 @@ def _draw_legend(img: np.ndarray, items: list[tuple[str, tuple[int, int, int], s
 def write_summary_png(rec: Recorder, path: str | Path, size: int = 900, n_sigma: float = 2.0) -> Path:
     """Render and write the summary image; returns its path."""
     p = Path(path)
-    top = max(rec.truth, default=0)
+    top = rec.truth.top()
     title = f"lmsim run: {top} steps" + (f", {len(rec.filters)} filter(s)" if rec.filters else "")
     img = render_summary(rec, size=size, n_sigma=n_sigma, title=title)
     if not cv2.imwrite(str(p), img):

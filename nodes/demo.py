@@ -162,7 +162,7 @@ def _run(o: DemoOptions, bc: BusConfig, launch: LaunchSpec, steps: int | None, s
         listen = (endpoint, *bc.listen)
     router_cfg = replace(bc, listen=listen, mode="router", node_name=bc.node_name or "demo")
     expected_filters = sum(len(filter_names(n)) for n in specs)
-    rec = Recorder()
+    rec = Recorder(out_dir if o.headless else None, steps)
     alive = AliveNodes()
     with Bus(router_cfg, "demo", log) as bus:
         bus.watch_nodes(alive.on_node)

@@ -6,8 +6,9 @@ timelines "step" and "sim_time".
 
 Output (combinable; default: --spawn when a display is available, else --serve):
   --spawn                start the native Rerun viewer on this machine
-  --serve                gRPC server + web viewer: prints the URLs to open in a browser or
-                         with `rerun rerun+http://HOST:PORT/proxy` on another machine
+  --serve                gRPC server + web viewer (Rerun's own server, `rerun --serve-web`), on
+                         loopback unless --serve-host HOST (e.g. 0.0.0.0 for other machines); prints
+                         the URLs to open in a browser or with `rerun rerun+http://HOST:PORT/proxy`
   --rerun-connect URL    an already running viewer, e.g. rerun+http://HOST:9876/proxy
   --save FILE.rrd        record to a file; alone it is the only output (as in `lmsim demo --headless --rrd`)
 
@@ -24,7 +25,11 @@ from __future__ import annotations
 import logging
 import os
 import re
+import shutil
 import socket
+import subprocess
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
@@ -38,6 +43,7 @@ RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://", "http://", "http
 REACH_TIMEOUT_S = 2.0
 FINAL_QUIET_S = 0.3  # on stop: keep draining until nothing arrived for this long ...
 FINAL_MAX_S = 1.5  # ... or this long at most (the supervisor kills after 3 s)
+SERVER_START_S = 20.0  # `rerun --serve-web` starting up
 
 
 def grpc_url(url: str) -> str:
@@ -71,6 +77,20 @@ def check_reachable(url: str, timeout: float = REACH_TIMEOUT_S) -> None:
                          f"{e.strerror or e}") from None
 
 
+def _rerun_binary() -> str:
+    """The ``rerun`` program itself (the rerun-sdk wheel ships it in ``rerun_cli``; the ``rerun`` script on
+    PATH is a Python wrapper that would leave it running when the wrapper is stopped)."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).with_name("rerun")
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
+    return shutil.which("rerun") or "rerun"
+
+
 def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
@@ -95,6 +115,9 @@ class ViewerNodeOptions:
     save: str | None = opt(None, "record to FILE (.rrd)", metavar="FILE", run="save")
     grpc_port: int = opt(9876, "gRPC port")
     web_port: int = opt(9090, "--serve: web viewer port")
+    serve_host: str = opt("127.0.0.1", "--serve: the address the gRPC server and the web viewer listen on "
+                          "(0.0.0.0: every interface, for other machines; there is no authentication)",
+                          metavar="HOST")
     memory_limit: str = opt("512MiB", "--serve: data kept for late viewers (oldest dropped first)")
     n_sigma: float = opt(2.0, "covariance ellipses at n sigma")
     fps: float = opt(30.0, "batches drawn per second at most (every pose is logged anyway)")
@@ -125,6 +148,7 @@ class ViewerLogic(LogicBase):
         if self.url is not None:
             check_reachable(self.url)
         self.viewer = None
+        self.server: subprocess.Popen | None = None  # `rerun --serve-web` for --serve
         self.next_frame = 0.0
         self.t_report = 0.0
         self.last_skipped = 0
@@ -165,7 +189,43 @@ class ViewerLogic(LogicBase):
     def status(self) -> str:
         return self.viewer.summary() if self.viewer is not None else ""
 
+    def _start_server(self) -> str:
+        """Rerun's own server (gRPC proxy + web viewer) bound to --serve-host; returns the URL to log to.
+
+        The SDK's server sink and web viewer always listen on every interface; the ``rerun`` program
+        binds where it is told. It runs under the guard, so it dies with this node."""
+        o = self.o
+        exe = _rerun_binary()
+        argv = [exe, "--serve-web", "--bind", o.serve_host, "--port", str(o.grpc_port), "--web-viewer-port",
+                str(o.web_port), "--server-memory-limit", o.memory_limit]
+        self.server = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh.guard", str(os.getpid()), *argv],
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                       stdin=subprocess.DEVNULL, start_new_session=True)
+        local = "127.0.0.1" if o.serve_host in ("0.0.0.0", "::", "localhost") else o.serve_host
+        end = time.monotonic() + SERVER_START_S
+        while time.monotonic() < end:
+            if self.server.poll() is not None:
+                raise UsageError(f"the Rerun server could not start on {o.serve_host}:{o.grpc_port} "
+                                 f"(ports {o.grpc_port}/{o.web_port} in use?)")
+            try:
+                with socket.create_connection((local, o.grpc_port), timeout=0.5):
+                    return f"rerun+http://{local}:{o.grpc_port}/proxy"
+            except OSError:
+                time.sleep(0.1)
+        raise UsageError(f"the Rerun server did not listen on {o.serve_host}:{o.grpc_port} in {SERVER_START_S:.0f} s")
+
     def close(self) -> None:
+        try:
+            self._close_recording()
+        finally:
+            if self.server is not None and self.server.poll() is None:
+                self.server.terminate()
+                try:
+                    self.server.wait(1.0)
+                except subprocess.TimeoutExpired:
+                    self.server.kill()
+
+    def _close_recording(self) -> None:
         if self.viewer is None:
             return
         self.viewer.drain()
@@ -192,17 +252,18 @@ class ViewerLogic(LogicBase):
             sinks.append(rr.GrpcSink(self.url))
             log.info("logging to the Rerun viewer at %s", self.url)
         if self.serve:
-            sinks.append(rr.GrpcServerSink(port=o.grpc_port, server_memory_limit=o.memory_limit))
+            sinks.append(rr.GrpcSink(self._start_server()))
         if o.save:
             sinks.append(rr.FileSink(o.save))
             log.info("recording to %s", o.save)
         rec.set_sinks(*sinks, default_blueprint=viewer.blueprint())
         if self.serve:
-            host = _host_ip()
+            exposed = o.serve_host not in ("127.0.0.1", "localhost", "::1")
+            host = (_host_ip() if o.serve_host in ("0.0.0.0", "::") else o.serve_host) if exposed else "127.0.0.1"
             grpc = f"rerun+http://{host}:{o.grpc_port}/proxy"
-            rr.serve_web_viewer(web_port=o.web_port, open_browser=False, connect_to=grpc)
-            log.info("serving: open http://%s:%d/?url=%s in a browser, or run `rerun %s` "
-                     "(on this machine: rerun+http://127.0.0.1:%d/proxy)", host, o.web_port, grpc, grpc, o.grpc_port)
+            log.info("serving on %s (%s): open http://%s:%d/?url=%s in a browser, or run `rerun %s`", o.serve_host,
+                     "reachable from other machines, no authentication" if exposed else
+                     "this machine only; --serve-host 0.0.0.0 for other machines", host, o.web_port, grpc, grpc)
         viewer.start()
         return viewer
 

@@ -13,7 +13,7 @@ from nodes import definition
 
 def run_inproc(out, steps: int, seed: int, kinds: str) -> Recorder:
     bus = LocalBus()
-    rec = Recorder()
+    rec = Recorder(out, steps)
     bus.taps.append(rec.on_message)
     for command, table in (("sim", {"seed": seed}), ("filter", {"type": kinds}),
                            ("trajectory", {"steps": steps, "seed": seed, "fast": True})):
