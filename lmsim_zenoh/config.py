@@ -168,8 +168,8 @@ def check_sim_config(cfg: SimConfig, where: str = "scenario") -> None:
     """Range checks of a whole scenario; raises ConfigError naming the section."""
     w = cfg.world
     problems = []
-    if not 0 < cfg.dt <= 1e3:
-        problems.append(f"[run] dt must be in (0, 1000] s, got {cfg.dt}")
+    if not 1e-6 <= cfg.dt <= 1e3:
+        problems.append(f"[run] dt must be in [1e-6, 1000] s, got {cfg.dt}")
     x, y, yaw = cfg.init_pose
     if not (math.isfinite(yaw) and all(math.isfinite(v) and abs(v) <= MAX_COORD for v in (x, y))):
         problems.append(f"[run] init_pose must be finite, within +-{MAX_COORD:g} m, got {list(cfg.init_pose)}")

@@ -29,6 +29,7 @@ VERSION = 1
 MAX_ITEMS = 100_000  # longest array any payload may carry (landmarks, detections, path points)
 MAX_GRID_CELLS = 4096 * 4096
 MAX_DT = 1e3  # seconds per step
+MIN_DT = 1e-6
 DEFAULT_HISTORY = 100_000  # samples of each per-step key a publisher keeps for late joiners and recovery
 
 # Relative keys of the protocol.
@@ -361,8 +362,8 @@ class TruthInit:
         if not isinstance(hide, bool):
             raise DecodeError("'hide_ids' must be a boolean")
         dt = _num(d, "dt")
-        if not 0 < dt <= MAX_DT:
-            raise DecodeError(f"'dt' must be in (0, {MAX_DT:g}] s, got {dt}")
+        if not MIN_DT <= dt <= MAX_DT:
+            raise DecodeError(f"'dt' must be in [{MIN_DT:g}, {MAX_DT:g}] s, got {dt}")
         bound = _num(d, "bound", default=None)
         if bound is not None and not 0 < bound <= MAX_COORD:
             raise DecodeError(f"'bound' must be in (0, {MAX_COORD:g}], got {bound}")
@@ -419,7 +420,7 @@ class FilterState:
         lost = d.get("lost", False)
         if not isinstance(lost, bool):
             raise DecodeError("'lost' must be a boolean")
-        return cls(_int(d, "step"), _num(d, "t"), _str(d, "filter"), _pose(_req(d, "pose")),
+        return cls(_int(d, "step"), _num(d, "t"), _str(d, "filter"), _pose(_req(d, "pose"), bounded=True),
                    _floats(_req(d, "pose_cov"), "pose_cov", 9).reshape(3, 3), ids, lms,
                    lcov.reshape(-1, 2, 2), src, lost, _run(d))
 

@@ -93,20 +93,24 @@ def load_csv(path: str | Path) -> LandmarkMap:
     """Read ``id,x,y`` rows; a header row and blank or ``#`` lines are skipped."""
     ids: list[int] = []
     xy: list[tuple[float, float]] = []
-    with open(path, newline="") as fh:
-        for row in csv.reader(fh):
-            if not row or row[0].strip().startswith("#"):
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a landmark file (expected text rows id,x,y)") from None
+    for row in rows:
+        if not row or row[0].strip().startswith("#"):
+            continue
+        try:
+            i, x, y = int(row[0]), float(row[1]), float(row[2])
+        except (ValueError, IndexError):
+            if not ids:  # header line
                 continue
-            try:
-                i, x, y = int(row[0]), float(row[1]), float(row[2])
-            except (ValueError, IndexError):
-                if not ids:  # header line
-                    continue
-                raise ValueError(f"{path}: bad landmark row {row!r}") from None
-            if not (math.isfinite(x) and math.isfinite(y) and max(abs(x), abs(y)) <= MAX_COORD):
-                raise ValueError(f"{path}: landmark {i} at ({x}, {y}) not finite or beyond +-{MAX_COORD:g} m")
-            ids.append(i)
-            xy.append((x, y))
+            raise ValueError(f"{path}: bad landmark row {row!r}") from None
+        if not (math.isfinite(x) and math.isfinite(y) and max(abs(x), abs(y)) <= MAX_COORD):
+            raise ValueError(f"{path}: landmark {i} at ({x}, {y}) not finite or beyond +-{MAX_COORD:g} m")
+        ids.append(i)
+        xy.append((x, y))
     if not ids:
         raise ValueError(f"{path}: no landmarks")
     return LandmarkMap(np.array(ids, dtype=np.int64), np.array(xy, dtype=float))

@@ -134,6 +134,8 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
     launch = load_launch(o.config, launch_options)
     if o.scenario:
         launch = replace(launch, scenario=str(resolve_path(o.scenario)))
+    if launch.scenario:
+        load_sim_config(launch.scenario)  # a mistake in the scenario is one line and exit 2, before any node starts
     steps = o.steps if o.steps is not None else (1000 if o.headless else None)
     if o.goal and not any(n.command == "planner" for n in launch.nodes):
         raise UsageError(f"--goal needs a planner node; {launch.path.name} has none")

@@ -298,7 +298,7 @@ class FilterLogic(LogicBase):
             if self.runner is None:
                 return self._start(msg, now)
             if msg.run != self.runner.run:
-                self.ctx.warn("other-run", f"ignoring sim/truth/init of run {msg.run}: this filter follows run "
+                self.ctx.warn("other-run-init", f"ignoring sim/truth/init of run {msg.run}: this filter follows run "
                               f"{self.runner.run} (restart it to follow the new run)")
             return []
         if key.startswith(P.MISSED + "/"):

@@ -22,6 +22,8 @@ from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.planning.planner import MODES, Planner, PlannerParams
 
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
+REANCHOR_S = 3.0  # no state answers the last command this long: take the next state of any step
+STATE_WINDOW = 64  # a filter state this far beyond the last command's step is ignored (forged)
 RESEND_S = 0.5  # no filter state for the last command this long: send it again (lost in a fault)
 
 
@@ -73,6 +75,8 @@ class PlannerLogic(LogicBase):
         self.last_status = ""
         self.last_cmd: P.Cmd | None = None
         self.t_cmd = 0.0  # when the last command went out (or was last re-sent)
+        self.t_answer = 0.0  # when a filter state last answered a command
+        self.reanchor = False
         self.resent = 0
 
     def start(self, ctx, now: float) -> list[Out]:
@@ -117,16 +121,31 @@ class PlannerLogic(LogicBase):
             if self.follow is None:
                 self.follow = msg.filter
                 self.ctx.log.info("following filter/state/%s", self.follow)
-            if msg.filter == self.follow and self.planner is not None and msg.step >= self.last_cmd_step \
-                    and not self.held and (self.init is None or msg.run in (None, self.init.run)):
+            if msg.filter == self.follow and self.planner is not None and self._answers(msg) and not self.held:
                 return self._command(msg.step, msg.pose, now)
         return []
+
+    def _answers(self, msg: P.FilterState) -> bool:
+        """A state of the followed run for the step last commanded (or a little later); the first state may
+        be any step (a planner that restarts resumes from the newest state). Forged far-ahead steps and
+        another run's states are ignored, so they can never stall the loop."""
+        if self.init is not None and msg.run not in (None, self.init.run):
+            return False
+        if self.sent == 0 or self.reanchor:
+            return True
+        return self.last_cmd_step <= msg.step <= self.last_cmd_step + STATE_WINDOW
 
     def tick(self, now: float) -> list[Out]:
         if self.held and now >= self.deadline():
             out, self.held = self.held, []
             self.t_cmd = now
             return out
+        if self.last_cmd is not None and not self.reanchor and now - self.t_answer > REANCHOR_S:
+            # Nothing answered for long: perhaps the step we wait for was forged or belongs to a past run.
+            # Take the next state of the followed filter, whatever its step.
+            self.reanchor = True
+            self.ctx.warn("reanchor", f"no answer to step {self.last_cmd.step} for {REANCHOR_S:.0f} s: following "
+                          "the next filter state")
         if self.last_cmd is not None and not self.held and not self.finished and now - self.t_cmd > RESEND_S:
             # No state for the last command: the command or the state was lost (a sim, filter or router
             # restart). The sim drops a command it already executed, so sending it again is safe.
@@ -155,7 +174,8 @@ class PlannerLogic(LogicBase):
             return []
         fwd, ang, changed = self.planner.step(pose)
         self.last_cmd = P.Cmd(fwd, ang, step + 1, self.init.run)
-        self.t_cmd = now
+        self.t_cmd = self.t_answer = now
+        self.reanchor = False
         out: list[Out] = [(P.CMD, self.last_cmd)]
         self.last_cmd_step = step + 1
         self.sent += 1
