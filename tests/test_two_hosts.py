@@ -160,3 +160,76 @@ def test_unreachable_router_is_said_in_one_line_and_sigterm_ends_the_wait(two_ho
     assert echo.stop(timeout=10) == 0, echo.log()
     assert time.monotonic() - t0 < 5
     B.link_up()
+
+
+# On A: how long the simulation stood still at most (gaps between consecutive true poses), and the
+# filter's final state once it reaches the last step (its payload without the run id, as hex).
+OBSERVER = r"""
+import argparse, dataclasses, sys, threading, time
+from lmsim_zenoh import protocol as P
+from lmsim_zenoh.bus import Bus, bus_config_from_args, add_bus_args
+ap = argparse.ArgumentParser(); ap.add_argument("steps", type=int); ap.add_argument("name"); add_bus_args(ap)
+a = ap.parse_args()
+lock, done = threading.Lock(), threading.Event()
+last = {"t": None, "gap": 0.0, "step": 0, "final": None}
+def on_pose(key, msg):
+    with lock:
+        now = time.monotonic()
+        if last["t"] is not None and msg.step > last["step"]:
+            last["gap"] = max(last["gap"], now - last["t"])
+        if msg.step > last["step"]:
+            last["t"], last["step"] = now, msg.step
+def on_state(key, msg):
+    if msg.step >= 1 and msg.step % 500 == 0:
+        print(f"filter at step {msg.step}", flush=True)
+    if msg.step == a.steps:
+        last["final"] = P.encode(dataclasses.replace(msg, run=None)).hex()
+        done.set()
+with Bus(bus_config_from_args(a), "observer") as bus:
+    bus.subscribe(P.TRUTH_POSE, on_pose)
+    bus.subscribe(f"filter/state/{a.name}", on_state, history="last")
+    bus.announce()
+    print("observer ready", flush=True)
+    done.wait()
+    print(f"max stall {last['gap']:.3f} s", flush=True)
+    print(f"final {last['final']}", flush=True)
+"""
+
+
+def _partition_run(A: Host, B: Host, steps: int, cut_at: int | None, cut_s: float = 5.0) -> tuple[str, float, str]:
+    """Router, sim and trajectory on A, EKF-SLAM on B (a client); optionally B's link down for ``cut_s``
+    once the filter reached ``cut_at``. Returns (final state hex, the sim's longest stall, B's filter log)."""
+    import time
+
+    router = A.lmsim("router", "--listen", "tcp/0.0.0.0:7447", name="router")
+    router.wait_log("listening on", 20)
+    on_a = ["--connect", "tcp/127.0.0.1:7447"]
+    sim = A.lmsim("sim", *on_a, "--seed", "4", name="sim")
+    filt = B.lmsim("filter", "--type", "ekf_slam", "--connect", f"tcp/{A.addr}:7447", name="filter")
+    filt.wait_log("initialised at pose", 30)
+    obs = A.start([sys.executable, "-c", OBSERVER, str(steps), "ekf_slam", *on_a], "observer")
+    obs.wait_log("observer ready", 30)
+    traj = A.lmsim("trajectory", *on_a, "--steps", str(steps), "--fast", "--seed", "4", name="trajectory")
+    if cut_at is not None:
+        obs.wait_log(f"filter at step {cut_at}", 60)
+        B.link_down()
+        time.sleep(cut_s)  # the partition itself, not a wait for an event
+        B.link_up()
+    assert traj.wait(120) == 0, traj.log()
+    out = obs.wait_log(lambda log: "final " in log, 90, "the filter's last state")
+    stall = float(out.split("max stall ")[1].split(" s")[0])
+    final = out.split("final ")[1].split()[0]
+    for p in (obs, filt, sim, router):
+        p.stop()
+    return final, stall, filt.log()
+
+
+def test_a_remote_filter_cut_off_for_5_s_recovers_and_ends_identical(two_hosts: TwoHosts) -> None:  # noqa: F811
+    A, B = two_hosts.a, two_hosts.b
+    steps = 4000
+    clean, _, _ = _partition_run(A, B, steps, None)
+    final, stall, log = _partition_run(A, B, steps, 1000)
+    print(f"--- partition of B for 5 s: the sim stood still {stall:.2f} s at most")
+    assert final == clean, log[-3000:]  # bit-identical final estimate
+    assert stall < 1.0, f"the simulation stalled {stall:.2f} s"
+    assert f"processed {steps} steps" in log and " 0 gap(s)" in log.split(f"processed {steps} steps")[-1][:30], log
