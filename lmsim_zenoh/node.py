@@ -41,6 +41,7 @@ class Port:
 
     key: str
     observe: bool = False
+    live: bool = False  # an input that does not ask for the key's history (what comes from now on)
     cache: int | None = None  # outputs of a key with history: samples kept for late joiners (default 1 or
     # DEFAULT_HISTORY, by the key's history kind)
 
@@ -50,7 +51,7 @@ class Port:
 
     @property
     def history(self) -> str:
-        return P.history_of(self.key)
+        return "" if self.live else P.history_of(self.key)
 
 
 class Context(Protocol):
