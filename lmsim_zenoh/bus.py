@@ -136,7 +136,9 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
     if not listen and not user_set("listen/endpoints"):
         listen = [DEFAULT_ROUTER] if effective_mode == "router" else (
             ["tcp/127.0.0.1:0"] if effective_mode == "peer" else [])
-    if listen:
+    if listen or (effective_mode == "client" and user_set("listen/endpoints")):
+        # A client listens only where the command line says (a router's file given to a node must not
+        # make it bind the router's port).
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     remote = [e for e in _endpoints(conf, "connect") if not is_local_endpoint(e)]
     if effective_mode == "peer" and remote and all(is_local_endpoint(e, listening=True)

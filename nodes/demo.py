@@ -63,7 +63,7 @@ class DemoOptions:
     stall_timeout: float = O.opt(STALL_S, "headless: seconds without progress before giving up")
     node_zenoh_config: str | None = O.opt(None, "Zenoh config file for every node (given as --zenoh-config, or "
                                           "LMSIM_ZENOH_CONFIG to exec nodes), e.g. configs/zenoh/driver.json5; "
-                                          "--zenoh-config is the embedded router's", metavar="FILE")
+                                          "default: the embedded router's --zenoh-config", metavar="FILE")
 
     def check(self) -> None:
         if self.steps is not None and self.steps < 1:
@@ -178,9 +178,13 @@ def _run(o: DemoOptions, bc: BusConfig, launch: LaunchSpec, steps: int | None, s
         child_bus = ["--connect", endpoint, "--log-level", logging.getLevelName(log.getEffectiveLevel()).lower()]
         if bc.namespace:
             child_bus += ["--namespace", bc.namespace]
-        node_cfg = str(Path(o.node_zenoh_config).resolve()) if o.node_zenoh_config else None
-        if node_cfg:  # the children's credentials / TLS; the router's own file is --zenoh-config
-            child_bus += ["--zenoh-config", node_cfg]
+        # Every child gets a Zenoh config: --node-zenoh-config (its credentials, TLS), else the router's own
+        # --zenoh-config, then as a client of the embedded router (a router file's mode and listen
+        # endpoints never apply to a node).
+        cfg_file = o.node_zenoh_config or bc.zenoh_config
+        node_cfg = str(Path(cfg_file).resolve()) if cfg_file else None
+        if node_cfg:
+            child_bus += ["--zenoh-config", node_cfg] + ([] if o.node_zenoh_config else ["--mode", "client"])
 
         def argv_for(s: NodeSpec) -> list[str]:
             if s.exec:

@@ -262,3 +262,17 @@ def test_stop_deadline_ends_a_process_whose_main_thread_is_stuck_in_zenoh(tmp_pa
     err = p.stderr.read()
     assert rc == 0 and 1.4 < dt < STOP_LIMIT_S, (rc, dt, err)
     assert "still stopping 1.5 s after the signal" in err
+
+
+def test_demo_gives_its_node_config_to_every_child(zdir, tmp_path):
+    """lmsim demo with the locked-down router: the children authenticate with --node-zenoh-config; with the
+    router's file alone they have no password and the demo fails with the refusal, not a hang."""
+    cwd = zdir
+    rc, err, took = lmsim("demo", "--headless", "--steps", "100", "--out", str(tmp_path / "ok"), "--zenoh-config",
+                          "configs/zenoh/router-acl.json5", "--node-zenoh-config", "configs/zenoh/driver.json5",
+                          cwd=cwd, timeout=120)
+    assert rc == 0, err[-3000:]
+    assert (tmp_path / "ok" / "ekf_slam.tum").read_text().count("\n") == 100
+    rc, err, took = lmsim("demo", "--headless", "--steps", "100", "--out", str(tmp_path / "no"), "--zenoh-config",
+                          "configs/zenoh/router-acl.json5", cwd=cwd, timeout=120)
+    assert rc == 1 and "refused" in err and took < 60, err[-3000:]
