@@ -35,6 +35,41 @@ def mahalanobis2(nu: np.ndarray, S: np.ndarray) -> np.ndarray:
     return np.einsum("...i,...i->...", nu, sol)
 
 
+class KnownIdUpdates:
+    """The known-id update of a joint SLAM filter (EKF and UKF alike).
+
+    Readings of landmarks already in the state are fused in one batched update; new ids are then
+    inserted from the updated pose, and further readings of an id inserted in this step are fused
+    in a second batched update. The filter provides ``_slot`` (id -> state slot),
+    ``_batch_update(slots, ranges, bearings)`` and ``_insert(ids, ranges, bearings)``.
+    """
+
+    _slot: dict[int, int]
+
+    def _update_known(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        if ids.size and ids.min() < 0:
+            raise ValueError("association='known' needs landmark ids; got id -1 (use association='nearest')")
+        slots = np.array([self._slot.get(int(i), -1) for i in ids], dtype=np.int64)
+        known = slots >= 0
+        self._batch_update(slots[known], ranges[known], bearings[known])
+        new_idx = np.flatnonzero(~known)
+        if new_idx.size == 0:
+            return
+        _, first = np.unique(ids[new_idx], return_index=True)
+        first = np.sort(new_idx[first])
+        self._insert(ids[first], ranges[first], bearings[first])
+        again = np.setdiff1d(new_idx, first)  # further readings of an id inserted in this step
+        if again.size:
+            self._batch_update(np.array([self._slot[int(i)] for i in ids[again]], dtype=np.int64),
+                               ranges[again], bearings[again])
+
+    def _batch_update(self, slots: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _insert(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        raise NotImplementedError
+
+
 def in_reach(pose: np.ndarray, xy: np.ndarray, ranges: np.ndarray, margin: float) -> np.ndarray:
     """Indices of the rows of ``xy`` within ``max(ranges) + margin`` of ``pose`` (the only ones worth testing)."""
     if ranges.size == 0 or xy.shape[0] == 0:

@@ -53,13 +53,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmsim_zenoh import motion, sensing
-from lmsim_zenoh.filters.association import CHI2_2DOF_99, gated_nearest, in_reach
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, KnownIdUpdates, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
 from lmsim_zenoh.geometry import wrap
 from lmsim_zenoh.options import opt
 
 
-class EkfSlam(Filter):
+class EkfSlam(KnownIdUpdates, Filter):
     """EKF-SLAM with known ids or gated nearest-neighbour association (see the module docstring)."""
 
     name = "ekf_slam"
@@ -178,23 +178,6 @@ class EkfSlam(Filter):
                 m = 0.5 * (a + b.T)
                 a[...] = m
                 b[...] = m.T
-
-    def _update_known(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
-        if ids.size and ids.min() < 0:
-            raise ValueError("association='known' needs landmark ids; got id -1 (use association='nearest')")
-        slots = np.array([self._slot.get(int(i), -1) for i in ids], dtype=np.int64)
-        known = slots >= 0
-        self._batch_update(slots[known], ranges[known], bearings[known])
-        new_idx = np.flatnonzero(~known)
-        if new_idx.size == 0:
-            return
-        _, first = np.unique(ids[new_idx], return_index=True)
-        first = np.sort(new_idx[first])
-        self._insert(ids[first], ranges[first], bearings[first])
-        again = np.setdiff1d(new_idx, first)  # further readings of an id inserted in this step
-        if again.size:
-            self._batch_update(np.array([self._slot[int(i)] for i in ids[again]], dtype=np.int64),
-                               ranges[again], bearings[again])
 
     def _update_nearest(self, ranges: np.ndarray, bearings: np.ndarray) -> None:
         m = ranges.size

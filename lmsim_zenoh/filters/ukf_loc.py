@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lmsim_zenoh import motion
-from lmsim_zenoh.filters.association import CHI2_2DOF_99, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.association import CHI2_2DOF_99, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
 from lmsim_zenoh.filters.ukf_slam import SIGMA_HELP, move_points
 from lmsim_zenoh.filters.unscented import marginal_update, unscented_transform
@@ -103,8 +103,7 @@ class UkfLoc(Filter):
         hidden = np.flatnonzero(ids < 0)
         if hidden.size == 0 or self._map_xy.shape[0] == 0:
             return idx
-        reach = ranges[hidden].max() + self.prefilter_margin
-        cand = np.flatnonzero(np.sum((self._map_xy - self.x[:2]) ** 2, axis=1) <= reach * reach)
+        cand = in_reach(self.x, self._map_xy, ranges[hidden], self.prefilter_margin)
         cand = np.setdiff1d(cand, idx[idx >= 0])  # a landmark already seen by id is not available
         if cand.size == 0:
             return idx
@@ -113,9 +112,7 @@ class UkfLoc(Filter):
         zhat = t.mean.reshape(-1, 2)
         k = np.arange(cand.size)
         S = t.cov.reshape(cand.size, 2, cand.size, 2)[k, :, k, :] + self.W  # per-candidate 2x2 blocks
-        nu = np.stack([ranges[hidden], bearings[hidden]], axis=1)[:, None, :] - zhat[None]
-        nu[..., 1] = wrap_angle(nu[..., 1])
-        a = greedy_assign(mahalanobis2(nu, S[None]), self.gate)
+        a, _ = gated_nearest(ranges[hidden], bearings[hidden], zhat, S, self.gate)
         idx[hidden[a >= 0]] = cand[a[a >= 0]]
         return idx
 

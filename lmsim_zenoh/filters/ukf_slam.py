@@ -46,7 +46,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lmsim_zenoh import motion
-from lmsim_zenoh.filters.association import CHI2_2DOF_99, drop_ambiguous, greedy_assign, mahalanobis2
+from lmsim_zenoh.filters.association import (
+    CHI2_2DOF_99,
+    KnownIdUpdates,
+    gated_nearest,
+    in_reach,
+)
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
 from lmsim_zenoh.filters.unscented import (
     marginal_update,
@@ -84,7 +89,7 @@ def observe_points(X: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return Z
 
 
-class UkfSlam(Filter):
+class UkfSlam(KnownIdUpdates, Filter):
     """UKF-SLAM with known ids or gated nearest-neighbour association (see the module docstring)."""
 
     name = "ukf_slam"
@@ -197,41 +202,18 @@ class UkfSlam(Filter):
         else:
             self._update_nearest(ranges, bearings)
 
-    def _update_known(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
-        if ids.size and ids.min() < 0:
-            raise ValueError("association='known' needs landmark ids; got id -1 (use association='nearest')")
-        slots = np.array([self._slot.get(int(i), -1) for i in ids], dtype=np.int64)
-        known = slots >= 0
-        self._batch_update(slots[known], ranges[known], bearings[known])
-        new_idx = np.flatnonzero(~known)
-        if new_idx.size == 0:
-            return
-        _, first = np.unique(ids[new_idx], return_index=True)
-        first = np.sort(new_idx[first])
-        self._insert(ids[first], ranges[first], bearings[first])
-        again = np.setdiff1d(new_idx, first)  # further readings of an id inserted in this step
-        if again.size:
-            self._batch_update(np.array([self._slot[int(i)] for i in ids[again]], dtype=np.int64),
-                               ranges[again], bearings[again])
-
     def _update_nearest(self, ranges: np.ndarray, bearings: np.ndarray) -> None:
         m = ranges.size
         if m == 0:
             return
         match = np.full(m, -1, dtype=np.int64)
         near = np.zeros(m, dtype=bool)
-        if self.n:
-            lms = self.x[3:].reshape(-1, 2)
-            reach = ranges.max() + self.prefilter_margin
-            cand = np.flatnonzero(np.sum((lms - self.x[:2]) ** 2, axis=1) <= reach * reach)
-            if cand.size:
-                zhat, S = self._predicted_readings(cand)
-                nu = np.stack([ranges, bearings], axis=1)[:, None, :] - zhat[None]
-                nu[..., 1] = wrap_angle(nu[..., 1])
-                d2 = mahalanobis2(nu, S[None])
-                a = drop_ambiguous(d2, greedy_assign(d2, self.gate), self.gate, self.ambiguity)
-                match[a >= 0] = cand[a[a >= 0]]
-                near = d2.min(axis=1) < self.new_gate
+        cand = in_reach(self.x, self.x[3:].reshape(-1, 2), ranges, self.prefilter_margin)
+        if cand.size:
+            zhat, S = self._predicted_readings(cand)
+            a, d2 = gated_nearest(ranges, bearings, zhat, S, self.gate, self.ambiguity)
+            match[a >= 0] = cand[a[a >= 0]]
+            near = d2.min(axis=1) < self.new_gate
         hit = match >= 0
         self._batch_update(match[hit], ranges[hit], bearings[hit])
         self._sighted(match[hit])
