@@ -62,7 +62,11 @@ def _run(procs, router, zsession, forge: bool) -> tuple[dict[str, bytes], str]:
                        "--window", "2", name="traj")
     if forge:
         run = P.decode(P.TRUTH_INIT, cap.by_key(P.TRUTH_INIT)[-1]).run
-        pubs = {k: zsession.declare_publisher(k) for k in (P.MEAS, P.TRUTH_POSE, P.TRUTH_INIT, P.CMD, P.PLAN_GOAL)}
+        import zenoh
+
+        # Lossless, as the pipeline's own keys: a busy machine must not drop the forgeries themselves.
+        pubs = {k: zsession.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in (P.MEAS, P.TRUTH_POSE, P.TRUTH_INIT, P.CMD, P.PLAN_GOAL)}
         for rnd in range(3):  # while the run goes on, aimed at the step that comes next
             wait_for(lambda r=rnd: len(cap.steps(P.MEAS)) >= 30 * r, 30, "progress")
             for key, payload in forged(run, len(cap.steps(P.MEAS)) + 5):  # a step not processed yet
