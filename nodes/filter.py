@@ -31,7 +31,8 @@ from lmsim_zenoh.plausibility import meas_problem, pose_problem
 REORDER_WINDOW = 64  # measurements held while waiting for a missing step
 REORDER_WAIT_S = 1.0
 MAX_AHEAD = 1024  # a measurement further ahead of the next step than this is held aside (forged or a jump)
-JUMP_MIN = 16  # consecutive far-ahead steps that make a jump (the history did not cover what was missed)
+JUMP_MIN = 4  # consecutive far-ahead steps, while nothing else comes, that make a jump (the history did not
+# cover what was missed; under load it may deliver only its last few samples): one forged step never does
 DEFAULT_KIND = "ekf_slam"
 SIGMAS = tuple(f.name for f in dataclasses.fields(NoiseProfile))
 
