@@ -127,8 +127,10 @@ def laps_around(xy: np.ndarray, centre: tuple[float, float] = (0.0, 0.0)) -> flo
 class Recorder:
     """What a headless run keeps; ``INPUTS`` are the keys it is fed (the demo subscribes to them)."""
 
-    INPUTS: tuple[Port, ...] = (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.GRID), Port(P.TRUTH_POSE),
-                                Port(f"{P.FILTER_STATE}/*", live=True), Port(P.PLAN_PATH))
+    # Live, not from the history: the recorder runs before the nodes it records (the demo starts them).
+    INPUTS: tuple[Port, ...] = (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.GRID),
+                                Port(P.TRUTH_POSE, live=True), Port(f"{P.FILTER_STATE}/*", live=True),
+                                Port(P.PLAN_PATH))
 
     def __init__(self, out_dir: str | Path | None = None, steps: int | None = None) -> None:
         """With ``out_dir`` (and the run's ``steps``), TUM files are written there as the run goes."""
