@@ -35,16 +35,32 @@ def mahalanobis2(nu: np.ndarray, S: np.ndarray) -> np.ndarray:
     return np.einsum("...i,...i->...", nu, sol)
 
 
-class KnownIdUpdates:
-    """The known-id update of a joint SLAM filter (EKF and UKF alike).
+class SlamAssociation:
+    """The association steps of a joint SLAM filter (EKF and UKF alike).
 
-    Readings of landmarks already in the state are fused in one batched update; new ids are then
-    inserted from the updated pose, and further readings of an id inserted in this step are fused
-    in a second batched update. The filter provides ``_slot`` (id -> state slot),
-    ``_batch_update(slots, ranges, bearings)`` and ``_insert(ids, ranges, bearings)``.
+    * known ids (:meth:`_update_known`): readings of landmarks already in the state are fused in one
+      batched update; new ids are then inserted from the updated pose, and further readings of an id
+      inserted in this step are fused in a second batched update;
+    * nearest neighbour (:meth:`_update_nearest`): :func:`gated_nearest` with ambiguity rejection; a
+      reading farther than ``new_gate`` from every landmark enters as a tentative landmark (id -1),
+      confirmed on its ``confirm``-th sighting, pruned after ``candidate_ttl`` unseen steps.
+
+    The filter provides ``_slot`` (id -> state slot), ``_batch_update(slots, ranges, bearings)``,
+    ``_insert(ids, ranges, bearings)``, ``_predicted_readings(slots)``, ``_prune_tentative()``,
+    ``_pose_and_landmarks()`` and the bookkeeping arrays ``_ids``, ``_hits``, ``_last_seen``.
     """
 
     _slot: dict[int, int]
+    _ids: np.ndarray
+    _hits: np.ndarray
+    _last_seen: np.ndarray
+    _steps: int
+    _next_id: int
+    gate: float
+    new_gate: float
+    ambiguity: float
+    confirm: int
+    prefilter_margin: float
 
     def _update_known(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
         if ids.size and ids.min() < 0:
@@ -63,10 +79,51 @@ class KnownIdUpdates:
             self._batch_update(np.array([self._slot[int(i)] for i in ids[again]], dtype=np.int64),
                                ranges[again], bearings[again])
 
+    def _update_nearest(self, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        m = ranges.size
+        if m == 0:
+            return
+        match = np.full(m, -1, dtype=np.int64)
+        near = np.zeros(m, dtype=bool)  # inside new_gate of some landmark
+        pose, lms = self._pose_and_landmarks()
+        cand = in_reach(pose, lms, ranges, self.prefilter_margin)
+        if cand.size:
+            zhat, S = self._predicted_readings(cand)
+            a, d2 = gated_nearest(ranges, bearings, zhat, S, self.gate, self.ambiguity)
+            match[a >= 0] = cand[a[a >= 0]]
+            near = d2.min(axis=1) < self.new_gate
+        hit = match >= 0
+        self._batch_update(match[hit], ranges[hit], bearings[hit])
+        self._sighted(match[hit])
+        free = np.flatnonzero(~hit & ~near)
+        if free.size:
+            first = len(lms)
+            self._insert(np.full(free.size, -1, dtype=np.int64), ranges[free], bearings[free])
+            self._sighted(np.arange(first, first + free.size))
+        self._prune_tentative()
+
+    def _sighted(self, slots: np.ndarray) -> None:
+        """Count sightings; a tentative landmark seen ``confirm`` times gets its public id."""
+        self._hits[slots] += 1
+        self._last_seen[slots] = self._steps
+        for s in slots[(self._ids[slots] < 0) & (self._hits[slots] >= self.confirm)]:
+            self._ids[s] = self._next_id
+            self._next_id += 1
+
+    def _pose_and_landmarks(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pose mean (3,) and the landmark means (n, 2) in slot order."""
+        raise NotImplementedError
+
     def _batch_update(self, slots: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
         raise NotImplementedError
 
     def _insert(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _predicted_readings(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def _prune_tentative(self) -> None:
         raise NotImplementedError
 
 

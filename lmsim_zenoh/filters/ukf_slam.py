@@ -48,9 +48,7 @@ import numpy as np
 from lmsim_zenoh import motion
 from lmsim_zenoh.filters.association import (
     CHI2_2DOF_99,
-    KnownIdUpdates,
-    gated_nearest,
-    in_reach,
+    SlamAssociation,
 )
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
 from lmsim_zenoh.filters.unscented import (
@@ -89,7 +87,7 @@ def observe_points(X: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return Z
 
 
-class UkfSlam(KnownIdUpdates, Filter):
+class UkfSlam(SlamAssociation, Filter):
     """UKF-SLAM with known ids or gated nearest-neighbour association (see the module docstring)."""
 
     name = "ukf_slam"
@@ -202,35 +200,8 @@ class UkfSlam(KnownIdUpdates, Filter):
         else:
             self._update_nearest(ranges, bearings)
 
-    def _update_nearest(self, ranges: np.ndarray, bearings: np.ndarray) -> None:
-        m = ranges.size
-        if m == 0:
-            return
-        match = np.full(m, -1, dtype=np.int64)
-        near = np.zeros(m, dtype=bool)
-        cand = in_reach(self.x, self.x[3:].reshape(-1, 2), ranges, self.prefilter_margin)
-        if cand.size:
-            zhat, S = self._predicted_readings(cand)
-            a, d2 = gated_nearest(ranges, bearings, zhat, S, self.gate, self.ambiguity)
-            match[a >= 0] = cand[a[a >= 0]]
-            near = d2.min(axis=1) < self.new_gate
-        hit = match >= 0
-        self._batch_update(match[hit], ranges[hit], bearings[hit])
-        self._sighted(match[hit])
-        free = np.flatnonzero(~hit & ~near)
-        if free.size:
-            first = self.n
-            self._insert(np.full(free.size, -1, dtype=np.int64), ranges[free], bearings[free])
-            self._sighted(np.arange(first, self.n))
-        self._prune_tentative()
-
-    def _sighted(self, slots: np.ndarray) -> None:
-        """Count sightings; a tentative landmark seen ``confirm`` times gets its public id."""
-        self._hits[slots] += 1
-        self._last_seen[slots] = self._steps
-        for s in slots[(self._ids[slots] < 0) & (self._hits[slots] >= self.confirm)]:
-            self._ids[s] = self._next_id
-            self._next_id += 1
+    def _pose_and_landmarks(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.x[:3], self.x[3:].reshape(-1, 2)
 
     def _prune_tentative(self) -> None:
         """Marginalise out tentative landmarks not seen for ``candidate_ttl`` steps (drop their rows)."""
