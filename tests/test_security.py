@@ -276,3 +276,31 @@ def test_demo_gives_its_node_config_to_every_child(zdir, tmp_path):
     rc, err, took = lmsim("demo", "--headless", "--steps", "100", "--out", str(tmp_path / "no"), "--zenoh-config",
                           "configs/zenoh/router-acl.json5", cwd=cwd, timeout=120)
     assert rc == 1 and "refused" in err and took < 60, err[-3000:]
+
+
+def test_tls_setup_runs_a_demo_that_remote_nodes_join_over_tls(zdir, tmp_path):
+    """lmsim demo with the TLS router file: its own nodes authenticate (loopback), and an observer joins over
+    TLS from the outside (the --listen tls/... endpoint) and sees the filter's states."""
+    if not shutil.which("openssl"):
+        pytest.skip("needs the openssl command")
+    r = subprocess.run(["sh", "configs/zenoh/make-certs.sh"], cwd=zdir, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    port = free_port()
+    demo = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh", "demo", "--headless", "--steps", "20000", "--out",
+                             str(tmp_path / "tls"), "--zenoh-config", "configs/zenoh/router-tls.json5",
+                             "--node-zenoh-config", "configs/zenoh/driver-tls.json5", "--listen",
+                             f"tls/127.0.0.1:{port}"], cwd=zdir, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        rc, out, _ = lmsim("echo", "filter/state/ekf_slam", "-n", "1", "--no-bytes", "--zenoh-config",
+                           "configs/zenoh/observer-tls.json5", "--connect", f"tls/127.0.0.1:{port}",
+                           "--connect-timeout", "60", cwd=zdir, timeout=120)
+        assert rc == 0, out
+    finally:
+        os.killpg(demo.pid, signal.SIGTERM)
+        try:
+            err = demo.communicate(timeout=20)[1]
+        except subprocess.TimeoutExpired:
+            os.killpg(demo.pid, signal.SIGKILL)
+            err = demo.communicate(timeout=5)[1]
+    assert "refused" not in err and "Traceback" not in err, err[-3000:]
