@@ -251,6 +251,22 @@ class Recorder:
     def _on_init(self, msg: P.TruthInit, now: float) -> None:
         if self.init is None or msg.run == self.init.run:  # follow one run (a restarted sim resumes it)
             self.init = msg
+            self._open_streams()
+
+    def _open_streams(self) -> None:
+        """The TUM streams that waited for sim/truth/init (their dt), with every step that came before it.
+        (The init can come late: a sim that starts stepping at once, as the composed sim and tour do, puts
+        poses before its latched init has reached a subscriber that was waiting for it.)"""
+        if self.truth_tum is None and (tum := self._tum("truth")) is not None:
+            self.truth_tum = tum
+            for s in self.truth.steps().tolist():
+                tum.add(s, self.truth_at(s))
+        for name, tr in self.filters.items():
+            if tr.tum is None and tr.poses is not None and (tum := self._tum(name)) is not None:
+                st = tr.poses.steps()
+                for s, pose in zip(st.tolist(), tr.poses.rows(st), strict=True):
+                    tum.add(s, pose)
+                tr.tum, tr.poses = tum, None
 
     def _foreign(self, run: str | None, step: int) -> bool:
         """A payload of another run, or a step far beyond the newest truth (not to be recorded)."""
@@ -274,11 +290,7 @@ class Recorder:
         self._exact_step[msg.step % TRUTH_EXACT] = msg.step
         if first:
             self.truth_time[msg.step] = now - self._t0
-            if self.truth_tum is None:
-                self.truth_tum = self._tum("truth")
-                for s in self.truth.steps().tolist() if self.truth_tum is not None else ():
-                    self.truth_tum.add(s, self.truth_at(s))  # what came before sim/truth/init did
-            elif self.truth_tum is not None:
+            if self.truth_tum is not None:
                 self.truth_tum.add(msg.step, msg.pose)
             for tr in self.filters.values():  # states that came before their truth
                 if msg.step in tr.waiting:
@@ -470,7 +482,8 @@ class Recorder:
             if not streamed or self.truth_tum is None:
                 ts = self.truth.steps()
                 ts = ts[(ts >= 1) & (ts <= steps)]
-                metrics.write_tum(d / "truth.tum", ts * dt, self.truth.rows(ts))
+                rows = np.array([self.truth_at(s) for s in ts.tolist()]).reshape(-1, 3)  # float64 while recent
+                metrics.write_tum(d / "truth.tum", ts * dt, rows)
             for name, tr in self.filters.items():
                 if (not streamed or tr.tum is None) and tr.poses is not None:  # the same text as a stream
                     st = tr.poses.steps()

@@ -98,3 +98,28 @@ def test_laps_only_with_a_planner() -> None:
             r.on_message(P.TRUTH_POSE, P.TruthPose(i, 0.05 * i, np.array([5 * np.cos(a), 5 * np.sin(a), 0.0])))
         r.on_message(P.PLAN_PATH, P.PlanPath(1, 0.05, np.zeros((0, 2)), None, "local", 0))
         assert r.summary(100, 0)["laps"] == sign * 1.0, k
+
+
+def test_tum_files_are_exact_when_sim_truth_init_comes_after_the_first_steps(tmp_path: Path) -> None:
+    """A sim that steps at once (the composed sim and tour) can put poses and states before its latched
+    init reaches the recorder: the streams open on the init, with those steps, at full precision."""
+    def run(out: Path, init_at: int) -> None:
+        rec = Recorder(out, steps=50)
+        rng = np.random.default_rng(4)
+        for k in range(1, 51):
+            if k == init_at:
+                rec.on_message(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, bound=10.0))
+            pose = np.array([*rng.uniform(-1, 1, 2) / 3.0, 0.1])  # digits float32 cannot hold
+            rec.on_message(P.TRUTH_POSE, P.TruthPose(k, 0.05 * k, pose))
+            rec.on_message("filter/state/ekf", P.FilterState(k, 0.05 * k, "ekf", pose + 1e-7, np.eye(3) * 0.01,
+                                                             np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2, 2))))
+        if init_at > 50:
+            rec.on_message(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, bound=10.0))
+        rec.write(out, 50, 0)
+
+    for at in (1, 30, 51):
+        run(tmp_path / str(at), at)
+    for name in ("truth.tum", "ekf.tum"):
+        early = (tmp_path / "1" / name).read_bytes()
+        assert len(early.splitlines()) == 50, name
+        assert (tmp_path / "30" / name).read_bytes() == early and (tmp_path / "51" / name).read_bytes() == early
