@@ -345,8 +345,8 @@ class FilterRunner:
             if f.needs_truth_pose and pose is not None:
                 f.set_true_pose(pose)
             f.update(m.ids, m.ranges, m.bearings)
-        # Truth poses of steps already processed are no longer needed.
-        for s in [s for s in self.truth_poses if s < self.next_step]:
+        # Truth poses of steps processed are no longer needed (those of the rest of a batch from ready() are).
+        for s in [s for s in self.truth_poses if s <= m.step]:
             del self.truth_poses[s]
 
 

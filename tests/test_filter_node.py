@@ -139,3 +139,21 @@ def test_one_forged_far_ahead_step_never_moves_the_filter():
     for t in (0.0, 0.4, 0.8, 5.0, 50.0):
         assert _ready(r, t) == []
     assert r.next_step == 1 and not r.lost
+
+
+def test_a_mapping_filter_gets_the_true_pose_of_every_step_of_a_backlog():
+    """Measurements that wait for their true poses are processed several at a time once the poses come:
+    each step with its own pose (none of the batch's poses is discarded by the step before it)."""
+    r = _runner("ekf_map")
+    truth = {k: np.array([0.1 * k, 0.01 * k, 0.0]) for k in range(1, 6)}
+    for k in truth:
+        assert r.add_meas(_meas(k)) is None
+    assert _ready(r, 0.0) == []  # no pose yet
+    for k, pose in truth.items():
+        assert r.add_truth_pose(P.TruthPose(k, 0.05 * k, pose, run=RUN)) is None
+    batch = _ready(r, 0.0)
+    assert [m.step for m in batch] == [1, 2, 3, 4, 5]
+    for m in batch:
+        r.process(m)
+        (_, st), = r.states(m.step, m.t)
+        np.testing.assert_allclose(st.pose, truth[m.step], atol=1e-12)
