@@ -24,6 +24,7 @@ from lmsim_zenoh.planning.planner import MODES, Planner, PlannerParams
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
 REANCHOR_S = 3.0  # no state answers the last command this long: take the next state of any step
 STATE_WINDOW = 64  # a filter state this far beyond the last command's step is ignored (forged)
+EARLY_MAX = P.DEFAULT_HISTORY  # states kept until the planner is built (a restart's replay: all of them)
 RESEND_S = 0.5  # no filter state for the last command this long: send it again (lost in a fault)
 
 
@@ -78,7 +79,9 @@ class PlannerLogic(LogicBase):
         self.t_answer = 0.0  # when a filter state last answered a command
         self.reanchor = False
         self.resent = 0
-        self.early: list[P.FilterState] = []  # states before the planner could be built (a restart's replay)
+        # States before the planner could be built, without their maps: a planner restarted with its filter (one
+        # process) gets the filter's replay of the whole run before the grid comes, and must answer each step.
+        self.early: list[P.FilterState] = []
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -125,8 +128,9 @@ class PlannerLogic(LogicBase):
                 self._add_goal(msg.x, msg.y)
         elif key.startswith(P.FILTER_STATE + "/"):
             if self.planner is None and (self.follow is None or msg.filter == self.follow):
-                if len(self.early) < STATE_WINDOW:
-                    self.early.append(msg)
+                if len(self.early) < EARLY_MAX:
+                    self.early.append(replace(msg, ids=np.zeros(0, np.int64), landmarks=np.zeros((0, 2)),
+                                              landmark_cov=np.zeros((0, 2, 2))))
                 return []
             return self._on_state(msg, now)
         return []
