@@ -150,8 +150,8 @@ def _valid_name(name: str) -> bool:
 
 def compose(specs: list[NodeSpec]) -> list[NodeSpec]:
     """The processes to start: a node alone, or one spec per ``process`` whose ``members`` are its nodes
-    (in launch order, at the place of its first node). It restarts when any of its nodes would, is
-    required when any is, and waits for what its nodes wait for outside it."""
+    (in launch order, at the place of its first node). It restarts when any of its nodes would (as often
+    as the most patient of those), is required when any is, and waits for what its nodes wait for outside it."""
     out: list[NodeSpec] = []
     groups: dict[str, list[NodeSpec]] = {}
     for s in specs:
@@ -170,7 +170,8 @@ def compose(specs: list[NodeSpec]) -> list[NodeSpec]:
         waits = tuple(dict.fromkeys(w for m in ms for w in m.wait_for if w not in inside))
         out[i] = NodeSpec(name=s.name, command="compose", members=tuple(ms),
                           restart="on-failure" if any(m.restart == "on-failure" for m in ms) else "never",
-                          max_restarts=max(m.max_restarts for m in ms), required=any(m.required for m in ms),
+                          max_restarts=max((m.max_restarts for m in ms if m.restart == "on-failure"), default=0),
+                          required=any(m.required for m in ms),
                           wait_for=waits, when=ms[0].when)
     return out
 

@@ -200,3 +200,17 @@ def test_wait_for_skips_nodes_left_out_or_failed_for_good():
         time.sleep(0.02)
     assert "b" in sup.pids() and "viewer failed for good" in out.getvalue()
     sup.stop()
+
+
+def test_a_composed_process_restarts_as_its_restarting_nodes_say():
+    from lmsim_zenoh.supervisor import compose
+
+    specs = [NodeSpec("sim", "sim", restart="on-failure", max_restarts=2, process="world"),
+             NodeSpec("filters", "filter", restart="on-failure", max_restarts=5),
+             NodeSpec("trajectory", "trajectory", wait_for=("sim", "filters"), process="world")]
+    world, filters = compose(specs)
+    assert (world.name, world.command, [m.name for m in world.members]) == ("world", "compose", ["sim", "trajectory"])
+    assert (world.restart, world.max_restarts, world.wait_for) == ("on-failure", 2, ("filters",))
+    assert filters is specs[1]
+    never, = compose([NodeSpec("a", "sim", process="p"), NodeSpec("b", "trajectory", process="p")])
+    assert never.restart == "never" and never.max_restarts == 0
