@@ -58,7 +58,8 @@ def in_process(scenario: str, mode: str, goal, tol, steps: int, seed: int) -> fl
 
 
 def separate_launch(name: str, tmp: Path) -> str:
-    """The launch file with every node alone (its ``process`` lines dropped)."""
+    """The launch file with every node alone (its ``process`` lines dropped); the built-in file composes
+    the filter and the planner (``process = "nav"``)."""
     text = resolve_path(name).read_text()
     out = tmp / f"separate_{name}"
     out.write_text("\n".join(ln for ln in text.splitlines() if not ln.startswith("process")) + "\n")

@@ -1,6 +1,6 @@
-"""Composed nodes (filter and planner in one process, ``process = "nav"``): every key is still on the bus,
-nothing is delivered twice, and the closed loop's TUM files are bit-identical to separate processes and to
-the same logics on LocalBus."""
+"""Composed nodes (filter and planner in one process, ``process = "nav"``, as the built-in closed-loop launch
+files have them): every key is still on the bus, nothing is delivered twice, and the closed loop's TUM files
+are bit-identical to separate processes and to the same logics on LocalBus."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ from collections import Counter
 from pathlib import Path
 
 import msgpack
-from test_faults import Demo, kill_at
+import pytest
+from test_faults import Demo, kill_at, separate_launch
 
-from lmsim_zenoh.config import resolve_path
 from lmsim_zenoh.node import LocalBus
 from lmsim_zenoh.nodes import definition
 from lmsim_zenoh.options import from_table
@@ -23,18 +23,6 @@ from lmsim_zenoh.trace import read_traces
 
 STEPS, SEED = 400, 2
 STATE = "filter/state/ekf_slam"
-
-
-def composed_launch(tmp: Path, name: str) -> Path:
-    """The built-in launch file with its filter and planner in one process ``nav``."""
-    lines = []
-    for ln in resolve_path(name).read_text().splitlines():
-        lines.append(ln)
-        if ln.startswith("name = ") and ln.split('"')[1] in ("ekf_slam", "planner"):
-            lines.append('process = "nav"')
-    out = tmp / f"composed_{name}"
-    out.write_text("\n".join(lines) + "\n")
-    return out
 
 
 def demo(tmp: Path, out: str, config: str, *extra: str, env: dict | None = None, steps: int = STEPS) -> Path:
@@ -68,9 +56,8 @@ def same_tum(a: Path, b: Path) -> None:
 
 def test_track_composed_equals_separate_and_inproc_and_delivers_once(tmp_path):
     traces = tmp_path / "trace"
-    composed = demo(tmp_path, "composed", str(composed_launch(tmp_path, "track_demo.toml")),
-                    env={**os.environ, "LMSIM_TRACE": str(traces)})
-    separate = demo(tmp_path, "separate", "track_demo.toml")
+    composed = demo(tmp_path, "composed", "track_demo.toml", env={**os.environ, "LMSIM_TRACE": str(traces)})
+    separate = demo(tmp_path, "separate", str(separate_launch(tmp_path, "track_demo.toml")))
     same_tum(composed, separate)
     same_tum(composed, inproc(tmp_path, "scenarios/track.toml", {"plan_mode": "local"}))
     nav = [evs for name, evs in read_traces(traces).items() if name.startswith("nav-")]
@@ -85,12 +72,12 @@ def test_track_composed_equals_separate_and_inproc_and_delivers_once(tmp_path):
 
 def test_goal_composed_equals_separate(tmp_path):
     goal = ("--goal", "8", "-8")
-    same_tum(demo(tmp_path, "composed", str(composed_launch(tmp_path, "goal_demo.toml")), *goal),
-             demo(tmp_path, "separate", "goal_demo.toml", *goal))
+    same_tum(demo(tmp_path, "composed", "goal_demo.toml", *goal),
+             demo(tmp_path, "separate", str(separate_launch(tmp_path, "goal_demo.toml")), *goal))
 
 
 def test_outside_subscriber_sees_every_key_of_the_composed_process(tmp_path):
-    d = Demo(tmp_path, "watched", "--config", str(composed_launch(tmp_path, "track_demo.toml")), "--steps",
+    d = Demo(tmp_path, "watched", "--config", "track_demo.toml", "--steps",
              str(STEPS), "--seed", str(SEED))
     got: Counter[str] = Counter()
     steps: dict[str, set[int]] = {}
@@ -124,12 +111,17 @@ def test_outside_subscriber_sees_every_key_of_the_composed_process(tmp_path):
     assert got["plan/path"] >= 1
 
 
-def test_kill_9_of_the_filter_in_the_closed_loop_changes_nothing(tmp_path):
-    """Separate processes (the built-in track_demo.toml): the filter that the planner follows is killed
-    mid-run; the supervisor restarts it, it replays the run from the history and the loop goes on."""
-    clean = demo(tmp_path, "clean", "track_demo.toml", steps=1500)
-    d = kill_at(tmp_path, "killed", "ekf_slam", STATE, 600, "started ekf_slam", "--config", "track_demo.toml",
+@pytest.mark.parametrize("composed", [False, True], ids=["filter-alone", "filter-and-planner"])
+def test_kill_9_of_the_filter_in_the_closed_loop_changes_nothing(tmp_path, composed):
+    """The filter that the planner follows is killed mid-run and the supervisor restarts it: alone, it
+    replays the run from the history and the loop goes on; composed with the planner (the built-in
+    track_demo.toml), both die, the filter's replay reaches the new planner state by state and the planner
+    answers each step again as the first one did (the sim drops the commands it already executed)."""
+    launch = "track_demo.toml" if composed else str(separate_launch(tmp_path, "track_demo.toml"))
+    proc = "nav" if composed else "ekf_slam"
+    clean = demo(tmp_path, "clean", launch, steps=1500)
+    d = kill_at(tmp_path, "killed", proc, STATE, 600, f"started {proc}", "--config", launch,
                 "--steps", "1500", "--seed", str(SEED))
-    assert re.search(r"ekf_slam failed \(exit -9\); restart 1/", d.text())
+    assert re.search(rf"{proc} failed \(exit -9\); restart 1/", d.text())
     for name in ("truth", "ekf_slam"):
         assert (clean / f"{name}.tum").read_bytes() == (d.out / f"{name}.tum").read_bytes(), name

@@ -12,11 +12,14 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 import msgpack
 import pytest
 from conftest import free_port, wait_for
+
+from lmsim_zenoh.config import resolve_path
 
 STEPS = 4000
 
@@ -111,12 +114,27 @@ def kill_at(tmp: Path, name: str, node: str, key: str, step: int, started: str, 
     return d
 
 
-def _kill_at(tmp: Path, node: str, step: int, *args: str) -> Demo:
+def process_of(node: str, launch: str = "ekf_demo.toml") -> str:
+    """The OS process a node of a launch file runs in: its own, or the composed process it is part of."""
+    nodes = tomllib.loads(resolve_path(launch).read_text())["node"]
+    return next(nd.get("process") or nd["name"] for nd in nodes if nd["name"] == node)
+
+
+def separate_launch(tmp: Path, name: str = "ekf_demo.toml") -> Path:
+    """A built-in launch file with every node in its own process (its ``process`` lines dropped)."""
+    out = tmp / f"separate_{name}"
+    out.write_text("\n".join(ln for ln in resolve_path(name).read_text().splitlines()
+                             if not ln.startswith("process")) + "\n")
+    return out
+
+
+def _kill_at(tmp: Path, node: str, step: int, launch: str = "ekf_demo.toml") -> Demo:
     # The sim is killed at its own step (the filters may lag far behind it: killed at theirs, the sim could
-    # be done already and the run end before its restart says anything).
-    key = "sim/truth/pose" if node == "sim" else "filter/state/ekf_slam"
-    return kill_at(tmp, f"kill-{node}", node, key, step, "started trajectory", "--steps", str(STEPS), "--seed",
-                   "3", *args)
+    # be done already and the run end before its restart says anything). The watch starts once the tour's
+    # process has started (before that no step is taken).
+    key = "sim/truth/pose" if node == process_of("sim", launch) else "filter/state/ekf_slam"
+    return kill_at(tmp, f"kill-{node}", node, key, step, f"started {process_of('trajectory', launch)}",
+                   "--config", launch, "--steps", str(STEPS), "--seed", "3")
 
 
 def _same_tum(a: Path, b: Path) -> None:
@@ -125,13 +143,19 @@ def _same_tum(a: Path, b: Path) -> None:
         assert len(x.splitlines()) == STEPS and x == y, name
 
 
-@pytest.mark.parametrize("node", ["filters", "sim"])
-def test_kill_9_of_a_node_mid_run_ends_bit_identical(tmp_path, clean, node):
-    d = _kill_at(tmp_path, node, 1200)
-    assert f"{node} failed (exit -9); restart 1/2" in d.text()
+@pytest.mark.parametrize("node,alone", [("filters", False), ("sim", False), ("sim", True)],
+                         ids=["filters", "sim-and-trajectory", "sim-alone"])
+def test_kill_9_of_a_node_mid_run_ends_bit_identical(tmp_path, clean, node, alone):
+    """``sim-and-trajectory``: the default demo runs the tour in the sim's process, so both die and both
+    restart (the sim replays its journal, the tour resumes at the sim's step); ``sim-alone``: the same
+    launch file with every node in its own process, the trajectory re-sends what the dead sim lost."""
+    launch = str(separate_launch(tmp_path)) if alone else "ekf_demo.toml"
+    proc = process_of(node, launch)
+    d = _kill_at(tmp_path, proc, 1200, launch)
+    assert f"{proc} failed (exit -9); restart 1/" in d.text(), d.text()[-4000:]
     _same_tum(clean, d.out)
     s = d.summary()
-    assert s["nodes"][node]["restarts"] == 1
+    assert s["nodes"][proc]["restarts"] == 1
     for name in ("ekf_slam", "naive"):
         f = s["filters"][name]
         assert f["steps"] == STEPS and f["missing_steps"] == 0 and not f["lost"], f
@@ -146,7 +170,7 @@ def test_a_filter_restarted_past_the_history_marks_itself_lost(tmp_path):
                       '[[node]]\nname = "filters"\ncommand = "filter"\nargs = ["--type", "ekf_slam,naive"]\n'
                       'restart = "on-failure"\n'
                       '[[node]]\nname = "trajectory"\ncommand = "trajectory"\nwait_for = ["sim", "filters"]\n')
-    d = _kill_at(tmp_path, "filters", 1500, "--config", str(launch))
+    d = _kill_at(tmp_path, "filters", 1500, str(launch))
     s = d.summary()
     assert s["nodes"]["filters"]["restarts"] == 1
     for name in ("ekf_slam", "naive"):
@@ -158,7 +182,8 @@ def test_a_filter_restarted_past_the_history_marks_itself_lost(tmp_path):
 def test_kill_9_of_the_demo_leaves_no_process(tmp_path):
     d = Demo(tmp_path, "orphans", "--steps", "200000", "--seed", "1")
     try:
-        wait_for(lambda: {"sim", "filters", "trajectory"} <= set(d.pids), 60, "the nodes to start")
+        procs = {process_of(n) for n in ("sim", "filters", "trajectory")}
+        wait_for(lambda: procs <= set(d.pids), 60, "the nodes to start")
         children = dict(d.pids)
         os.kill(d.p.pid, signal.SIGKILL)
         end = time.monotonic() + 5.0
