@@ -117,35 +117,43 @@ class PurePursuit:
         """Grow the radius from l_init by l_step up to l_max; the lookahead point is the first path
         point at least that far, as long as the chord to it stays within the corridor of the path.
 
-        All radii are evaluated in a few array operations (this runs every step of the closed loop).
+        All radii are evaluated in a few array operations on x and y apart (this runs every step of the
+        closed loop, on small arrays: fewer numpy calls is what makes it fast).
         """
         p = self._path
-        d = np.linalg.norm(p - pos, axis=1)
-        best = len(p) - 1 if d[-1] < self.l_init else None
+        px, py = p[:, 0] - pos[0], p[:, 1] - pos[1]  # path points relative to the vehicle
+        d = np.sqrt(px * px + py * py)
+        last = len(p) - 1
+        best = last if d[-1] < self.l_init else None
         n_r = int(np.floor((self.l_max - self.l_init) / self.l_step + 1e-9)) + 1
         radii = self.l_init + self.l_step * np.arange(max(n_r, 0))
+        if len(radii):
+            beyond = np.flatnonzero(d >= radii[-1])
+            if len(beyond):  # no radius looks past the first point beyond the largest: the same answer
+                n = beyond[0] + 1
+                px, py, d = px[:n], py[:n], d[:n]
         far = d[None, :] >= radii[:, None]  # (radii, points)
         has = far.any(axis=1)
         first = far.argmax(axis=1)  # first point at least that far (valid where has)
         jmax = int(first[has].max()) if has.any() else 0
         if jmax > 0:
-            # Distance of each earlier point p[:jmax] to each chord pos -> p[first[k]].
-            a, b = pos[None, None, :], p[first][:, None, :]
-            ab = b - a
-            denom = np.maximum(np.sum(ab * ab, axis=2), 1e-12)
-            q = p[None, :jmax, :]
-            t = np.clip(np.sum((q - a) * ab, axis=2) / denom, 0.0, 1.0)
-            dist = np.linalg.norm(q - (a + t[..., None] * ab), axis=2)
+            # Distance of each earlier point q = p[:jmax] to each chord from the vehicle to p[first[k]].
+            bx, by = px[first][:, None], py[first][:, None]
+            denom = np.maximum(bx * bx + by * by, 1e-12)
+            qx, qy = px[None, :jmax], py[None, :jmax]
+            t = np.clip((qx * bx + qy * by) / denom, 0.0, 1.0)
+            ex, ey = qx - t * bx, qy - t * by
+            dist = np.sqrt(ex * ex + ey * ey)
             dist[np.arange(jmax)[None, :] >= first[:, None]] = 0.0  # only the points before each target
-            off = dist.max(axis=1)
+            off = dist.max(axis=1).tolist()
         else:
-            off = np.zeros(len(radii))
-        for k in range(len(radii)):
-            if not has[k]:
-                best = len(p) - 1  # the whole remaining path is within the radius
+            off = [0.0] * len(radii)
+        corridor = self.gains.corridor
+        for k, (h, j) in enumerate(zip(has.tolist(), first.tolist(), strict=True)):
+            if not h:
+                best = last  # the whole remaining path is within the radius
                 break
-            j = int(first[k])
-            if best is not None and j > 0 and off[k] > self.gains.corridor:
+            if best is not None and j > 0 and off[k] > corridor:
                 break  # the chord would cut too far off the path: keep the shorter lookahead
             best = j
         return p[best if best is not None else 0]
