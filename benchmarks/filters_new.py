@@ -64,7 +64,10 @@ def run_one(kind: str, run) -> tuple[dict, float, dict | None, float]:
         est = f.estimate()
         poses[k], covs[k] = est.pose, est.pose_cov
     sps = len(run.cmds) / (time.perf_counter() - t0)
-    m = metrics.summarize(run.poses[1:], poses, covs)
+    pos, _ = metrics.pose_errors(run.poses[1:], poses)
+    n = metrics.nees(run.poses[1:], poses, covs)
+    ok = np.isfinite(n)  # NaN where the pose covariance is singular (e.g. a known pose)
+    m = {"ate_rmse": float(np.sqrt(np.mean(pos**2))), "mean_nees": float(np.mean(n[ok])) if ok.any() else None}
     m["landmark_rmse"] = (metrics.landmark_rmse(run.world.ids, run.world.xy, est.ids, est.landmarks,
                                                 by_id=est.id_source == "truth") if len(est.ids) else None)
     smoothed, t_smooth = None, 0.0
