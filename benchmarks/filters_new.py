@@ -9,7 +9,8 @@ graph_slam's smoothed trajectory (smoothed_trajectory() at the end) is scored as
     /work/venv/bin/python benchmarks/filters_new.py --seeds 0-4 --profiles high
 
 Prints steps/s per filter, then per profile and filter the median and p90 of ate_rmse, mean_nees and
-landmark_rmse, the per-seed mean_nees on the high profile, and the acceptance checks.
+landmark_rmse, the per-seed mean_nees on the high profile, the paired per-seed ATE ratios of the UKFs
+and graph_slam to the EKFs, and the acceptance checks.
 """
 
 import os
@@ -148,6 +149,15 @@ def main() -> int:
                 nd = 2 if k == "mean_nees" else 3
                 cells.append("–" if med is None else f"{med:.{nd}f} / {p90:.{nd}f}")
         print(f"| {r} | " + " | ".join(cells) + " |")  # no backticks: the docs test reads `kind` rows as the kinds
+    # Paired per-seed comparison: every filter is fed the same run, so the per-seed ATE ratio separates an
+    # estimator's difference from the seed-to-seed spread that the medians of the checks below carry.
+    print("\npaired ate_rmse ratio per seed (geometric mean, 95% interval of it; seeds where the first is lower)")
+    for p in profiles:
+        for a_, b_ in (("ukf_slam", "ekf_slam"), ("graph_slam", "ekf_slam"), ("ukf_loc", "ekf_loc")):
+            lr = np.log([x["ate_rmse"] / y["ate_rmse"] for x, y in zip(res[p][a_], res[p][b_], strict=True)])
+            half = 1.96 * lr.std(ddof=1) / np.sqrt(lr.size) if lr.size > 1 else float("nan")
+            print(f"  {p:<5} {a_} / {b_}: {np.exp(lr.mean()):.3f} [{np.exp(lr.mean() - half):.3f}, "
+                  f"{np.exp(lr.mean() + half):.3f}], lower on {int((lr < 0).sum())} of {lr.size}")
     # Acceptance (issue 11).
     print("\nacceptance")
 
