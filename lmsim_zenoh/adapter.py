@@ -80,7 +80,7 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
              for nd, opts, name in members]
     composed = len(units) > 1
     lock = threading.Lock()
-    local_q: deque[tuple[str, Any]] = deque()
+    local_q: deque[tuple[str, Any, Publisher]] = deque()  # outputs for co-located nodes, then the bus
     targets: dict[str, list[_Unit]] = {}  # key -> the co-located units whose inputs match it
 
     def local_targets(key: str) -> list[_Unit]:
@@ -108,8 +108,6 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
 
         fetches: queue.SimpleQueue[tuple[_Unit, P.Fetch] | None] = queue.SimpleQueue()
 
-        deferred: list[tuple[Publisher, Any]] = []  # bus puts of what co-located nodes take first
-
         def publish(u: _Unit, outs: Iterable[Out] | None) -> None:
             for key, msg in outs or ():
                 if key == P.FETCH:
@@ -119,8 +117,7 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
                     # the state is even encoded), then the bus, in order per key.
                     if tr is not None:
                         tr.mark("local", key, getattr(msg, "step", None))
-                    local_q.append((key, msg))
-                    deferred.append((u.pubs[key], msg))
+                    local_q.append((key, msg, u.pubs[key]))
                 else:
                     u.pubs[key].put(msg)  # a KeyError here is a node publishing a key it did not declare
 
@@ -138,13 +135,14 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
             publish(u, outs)
 
         def deliver_local() -> None:
+            # Each output goes on the bus right after its co-located nodes took it, not once the queue is
+            # empty: nodes that feed each other (the sim and its tour) would otherwise run the whole tour
+            # before anything left the process.
             while local_q:
-                key, msg = local_q.popleft()
+                key, msg, pub = local_q.popleft()
                 for t in local_targets(key):
                     call(t, key, msg)
-            for pub, msg in deferred:
                 pub.put(msg)
-            deferred.clear()
 
         def on_message(u: _Unit, key: str, msg: Any) -> None:
             with lock:

@@ -125,3 +125,19 @@ def test_kill_9_of_the_filter_in_the_closed_loop_changes_nothing(tmp_path, compo
     assert re.search(rf"{proc} failed \(exit -9\); restart 1/", d.text())
     for name in ("truth", "ekf_slam"):
         assert (clean / f"{name}.tum").read_bytes() == (d.out / f"{name}.tum").read_bytes(), name
+
+
+def test_composed_outputs_leave_the_process_as_they_are_made(tmp_path):
+    """The sim and its tour (the built-in ekf_demo.toml) feed each other by direct calls: each measurement
+    is put on the bus right after the tour took it, not after the whole tour ran in the process."""
+    traces = tmp_path / "trace"
+    demo(tmp_path, "world", "ekf_demo.toml", env={**os.environ, "LMSIM_TRACE": str(traces)})
+    world = [evs for name, evs in read_traces(traces).items() if name.startswith("world-")]
+    assert len(world) == 1
+    first = {}
+    for t, e, k, s in world[0]:
+        first.setdefault((e, k, s), t)
+    assert first[("put", "sim/meas", 1)] < first[("local", "sim/meas", STEPS)]
+    # Per key the bus order is the order of the outputs.
+    puts = [s for _, e, k, s in world[0] if e == "put" and k == "sim/meas"]
+    assert puts == sorted(puts) and len(puts) == STEPS
