@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from lmsim_zenoh import protocol as P
 
 MAX_DETECTIONS = 500  # detections per step a filter accepts (documented in README)
@@ -49,31 +47,34 @@ def _readings_problem(m: P.Meas, init: P.TruthInit) -> str | None:
     sr = init.noise.sigma_range if init.noise else 0.0
     sb = init.noise.sigma_bearing if init.noise else 0.0
     r_max = s.range_max + MARGIN_SIGMAS * sr + EPS
-    if m.ranges.max() > r_max:
-        return f"range {m.ranges.max():g} beyond the sensor's {r_max:g} m"
+    # Python floats: a step has a handful of readings, for which numpy's per-call cost is the whole cost.
+    r_top = max(m.ranges.tolist())
+    if r_top > r_max:
+        return f"range {r_top:g} beyond the sensor's {r_max:g} m"
     lo, hi = s.fov_min - MARGIN_SIGMAS * sb, s.fov_max + MARGIN_SIGMAS * sb
     if hi - lo < 2 * math.pi:
-        b = m.bearings
-        if b.min() < -math.pi - EPS or b.max() > math.pi + EPS:
+        b = m.bearings.tolist()
+        if min(b) < -math.pi - EPS or max(b) > math.pi + EPS:
             return "bearing outside [-pi, pi]"
         # Distance of each bearing to the widened field of view, on the circle.
         centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        off = np.abs((b - centre + math.pi) % (2 * math.pi) - math.pi)
-        if off.max() > half + EPS:
-            return f"bearing {b[np.argmax(off)]:g} outside the field of view [{lo:g}, {hi:g}]"
+        for x in b:
+            if abs((x - centre + math.pi) % (2 * math.pi) - math.pi) > half + EPS:
+                return f"bearing {x:g} outside the field of view [{lo:g}, {hi:g}]"
     return None
 
 
 def _ids_problem(m: P.Meas, init: P.TruthInit, map_ids: frozenset[int] | None) -> str | None:
-    hidden = m.ids < 0
+    ids = m.ids.tolist()
+    hidden = [i < 0 for i in ids]
     if init.hide_ids:
-        return None if hidden.all() else "ids given although the simulator hides them"
-    if hidden.any():
+        return None if all(hidden) else "ids given although the simulator hides them"
+    if any(hidden):
         return "hidden ids (-1) although the simulator shows them"
-    if len(np.unique(m.ids)) != len(m.ids):
+    if len(set(ids)) != len(ids):
         return "an id repeats within one step"
     if map_ids is not None:
-        unknown = [int(i) for i in m.ids if int(i) not in map_ids]
+        unknown = [i for i in ids if i not in map_ids]
         if unknown:
             return f"id(s) {unknown[:5]} not in the announced map"
     return None
