@@ -29,6 +29,7 @@ from lmsim_zenoh.node import NodeDef, Out, Port, matches
 
 TICK_MAX_S = 0.2  # the main thread looks at the logic at least this often
 OBSERVE_PERIOD_S = 0.02  # how often observed inputs are drained
+OBSERVE_EVERY = 16  # ... and every this many outputs of a chain of co-located nodes that holds the lock
 REPORT_S = 10.0
 
 
@@ -134,15 +135,25 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
             tr.mark("handled", key, step)
             publish(u, outs)
 
+        observers = [u for u in units if any(p.observe for p in u.inputs)] if composed else []
+
         def deliver_local() -> None:
             # Each output goes on the bus right after its co-located nodes took it, not once the queue is
             # empty: nodes that feed each other (the sim and its tour) would otherwise run the whole tour
-            # before anything left the process.
+            # before anything left the process. Such a chain holds the lock for as long as it goes on, so
+            # the observed inputs (a fast tour's view of the filters' progress) are read within it.
+            n = 0
             while local_q:
                 key, msg, pub = local_q.popleft()
                 for t in local_targets(key):
                     call(t, key, msg)
                 pub.put(msg)
+                n += 1
+                if n % OBSERVE_EVERY == 0:
+                    for u in observers:
+                        for ring in u.rings:
+                            for k, m in ring.drain():
+                                call(u, k, m)
 
         def on_message(u: _Unit, key: str, msg: Any) -> None:
             with lock:

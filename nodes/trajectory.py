@@ -1,8 +1,12 @@
 """``lmsim trajectory``: the nearest-neighbour landmark tour, one ``sim/cmd`` per step.
 
 Real time: one command every dt. ``--fast``: as fast as the pipeline takes them,
-keeping at most ``--window`` commands ahead of the last ``sim/meas`` seen (flow
-control, no sleeps), so nothing is lost however slow the simulator is.
+keeping at most ``--window`` commands ahead of the last ``sim/meas`` seen and at most
+``--lead`` steps ahead of the slowest filter that keeps up (flow control, no sleeps), so
+nothing is lost however slow the simulator or a filter is. A filter whose state has not
+advanced for ``FOLLOW_S`` (cut off, killed) stops pacing the run, so it cannot stall it;
+it paces again once it has caught up (from the history) to within the lead, as does a filter
+that joins late.
 """
 
 from __future__ import annotations
@@ -21,6 +25,16 @@ from lmsim_zenoh.trajectory import Tour, TourConfig
 DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
 STALL_WARN_S = 5.0
 RESEND_S = 0.5  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
+FOLLOW_S = 1.0  # --fast: a filter whose state did not advance for this long no longer paces the tour
+
+
+@dataclass
+class _Follower:
+    """A filter seen by a --fast tour: its newest step, when it advanced, and whether it paces the tour."""
+
+    step: int
+    t: float
+    pacing: bool
 
 
 @dataclass(frozen=True)
@@ -29,13 +43,15 @@ class TrajectoryOptions:
     seed: int = opt(0, "seed of the noisy landmark copy", run="seed")
     fast: bool = opt(False, "as fast as the pipeline allows instead of 1/dt in real time", run="fast")
     window: int = opt(8, "--fast: commands allowed ahead of the last sim/meas received")
+    lead: int = opt(1000, "--fast: steps allowed ahead of the slowest filter that keeps up (0: filters do not "
+                    "pace the tour)")
     landmark_noise: float = opt(0.2, "uniform +- noise on the map copy (m)")
     visitation_threshold: float = opt(3.0, "distance that counts as visited (m)")
     wait: float = opt(30.0, "seconds to wait for the simulator")
 
     def check(self) -> None:
-        if self.steps < 0 or self.window < 1:
-            raise ValueError("--steps must be >= 0 and --window >= 1")
+        if self.steps < 0 or self.window < 1 or self.lead < 0:
+            raise ValueError("--steps must be >= 0, --window >= 1 and --lead >= 0")
 
 
 class TrajectoryLogic(LogicBase):
@@ -53,6 +69,7 @@ class TrajectoryLogic(LogicBase):
         self.t_done: float | None = None
         self.unanswered: dict[int, P.Cmd] = {}  # sent, no sim/meas for that step yet
         self.resent = 0
+        self.followers: dict[str, _Follower] = {}  # --fast: the filters seen, by name
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -68,7 +85,33 @@ class TrajectoryLogic(LogicBase):
             self.last_meas, self.t_progress = msg.step, now
             for s in [s for s in self.unanswered if s <= msg.step]:
                 del self.unanswered[s]
+        elif key.startswith(P.FILTER_STATE + "/") and self.init is not None and msg.run in (None, self.init.run):
+            self._follow(msg.filter, msg.step, now)
         return self._pump(now)
+
+    def _follow(self, name: str, step: int, now: float) -> None:
+        f = self.followers.get(name)
+        if f is None:
+            f = self.followers[name] = _Follower(step, now, False)
+        elif step > f.step:
+            f.step, f.t = step, now
+        if not f.pacing and self.start_step + self.sent - f.step <= self.o.lead:
+            f.pacing = True  # keeps up (again): it paces the tour
+
+    def _paced(self, step: int, now: float) -> bool:
+        """Whether command ``step`` must wait for a filter (--fast, ``lead`` steps ahead of the slowest
+        filter that keeps up); a filter silent for FOLLOW_S stops pacing."""
+        if not self.o.lead:
+            return False
+        slowest = None
+        for f in self.followers.values():
+            if f.pacing and now - f.t >= FOLLOW_S:
+                f.pacing = False
+                self.ctx.log.info("a filter's state has not advanced for %.0f s (at step %d): not waiting for it",
+                                  FOLLOW_S, f.step)
+            if f.pacing:
+                slowest = f.step if slowest is None else min(slowest, f.step)
+        return slowest is not None and step - slowest > self.o.lead
 
     def tick(self, now: float) -> list[Out]:
         return self._pump(now) + self._resend(now)
@@ -116,7 +159,7 @@ class TrajectoryLogic(LogicBase):
         if self.sent >= o.steps:
             self.t_done = self.t_done or now
             # Let the last measurements arrive before leaving, so the pipeline drains.
-            if self.last_meas - self.start_step >= o.steps or now - self.t_progress > DRAIN_S:
+            if not self.finished and (self.last_meas - self.start_step >= o.steps or now - self.t_progress > DRAIN_S):
                 wall = now - self.t0
                 self.ctx.log.info("sent %d commands in %.2f s (%.0f steps/s)", o.steps, wall,
                                   o.steps / max(wall, 1e-9))
@@ -129,7 +172,7 @@ class TrajectoryLogic(LogicBase):
         out: list[Out] = []
         while self.sent < o.steps:
             k = self.sent + 1
-            if o.fast and k - (self.last_meas - self.start_step) > o.window:
+            if o.fast and (k - (self.last_meas - self.start_step) > o.window or self._paced(self.start_step + k, now)):
                 if now - self.t_progress > STALL_WARN_S:
                     self.ctx.warn("stall", f"no sim/meas for {STALL_WARN_S:.0f} s (last step {self.last_meas}); "
                                   "still waiting")
@@ -151,6 +194,7 @@ class TrajectoryLogic(LogicBase):
 NODE = NodeDef(
     command="trajectory", summary="publish the nearest-neighbour landmark tour on sim/cmd",
     options=TrajectoryOptions,
-    inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.MEAS)),
+    inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.MEAS))
+    + ((Port(f"{P.FILTER_STATE}/*", observe=True),) if o.fast and o.lead else ()),
     outputs=lambda o: (Port(P.CMD),),
     make=TrajectoryLogic)

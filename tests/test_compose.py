@@ -141,3 +141,26 @@ def test_composed_outputs_leave_the_process_as_they_are_made(tmp_path):
     # Per key the bus order is the order of the outputs.
     puts = [s for _, e, k, s in world[0] if e == "put" and k == "sim/meas"]
     assert puts == sorted(puts) and len(puts) == STEPS
+
+
+def test_a_fast_tour_composed_with_the_sim_keeps_within_its_lead_of_the_filters(tmp_path):
+    """The sim and the tour run far faster than the filters; the tour waits for the slowest filter that keeps
+    up (``--lead``), so the sim never piles up more than that ahead of them (a backlog the transport would
+    end by closing the link)."""
+    traces, lead, steps = tmp_path / "trace", 40, 1500
+    demo(tmp_path, "paced", "ekf_demo.toml", "--set", f"trajectory.lead={lead}",
+         env={**os.environ, "LMSIM_TRACE": str(traces)}, steps=steps)
+    tr = read_traces(traces)
+    world = next(evs for name, evs in tr.items() if name.startswith("world-"))
+    filters = next(evs for name, evs in tr.items() if name.startswith("filters-"))
+    states = sorted((t, s) for t, e, k, s in filters if e == "put" and k == STATE)
+    meas = sorted((t, s) for t, e, k, s in world if e == "put" and k == "sim/meas")
+    assert len(meas) == steps and states[-1][1] == steps
+    i, done, ahead = 0, 0, []
+    for t, s in meas:
+        while i < len(states) and states[i][0] <= t:
+            done = max(done, states[i][1])
+            i += 1
+        ahead.append(s - done)
+    # The tour learns of the filters' progress with a delay (observed every few outputs): some slack.
+    assert max(ahead) <= lead + 64, max(ahead)
