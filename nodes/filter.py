@@ -378,9 +378,15 @@ class FilterLogic(LogicBase):
                 return self._drain(now)
             return []
         if key.startswith(P.MISSED + "/"):
-            self.ctx.warn("missed", f"{msg} sample(s) of {key[len(P.MISSED) + 1:]} could not be recovered "
-                          "from the history")
-            return []
+            # Zenoh lost samples its cache no longer holds (a link closed under back-pressure or a cut): ask
+            # the on-disk history for what follows the next step now, as no later sample may come to show
+            # the gap (the sim may be done already).
+            self.ctx.warn("missed", f"{msg} sample(s) of {key[len(P.MISSED) + 1:]} missed on the link: asking "
+                          "the history")
+            if self.runner is None:
+                return []
+            self.runner.more_history = True
+            return self._drain(now)
         if self.runner is None:
             self.early.append((key, msg))
             return []
