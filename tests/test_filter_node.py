@@ -157,3 +157,30 @@ def test_a_mapping_filter_gets_the_true_pose_of_every_step_of_a_backlog():
         r.process(m)
         (_, st), = r.states(m.step, m.t)
         np.testing.assert_allclose(st.pose, truth[m.step], atol=1e-12)
+
+
+def test_samples_reported_missed_make_the_filter_ask_the_history_at_once():
+    """Zenoh reports samples lost on the link (missed/<key>): the filter asks the history for what follows
+    its next step, without waiting for a later sample to show the gap (none may come: the sim may be done)."""
+    import logging
+
+    from lmsim_zenoh.nodes.filter import FilterLogic
+
+    class Ctx:
+        log = logging.getLogger("test.filter")
+
+        def matched(self, key: str) -> bool:
+            return True
+
+        def warn(self, topic: str, msg: str) -> None:
+            pass
+
+    f = FilterLogic(FilterOptions(type="naive"))
+    f.start(Ctx(), 0.0)
+    f.handle(P.TRUTH_INIT, INIT, 0.0)
+    for k in (1, 2, 3):
+        f.handle(P.MEAS, _meas(k), 0.0)
+    assert f.processed == 3
+    out = f.handle(f"{P.MISSED}/{P.MEAS}", 40, 0.1)
+    fetches = [m for k, m in out if k == P.FETCH and m.key == P.MEAS]
+    assert len(fetches) == 1 and fetches[0].lo == 4 and fetches[0].hi >= 4
