@@ -37,10 +37,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--field", default="VmRSS", choices=("VmRSS", "RssAnon"),
                     help="VmRSS (all resident pages) or RssAnon (without shared libraries' pages, touched lazily)")
+    ap.add_argument("extra", nargs="*", help="more arguments for lmsim demo (after --), e.g. -- --set "
+                    "trajectory.lead=0")
     a = ap.parse_args()
     out = Path(tempfile.mkdtemp(prefix="lmsim-soak-"))
     demo = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh", "demo", "--headless", "--config", a.config,
-                             "--steps", str(a.steps), "--seed", str(a.seed), "--out", str(out)],
+                             "--steps", str(a.steps), "--seed", str(a.seed), "--out", str(out), *a.extra],
                             stderr=subprocess.PIPE, text=True)
     pids = {"demo": demo.pid}
     step = [0]

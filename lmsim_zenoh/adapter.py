@@ -166,7 +166,8 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
 
         # Ring buffers first: they queue samples by themselves while start() does slow set-up.
         for u in units:
-            u.rings = [bus.subscribe_ring(p.key) for p in u.inputs if p.observe and not p.key.startswith(P.NODES)]
+            u.rings = [bus.subscribe_ring(p.key, p.keep) for p in u.inputs
+                       if p.observe and not p.key.startswith(P.NODES)]
         with lock:
             for u in units:
                 ulog = logging.getLogger(f"lmsim.{u.nd.command}")

@@ -44,6 +44,7 @@ class Port:
     live: bool = False  # an input that does not ask for the key's history (what comes from now on)
     cache: int | None = None  # outputs of a key with history: samples kept for late joiners (default 1 or
     # DEFAULT_HISTORY, by the key's history kind)
+    keep: int = 20_000  # observed inputs: the newest samples the ring holds between two reads
 
     @property
     def latched(self) -> bool:

@@ -1,12 +1,17 @@
 """``lmsim trajectory``: the nearest-neighbour landmark tour, one ``sim/cmd`` per step.
 
+The tour is one run of the simulator: its k-th command is for the run's step k (a pure function of the
+map, the initial pose and the seed), so a tour that starts while the run is at step s, such as one
+restarted with its simulator, skips the first s commands and goes on with the same run.
+
 Real time: one command every dt. ``--fast``: as fast as the pipeline takes them,
 keeping at most ``--window`` commands ahead of the last ``sim/meas`` seen and at most
-``--lead`` steps ahead of the slowest filter that keeps up (flow control, no sleeps), so
-nothing is lost however slow the simulator or a filter is. A filter whose state has not
-advanced for ``FOLLOW_S`` (cut off, killed) stops pacing the run, so it cannot stall it;
-it paces again once it has caught up (from the history) to within the lead, as does a filter
-that joins late.
+``--lead`` steps ahead of the slowest filter (flow control, no sleeps), so nothing is lost
+however slow the simulator or a filter is. A filter whose state has not advanced for
+``FOLLOW_S`` (cut off, killed) stops pacing the run, so it cannot stall it; when it advances
+again (catching up from the history), or joins late, it paces from where it is: the tour never
+lets it fall further behind than it was then, and goes on at half its pace until it is within the
+lead again.
 """
 
 from __future__ import annotations
@@ -25,16 +30,19 @@ from lmsim_zenoh.trajectory import Tour, TourConfig
 DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
 STALL_WARN_S = 5.0
 RESEND_S = 0.5  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
-FOLLOW_S = 1.0  # --fast: a filter whose state did not advance for this long no longer paces the tour
+FOLLOW_S = 0.5  # --fast: a filter whose state did not advance for this long no longer paces the tour
+FIRST_STATE_S = 2.0  # --fast: wait this long at most for a first filter state before the first command
 
 
 @dataclass
 class _Follower:
-    """A filter seen by a --fast tour: its newest step, when it advanced, and whether it paces the tour."""
+    """A filter seen by a --fast tour: its newest step, when it advanced, whether it paces the tour and how
+    far behind the tour may be ahead of it."""
 
     step: int
     t: float
     pacing: bool
+    allow: int
 
 
 @dataclass(frozen=True)
@@ -43,8 +51,7 @@ class TrajectoryOptions:
     seed: int = opt(0, "seed of the noisy landmark copy", run="seed")
     fast: bool = opt(False, "as fast as the pipeline allows instead of 1/dt in real time", run="fast")
     window: int = opt(8, "--fast: commands allowed ahead of the last sim/meas received")
-    lead: int = opt(1000, "--fast: steps allowed ahead of the slowest filter that keeps up (0: filters do not "
-                    "pace the tour)")
+    lead: int = opt(1000, "--fast: steps allowed ahead of the slowest filter (0: filters do not pace the tour)")
     landmark_noise: float = opt(0.2, "uniform +- noise on the map copy (m)")
     visitation_threshold: float = opt(3.0, "distance that counts as visited (m)")
     wait: float = opt(30.0, "seconds to wait for the simulator")
@@ -63,13 +70,14 @@ class TrajectoryLogic(LogicBase):
         self.landmarks: P.TruthLandmarks | None = None
         self.last_meas = 0
         self.commands = None  # iterator over the tour, once built
-        self.start_step = 0  # the sim may already have run steps (restart)
         self.sent = 0
         self.t0 = self.t_started = self.t_progress = self.t_resend = 0.0
         self.t_done: float | None = None
         self.unanswered: dict[int, P.Cmd] = {}  # sent, no sim/meas for that step yet
         self.resent = 0
         self.followers: dict[str, _Follower] = {}  # --fast: the filters seen, by name
+        self.t_ready: float | None = None  # --fast: when the tour could have started but had seen no filter
+        self.k0: int | None = None  # the step of the first command sent (steps before it the sim had done)
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -91,27 +99,29 @@ class TrajectoryLogic(LogicBase):
 
     def _follow(self, name: str, step: int, now: float) -> None:
         f = self.followers.get(name)
-        if f is None:
-            f = self.followers[name] = _Follower(step, now, False)
+        gap = self.sent - step
+        if f is None or (not f.pacing and step > f.step):
+            # New, or advancing again after a silence: it paces from where it is, however far behind (it may be
+            # catching up from the history), and is never let fall further behind than that.
+            f = self.followers[name] = _Follower(step, now, True, max(self.o.lead, gap))
         elif step > f.step:
+            # Behind by more than the lead: the tour goes on at half the filter's pace, so the gap closes.
+            f.allow = self.o.lead if gap <= self.o.lead else max(self.o.lead, f.allow - (step - f.step) // 2)
             f.step, f.t = step, now
-        if not f.pacing and self.start_step + self.sent - f.step <= self.o.lead:
-            f.pacing = True  # keeps up (again): it paces the tour
 
     def _paced(self, step: int, now: float) -> bool:
-        """Whether command ``step`` must wait for a filter (--fast, ``lead`` steps ahead of the slowest
-        filter that keeps up); a filter silent for FOLLOW_S stops pacing."""
+        """Whether command ``step`` must wait for a filter (--fast: no filter that keeps advancing may fall more
+        than its allowance behind: ``lead``, or the gap it had when it came); a filter silent for FOLLOW_S
+        stops pacing (cut off, killed: it must not stall the run) until it advances again."""
         if not self.o.lead:
             return False
-        slowest = None
+        wait = False
         for f in self.followers.values():
             if f.pacing and now - f.t >= FOLLOW_S:
                 f.pacing = False
-                self.ctx.log.info("a filter's state has not advanced for %.0f s (at step %d): not waiting for it",
-                                  FOLLOW_S, f.step)
-            if f.pacing:
-                slowest = f.step if slowest is None else min(slowest, f.step)
-        return slowest is not None and step - slowest > self.o.lead
+                self.ctx.log.info("filter state silent for %.1f s (at step %d): not waiting for it", FOLLOW_S, f.step)
+            wait = wait or (f.pacing and step - f.step > f.allow)
+        return wait
 
     def tick(self, now: float) -> list[Out]:
         return self._pump(now) + self._resend(now)
@@ -128,7 +138,7 @@ class TrajectoryLogic(LogicBase):
 
     def deadline(self) -> float:
         if self.commands is not None and not self.o.fast and self.sent < self.o.steps:
-            return self.t0 + self.sent * self.init.dt
+            return self.t0 + (self.sent + 1 - (self.k0 or self.sent + 1)) * self.init.dt
         return math.inf
 
     def _build(self, now: float) -> None:
@@ -136,7 +146,7 @@ class TrajectoryLogic(LogicBase):
         tour = Tour(lms.xy, init.pose, init.constraints or Constraints(),
                     TourConfig(o.landmark_noise, o.visitation_threshold, o.steps), np.random.default_rng(o.seed))
         self.commands = iter(tour)
-        self.start_step, self.t0, self.t_progress = self.last_meas, now, now
+        self.t0, self.t_progress = now, now
         self.ctx.log.info("tour over %d landmarks, %d steps, %s", len(lms.ids), o.steps,
                           "fast" if o.fast else f"real time at {1 / init.dt:.0f} Hz")
 
@@ -154,12 +164,20 @@ class TrajectoryLogic(LogicBase):
             why = self._waiting(now)
             if why is not None:
                 return list(self.fail(why)) if now - self.t_started > o.wait else []
+            if o.fast and o.lead and not self.followers:
+                # The filters publish a state as soon as they have sim/truth/init: give them a moment to be seen,
+                # so the tour does not run ahead of filters it cannot see yet (a tour without any filter waits
+                # FIRST_STATE_S, then goes on alone).
+                if self.t_ready is None:
+                    self.t_ready = now
+                if now - self.t_ready < FIRST_STATE_S:
+                    return []
             self._build(now)
         out = self._next_commands(now)
         if self.sent >= o.steps:
             self.t_done = self.t_done or now
             # Let the last measurements arrive before leaving, so the pipeline drains.
-            if not self.finished and (self.last_meas - self.start_step >= o.steps or now - self.t_progress > DRAIN_S):
+            if not self.finished and (self.last_meas >= o.steps or now - self.t_progress > DRAIN_S):
                 wall = now - self.t0
                 self.ctx.log.info("sent %d commands in %.2f s (%.0f steps/s)", o.steps, wall,
                                   o.steps / max(wall, 1e-9))
@@ -172,15 +190,21 @@ class TrajectoryLogic(LogicBase):
         out: list[Out] = []
         while self.sent < o.steps:
             k = self.sent + 1
-            if o.fast and (k - (self.last_meas - self.start_step) > o.window or self._paced(self.start_step + k, now)):
+            if k <= self.last_meas:  # the sim did this step already: a restarted tour resumes where the run is
+                next(self.commands)
+                self.sent = k
+                continue
+            if o.fast and (k - self.last_meas > o.window or self._paced(k, now)):
                 if now - self.t_progress > STALL_WARN_S:
                     self.ctx.warn("stall", f"no sim/meas for {STALL_WARN_S:.0f} s (last step {self.last_meas}); "
                                   "still waiting")
                 break
-            if not o.fast and now < self.t0 + (k - 1) * self.init.dt:
+            if self.k0 is None:
+                self.k0 = k  # the first command this tour sends: real time counts from it
+            if not o.fast and now < self.t0 + (k - self.k0) * self.init.dt:
                 break
             fwd, ang = next(self.commands)
-            cmd = P.Cmd(fwd, ang, self.start_step + k, self.init.run)
+            cmd = P.Cmd(fwd, ang, k, self.init.run)
             self.unanswered[cmd.step] = cmd
             out.append((P.CMD, cmd))
             self.sent = k
@@ -195,6 +219,7 @@ NODE = NodeDef(
     command="trajectory", summary="publish the nearest-neighbour landmark tour on sim/cmd",
     options=TrajectoryOptions,
     inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.MEAS))
-    + ((Port(f"{P.FILTER_STATE}/*", observe=True),) if o.fast and o.lead else ()),
+    # Only the filters' progress matters: a short ring (states are large; a long one of them is many MB).
+    + ((Port(f"{P.FILTER_STATE}/*", observe=True, keep=1024),) if o.fast and o.lead else ()),
     outputs=lambda o: (Port(P.CMD),),
     make=TrajectoryLogic)

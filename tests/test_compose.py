@@ -163,4 +163,4 @@ def test_a_fast_tour_composed_with_the_sim_keeps_within_its_lead_of_the_filters(
             i += 1
         ahead.append(s - done)
     # The tour learns of the filters' progress with a delay (observed every few outputs): some slack.
-    assert max(ahead) <= lead + 64, max(ahead)
+    assert max(ahead) <= lead + 100, max(ahead)

@@ -1,6 +1,7 @@
 """The tour's flow control in --fast mode: at most --window commands ahead of the sim's measurements and
 at most --lead steps ahead of the slowest filter that keeps up; a filter that stops advancing (cut off,
-killed) stops pacing after FOLLOW_S, and paces again once it has caught up, as a filter that joins late."""
+killed) stops pacing after FOLLOW_S, and paces again once it has caught up, as a filter that joins late.
+The first command waits (FIRST_STATE_S at most) until a filter has been seen."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import logging
 import numpy as np
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.nodes.trajectory import FOLLOW_S, TrajectoryLogic, TrajectoryOptions
+from lmsim_zenoh.nodes.trajectory import FIRST_STATE_S, FOLLOW_S, TrajectoryLogic, TrajectoryOptions
 
 RUN = "0123abcd"
 
@@ -24,11 +25,15 @@ class Ctx:
         pass
 
 
-def _tour(lead: int = 20, window: int = 8, steps: int = 500) -> tuple[TrajectoryLogic, list[P.Cmd]]:
+def _tour(lead: int = 20, window: int = 8, steps: int = 500, filters: tuple[str, ...] = ("a",)
+          ) -> tuple[TrajectoryLogic, list[P.Cmd]]:
+    """A --fast tour that has the init, the map and the step-0 state of ``filters``, and its first commands."""
     t = TrajectoryLogic(TrajectoryOptions(steps=steps, fast=True, window=window, lead=lead))
     t.start(Ctx(), 0.0)
     t.handle(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, run=RUN), 0.0)
     out = t.handle(P.TRUTH_LANDMARKS, P.TruthLandmarks(np.arange(3), np.array([[3.0, 0], [0, 3], [-3, 0]])), 0.0)
+    for name in filters:
+        out += t.handle(f"{P.FILTER_STATE}/{name}", _state(name, 0), 0.0)
     return t, [m for _, m in out]
 
 
@@ -56,14 +61,17 @@ def _run_until_paced(t: TrajectoryLogic, cmds: list[P.Cmd], now: float) -> int:
     return t.sent
 
 
-def test_window_without_filters_then_lead_behind_the_slowest_filter():
-    t, cmds = _tour()
+def test_without_filters_the_tour_waits_for_one_then_goes_on_alone():
+    t, cmds = _tour(filters=())
+    assert cmds == [] and t.tick(FIRST_STATE_S / 2) == []  # a filter may still come
+    cmds = [m for _, m in t.tick(FIRST_STATE_S)]
     assert [c.step for c in cmds] == list(range(1, 9))  # --window ahead of the sim (no measurement yet)
-    assert _run_until_paced(t, cmds, 0.0) == 500  # no filter seen: the sim alone paces the tour
+    assert _run_until_paced(t, cmds, FIRST_STATE_S) == 500  # no filter seen: the sim alone paces the tour
 
-    t, cmds = _tour(lead=20)
-    t.handle(f"{P.FILTER_STATE}/a", _state("a", 0), 0.0)
-    t.handle(f"{P.FILTER_STATE}/b", _state("b", 0), 0.0)
+
+def test_lead_behind_the_slowest_filter():
+    t, cmds = _tour(lead=20, filters=("a", "b"))
+    assert [c.step for c in cmds] == list(range(1, 9))
     assert _run_until_paced(t, cmds, 0.0) == 20  # 20 steps ahead of both
     more = [m for _, m in t.handle(f"{P.FILTER_STATE}/a", _state("a", 15), 0.1)]
     assert more == []  # b is still at 0
@@ -72,40 +80,40 @@ def test_window_without_filters_then_lead_behind_the_slowest_filter():
     assert _run_until_paced(t, more, 0.1) == 30
 
 
-def test_a_silent_filter_stops_pacing_and_paces_again_once_caught_up():
-    t, cmds = _tour(lead=20)
-    t.handle(f"{P.FILTER_STATE}/a", _state("a", 0), 0.0)
+def test_a_silent_filter_stops_pacing_and_paces_again_from_where_it_is():
+    t, cmds = _tour(lead=20, window=100, steps=5000)
     assert _run_until_paced(t, cmds, 0.0) == 20
     assert t.tick(FOLLOW_S / 2) == []  # not silent for long enough yet
-    resumed = [m for _, m in t.tick(FOLLOW_S + 0.01)]  # silent for FOLLOW_S: no longer waited for
-    assert {c.step for c in resumed} == set(range(21, 29))  # (and re-sent: no measurement came for long)
-    assert _run_until_paced(t, resumed, FOLLOW_S + 0.01) == 500
-    # It comes back far behind (catching up from the history): it does not pace until within the lead.
-    t2, cmds = _tour(lead=20, steps=400)
-    t2.handle(f"{P.FILTER_STATE}/a", _state("a", 0), 0.0)
-    _run_until_paced(t2, cmds, 0.0)
-    _run_until_paced(t2, [m for _, m in t2.tick(FOLLOW_S + 0.01)], FOLLOW_S + 0.01)
-    assert t2.sent == 400
-    assert not t2.followers["a"].pacing
-    t2.handle(f"{P.FILTER_STATE}/a", _state("a", 50), 2.0)
-    assert not t2.followers["a"].pacing  # 350 steps behind
-    t2.handle(f"{P.FILTER_STATE}/a", _state("a", 390), 2.1)
-    assert t2.followers["a"].pacing
+    now = FOLLOW_S + 0.01
+    resumed = [m for _, m in t.tick(now)]  # silent for FOLLOW_S: no longer waited for
+    assert {c.step for c in resumed} == set(range(21, 121))  # the window (and re-sent: no measurement for long)
+    assert not t.followers["a"].pacing
+    more = _sim(t, resumed, now)
+    assert [c.step for c in more] == list(range(121, 221))
+    # It comes back far behind (catching up from the history): it paces from there, not from the lead.
+    assert t.handle(f"{P.FILTER_STATE}/a", _state("a", 10), now) == []
+    assert t.followers["a"].pacing and t.followers["a"].allow == 210
+    assert _sim(t, more, now) == []  # it may not fall further behind
+    more = [m for _, m in t.handle(f"{P.FILTER_STATE}/a", _state("a", 16), now)]
+    assert [c.step for c in more] == [221, 222, 223]  # it advanced 6: the tour 3, half as fast
+    assert t.followers["a"].allow == 207  # the gap closes until it is within the lead
 
 
-def test_a_filter_joining_late_does_not_stall_the_tour():
-    t, cmds = _tour(lead=20, steps=300)
+def test_a_filter_joining_late_paces_from_where_it_is():
+    t, cmds = _tour(lead=20, steps=300, filters=())
+    cmds = [m for _, m in t.tick(FIRST_STATE_S)]
     for _ in range(5):
-        cmds = _sim(t, cmds, 0.0)
+        cmds = _sim(t, cmds, FIRST_STATE_S)
     head = t.sent
-    t.handle(f"{P.FILTER_STATE}/late", _state("late", 0), 0.0)  # far behind the tour
-    assert not t.followers["late"].pacing
-    assert _run_until_paced(t, cmds, 0.0) == 300 and head < 300
+    t.handle(f"{P.FILTER_STATE}/late", _state("late", 0), FIRST_STATE_S)  # far behind the tour
+    assert t.followers["late"].allow == head > 20
+    assert _run_until_paced(t, cmds, FIRST_STATE_S) == head  # waits while it catches up, never stalls more
+    t.handle(f"{P.FILTER_STATE}/late", _state("late", head - 5), FIRST_STATE_S)
+    assert t.followers["late"].allow == 20  # caught up: the lead again (never less)
 
 
 def test_states_of_another_run_are_ignored():
-    t, cmds = _tour(lead=20)
+    t, cmds = _tour(lead=20, filters=())
     forged = _state("x", 0)
-    t.handle(f"{P.FILTER_STATE}/x", P.FilterState(**{**forged.__dict__, "run": "ffff"}), 0.0)
+    assert t.handle(f"{P.FILTER_STATE}/x", P.FilterState(**{**forged.__dict__, "run": "ffff"}), 0.0) == []
     assert t.followers == {}
-    assert _run_until_paced(t, cmds, 0.0) == 500
