@@ -6,8 +6,9 @@ restarted with its simulator, skips the first s commands and goes on with the sa
 
 Real time: one command every dt. ``--fast``: as fast as the pipeline takes them,
 keeping at most ``--window`` commands ahead of the last ``sim/meas`` seen and at most
-``--lead`` steps ahead of the slowest filter (flow control, no sleeps), so nothing is lost
-however slow the simulator or a filter is. A filter whose state has not advanced for
+``--lead`` steps ahead of the slowest of the ``--follow`` filters (flow control, no sleeps), so
+nothing is lost however slow the simulator or those filters are (only named filters pace the
+tour: no other publisher of ``filter/state`` can hold it). A filter whose state has not advanced for
 ``FOLLOW_S`` (cut off, killed) stops pacing the run, so it cannot stall it; when it advances
 again (catching up from the history), or joins late, it paces from where it is: the tour never
 lets it fall further behind than it was then, and goes on at half its pace until it is within the
@@ -51,14 +52,21 @@ class TrajectoryOptions:
     seed: int = opt(0, "seed of the noisy landmark copy", run="seed")
     fast: bool = opt(False, "as fast as the pipeline allows instead of 1/dt in real time", run="fast")
     window: int = opt(8, "--fast: commands allowed ahead of the last sim/meas received")
-    lead: int = opt(1000, "--fast: steps allowed ahead of the slowest filter (0: filters do not pace the tour)")
+    follow: str = opt("", "--fast: filters (state names, comma-separated) that pace the tour, e.g. ekf_slam,naive "
+                      "(default: none, the sim alone paces it)")
+    lead: int = opt(1000, "--fast: steps allowed ahead of the slowest --follow filter")
     landmark_noise: float = opt(0.2, "uniform +- noise on the map copy (m)")
     visitation_threshold: float = opt(3.0, "distance that counts as visited (m)")
     wait: float = opt(30.0, "seconds to wait for the simulator")
 
     def check(self) -> None:
-        if self.steps < 0 or self.window < 1 or self.lead < 0:
-            raise ValueError("--steps must be >= 0, --window >= 1 and --lead >= 0")
+        if self.steps < 0 or self.window < 1 or self.lead < 1:
+            raise ValueError("--steps must be >= 0, --window >= 1 and --lead >= 1")
+        if not all(P.valid_name(n) for n in self.followed()):
+            raise ValueError(f"--follow {self.follow!r}: filter names are letters, digits, '_', '-', '.'")
+
+    def followed(self) -> list[str]:
+        return [n.strip() for n in self.follow.split(",") if n.strip()]
 
 
 class TrajectoryLogic(LogicBase):
@@ -75,7 +83,8 @@ class TrajectoryLogic(LogicBase):
         self.t_done: float | None = None
         self.unanswered: dict[int, P.Cmd] = {}  # sent, no sim/meas for that step yet
         self.resent = 0
-        self.followers: dict[str, _Follower] = {}  # --fast: the filters seen, by name
+        self.follow = frozenset(o.followed()) if o.fast else frozenset()  # the filters that pace the tour
+        self.followers: dict[str, _Follower] = {}  # --fast: the --follow filters seen, by name
         self.t_ready: float | None = None  # --fast: when the tour could have started but had seen no filter
         self.k0: int | None = None  # the step of the first command sent (steps before it the sim had done)
 
@@ -89,11 +98,16 @@ class TrajectoryLogic(LogicBase):
             self.init = msg
         elif key == P.TRUTH_LANDMARKS:
             self.landmarks = msg
-        elif key == P.MEAS and msg.step > self.last_meas and (self.init is None or msg.run == self.init.run):
+        elif key == P.MEAS and msg.step > self.last_meas and (self.init is None or msg.run == self.init.run) \
+                and (self.commands is None or self.last_meas == 0 or msg.step <= self.sent):
+            # The first measurement tells where the run is (a restarted tour resumes there); after it, one of a
+            # step the tour has not commanded is forged (or another source's): it must not move the window,
+            # nor make the tour skip steps as if the sim had done them.
             self.last_meas, self.t_progress = msg.step, now
             for s in [s for s in self.unanswered if s <= msg.step]:
                 del self.unanswered[s]
-        elif key.startswith(P.FILTER_STATE + "/") and self.init is not None and msg.run in (None, self.init.run):
+        elif key.startswith(P.FILTER_STATE + "/") and self.init is not None and msg.run in (None, self.init.run) \
+                and msg.filter in self.follow:
             self._follow(msg.filter, msg.step, now)
         return self._pump(now)
 
@@ -113,8 +127,6 @@ class TrajectoryLogic(LogicBase):
         """Whether command ``step`` must wait for a filter (--fast: no filter that keeps advancing may fall more
         than its allowance behind: ``lead``, or the gap it had when it came); a filter silent for FOLLOW_S
         stops pacing (cut off, killed: it must not stall the run) until it advances again."""
-        if not self.o.lead:
-            return False
         wait = False
         for f in self.followers.values():
             if f.pacing and now - f.t >= FOLLOW_S:
@@ -164,10 +176,10 @@ class TrajectoryLogic(LogicBase):
             why = self._waiting(now)
             if why is not None:
                 return list(self.fail(why)) if now - self.t_started > o.wait else []
-            if o.fast and o.lead and not self.followers:
+            if set(self.followers) != self.follow:
                 # The filters publish a state as soon as they have sim/truth/init: give them a moment to be seen,
-                # so the tour does not run ahead of filters it cannot see yet (a tour without any filter waits
-                # FIRST_STATE_S, then goes on alone).
+                # so the tour does not run ahead of filters it cannot see yet (FIRST_STATE_S at most: one that
+                # comes later paces from where it is).
                 if self.t_ready is None:
                     self.t_ready = now
                 if now - self.t_ready < FIRST_STATE_S:
@@ -220,6 +232,6 @@ NODE = NodeDef(
     options=TrajectoryOptions,
     inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.MEAS))
     # Only the filters' progress matters: a short ring (states are large; a long one of them is many MB).
-    + ((Port(f"{P.FILTER_STATE}/*", observe=True, keep=1024),) if o.fast and o.lead else ()),
+    + tuple(Port(f"{P.FILTER_STATE}/{n}", observe=True, keep=1024) for n in (o.followed() if o.fast else ())),
     outputs=lambda o: (Port(P.CMD),),
     make=TrajectoryLogic)

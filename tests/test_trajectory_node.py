@@ -25,10 +25,11 @@ class Ctx:
         pass
 
 
-def _tour(lead: int = 20, window: int = 8, steps: int = 500, filters: tuple[str, ...] = ("a",)
-          ) -> tuple[TrajectoryLogic, list[P.Cmd]]:
-    """A --fast tour that has the init, the map and the step-0 state of ``filters``, and its first commands."""
-    t = TrajectoryLogic(TrajectoryOptions(steps=steps, fast=True, window=window, lead=lead))
+def _tour(lead: int = 20, window: int = 8, steps: int = 500, filters: tuple[str, ...] = ("a",),
+          follow: str = "a,b,late") -> tuple[TrajectoryLogic, list[P.Cmd]]:
+    """A --fast tour following ``follow`` that has the init, the map and the step-0 state of ``filters``, and its
+    first commands."""
+    t = TrajectoryLogic(TrajectoryOptions(steps=steps, fast=True, window=window, lead=lead, follow=follow))
     t.start(Ctx(), 0.0)
     t.handle(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, run=RUN), 0.0)
     out = t.handle(P.TRUTH_LANDMARKS, P.TruthLandmarks(np.arange(3), np.array([[3.0, 0], [0, 3], [-3, 0]])), 0.0)
@@ -62,7 +63,7 @@ def _run_until_paced(t: TrajectoryLogic, cmds: list[P.Cmd], now: float) -> int:
 
 
 def test_without_filters_the_tour_waits_for_one_then_goes_on_alone():
-    t, cmds = _tour(filters=())
+    t, cmds = _tour(filters=(), follow="a")
     assert cmds == [] and t.tick(FIRST_STATE_S / 2) == []  # a filter may still come
     cmds = [m for _, m in t.tick(FIRST_STATE_S)]
     assert [c.step for c in cmds] == list(range(1, 9))  # --window ahead of the sim (no measurement yet)
@@ -70,7 +71,7 @@ def test_without_filters_the_tour_waits_for_one_then_goes_on_alone():
 
 
 def test_lead_behind_the_slowest_filter():
-    t, cmds = _tour(lead=20, filters=("a", "b"))
+    t, cmds = _tour(lead=20, filters=("a", "b"), follow="a,b")
     assert [c.step for c in cmds] == list(range(1, 9))
     assert _run_until_paced(t, cmds, 0.0) == 20  # 20 steps ahead of both
     more = [m for _, m in t.handle(f"{P.FILTER_STATE}/a", _state("a", 15), 0.1)]
@@ -81,7 +82,7 @@ def test_lead_behind_the_slowest_filter():
 
 
 def test_a_silent_filter_stops_pacing_and_paces_again_from_where_it_is():
-    t, cmds = _tour(lead=20, window=100, steps=5000)
+    t, cmds = _tour(lead=20, window=100, steps=5000, follow="a")
     assert _run_until_paced(t, cmds, 0.0) == 20
     assert t.tick(FOLLOW_S / 2) == []  # not silent for long enough yet
     now = FOLLOW_S + 0.01
@@ -100,7 +101,7 @@ def test_a_silent_filter_stops_pacing_and_paces_again_from_where_it_is():
 
 
 def test_a_filter_joining_late_paces_from_where_it_is():
-    t, cmds = _tour(lead=20, steps=300, filters=())
+    t, cmds = _tour(lead=20, steps=300, filters=(), follow="late")
     cmds = [m for _, m in t.tick(FIRST_STATE_S)]
     for _ in range(5):
         cmds = _sim(t, cmds, FIRST_STATE_S)
@@ -112,8 +113,11 @@ def test_a_filter_joining_late_paces_from_where_it_is():
     assert t.followers["late"].allow == 20  # caught up: the lead again (never less)
 
 
-def test_states_of_another_run_are_ignored():
-    t, cmds = _tour(lead=20, filters=())
+def test_only_the_followed_filters_of_this_run_pace_the_tour():
+    t, cmds = _tour(lead=20, filters=(), follow="x")
     forged = _state("x", 0)
     assert t.handle(f"{P.FILTER_STATE}/x", P.FilterState(**{**forged.__dict__, "run": "ffff"}), 0.0) == []
+    assert t.handle(f"{P.FILTER_STATE}/y", _state("y", 0), 0.0) == []  # not followed
     assert t.followers == {}
+    t, cmds = _tour(lead=20, filters=("a", "b"), follow="")  # the default: the sim alone paces the tour
+    assert t.followers == {} and _run_until_paced(t, cmds, 0.0) == 500
