@@ -32,7 +32,6 @@ DRAIN_S = 10.0  # after the last command: wait this long at most for its measure
 STALL_WARN_S = 5.0
 RESEND_S = 0.5  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
 FOLLOW_S = 0.5  # --fast: a filter whose state did not advance for this long no longer paces the tour
-FIRST_STATE_S = 2.0  # --fast: wait this long at most for a first filter state before the first command
 
 
 @dataclass
@@ -85,7 +84,6 @@ class TrajectoryLogic(LogicBase):
         self.resent = 0
         self.follow = frozenset(o.followed()) if o.fast else frozenset()  # the filters that pace the tour
         self.followers: dict[str, _Follower] = {}  # --fast: the --follow filters seen, by name
-        self.t_ready: float | None = None  # --fast: when the tour could have started but had seen no filter
         self.k0: int | None = None  # the step of the first command sent (steps before it the sim had done)
 
     def start(self, ctx, now: float) -> list[Out]:
@@ -176,14 +174,6 @@ class TrajectoryLogic(LogicBase):
             why = self._waiting(now)
             if why is not None:
                 return list(self.fail(why)) if now - self.t_started > o.wait else []
-            if set(self.followers) != self.follow:
-                # The filters publish a state as soon as they have sim/truth/init: give them a moment to be seen,
-                # so the tour does not run ahead of filters it cannot see yet (FIRST_STATE_S at most: one that
-                # comes later paces from where it is).
-                if self.t_ready is None:
-                    self.t_ready = now
-                if now - self.t_ready < FIRST_STATE_S:
-                    return []
             self._build(now)
         out = self._next_commands(now)
         if self.sent >= o.steps:

@@ -1,7 +1,6 @@
 """The tour's flow control in --fast mode: at most --window commands ahead of the sim's measurements and
 at most --lead steps ahead of the slowest filter that keeps up; a filter that stops advancing (cut off,
-killed) stops pacing after FOLLOW_S, and paces again once it has caught up, as a filter that joins late.
-The first command waits (FIRST_STATE_S at most) until a filter has been seen."""
+killed) stops pacing after FOLLOW_S, and paces again once it has caught up, as a filter that joins late."""
 
 from __future__ import annotations
 
@@ -10,7 +9,7 @@ import logging
 import numpy as np
 
 from lmsim_zenoh import protocol as P
-from lmsim_zenoh.nodes.trajectory import FIRST_STATE_S, FOLLOW_S, TrajectoryLogic, TrajectoryOptions
+from lmsim_zenoh.nodes.trajectory import FOLLOW_S, TrajectoryLogic, TrajectoryOptions
 
 RUN = "0123abcd"
 
@@ -32,9 +31,9 @@ def _tour(lead: int = 20, window: int = 8, steps: int = 500, filters: tuple[str,
     t = TrajectoryLogic(TrajectoryOptions(steps=steps, fast=True, window=window, lead=lead, follow=follow))
     t.start(Ctx(), 0.0)
     t.handle(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, run=RUN), 0.0)
+    for name in filters:  # the filters' step-0 states, before the tour can start
+        assert t.handle(f"{P.FILTER_STATE}/{name}", _state(name, 0), 0.0) == []
     out = t.handle(P.TRUTH_LANDMARKS, P.TruthLandmarks(np.arange(3), np.array([[3.0, 0], [0, 3], [-3, 0]])), 0.0)
-    for name in filters:
-        out += t.handle(f"{P.FILTER_STATE}/{name}", _state(name, 0), 0.0)
     return t, [m for _, m in out]
 
 
@@ -62,12 +61,10 @@ def _run_until_paced(t: TrajectoryLogic, cmds: list[P.Cmd], now: float) -> int:
     return t.sent
 
 
-def test_without_filters_the_tour_waits_for_one_then_goes_on_alone():
+def test_without_a_followed_filter_the_sim_alone_paces_the_tour():
     t, cmds = _tour(filters=(), follow="a")
-    assert cmds == [] and t.tick(FIRST_STATE_S / 2) == []  # a filter may still come
-    cmds = [m for _, m in t.tick(FIRST_STATE_S)]
     assert [c.step for c in cmds] == list(range(1, 9))  # --window ahead of the sim (no measurement yet)
-    assert _run_until_paced(t, cmds, FIRST_STATE_S) == 500  # no filter seen: the sim alone paces the tour
+    assert _run_until_paced(t, cmds, 0.0) == 500  # no filter seen: the sim alone paces the tour
 
 
 def test_lead_behind_the_slowest_filter():
@@ -102,14 +99,13 @@ def test_a_silent_filter_stops_pacing_and_paces_again_from_where_it_is():
 
 def test_a_filter_joining_late_paces_from_where_it_is():
     t, cmds = _tour(lead=20, steps=300, filters=(), follow="late")
-    cmds = [m for _, m in t.tick(FIRST_STATE_S)]
     for _ in range(5):
-        cmds = _sim(t, cmds, FIRST_STATE_S)
+        cmds = _sim(t, cmds, 0.0)
     head = t.sent
-    t.handle(f"{P.FILTER_STATE}/late", _state("late", 0), FIRST_STATE_S)  # far behind the tour
+    t.handle(f"{P.FILTER_STATE}/late", _state("late", 0), 0.0)  # far behind the tour
     assert t.followers["late"].allow == head > 20
-    assert _run_until_paced(t, cmds, FIRST_STATE_S) == head  # waits while it catches up, never stalls more
-    t.handle(f"{P.FILTER_STATE}/late", _state("late", head - 5), FIRST_STATE_S)
+    assert _run_until_paced(t, cmds, 0.0) == head  # waits while it catches up, never stalls more
+    t.handle(f"{P.FILTER_STATE}/late", _state("late", head - 5), 0.0)
     assert t.followers["late"].allow == 20  # caught up: the lead again (never less)
 
 
