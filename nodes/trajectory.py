@@ -1,8 +1,9 @@
 """``lmsim trajectory``: the nearest-neighbour landmark tour, one ``sim/cmd`` per step.
 
 The tour is one run of the simulator: its k-th command is for the run's step k (a pure function of the
-map, the initial pose and the seed), so a tour that starts while the run is at step s, such as one
-restarted with its simulator, skips the first s commands and goes on with the same run.
+map, the initial pose and the seed), so a tour restarted with its simulator sends its commands from
+step 1 again; the simulator drops those it has executed (it replays them from its journal) and the run
+goes on as if nothing happened.
 
 Real time: one command every dt. ``--fast``: as fast as the pipeline takes them,
 keeping at most ``--window`` commands ahead of the last ``sim/meas`` seen and at most
@@ -84,7 +85,6 @@ class TrajectoryLogic(LogicBase):
         self.resent = 0
         self.follow = frozenset(o.followed()) if o.fast else frozenset()  # the filters that pace the tour
         self.followers: dict[str, _Follower] = {}  # --fast: the --follow filters seen, by name
-        self.k0: int | None = None  # the step of the first command sent (steps before it the sim had done)
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -93,14 +93,14 @@ class TrajectoryLogic(LogicBase):
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
         if key == P.TRUTH_INIT:
-            self.init = msg
+            if self.init is None or msg.run == self.init.run:  # one run: another's init is forged or stale
+                self.init = msg
         elif key == P.TRUTH_LANDMARKS:
             self.landmarks = msg
-        elif key == P.MEAS and msg.step > self.last_meas and (self.init is None or msg.run == self.init.run) \
-                and (self.commands is None or self.last_meas == 0 or msg.step <= self.sent):
-            # The first measurement tells where the run is (a restarted tour resumes there); after it, one of a
-            # step the tour has not commanded is forged (or another source's): it must not move the window,
-            # nor make the tour skip steps as if the sim had done them.
+        elif key == P.MEAS and self.init is not None and msg.run == self.init.run and self.last_meas < msg.step <= \
+                self.sent:
+            # Only measurements of steps this tour commanded count: another one is forged (or another source's)
+            # and must not move the window.
             self.last_meas, self.t_progress = msg.step, now
             for s in [s for s in self.unanswered if s <= msg.step]:
                 del self.unanswered[s]
@@ -148,7 +148,7 @@ class TrajectoryLogic(LogicBase):
 
     def deadline(self) -> float:
         if self.commands is not None and not self.o.fast and self.sent < self.o.steps:
-            return self.t0 + (self.sent + 1 - (self.k0 or self.sent + 1)) * self.init.dt
+            return self.t0 + self.sent * self.init.dt
         return math.inf
 
     def _build(self, now: float) -> None:
@@ -192,18 +192,12 @@ class TrajectoryLogic(LogicBase):
         out: list[Out] = []
         while self.sent < o.steps:
             k = self.sent + 1
-            if k <= self.last_meas:  # the sim did this step already: a restarted tour resumes where the run is
-                next(self.commands)
-                self.sent = k
-                continue
             if o.fast and (k - self.last_meas > o.window or self._paced(k, now)):
                 if now - self.t_progress > STALL_WARN_S:
                     self.ctx.warn("stall", f"no sim/meas for {STALL_WARN_S:.0f} s (last step {self.last_meas}); "
                                   "still waiting")
                 break
-            if self.k0 is None:
-                self.k0 = k  # the first command this tour sends: real time counts from it
-            if not o.fast and now < self.t0 + (k - self.k0) * self.init.dt:
+            if not o.fast and now < self.t0 + (k - 1) * self.init.dt:
                 break
             fwd, ang = next(self.commands)
             cmd = P.Cmd(fwd, ang, k, self.init.run)

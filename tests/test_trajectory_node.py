@@ -117,3 +117,12 @@ def test_only_the_followed_filters_of_this_run_pace_the_tour():
     assert t.followers == {}
     t, cmds = _tour(lead=20, filters=("a", "b"), follow="")  # the default: the sim alone paces the tour
     assert t.followers == {} and _run_until_paced(t, cmds, 0.0) == 500
+
+
+def test_forged_measurements_and_another_runs_init_do_not_move_the_tour():
+    t, cmds = _tour(filters=(), follow="")
+    assert [c.step for c in cmds] == list(range(1, 9))
+    t.handle(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, run="ffff0000"), 0.0)  # another run's
+    assert t.init.run == RUN
+    assert t.handle(P.MEAS, _meas(10**15), 0.0) == [] and t.last_meas == 0  # a step never commanded
+    assert _run_until_paced(t, cmds, 0.0) == 500 and all(c.run == RUN for c in t.unanswered.values())
