@@ -287,3 +287,5 @@ def test_router_kill_9_and_restart_all_clients(procs):
     assert final == clean  # the same final estimate as without the fault
     assert f"processed {steps} steps" in log and "0 gap(s)" in log.split(f"processed {steps} steps")[-1][:40], log
     assert resumed is not None and resumed < 2.0, resumed
+    print(f"--- router killed at filter step 700 of {steps}, back 5 s later: the run resumed {resumed:.2f} s after "
+          "its port answered, 0 gaps")
