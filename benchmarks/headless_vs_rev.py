@@ -20,15 +20,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+from headless_seeds import seeds  # the same seed list syntax (0-9,12)
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def seeds(spec: str) -> list[int]:
-    out: list[int] = []
-    for part in spec.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
 
 
 def run(tree: Path, config: str | None, steps: int, seed: int) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -15,6 +16,19 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SCHEMAS = ROOT / "schemas"
+
+
+class LogicCtx:
+    """The context a node logic gets from the bus adapter, for driving a logic directly in a test: every
+    output is matched, warnings are dropped."""
+
+    log = logging.getLogger("test.logic")
+
+    def matched(self, key: str) -> bool:
+        return True
+
+    def warn(self, topic: str, msg: str) -> None:
+        pass
 
 
 def free_port() -> int:

@@ -162,21 +162,12 @@ def test_a_mapping_filter_gets_the_true_pose_of_every_step_of_a_backlog():
 def test_samples_reported_missed_make_the_filter_ask_the_history_at_once():
     """Zenoh reports samples lost on the link (missed/<key>): the filter asks the history for what follows
     its next step, without waiting for a later sample to show the gap (none may come: the sim may be done)."""
-    import logging
+    from conftest import LogicCtx
 
     from lmsim_zenoh.nodes.filter import FilterLogic
 
-    class Ctx:
-        log = logging.getLogger("test.filter")
-
-        def matched(self, key: str) -> bool:
-            return True
-
-        def warn(self, topic: str, msg: str) -> None:
-            pass
-
     f = FilterLogic(FilterOptions(type="naive"))
-    f.start(Ctx(), 0.0)
+    f.start(LogicCtx(), 0.0)
     f.handle(P.TRUTH_INIT, INIT, 0.0)
     for k in (1, 2, 3):
         f.handle(P.MEAS, _meas(k), 0.0)

@@ -4,9 +4,8 @@ killed) stops pacing after FOLLOW_S, and paces again once it has caught up, as a
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
+from conftest import LogicCtx
 
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.nodes.trajectory import FOLLOW_S, TrajectoryLogic, TrajectoryOptions
@@ -14,22 +13,12 @@ from lmsim_zenoh.nodes.trajectory import FOLLOW_S, TrajectoryLogic, TrajectoryOp
 RUN = "0123abcd"
 
 
-class Ctx:
-    log = logging.getLogger("test.trajectory")
-
-    def matched(self, key: str) -> bool:
-        return True
-
-    def warn(self, topic: str, msg: str) -> None:
-        pass
-
-
 def _tour(lead: int = 20, window: int = 8, steps: int = 500, filters: tuple[str, ...] = ("a",),
           follow: str = "a,b,late") -> tuple[TrajectoryLogic, list[P.Cmd]]:
     """A --fast tour following ``follow`` that has the init, the map and the step-0 state of ``filters``, and its
     first commands."""
     t = TrajectoryLogic(TrajectoryOptions(steps=steps, fast=True, window=window, lead=lead, follow=follow))
-    t.start(Ctx(), 0.0)
+    t.start(LogicCtx(), 0.0)
     t.handle(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, run=RUN), 0.0)
     for name in filters:  # the filters' step-0 states, before the tour can start
         assert t.handle(f"{P.FILTER_STATE}/{name}", _state(name, 0), 0.0) == []
