@@ -70,6 +70,11 @@ class Spec:
         return self.name
 
 
+def comma_list(text: str) -> list[str]:
+    """The non-empty items of a comma-separated option value (``"ekf_slam, naive"`` -> two names)."""
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
 def specs(cls: type) -> tuple[Spec, ...]:
     """The option specs of a declared options dataclass, in field order."""
     hints = typing.get_type_hints(cls)

@@ -28,7 +28,7 @@ from lmsim_zenoh import protocol as P
 from lmsim_zenoh.config import NOISE_PROFILES, NoiseProfile
 from lmsim_zenoh.filters import FILTERS, make_filter, noise_covariances
 from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
-from lmsim_zenoh.options import OptionError, opt
+from lmsim_zenoh.options import OptionError, comma_list, opt
 from lmsim_zenoh.plausibility import meas_problem, pose_problem
 
 REORDER_WINDOW = 64  # measurements held while waiting for a missing step
@@ -58,7 +58,7 @@ class FilterOptions:
                             "filter/smoothed/<name>", run="steps")
 
     def kinds(self) -> list[str]:
-        return [k.strip() for k in self.type.split(",") if k.strip()]
+        return comma_list(self.type)
 
     def specs(self) -> list[tuple[str, str]]:
         """(kind, name) per filter."""

@@ -26,7 +26,7 @@ import numpy as np
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.motion import Constraints
 from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
-from lmsim_zenoh.options import opt
+from lmsim_zenoh.options import comma_list, opt
 from lmsim_zenoh.trajectory import Tour, TourConfig
 
 DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
@@ -66,7 +66,7 @@ class TrajectoryOptions:
             raise ValueError(f"--follow {self.follow!r}: filter names are letters, digits, '_', '-', '.'")
 
     def followed(self) -> list[str]:
-        return [n.strip() for n in self.follow.split(",") if n.strip()]
+        return comma_list(self.follow)
 
 
 class TrajectoryLogic(LogicBase):
