@@ -21,6 +21,7 @@ import base64
 import json
 import logging
 import queue
+import struct
 import threading
 import time
 from collections import Counter
@@ -46,6 +47,7 @@ JSON, MSGPACK = "json", "msgpack"
 RAW_PREFIX = "msgpack/"  # topic prefix of the channels holding the original bytes
 CHUNK_SIZE = 256 * 1024  # uncompressed bytes per chunk (about 50 steps of the default demo)
 FLUSH_S = 0.5
+MAGIC = b"\x89MCAP0\r\n"  # the 8 bytes every MCAP file starts with
 QUEUE_MAX = 100_000  # payloads submitted but not yet written; a full queue holds up the subscriber (lossless)
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 log = logging.getLogger("lmsim.mcap")
@@ -285,7 +287,12 @@ def iter_records(path: str | Path, reading: Reading | None = None) -> Iterator[t
     except OSError as e:
         raise RecordingError(f"{path}: {e.strerror or e}") from None
     with fh:
-        if fh.read(8) != b"\x89MCAP0\r\n":
+        head = fh.read(len(MAGIC))
+        if head != MAGIC:
+            if MAGIC.startswith(head):  # created but nothing written yet (a recorder starting, or killed then)
+                reading.truncated = True
+                reading.error = f"the file ends after {len(head)} bytes, inside the MCAP magic"
+                return
             raise RecordingError(f"{path}: not an MCAP file")
         fh.seek(0)
         records = StreamReader(fh, record_size_limit=1 << 30).records
@@ -353,7 +360,7 @@ def summarize(path: str | Path) -> Summary:
     with open(path, "rb") as fh:
         try:
             s = make_reader(fh).get_summary()
-        except (McapError, ValueError, EOFError, OSError):
+        except (McapError, ValueError, EOFError, OSError, struct.error):  # struct.error: a file cut short
             s = None
         if s is not None and s.statistics is not None:
             st = s.statistics

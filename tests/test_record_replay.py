@@ -149,6 +149,16 @@ def test_not_an_mcap_file(tmp_path):
         list(M.read_messages(tmp_path / "x.mcap"))
 
 
+@pytest.mark.parametrize("head", [0, 3, 7])
+def test_a_recording_cut_inside_its_magic_reads_as_empty_and_truncated(tmp_path, head):
+    """A recorder that has just created its file (or was killed then) leaves fewer than 8 bytes: a
+    reader polling the file sees an empty, truncated recording, not "not an MCAP file"."""
+    (tmp_path / "x.mcap").write_bytes(M.MAGIC[:head])
+    reading = M.Reading()
+    assert list(M.read_messages(tmp_path / "x.mcap", reading)) == [] and reading.truncated
+    assert M.summarize(tmp_path / "x.mcap").messages == 0
+
+
 def test_replay_plan_start_and_latched(tmp_path):
     msgs = _local_run(40)
     path = tmp_path / "run.mcap"
