@@ -166,7 +166,7 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
 
         # Ring buffers first: they queue samples by themselves while start() does slow set-up.
         for u in units:
-            u.rings = [bus.subscribe_ring(p.key, p.keep) for p in u.inputs
+            u.rings = [bus.subscribe_ring(p.key, p.keep, p.newest) for p in u.inputs
                        if p.observe and not p.key.startswith(P.NODES)]
         with lock:
             for u in units:

@@ -497,14 +497,15 @@ class Bus:
             sub = self.session.declare_subscriber(key, on_sample, **origin)
         self._decls.append(sub)
 
-    def subscribe_ring(self, rel: str, capacity: int = 20_000) -> Mailbox:
+    def subscribe_ring(self, rel: str, capacity: int = 20_000, newest: bool = False) -> Mailbox:
         """Samples on ``rel`` held in a Zenoh ring buffer of the newest ``capacity``, read with
         :meth:`Mailbox.drain`. The Zenoh thread never waits for Python (no GIL, no handler), so a slow
         reader such as the viewer never pushes back on lossless publishers; it loses the oldest samples
-        instead, once it is ``capacity`` behind."""
+        instead, once it is ``capacity`` behind. ``newest``: a drain decodes only the newest valid sample of
+        each key."""
         zsub = self.session.declare_subscriber(self.key(rel), zenoh.handlers.RingChannel(capacity))
         self._decls.append(zsub)
-        return Mailbox(self, zsub)
+        return Mailbox(self, zsub, newest)
 
     def decode(self, key: str, payload: bytes) -> Any | None:
         """Decode a payload of relative key ``key``; a malformed one is counted, logged and None."""
@@ -680,12 +681,17 @@ def _from_session(sample: zenoh.Sample, zid: str) -> bool:
 class Mailbox:
     """The reading end of :meth:`Bus.subscribe_ring`."""
 
-    def __init__(self, bus: Bus, zsub: Any) -> None:
+    def __init__(self, bus: Bus, zsub: Any, newest: bool = False) -> None:
         self._bus = bus
         self._sub = zsub
+        self.newest = newest
 
     def drain(self, limit: int = 1_000_000) -> list[tuple[str, Any]]:
-        """Every valid message received since the last call (at most ``limit``), oldest first."""
+        """Every valid message received since the last call (at most ``limit``), oldest first; with
+        ``newest``, only the newest valid one of each key (the others are not even decoded: decoding
+        every filter state only to read its step cost a --fast tour a tenth of its time)."""
+        if self.newest:
+            return self._drain_newest()
         out: list[tuple[str, Any]] = []
         while len(out) < limit:
             sample = self._sub.try_recv()
@@ -696,6 +702,17 @@ class Mailbox:
             if msg is not None:
                 out.append((k, msg))
         return out
+
+    def _drain_newest(self) -> list[tuple[str, Any]]:
+        samples = []
+        while (sample := self._sub.try_recv()) is not None:
+            samples.append(sample)
+        got: dict[str, Any] = {}
+        for sample in reversed(samples):  # newest first; a malformed one is counted and the one before taken
+            k = self._bus.rel(str(sample.key_expr))
+            if k not in got and (msg := self._bus.decode(k, sample.payload.to_bytes())) is not None:
+                got[k] = msg
+        return sorted(got.items())
 
 
 class Shutdown(Exception):

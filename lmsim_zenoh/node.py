@@ -45,6 +45,8 @@ class Port:
     cache: int | None = None  # outputs of a key with history: samples kept for late joiners (default 1 or
     # DEFAULT_HISTORY, by the key's history kind)
     keep: int = 20_000  # observed inputs: the newest samples the ring holds between two reads
+    newest: bool = False  # observed inputs: only the newest valid message of each key per read is decoded and
+    # handed over (a node that needs to know where a stream is, not every message: a --fast tour's pacing)
 
     @property
     def latched(self) -> bool:

@@ -215,7 +215,9 @@ NODE = NodeDef(
     command="trajectory", summary="publish the nearest-neighbour landmark tour on sim/cmd",
     options=TrajectoryOptions,
     inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.MEAS))
-    # Only the filters' progress matters: a short ring (states are large; a long one of them is many MB).
-    + tuple(Port(f"{P.FILTER_STATE}/{n}", observe=True, keep=1024) for n in (o.followed() if o.fast else ())),
+    # Only the filters' progress matters: a short ring (states are large; a long one of them is many MB), of
+    # which only the newest state per filter is decoded.
+    + tuple(Port(f"{P.FILTER_STATE}/{n}", observe=True, keep=1024, newest=True)
+            for n in (o.followed() if o.fast else ())),
     outputs=lambda o: (Port(P.CMD),),
     make=TrajectoryLogic)

@@ -136,3 +136,31 @@ def test_bad_scenario_and_landmark_files_are_one_line_and_exit_2(tmp_path):
         lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "INFO" not in ln]
         assert r.returncode == 2 and len(lines) == 1 and needle in lines[0], (argv, r.stderr)
         assert "Traceback" not in r.stderr
+
+
+def test_a_newest_only_ring_decodes_the_newest_valid_sample_of_each_key(router):
+    """The ring a --fast tour reads the followed filters' progress from (Port.newest): a drain hands over
+    only the newest valid state of each key; a malformed newest one is counted and the one before it taken."""
+    from test_viewer import state
+
+    from lmsim_zenoh.bus import Bus, BusConfig
+
+    with Bus(BusConfig(connect=(router,), mode="client"), "reader") as reader, \
+            Bus(BusConfig(connect=(router,), mode="client"), "writer") as writer:
+        ring = reader.subscribe_ring("filter/state/*", 1024, newest=True)
+        a, b, end = (writer.publisher(f"filter/state/{n}") for n in ("a", "b", "end"))
+        raw = writer.session.declare_publisher(writer.key("filter/state/a"))
+        assert a.wait_matched(10.0)
+        for s in range(1, 6):
+            a.put(state("a", s))
+            if s <= 3:
+                b.put(state("b", s))
+        raw.put(msgpack.packb({"v": 1, "step": 99}))  # the newest on "a": malformed
+        end.put(state("end", 1))  # the same session and link: after everything above
+        seen: list[list[tuple[str, int]]] = []
+        wait_for(lambda: (seen.append([(k, m.step) for k, m in ring.drain()]) or
+                          any(k == "filter/state/end" for k, _ in seen[-1])), 20, "the last sample")
+    assert all(len({k for k, _ in d}) == len(d) for d in seen)  # at most one message per key and drain
+    last = {k: s for d in seen for k, s in d}
+    assert last == {"filter/state/a": 5, "filter/state/b": 3, "filter/state/end": 1}
+    assert reader.stats.decode_errors["filter/state/a"] == 1
