@@ -58,6 +58,27 @@ def observation_jacobians(pose: np.ndarray, lm: np.ndarray) -> tuple[np.ndarray,
     return z, Hx, Hl
 
 
+def observation_jacobians_many(pose: np.ndarray, lms: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`observation_jacobians` of each row of ``lms`` (m x 2) at once: zhat (m, 2), Hx (m, 2, 3),
+    Hl (m, 2, 2), the same floating-point operations elementwise (the filters' per-step cost was mostly
+    numpy's per-call overhead of the one-landmark version)."""
+    lms = np.asarray(lms, dtype=float).reshape(-1, 2)
+    dx = lms[:, 0] - pose[0]
+    dy = lms[:, 1] - pose[1]
+    q = dx * dx + dy * dy
+    r = np.sqrt(q)
+    m = dx.size
+    z = np.empty((m, 2))
+    z[:, 0] = r
+    z[:, 1] = wrap_angle(np.arctan2(dy, dx) - pose[2])
+    Hl = np.empty((m, 2, 2))
+    Hl[:, 0, 0], Hl[:, 0, 1], Hl[:, 1, 0], Hl[:, 1, 1] = dx / r, dy / r, -dy / q, dx / q
+    Hx = np.empty((m, 2, 3))
+    Hx[:, 0, 0], Hx[:, 0, 1], Hx[:, 0, 2] = -dx / r, -dy / r, 0.0
+    Hx[:, 1, 0], Hx[:, 1, 1], Hx[:, 1, 2] = dy / q, -dx / q, -1.0
+    return z, Hx, Hl
+
+
 def inverse(pose: np.ndarray, r: float, beta: float) -> np.ndarray:
     """Landmark position from a range-bearing reading (the insertion function)."""
     a = pose[2] + beta

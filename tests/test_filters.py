@@ -285,3 +285,18 @@ def test_bad_arguments():
         EkfSlam([0, 0, 0], V, W, association="hungarian")
     with pytest.raises(ValueError):
         EkfSlam([0, 0, 0], V, W).update([1, 2], [1.0], [0.0])
+
+
+def test_the_batched_observation_jacobians_equal_the_one_landmark_ones_bit_for_bit():
+    """EKF-SLAM computes a step's readings at once (sensing.observation_jacobians_many); its estimates
+    must stay those of the one-landmark version, to the last bit."""
+    from lmsim_zenoh import sensing
+
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        pose = np.array([*rng.uniform(-50, 50, 2), rng.uniform(-np.pi, np.pi)])
+        lms = pose[:2] + rng.uniform(-5, 5, (int(rng.integers(1, 12)), 2)) * 10.0 ** rng.integers(-3, 2)
+        z, Hx, Hl = sensing.observation_jacobians_many(pose, lms)
+        for k, lm in enumerate(lms):
+            z1, Hx1, Hl1 = sensing.observation_jacobians(pose, lm)
+            assert np.array_equal(z1, z[k]) and np.array_equal(Hx1, Hx[k]) and np.array_equal(Hl1, Hl[k])

@@ -55,7 +55,7 @@ import numpy as np
 from lmsim_zenoh import motion, sensing
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, SlamAssociation
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
-from lmsim_zenoh.geometry import wrap
+from lmsim_zenoh.geometry import wrap, wrap_angle
 from lmsim_zenoh.options import opt
 
 
@@ -202,12 +202,7 @@ class EkfSlam(SlamAssociation, Filter):
     def _predicted_readings(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted (r, beta) (c,2) and innovation covariances S (c,2,2) of the landmarks in ``slots``."""
         x, P = self._x, self.cov
-        c = slots.size
-        zhat = np.zeros((c, 2))
-        Hx = np.zeros((c, 2, 3))
-        Hl = np.zeros((c, 2, 2))
-        for k, s in enumerate(slots):
-            zhat[k], Hx[k], Hl[k] = sensing.observation_jacobians(x[:3], x[3 + 2 * s : 5 + 2 * s])
+        zhat, Hx, Hl = sensing.observation_jacobians_many(x[:3], x[3 : self.dim].reshape(-1, 2)[slots])
         cols = 3 + 2 * slots[:, None] + np.arange(2)  # (c, 2)
         Pxl = P[:3][:, cols].transpose(1, 0, 2)  # (c, 3, 2)
         Pll = P[cols[:, :, None], cols[:, None, :]]  # (c, 2, 2)
@@ -223,13 +218,10 @@ class EkfSlam(SlamAssociation, Filter):
             return
         N = self.dim
         x, P = self._x, self.cov
-        pose = x[:3].copy()
-        nu = np.zeros((m, 2))
-        Hx = np.zeros((m, 2, 3))
-        Hl = np.zeros((m, 2, 2))
-        for k, s in enumerate(slots):
-            zhat, Hx[k], Hl[k] = sensing.observation_jacobians(pose, x[3 + 2 * s : 5 + 2 * s])
-            nu[k] = (ranges[k] - zhat[0], wrap(bearings[k] - zhat[1]))
+        zhat, Hx, Hl = sensing.observation_jacobians_many(x[:3], x[3:N].reshape(-1, 2)[slots])
+        nu = np.empty((m, 2))
+        nu[:, 0] = ranges - zhat[:, 0]
+        nu[:, 1] = wrap_angle(bearings - zhat[:, 1])
         cols = (3 + 2 * slots[:, None] + np.arange(2)).ravel()  # (2m,) state rows of the landmarks
         Hx2 = Hx.reshape(2 * m, 3)
         # P H^T (N x 2m) from the pose columns and the observed landmark columns only.
