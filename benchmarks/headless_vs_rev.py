@@ -6,7 +6,8 @@
 The revision is checked out into a temporary git worktree (removed at the end). For each round and
 seed, `lmsim demo --headless` runs once from each tree, alternating which goes first, so both see the
 same machine load; each run's figure is the summary's steps/s. Prints every run, then per tree the
-median over all runs and the ratio of the medians (this tree / the revision).
+median over all runs and the ratio of the medians (this tree / the revision), then the ratios of the
+pairs (the two runs of one seed and round) with their quartiles.
 """
 
 from __future__ import annotations
@@ -61,6 +62,13 @@ def main() -> int:
     m_here, m_rev = statistics.median(res["this tree"]), statistics.median(res[a.rev])
     print(f"median over {len(res['this tree'])} runs: this tree {m_here:.0f} steps/s, {a.rev} {m_rev:.0f} steps/s: "
           f"ratio {m_here / m_rev:.2f}")
+    # The same seed and round, run back to back: a pair sees nearly the same machine load, so the pairs'
+    # ratios show the spread that the ratio of the medians hides.
+    pairs = sorted(h / r for h, r in zip(res["this tree"], res[a.rev], strict=True))
+    q1, q2, q3 = statistics.quantiles(pairs, n=4) if len(pairs) > 1 else (pairs[0],) * 3
+    faster = sum(p > 1 for p in pairs)
+    print(f"per pair (same seed and round): median ratio {q2:.2f}, quartiles {q1:.2f}-{q3:.2f}; this tree faster "
+          f"in {faster} of {len(pairs)}")
     return 0
 
 
