@@ -311,12 +311,9 @@ class EkfSlam(SlamAssociation, Filter):
         P = self.cov
         slots = np.flatnonzero(self._ids[: self._n] >= 0)  # confirmed landmarks only, in id order
         slots = slots[np.argsort(self._ids[slots], kind="stable")]
-        n = slots.size
-        i = 3 + 2 * slots
-        lcov = np.empty((n, 2, 2))
-        lcov[:, 0, 0] = P[i, i]
-        lcov[:, 1, 1] = P[i + 1, i + 1]
-        lcov[:, 0, 1] = lcov[:, 1, 0] = 0.5 * (P[i, i + 1] + P[i + 1, i])
+        m = self._n
+        lcov = P[3 : 3 + 2 * m, 3 : 3 + 2 * m].reshape(m, 2, m, 2)[slots, :, slots, :]  # (n, 2, 2) diagonal blocks
+        lcov[:, 0, 1] = lcov[:, 1, 0] = 0.5 * (lcov[:, 0, 1] + lcov[:, 1, 0])
         Pxx = P[:3, :3]
         return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots].copy(),
                         self._x[3 : self.dim].reshape(-1, 2)[slots].copy(), lcov,
