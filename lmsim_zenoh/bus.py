@@ -688,10 +688,11 @@ class Mailbox:
 
     def drain(self, limit: int = 1_000_000) -> list[tuple[str, Any]]:
         """Every valid message received since the last call (at most ``limit``), oldest first; with
-        ``newest``, only the newest valid one of each key (the others are not even decoded: decoding
-        every filter state only to read its step cost a --fast tour a tenth of its time)."""
+        ``newest``, only the newest valid one of each key among the next ``limit`` samples (the others
+        are not even decoded: decoding every filter state only to read its step cost a --fast tour a
+        tenth of its time)."""
         if self.newest:
-            return self._drain_newest()
+            return self._drain_newest(limit)
         out: list[tuple[str, Any]] = []
         while len(out) < limit:
             sample = self._sub.try_recv()
@@ -703,9 +704,9 @@ class Mailbox:
                 out.append((k, msg))
         return out
 
-    def _drain_newest(self) -> list[tuple[str, Any]]:
+    def _drain_newest(self, limit: int) -> list[tuple[str, Any]]:
         samples = []
-        while (sample := self._sub.try_recv()) is not None:
+        while len(samples) < limit and (sample := self._sub.try_recv()) is not None:
             samples.append(sample)
         got: dict[str, Any] = {}
         for sample in reversed(samples):  # newest first; a malformed one is counted and the one before taken
