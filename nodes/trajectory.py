@@ -3,7 +3,9 @@
 The tour is one run of the simulator: its k-th command is for the run's step k (a pure function of the
 map, the initial pose and the seed), so a tour restarted with its simulator sends its commands from
 step 1 again; the simulator drops those it has executed (it replays them from its journal) and the run
-goes on as if nothing happened.
+goes on as if nothing happened. A tour restarted alone, while its simulator kept the run's later steps,
+sees their measurements (live, or from the history): when the sim executed this tour's own command at
+such a step, the tour goes on from the next one.
 
 Real time: one command every dt. ``--fast``: as fast as the pipeline takes them,
 keeping at most ``--window`` commands ahead of the last ``sim/meas`` seen and at most
@@ -33,6 +35,7 @@ DRAIN_S = 10.0  # after the last command: wait this long at most for its measure
 STALL_WARN_S = 5.0
 RESEND_S = 0.5  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
 FOLLOW_S = 0.5  # --fast: a filter whose state did not advance for this long no longer paces the tour
+MAX_RUNS_AHEAD = 8  # runs whose newest measurement beyond the tour is kept (one is this tour's)
 
 
 @dataclass
@@ -85,6 +88,11 @@ class TrajectoryLogic(LogicBase):
         self.resent = 0
         self.follow = frozenset(o.followed()) if o.fast else frozenset()  # the filters that pace the tour
         self.followers: dict[str, _Follower] = {}  # --fast: the --follow filters seen, by name
+        self.ahead_meas: dict[str | None, P.Meas] = {}  # by run: the newest measurement of a step beyond the tour's
+        self._probe = None  # a second copy of the tour, checking what the sim executed ahead of this one
+        self._probe_step = 0
+        self._probe_cmd: tuple[float, float] | None = None
+        self.caught_up = 0  # times the tour skipped to where the sim already was
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -97,17 +105,61 @@ class TrajectoryLogic(LogicBase):
                 self.init = msg
         elif key == P.TRUTH_LANDMARKS:
             self.landmarks = msg
-        elif key == P.MEAS and self.init is not None and msg.run == self.init.run and self.last_meas < msg.step <= \
-                self.sent:
-            # Only measurements of steps this tour commanded count: another one is forged (or another source's)
-            # and must not move the window.
-            self.last_meas, self.t_progress = msg.step, now
-            for s in [s for s in self.unanswered if s <= msg.step]:
-                del self.unanswered[s]
+        elif key == P.MEAS and self.init is None:
+            self._ahead(msg)  # the history of a sim that ran on, before its init: kept by run
+        elif key == P.MEAS and msg.run == self.init.run:
+            if self.last_meas < msg.step <= self.sent:
+                # Only measurements of steps this tour commanded move the window (see _ahead for the others).
+                self.last_meas, self.t_progress = msg.step, now
+                for s in [s for s in self.unanswered if s <= msg.step]:
+                    del self.unanswered[s]
+            elif msg.step > self.sent:
+                self._ahead(msg)
         elif key.startswith(P.FILTER_STATE + "/") and self.init is not None and msg.run in (None, self.init.run) \
                 and msg.filter in self.follow:
             self._follow(msg.filter, msg.step, now)
         return self._pump(now)
+
+    def _ahead(self, msg: P.Meas) -> None:
+        """A measurement of a step this tour has not sent: the sim ran on while this tour was restarted (or it
+        is forged). The newest is kept for :meth:`_catch_up`."""
+        old = self.ahead_meas.get(msg.run)
+        if msg.step <= self.o.steps and (old is None or msg.step > old.step) and \
+                (old is not None or len(self.ahead_meas) < MAX_RUNS_AHEAD):
+            self.ahead_meas[msg.run] = msg
+
+    def _catch_up(self, now: float) -> bool:
+        """When the sim executed this tour's own command at the newest step ahead of the tour, go on from the
+        next one (the tour's commands are a pure function of the step) instead of sending the executed ones
+        again, which the sim drops; a forged or another source's measurement (another command) is ignored.
+        Tried when the tour is built and when its commands go unanswered, so the check runs once per stall."""
+        msg = self.ahead_meas.get(self.init.run)
+        self.ahead_meas.clear()
+        if msg is None or self.commands is None or msg.step <= self.sent:
+            return False
+        if not self._executed_here(msg):
+            self.ctx.warn("not-ours", f"sim/meas for step {msg.step} (ahead of this tour's {self.sent}) executed "
+                          "another command than this tour's: ignored (another command source, or forged)")
+            return False
+        self.ctx.log.info("the sim is at step %d already: the tour goes on from step %d", msg.step, msg.step + 1)
+        self.commands, self._probe = self._probe, None
+        self.sent = self.last_meas = msg.step
+        self.unanswered.clear()
+        self.t_progress = now
+        if not self.o.fast:
+            self.t0 = now - msg.step * self.init.dt  # the next command is due now
+        self.caught_up += 1
+        return True
+
+    def _executed_here(self, msg: P.Meas) -> bool:
+        """Whether the command the sim executed at ``msg.step`` is this tour's for that step (a second copy of
+        the tour, advanced as far as asked: a later check goes on from where the last one stopped)."""
+        if self._probe is None or msg.step <= self._probe_step:
+            self._probe, self._probe_step, self._probe_cmd = iter(self._new_tour()), 0, None
+        while self._probe_step < msg.step:
+            self._probe_cmd = next(self._probe)
+            self._probe_step += 1
+        return self._probe_cmd is not None and tuple(self._probe_cmd) == tuple(msg.cmd)
 
     def _follow(self, name: str, step: int, now: float) -> None:
         f = self.followers.get(name)
@@ -137,9 +189,12 @@ class TrajectoryLogic(LogicBase):
         return self._pump(now) + self._resend(now)
 
     def _resend(self, now: float) -> list[Out]:
-        """Commands lost in flight (a sim restart, a router restart) are sent again, not waited for."""
+        """Commands lost in flight (a sim restart, a router restart) are sent again, not waited for; unless the
+        sim is further on already (this tour was restarted alone): then the tour goes on from there."""
         if not self.unanswered or now - self.t_progress < RESEND_S or now - self.t_resend < RESEND_S:
             return []
+        if self._catch_up(now):
+            return self._pump(now)
         self.t_resend = now
         self.resent += len(self.unanswered)
         self.ctx.warn("resend", f"no sim/meas for {now - self.t_progress:.1f} s: sending {len(self.unanswered)} "
@@ -151,14 +206,18 @@ class TrajectoryLogic(LogicBase):
             return self.t0 + self.sent * self.init.dt
         return math.inf
 
+    def _new_tour(self) -> Tour:
+        o, init = self.o, self.init
+        return Tour(self.landmarks.xy, init.pose, init.constraints or Constraints(),
+                    TourConfig(o.landmark_noise, o.visitation_threshold, o.steps), np.random.default_rng(o.seed))
+
     def _build(self, now: float) -> None:
         o, init, lms = self.o, self.init, self.landmarks
-        tour = Tour(lms.xy, init.pose, init.constraints or Constraints(),
-                    TourConfig(o.landmark_noise, o.visitation_threshold, o.steps), np.random.default_rng(o.seed))
-        self.commands = iter(tour)
+        self.commands = iter(self._new_tour())
         self.t0, self.t_progress = now, now
         self.ctx.log.info("tour over %d landmarks, %d steps, %s", len(lms.ids), o.steps,
                           "fast" if o.fast else f"real time at {1 / init.dt:.0f} Hz")
+        self._catch_up(now)  # the sim may be further on already (its history came before the map)
 
     def _waiting(self, now: float) -> str | None:
         """Why the tour cannot start yet (None: it can)."""
@@ -208,7 +267,8 @@ class TrajectoryLogic(LogicBase):
 
     def status(self) -> str:
         return (f"sent {self.sent}/{self.o.steps} commands, last sim/meas step {self.last_meas}"
-                + (f", {self.resent} re-sent" if self.resent else ""))
+                + (f", {self.resent} re-sent" if self.resent else "")
+                + (f", caught up with the sim {self.caught_up} time(s)" if self.caught_up else ""))
 
 
 NODE = NodeDef(

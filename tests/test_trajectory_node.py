@@ -115,3 +115,63 @@ def test_forged_measurements_and_another_runs_init_do_not_move_the_tour():
     assert t.init.run == RUN
     assert t.handle(P.MEAS, _meas(10**15), 0.0) == [] and t.last_meas == 0  # a step never commanded
     assert _run_until_paced(t, cmds, 0.0) == 500 and all(c.run == RUN for c in t.unanswered.values())
+
+
+def _executed(c: P.Cmd) -> P.Meas:
+    """The sim's measurement of a step with the command it executed."""
+    z = np.zeros(0)
+    return P.Meas(c.step, 0.05 * c.step, (c.fwd, c.ang), z.astype(np.int64), z, z, RUN)
+
+
+def _fresh_tour(steps: int = 500) -> TrajectoryLogic:
+    t = TrajectoryLogic(TrajectoryOptions(steps=steps, fast=True, window=8, follow=""))
+    t.start(LogicCtx(), 0.0)
+    return t
+
+
+LANDMARKS = P.TruthLandmarks(np.arange(3), np.array([[3.0, 0], [0, 3], [-3, 0]]))
+
+
+def _drive(t: TrajectoryLogic, cmds: list[P.Cmd], until: int) -> list[P.Cmd]:
+    """The sim executes ``cmds`` and what follows, answering each, up to step ``until``; every command sent."""
+    sent = list(cmds)
+    while cmds and t.last_meas < until:
+        nxt = []
+        for c in cmds:
+            if c.step <= until:
+                nxt += [m for _, m in t.handle(P.MEAS, _executed(c), 1.0)]
+        sent += nxt
+        cmds = [c for c in nxt if c.step <= until]
+    return sent
+
+
+def test_a_tour_restarted_alone_goes_on_from_the_step_the_sim_is_at():
+    """kill -9 of the tour while its sim runs on: the restarted tour sees the sim's measurements of later steps
+    (the history, here before the map) and, as the sim executed its own commands there, goes on from the next
+    step with the same commands as the uninterrupted tour, instead of stalling on commands the sim drops."""
+    first = _fresh_tour()
+    first.handle(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, run=RUN), 0.0)
+    sent = _drive(first, [m for _, m in first.handle(P.TRUTH_LANDMARKS, LANDMARKS, 0.0)], until=120)
+    by_step = {c.step: c for c in sent}
+    later = _drive(first, [c for c in sent if c.step > 120], until=140)
+    ref = {c.step: (c.fwd, c.ang) for c in later}  # what the uninterrupted tour sends after step 120
+
+    again = _fresh_tour()
+    for s in range(1, 121):  # the history of sim/meas, delivered before the init and the map
+        again.handle(P.MEAS, _executed(by_step[s]), 0.0)
+    again.handle(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, run=RUN), 0.0)
+    out = [m for _, m in again.handle(P.TRUTH_LANDMARKS, LANDMARKS, 0.0)]
+    assert again.sent == 128 and again.caught_up == 1
+    assert [(c.step, (c.fwd, c.ang)) for c in out] == [(s, ref[s]) for s in range(121, 129)]
+
+
+def test_a_forged_measurement_ahead_of_a_restarted_tour_does_not_make_it_skip():
+    again = _fresh_tour()
+    again.handle(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, run=RUN), 0.0)
+    forged = P.Cmd(0.05, 0.01, 300, RUN)  # a step ahead, with a command this tour never sends there
+    again.handle(P.MEAS, _executed(forged), 0.0)
+    out = [m for _, m in again.handle(P.TRUTH_LANDMARKS, LANDMARKS, 0.0)]
+    assert [c.step for c in out] == list(range(1, 9)) and again.caught_up == 0
+    again.handle(P.MEAS, _executed(P.Cmd(0.05, 0.01, 301, RUN)), 0.1)
+    resent = [m for _, m in again.tick(1.0)]  # unanswered: sent again, no skip
+    assert [c.step for c in resent] == list(range(1, 9)) and again.sent == 8 and again.caught_up == 0
