@@ -289,3 +289,36 @@ def test_router_kill_9_and_restart_all_clients(procs):
     assert resumed is not None and resumed < 2.0, resumed
     print(f"--- router killed at filter step 700 of {steps}, back 5 s later: the run resumed {resumed:.2f} s after "
           "its port answered, 0 gaps")
+
+
+@pytest.mark.parametrize("fast", [False, True], ids=["real-time", "fast"])
+def test_kill_9_of_the_tour_alone_while_its_sim_runs_on(procs, router, tmp_path, fast):
+    """Sim and tour in separate processes (the README's manual recipe): kill -9 of the tour mid-run and a new
+    one started against the sim that ran on. The new tour goes on from the sim's step (it neither stalls nor
+    repeats), so the sim executes the same commands as in an uninterrupted run: the two journals (the
+    executed command of every step, as exact floats) are identical."""
+    steps = 2000 if fast else 120
+    common = ["--connect", router, "--seed", "5"]
+    tour = [*common, "--steps", str(steps), *(["--fast", "--window", "2"] if fast else [])]
+    journals = {}
+    for run in ("clean", "killed"):
+        journals[run] = tmp_path / f"{run}.journal"
+        ns = ["--namespace", run]
+        sim = procs.start("sim", *common, *ns, "--journal", str(journals[run]), name=f"sim-{run}")
+        traj = procs.start("trajectory", *tour, *ns, name=f"traj-{run}")
+        if run == "killed":
+            wait_for(lambda: journals["killed"].exists() and len(journals["killed"].read_text().splitlines()) > 40,
+                     60, "40 steps executed")
+            os.kill(traj.pid, signal.SIGKILL)
+            traj.wait(10)
+            at = len(journals["killed"].read_text().splitlines()) - 1
+            traj = procs.start("trajectory", *tour, *ns, name="traj-again")
+        assert traj.wait(120) == 0, procs.log(traj)
+        assert procs.stop(sim) == 0
+    clean, killed = (journals[r].read_text().splitlines() for r in ("clean", "killed"))
+    assert len(clean) == steps + 1 and killed[1:] == clean[1:]  # the same command at every step
+    # The new tour either went on from the sim's step, or (when the sim's history reached it after its map)
+    # followed that history's measurements, re-sending what the sim had done; either way it never waited.
+    print(f"--- tour killed at step {at} of {steps}: " + next(
+        (ln.split("lmsim.trajectory: ")[1] for ln in procs.log(traj).splitlines() if "goes on from" in ln),
+        "followed the sim's history"))
