@@ -150,10 +150,7 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
                 pub.put(msg)
                 n += 1
                 if n % OBSERVE_EVERY == 0:
-                    for u in observers:
-                        for ring in u.rings:
-                            for k, m in ring.drain():
-                                call(u, k, m)
+                    _drain_rings(observers, call)
 
         def on_message(u: _Unit, key: str, msg: Any) -> None:
             with lock:
@@ -225,6 +222,17 @@ def _fetcher(bus: Bus, fetches: queue.SimpleQueue, on_message, log: logging.Logg
         on_message(u, f"{P.FETCHED}/{f.key}", P.Fetched(f.lo, f.hi, len(msgs)))
 
 
+def _drain_rings(units: list[_Unit], take: Callable[[_Unit, str, Any], Any]) -> int:
+    """Hand what the units' observed rings hold to ``take(unit, key, message)``; returns how many."""
+    n = 0
+    for u in units:
+        for ring in u.rings:
+            for key, msg in ring.drain():
+                take(u, key, msg)
+                n += 1
+    return n
+
+
 def _linger(units: list[_Unit], lock) -> None:
     """On stop, keep taking observed inputs (the last steps of a run) until they go quiet for
     ``logic.linger_quiet_s`` or ``logic.linger_s`` has passed."""
@@ -234,14 +242,15 @@ def _linger(units: list[_Unit], lock) -> None:
     end = time.monotonic() + max(getattr(u.logic, "linger_s", 0.0) for u in units)
     quiet_s = max(getattr(u.logic, "linger_quiet_s", 0.0) for u in units)
     last = time.monotonic()
+
+    def handle(u: _Unit, key: str, msg: Any) -> None:  # stopping: what the logic answers is not published
+        u.logic.handle(key, msg, time.monotonic())
+
     while True:
         got = 0
         with lock:
             for u in units:
-                for ring in u.rings:
-                    for key, msg in ring.drain():
-                        u.logic.handle(key, msg, time.monotonic())
-                        got += 1
+                got += _drain_rings([u], handle)
                 u.logic.tick(time.monotonic())
         now = time.monotonic()
         last = now if got else last
@@ -281,10 +290,7 @@ def _main_loop(units: list[_Unit], lock, publish, deliver_local, on_message, bus
             wait = min(wait, OBSERVE_PERIOD_S)
         if wait > 0 and stop.wait(wait):
             return
-        for u in units:
-            for ring in u.rings:
-                for key, msg in ring.drain():
-                    on_message(u, key, msg)
+        _drain_rings(units, on_message)
         with lock:
             if _done(units):
                 return
