@@ -12,6 +12,7 @@ import ctypes
 import logging
 import sys
 
+import lmsim_zenoh.blas_threads  # noqa: F401  (first of the package's imports: before anything imports numpy)
 from lmsim_zenoh import __version__
 from lmsim_zenoh.bus import Shutdown, UsageError, add_bus_args, bus_config_from_args, install_signal_handlers
 from lmsim_zenoh.config import ConfigError

@@ -41,11 +41,11 @@ def step_errors(truth: np.ndarray, est: np.ndarray, cov: np.ndarray) -> tuple[fl
     """One step's (position error, wrapped heading error, NEES) in scalar arithmetic: what
     :func:`pose_errors` and :func:`nees` give for one row, without numpy's per-call cost (the recorder
     scores every state as it comes). NEES is NaN where ``cov`` is not positive definite."""
-    tx, ty, tyaw = (float(v) for v in truth)
-    ex, ey, eyaw = (float(v) for v in est)
+    tx, ty, tyaw = np.asarray(truth, float).reshape(3).tolist()
+    ex, ey, eyaw = np.asarray(est, float).reshape(3).tolist()
     dx, dy = ex - tx, ey - ty
     dyaw = (eyaw - tyaw + math.pi) % (2.0 * math.pi) - math.pi
-    c = [float(v) for v in np.asarray(cov, float).reshape(9)]
+    c = np.asarray(cov, float).reshape(9).tolist()
     a11, a21, a22, a31, a32, a33 = c[0], 0.5 * (c[3] + c[1]), c[4], 0.5 * (c[6] + c[2]), 0.5 * (c[7] + c[5]), c[8]
     nees_v = math.nan
     if a11 > 0.0:  # Cholesky L L^T = P, then |L^-1 e|^2
@@ -106,7 +106,7 @@ def write_tum(path: str | Path, t: np.ndarray, poses: np.ndarray) -> None:
 
 def tum_line(t: float, pose: np.ndarray) -> str:
     """One TUM line for a planar pose (the same text whether a file is written at once or as a run goes)."""
-    x, y, yaw = (float(v) for v in pose)
+    x, y, yaw = np.asarray(pose, float).reshape(3).tolist()
     h = yaw / 2.0
     return f"{float(t):.6f} {x:.9f} {y:.9f} 0 0 0 {np.sin(h):.9f} {np.cos(h):.9f}\n"
 

@@ -128,6 +128,7 @@ def _array(x: Any, what: str) -> None:
 # bool is its own type here, so True/False are rejected where numbers are expected.
 _NUMBERS = frozenset((int, float))
 _SEQUENCES = frozenset((list, tuple))
+_HEX = frozenset("0123456789abcdef")
 
 
 def _all_finite(x: list) -> bool:
@@ -205,7 +206,7 @@ def _run(d: dict) -> str | None:
     r = d.get("run")
     if r is None:
         return None
-    if not isinstance(r, str) or not 1 <= len(r) <= 32 or any(c not in "0123456789abcdef" for c in r):
+    if not isinstance(r, str) or not 1 <= len(r) <= 32 or not set(r) <= _HEX:
         raise DecodeError("'run' must be 1-32 lowercase hex digits")
     return r
 

@@ -18,7 +18,7 @@ import numpy as np
 from lmsim_zenoh import metrics
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.node import Port
-from lmsim_zenoh.sensing import SensorLimits, range_bearing, visible
+from lmsim_zenoh.sensing import SensorLimits, range_bearing_many, visible
 
 LATE_S = 1.0  # a filter's first state for a step this long after the step's truth counts as late
 MAX_STEP_JUMP = 1024  # a step further than this beyond the newest truth is not recorded (forged)
@@ -26,6 +26,9 @@ PATH_POINTS = 20_000  # a filter's path keeps about this many poses (the plot's)
 ERROR_BUCKETS = 4096  # the error plot's resolution (the summary's means are exact over every step)
 TRUTH_EXACT = 4096  # newest true poses also kept in float64 (scoring); a filter catching up from further back
 # is scored against the float32 copy (errors differ from float64 ones in the 7th digit)
+
+
+_INTS = (int, np.integer)
 
 
 class StepArray:
@@ -58,7 +61,7 @@ class StepArray:
         return self._a[step]
 
     def __contains__(self, step: object) -> bool:
-        return isinstance(step, int | np.integer) and 0 <= step < len(self._has) and bool(self._has[step])
+        return isinstance(step, _INTS) and 0 <= step < len(self._has) and bool(self._has[step])
 
     def __len__(self) -> int:
         return self._n
@@ -405,10 +408,10 @@ class Recorder:
         lim = self.init.sensor or SensorLimits()
         seen = np.zeros(len(self.landmarks.ids), bool)
         steps = self.truth.steps()
-        for k in range(0, len(steps), 8192):  # in chunks: no copy of a long run's whole path
-            for pose in self.truth.rows(steps[k:k + 8192]):
-                r, b = range_bearing(pose, self.landmarks.xy)
-                seen |= visible(r, b, lim)
+        chunk = max(1, (1 << 20) // max(1, seen.size))  # poses x landmarks per block: a few MB whatever the map
+        for k in range(0, len(steps), chunk):
+            r, b = range_bearing_many(self.truth.rows(steps[k:k + chunk]), self.landmarks.xy)
+            seen |= visible(r, b, lim).any(axis=0)
         return int(seen.sum())
 
     def rate(self, steps: int | None = None) -> tuple[int, float, float | None]:

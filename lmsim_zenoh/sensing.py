@@ -41,6 +41,16 @@ def range_bearing(pose: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndar
     return np.hypot(dx, dy), wrap_angle(np.arctan2(dy, dx) - pose[2])
 
 
+def range_bearing_many(poses: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`range_bearing` from each row of ``poses`` (k x 3) at once: ranges and bearings (k, n), the same
+    floating-point operations elementwise."""
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    dx = xy[None, :, 0] - poses[:, 0:1]
+    dy = xy[None, :, 1] - poses[:, 1:2]
+    return np.hypot(dx, dy), wrap_angle(np.arctan2(dy, dx) - poses[:, 2:3])
+
+
 def visible(ranges: np.ndarray, bearings: np.ndarray, limits: SensorLimits) -> np.ndarray:
     """Boolean mask of the readings inside range and strictly inside the field of view."""
     return (ranges <= limits.range_max) & (bearings > limits.fov_min) & (bearings < limits.fov_max)

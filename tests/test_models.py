@@ -8,7 +8,7 @@ import pytest
 from lmsim_zenoh.config import load_sim_config
 from lmsim_zenoh.geometry import wrap, wrap_angle
 from lmsim_zenoh.motion import Constraints, jacobians, move
-from lmsim_zenoh.sensing import SensorLimits, range_bearing, visible
+from lmsim_zenoh.sensing import SensorLimits, range_bearing, range_bearing_many, visible
 from lmsim_zenoh.simulator import Simulator
 from lmsim_zenoh.world import demo_map, grid_map, load_csv, random_map
 
@@ -64,6 +64,19 @@ def test_bearing_wraps_behind_the_vehicle():
     r, b = range_bearing(pose, np.array([[-2.0, -0.02]]))
     assert r[0] == pytest.approx(2.0001, abs=1e-3)
     assert abs(b[0]) < 0.05
+
+
+def test_range_bearing_many_equals_the_one_pose_version_bit_for_bit():
+    """The recorder's count of true landmarks seen tests a run's whole path at once (range_bearing_many):
+    each element must be what range_bearing gives for that pose, so the count cannot change."""
+    rng = np.random.default_rng(7)
+    poses = np.column_stack([rng.uniform(-20, 20, (500, 2)), rng.uniform(-np.pi, np.pi, 500)])
+    xy = rng.uniform(-20, 20, (37, 2))
+    R, B = range_bearing_many(poses, xy)
+    assert R.shape == B.shape == (500, 37)
+    for k, pose in enumerate(poses):
+        r, b = range_bearing(pose, xy)
+        assert r.tobytes() == R[k].tobytes() and b.tobytes() == B[k].tobytes()
 
 
 def test_worlds():
