@@ -108,7 +108,7 @@ def tum_line(t: float, pose: np.ndarray) -> str:
     """One TUM line for a planar pose (the same text whether a file is written at once or as a run goes)."""
     x, y, yaw = np.asarray(pose, float).reshape(3).tolist()
     h = yaw / 2.0
-    return f"{float(t):.6f} {x:.9f} {y:.9f} 0 0 0 {np.sin(h):.9f} {np.cos(h):.9f}\n"
+    return f"{float(t):.6f} {x:.9f} {y:.9f} 0 0 0 {math.sin(h):.9f} {math.cos(h):.9f}\n"
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

@@ -48,6 +48,7 @@ Association:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,14 +143,15 @@ class EkfSlam(SlamAssociation, Filter):
         if motion.is_stop(fwd, ang):
             return  # the vehicle stood still: no motion, no process noise
         x, P = self._x, self.cov
-        F, G = motion.jacobians(x[:3], fwd)
-        x[:3] = motion.move(x[:3], fwd, ang)
-        Pxx = F @ P[:3, :3] @ F.T + G @ self.V @ G.T
-        P[:3, :3] = 0.5 * (Pxx + Pxx.T)
-        if self._n:
-            Pxm = F @ P[:3, 3:]
-            P[:3, 3:] = Pxm
+        x0, y0, th = x[:3].tolist()
+        c, s = math.cos(th), math.sin(th)
+        P[:3, :3] = motion.pose_cov_step(P[:3, :3], self.V, fwd, c, s)
+        if self._n:  # P_xm <- F P_xm: rows 0 and 1 gain -fwd s and fwd c times row 2 (F's only off-diagonals)
+            Pxm = P[:3, 3:]
+            Pxm[0] += (-fwd * s) * Pxm[2]
+            Pxm[1] += (fwd * c) * Pxm[2]
             P[3:, :3] = Pxm.T
+        x[:3] = (x0 + fwd * c, y0 + fwd * s, wrap(th + ang))
 
     # ------------------------------------------------------------------ update
 
