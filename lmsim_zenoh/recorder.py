@@ -408,7 +408,7 @@ class Recorder:
         lim = self.init.sensor or SensorLimits()
         seen = np.zeros(len(self.landmarks.ids), bool)
         steps = self.truth.steps()
-        chunk = max(1, (1 << 20) // max(1, seen.size))  # poses x landmarks per block: a few MB whatever the map
+        chunk = max(1, (1 << 16) // max(1, seen.size))  # 65,536 pairs a block: well under 1 MB per temporary
         for k in range(0, len(steps), chunk):
             r, b = range_bearing_many(self.truth.rows(steps[k:k + chunk]), self.landmarks.xy)
             seen |= visible(r, b, lim).any(axis=0)
