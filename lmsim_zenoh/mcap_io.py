@@ -189,6 +189,11 @@ class McapWriter:
                 self.top_step[rel_key] = max(self.top_step.get(rel_key, -1), step)
         return True
 
+    def written(self) -> int:
+        """How many payloads are in the file so far."""
+        with self._lock:
+            return self.counts.total()
+
     def submit(self, rel_key: str, payload: bytes) -> None:
         """Record a payload received now, on the writer's thread (blocks only when QUEUE_MAX wait)."""
         if self._closing:

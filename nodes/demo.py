@@ -53,7 +53,7 @@ from lmsim_zenoh.supervisor import NodeSpec, Supervisor, compose, lmsim_argv
 log = logging.getLogger("lmsim.demo")
 STALL_S = 60.0  # headless: fail when no step has progressed for this long
 SMOOTHED_WAIT_S = 30.0  # headless: how long the smoothed trajectories may take after the last state
-MCAP_TAIL_S = 5.0  # headless: how long the recording may trail the summary's last step
+MCAP_TAIL_S = 5.0  # headless: how long the recording's writer may stand still before its last step
 
 
 @dataclass(frozen=True)
@@ -193,16 +193,19 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
 
 
 def _wait_recorded(mcap: McapWriter, rec: Recorder, steps: int) -> None:
-    """The recording's own subscriptions may trail the summary's by a few samples: wait for its last step
-    of the truth and of every filter the summary has."""
+    """The recording's own subscriptions trail the summary's (its writer turns every payload into JSON;
+    after a restart in a long --fast run, the replayed steps put it seconds behind): wait for its last
+    step of the truth and of every filter the summary has, for as long as the writer makes progress."""
     keys = [P.MEAS, P.TRUTH_POSE] + [f"{P.FILTER_STATE}/{n}" for n in rec.progress()[1]]
-    end = time.monotonic() + MCAP_TAIL_S
-    while time.monotonic() < end:
+    written, since = -1, time.monotonic()
+    while time.monotonic() - since < MCAP_TAIL_S:
         if all(mcap.top_step.get(k, -1) >= steps for k in keys):
             return
+        if (n := mcap.written()) != written:  # still writing: the deadline counts from its last payload
+            written, since = n, time.monotonic()
         time.sleep(0.02)
-    log.warning("the recording misses the last steps of %s", ", ".join(k for k in keys
-                                                                       if mcap.top_step.get(k, -1) < steps))
+    log.warning("the recording misses the last steps of %s (its writer stopped %.0f s ago)",
+                ", ".join(k for k in keys if mcap.top_step.get(k, -1) < steps), MCAP_TAIL_S)
 
 
 def _log_written(out_dir: Path, summary: dict) -> None:
