@@ -7,6 +7,12 @@ Each run is `lmsim demo --headless` (the command for step k+1 is computed from t
 filter's state at step k, so every step crosses the bus three times). The baseline,
 measured in the same run, is the identical loop of core objects in this process with
 no bus: the ratio is what distribution costs.
+
+In the same run (issue 14's figures side by side): the bare three-process ring (peer links and
+through the router) as the transport's limit; per case, one traced run separate and one composed
+(LMSIM_TRACE, see trace_step.py) for the pipeline's per-hop latency p50/p99 against the ring's
+per-hop time; and the open loop, `lmsim demo --headless --steps 1000` over ``--open-seeds``.
+Ends with issue 14's acceptance checks.
 """
 
 from __future__ import annotations
@@ -82,15 +88,20 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--cases", default="track,goal")
+    ap.add_argument("--open-seeds", default="0-9", help="seeds of the open-loop runs (1000 steps each)")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="lmsim-loop-"))
     sys.path.insert(0, str(Path(__file__).parent))
+    from headless_seeds import seeds
     from ring import loops_per_s
+    from trace_step import pct, traced_run
 
     ring = {r: loops_per_s(r) for r in (False, True)}
     for r, lps in ring.items():
         print(f"bare 3-process ring, {'through the router' if r else 'peer links'}: {lps:.0f} loops/s, "
               f"{1e6 / lps / 3:.0f} us per hop", flush=True)
+    hop_ring = 1e6 / ring[False] / 3
+    checks: list[tuple[str, float, float]] = []
     for name in a.cases.split(","):
         launch, scenario, mode, goal, tol = CASES[name]
         dist, comp, local = [], [], []
@@ -105,6 +116,30 @@ def main() -> int:
         md, mc, ml = statistics.median(dist), statistics.median(comp), statistics.median(local)
         print(f"{name}: median {md:.0f} steps/s separate, {mc:.0f} composed, {ml:.0f} in one process: "
               f"ratios {md / ml:.2f}, {mc / ml:.2f}")
+        checks.append((f"{name} separate >= 700 steps/s", md, 700.0))
+        checks.append((f"{name} composed >= 1000 steps/s", mc, 1000.0))
+        for label, cfg in (("separate", separate_launch(launch, tmp)), ("composed", launch)):
+            res = traced_run(cfg, min(a.steps, 2000), 0, goal, tmp / f"{name}-trace-{label}")
+            hops = [(k, res[k]["hop"]) for k in ("sim/cmd", "sim/meas", "filter/state/ekf_slam") if res[k]["hop"]]
+            print(f"{name} {label}, traced: step p50 {statistics.median(res['step']['step']):.0f} us; per hop p50 / "
+                  "p99 (us, x the ring's peer hop): " + ", ".join(
+                      f"{k} {statistics.median(h):.0f} / {pct(h, 0.99):.0f} ({statistics.median(h) / hop_ring:.2f}x)"
+                      for k, h in hops), flush=True)
+            if label == "separate":
+                worst = max(statistics.median(h) for _, h in hops)
+                checks.append((f"{name} separate: slowest hop p50 <= 1.5 x the ring's ({hop_ring:.0f} us)",
+                               worst, 1.5 * hop_ring))
+    rates = []
+    for sd in seeds(a.open_seeds):
+        rates.append(distributed("ekf_demo.toml", None, 1000, sd, tmp / f"open{sd}")["steps_per_s"])
+    mo = statistics.median(rates)
+    print(f"open loop (ekf_demo, 1000 steps, seeds {a.open_seeds}): median {mo:.0f} steps/s "
+          f"(min {min(rates):.0f}, max {max(rates):.0f})")
+    checks.append(("open loop median >= 2500 steps/s", mo, 2500.0))
+    print("\nacceptance (issue 14)")
+    for label, v, lim in checks:
+        ok = v <= lim if "hop" in label else v >= lim
+        print(f"  {'PASS' if ok else 'FAIL'}  {label}: {v:.0f} vs {lim:.0f}")
     return 0
 
 

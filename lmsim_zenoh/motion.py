@@ -67,7 +67,7 @@ def pose_cov_step(P: np.ndarray, V: np.ndarray, fwd: float, c: float, s: float) 
 
     F = [[1, 0, -fwd s], [0, 1, fwd c], [0, 0, 1]] and G = [[c, 0], [s, 0], [0, 1]] (:func:`jacobians`),
     multiplied out in Python floats: for 3x3 matrices numpy's per-call cost was the whole cost of a
-    prediction (the dead-reckoning filter's predict: 10 us, of which this leaves about 3).
+    prediction (the dead-reckoning filter's predict took 15 us, 6 us with this, in one benchmark run).
     """
     a, b = -fwd * s, fwd * c
     (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = np.asarray(P, dtype=float).reshape(3, 3).tolist()
