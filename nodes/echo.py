@@ -1,7 +1,11 @@
 """``lmsim echo KEY``: print each payload on KEY as one JSON line (like ``ros2 topic echo``).
 
 KEY is relative to the namespace and may be a wildcard (``sim/truth/**``,
-``filter/state/*``). Malformed payloads are printed to stderr with the reason. ``--raw`` adds the
+``filter/state/*``). Latched keys print their value at once, and so do the keys whose newest sample
+is kept for late joiners (``filter/state/*``, ``filter/smoothed/*``): ``lmsim echo
+filter/state/ekf_slam -n 1`` shows a filter's newest state even when its run stands still; per-step
+keys print from now on (their history is the filters' to replay). Malformed payloads are printed to
+stderr with the reason. ``--raw`` adds the
 payload's msgpack bytes as hex (``"msgpack"``) beside the JSON fields, and prints malformed payloads
 too, with their bytes and the reason (``"error"``).
 """
@@ -83,7 +87,8 @@ def run(args: EchoOptions, bc: BusConfig) -> int:
         latched = _latched_keys(args.key)
         for k in latched:
             bus.subscribe_raw_latched(k, on_payload)
-        bus.subscribe_raw(args.key, lambda k, p: None if k in latched else on_payload(k, p))
+        bus.subscribe_raw(args.key, lambda k, p: None if k in latched else on_payload(k, p),
+                          history="last" if P.history_of(args.key) == "last" else "")
         while not done.wait(0.5):  # timed: signals are handled whichever thread they hit
             pass
     if closed[0]:  # a closed pipe is a normal end: no traceback at the final flush, status 0

@@ -102,6 +102,10 @@ def test_readme_two_machines(two_hosts: TwoHosts, tmp_path: Path, variant: str) 
     e = B.run_lmsim("echo", "sim/truth/init", "-n", "1", "--no-bytes", *on_b, timeout=30)
     assert e.returncode == 0 and e.stdout.startswith('{"key":"sim/truth/init"'), e.stdout + e.stderr
     print(f"--- lmsim echo sim/truth/init -n 1 on B\n{e.stdout[:160]}...")
+    # And the other way: A sees the state B's filter publishes (its newest, kept for late joiners).
+    e = A.run_lmsim("echo", "filter/state/ekf_slam", "-n", "1", "--no-bytes", *on_a, timeout=30)
+    assert e.returncode == 0 and e.stdout.startswith('{"key":"filter/state/ekf_slam"'), e.stdout + e.stderr
+    print(f"--- lmsim echo filter/state/ekf_slam -n 1 on A\n{e.stdout[:160]}...")
 
     traj = A.lmsim("trajectory", *on_a, "--steps", str(STEPS), "--fast", name="trajectory")
     traj.wait_log(f"sent {STEPS} commands", 60)
