@@ -1,13 +1,12 @@
 """``lmsim echo KEY``: print each payload on KEY as one JSON line (like ``ros2 topic echo``).
 
-KEY is relative to the namespace and may be a wildcard (``sim/truth/**``,
-``filter/state/*``). Latched keys print their value at once, and so do the keys whose newest sample
-is kept for late joiners (``filter/state/*``, ``filter/smoothed/*``): ``lmsim echo
-filter/state/ekf_slam -n 1`` shows a filter's newest state even when its run stands still; per-step
-keys print from now on (their history is the filters' to replay). Malformed payloads are printed to
-stderr with the reason. ``--raw`` adds the
-payload's msgpack bytes as hex (``"msgpack"``) beside the JSON fields, and prints malformed payloads
-too, with their bytes and the reason (``"error"``).
+KEY is relative to the namespace and may be a wildcard (``sim/truth/**``, ``filter/state/*``).
+Latched keys print their value at once, and so do the keys whose newest sample is kept for late
+joiners (``filter/state/*``, ``filter/smoothed/*``): ``lmsim echo filter/state/ekf_slam -n 1`` shows
+a filter's newest state even when its run stands still; per-step keys print from now on (their
+history is the filters' to replay). Malformed payloads are printed to stderr with the reason.
+``--raw`` adds the payload's msgpack bytes as hex (``"msgpack"``) beside the JSON fields, and prints
+malformed payloads too, with their bytes and the reason (``"error"``).
 """
 
 from __future__ import annotations
