@@ -7,7 +7,7 @@ import pytest
 
 from lmsim_zenoh.config import load_sim_config
 from lmsim_zenoh.geometry import wrap, wrap_angle
-from lmsim_zenoh.motion import Constraints, jacobians, move
+from lmsim_zenoh.motion import Constraints, jacobians, move, pose_cov_step, propagate
 from lmsim_zenoh.sensing import SensorLimits, range_bearing, range_bearing_many, visible
 from lmsim_zenoh.simulator import Simulator
 from lmsim_zenoh.world import demo_map, grid_map, load_csv, random_map
@@ -49,6 +49,23 @@ def test_motion_jacobian_matches_finite_differences():
         d[i] = eps
         assert (move(pose + d, fwd, 0.01) - move(pose, fwd, 0.01)) / eps == pytest.approx(F[:, i], abs=1e-6)
     assert (move(pose, fwd + eps, 0.01) - move(pose, fwd, 0.01)) / eps == pytest.approx(G[:, 0], abs=1e-6)
+
+
+def test_the_multiplied_out_pose_prediction_is_the_matrix_one():
+    """motion.pose_cov_step writes F P F^T + G V G^T out in floats (naive, ekf_loc, EKF-SLAM's predict): it must
+    stay the product of :func:`jacobians`, for any symmetric P and any V (correlated command noise too)."""
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        pose = np.array([*rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi)])
+        fwd, ang = rng.uniform(0, 0.1), rng.uniform(-0.05, 0.05)
+        A, B = rng.normal(size=(3, 3)), rng.normal(size=(2, 2))
+        P, V = A @ A.T, 1e-3 * (B @ B.T)
+        F, G = jacobians(pose, fwd)
+        want = F @ P @ F.T + G @ V @ G.T
+        got = pose_cov_step(P, V, fwd, np.cos(pose[2]), np.sin(pose[2]))
+        assert np.allclose(got, 0.5 * (want + want.T), rtol=1e-12, atol=1e-15) and np.array_equal(got, got.T)
+        x, Pp = propagate(pose, P, fwd, ang, V)
+        assert np.allclose(x, move(pose, fwd, ang), rtol=0, atol=1e-15) and np.array_equal(Pp, got)
 
 
 def test_fov_edges_are_strict_and_range_inclusive():
