@@ -101,7 +101,7 @@ def main() -> int:
         print(f"bare 3-process ring, {'through the router' if r else 'peer links'}: {lps:.0f} loops/s, "
               f"{1e6 / lps / 3:.0f} us per hop", flush=True)
     hop_ring = 1e6 / ring[False] / 3
-    checks: list[tuple[str, float, float]] = []
+    checks: list[tuple[str, float, float, bool]] = []  # (label, value, limit, the value must not exceed it)
     for name in a.cases.split(","):
         launch, scenario, mode, goal, tol = CASES[name]
         dist, comp, local = [], [], []
@@ -116,8 +116,8 @@ def main() -> int:
         md, mc, ml = statistics.median(dist), statistics.median(comp), statistics.median(local)
         print(f"{name}: median {md:.0f} steps/s separate, {mc:.0f} composed, {ml:.0f} in one process: "
               f"ratios {md / ml:.2f}, {mc / ml:.2f}")
-        checks.append((f"{name} separate >= 700 steps/s", md, 700.0))
-        checks.append((f"{name} composed >= 1000 steps/s", mc, 1000.0))
+        checks.append((f"{name} separate >= 700 steps/s", md, 700.0, False))
+        checks.append((f"{name} composed >= 1000 steps/s", mc, 1000.0, False))
         for label, cfg in (("separate", separate_launch(launch, tmp)), ("composed", launch)):
             res = traced_run(cfg, min(a.steps, 2000), 0, goal, tmp / f"{name}-trace-{label}")
             hops = [(k, res[k]["hop"]) for k in ("sim/cmd", "sim/meas", "filter/state/ekf_slam") if res[k]["hop"]]
@@ -128,17 +128,17 @@ def main() -> int:
             if label == "separate":
                 worst = max(statistics.median(h) for _, h in hops)
                 checks.append((f"{name} separate: slowest hop p50 <= 1.5 x the ring's ({hop_ring:.0f} us)",
-                               worst, 1.5 * hop_ring))
+                               worst, 1.5 * hop_ring, True))
     rates = []
     for sd in seeds(a.open_seeds):
         rates.append(distributed("ekf_demo.toml", None, 1000, sd, tmp / f"open{sd}")["steps_per_s"])
     mo = statistics.median(rates)
     print(f"open loop (ekf_demo, 1000 steps, seeds {a.open_seeds}): median {mo:.0f} steps/s "
           f"(min {min(rates):.0f}, max {max(rates):.0f})")
-    checks.append(("open loop median >= 2500 steps/s", mo, 2500.0))
+    checks.append(("open loop median >= 2500 steps/s", mo, 2500.0, False))
     print("\nacceptance (issue 14)")
-    for label, v, lim in checks:
-        ok = v <= lim if "hop" in label else v >= lim
+    for label, v, lim, at_most in checks:
+        ok = v <= lim if at_most else v >= lim
         print(f"  {'PASS' if ok else 'FAIL'}  {label}: {v:.0f} vs {lim:.0f}")
     return 0
 
