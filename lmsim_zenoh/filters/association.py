@@ -63,9 +63,15 @@ class SlamAssociation:
     prefilter_margin: float
 
     def _update_known(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
-        if ids.size and ids.min() < 0:
+        ids_l = ids.tolist()
+        if ids_l and min(ids_l) < 0:
             raise ValueError("association='known' needs landmark ids; got id -1 (use association='nearest')")
-        slots = np.array([self._slot.get(int(i), -1) for i in ids], dtype=np.int64)
+        slot_of = self._slot
+        slots_l = [slot_of.get(i, -1) for i in ids_l]
+        if -1 not in slots_l:  # every landmark already in the state: the usual step, without masks
+            self._batch_update(np.array(slots_l, dtype=np.int64), ranges, bearings)
+            return
+        slots = np.array(slots_l, dtype=np.int64)
         known = slots >= 0
         self._batch_update(slots[known], ranges[known], bearings[known])
         new_idx = np.flatnonzero(~known)

@@ -107,6 +107,7 @@ class EkfSlam(SlamAssociation, Filter):
         self._slot: dict[int, int] = {}  # landmark id -> slot k (state rows 3+2k, 4+2k)
         self._next_id = 0  # own ids in "nearest" mode
         self._steps = 0  # update() calls, for candidate ages and periodic symmetrization
+        self._wblocks: dict[int, np.ndarray] = {}
         self._x[:3] = self.init_pose
         self._x[2] = wrap(self._x[2])
         if P0 is not None:
@@ -214,37 +215,54 @@ class EkfSlam(SlamAssociation, Filter):
         return zhat, S
 
     def _batch_update(self, slots: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
-        """One EKF update with the m readings of the landmarks in ``slots`` (duplicates allowed)."""
-        m = slots.size
+        """One EKF update with the m readings of the landmarks in ``slots`` (duplicates allowed).
+
+        H (2m x N) is formed densely from the Jacobians in Python floats, so P H^T is one BLAS product:
+        a step sees a few landmarks, and there numpy's per-call overhead (a few microseconds a call),
+        not the O(N^2 m) arithmetic, is the cost - fewer calls made the update about twice as fast.
+        """
+        m = len(slots)
         if m == 0:
             return
         N = self.dim
         x, P = self._x, self.cov
-        zhat, Hx, Hl = sensing.observation_jacobians_many(x[:3], x[3:N].reshape(-1, 2)[slots])
-        nu = np.empty((m, 2))
-        nu[:, 0] = ranges - zhat[:, 0]
-        nu[:, 1] = wrap_angle(bearings - zhat[:, 1])
-        cols = (3 + 2 * slots[:, None] + np.arange(2)).ravel()  # (2m,) state rows of the landmarks
-        Hx2 = Hx.reshape(2 * m, 3)
-        # P H^T (N x 2m) from the pose columns and the observed landmark columns only.
-        PHt = P[:, :3] @ Hx2.T
-        PHt += np.einsum("nmk,mjk->nmj", P[:, cols].reshape(N, m, 2), Hl).reshape(N, 2 * m)
-        # S = H (P H^T) + W_stack (2m x 2m).
-        HlPHt = np.einsum("mjk,mkc->mjc", Hl, PHt[cols].reshape(m, 2, 2 * m)).reshape(2 * m, 2 * m)
-        HPHt = Hx2 @ PHt[:3] + HlPHt
-        S = 0.5 * (HPHt + HPHt.T)
-        k = np.arange(m)
-        S.reshape(m, 2, m, 2)[k, :, k, :] += self.W  # + blockdiag(W, ..., W), without a kron temporary
-        # S = L L^T;  A = L^-1 (P H^T)^T  =>  K nu = A^T L^-1 nu,  K S K^T = A^T A.
-        L = np.linalg.cholesky(S)
-        A = np.linalg.solve(L, PHt.T)  # (2m x N)
-        x[:N] += A.T @ np.linalg.solve(L, nu.reshape(-1))
+        x0, y0, th = x[:3].tolist()
+        lms = x[3:N].tolist()
+        H = np.zeros((2 * m, N))
+        nu = [0.0] * (2 * m)
+        for i, (s, r, b) in enumerate(zip(np.asarray(slots).tolist(), np.asarray(ranges).tolist(),
+                                          np.asarray(bearings).tolist(), strict=True)):
+            dx, dy = lms[2 * s] - x0, lms[2 * s + 1] - y0
+            q = dx * dx + dy * dy
+            rq = math.sqrt(q)
+            c = 3 + 2 * s
+            hr, hb = H[2 * i], H[2 * i + 1]
+            hr[0], hr[1], hr[c], hr[c + 1] = -dx / rq, -dy / rq, dx / rq, dy / rq
+            hb[0], hb[1], hb[2], hb[c], hb[c + 1] = dy / q, -dx / q, -1.0, -dy / q, dx / q
+            nu[2 * i] = r - rq
+            nu[2 * i + 1] = wrap(b - wrap(math.atan2(dy, dx) - th))
+        PHt = P @ H.T  # (N x 2m)
+        S = H @ PHt  # Cholesky reads its lower triangle only: no symmetrisation needed
+        S += self._noise_blocks(m)
+        # S = L L^T;  A = L^-1 (P H^T)^T  =>  K nu = A^T L^-1 nu,  K S K^T = A^T A.  The inverse of the small
+        # triangular L times the (2m x N) right-hand side is one product (np.linalg.solve costs more per call).
+        Linv = np.linalg.inv(np.linalg.cholesky(S))
+        A = Linv @ PHt.T
+        x[:N] += (Linv @ nu) @ A
         x[2] = wrap(x[2])
         # P -= A^T A, in place, in row blocks small enough for the temporary to stay in cache.
         At = np.ascontiguousarray(A.T)
         step = max(8, 32768 // N)
-        for r in range(0, N, step):
-            P[r : r + step] -= At[r : r + step] @ A
+        for r0 in range(0, N, step):
+            P[r0 : r0 + step] -= At[r0 : r0 + step] @ A
+
+    def _noise_blocks(self, m: int) -> np.ndarray:
+        """blockdiag(W, ..., W) of m readings (kept per m: a step sees few distinct counts)."""
+        blk = self._wblocks.get(m)
+        if blk is None:
+            blk = self._wblocks[m] = np.kron(np.eye(m), self.W)
+            blk.flags.writeable = False
+        return blk
 
     # ------------------------------------------------------------------ insertion
 
@@ -311,8 +329,11 @@ class EkfSlam(SlamAssociation, Filter):
 
     def estimate(self) -> Estimate:
         P = self.cov
-        slots = np.flatnonzero(self._ids[: self._n] >= 0)  # confirmed landmarks only, in id order
-        slots = slots[np.argsort(self._ids[slots], kind="stable")]
+        if self.association == "known":  # every landmark is confirmed: in id order
+            slots = np.argsort(self._ids[: self._n], kind="stable")
+        else:
+            slots = np.flatnonzero(self._ids[: self._n] >= 0)  # confirmed landmarks only, in id order
+            slots = slots[np.argsort(self._ids[slots], kind="stable")]
         m = self._n
         lcov = P[3 : 3 + 2 * m, 3 : 3 + 2 * m].reshape(m, 2, m, 2)[slots, :, slots, :]  # (n, 2, 2) diagonal blocks
         lcov[:, 0, 1] = lcov[:, 1, 0] = 0.5 * (lcov[:, 0, 1] + lcov[:, 1, 0])
