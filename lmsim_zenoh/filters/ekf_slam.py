@@ -16,11 +16,12 @@ batched update; new landmarks are inserted afterwards, from the updated pose
 the same step). The pose covariance starts at ``P0`` (default zero: the map
 frame is anchored at the initial pose).
 
-Cost per step is O(n^2) (one rank-2m update of P) and predict is O(n); H is
-never formed densely. P is stored C-contiguous in a flat buffer whose landmark
-capacity doubles; a step that inserts landmarks re-lays the rows out in place
-(one O(n^2) pass, no reallocation) - contiguous P makes the update about twice
-as fast as a strided view into a capacity-sized square buffer.
+Cost per step is O(n^2) for m readings (P H^T and the rank-2m update of P are
+O(n^2 m); H, 2m x N, is formed densely in O(n m)) and predict is O(n). P is
+stored C-contiguous in a flat buffer whose landmark capacity doubles; a step
+that inserts landmarks re-lays the rows out in place (one O(n^2) pass, no
+reallocation) - contiguous P makes the update about twice as fast as a strided
+view into a capacity-sized square buffer.
 
 Association:
 
@@ -56,7 +57,7 @@ import numpy as np
 from lmsim_zenoh import motion, sensing
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, SlamAssociation
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
-from lmsim_zenoh.geometry import wrap, wrap_angle
+from lmsim_zenoh.geometry import wrap
 from lmsim_zenoh.options import opt
 
 
