@@ -188,6 +188,49 @@ def test_pursuit_converges(gains, mode):
         assert pp.command(pose) == (0.0, 0.0)
 
 
+def lookahead_reference(path: np.ndarray, pos, l_init: float, l_max: float, l_step: float, corridor: float) -> int:
+    """PurePursuit's lookahead as its docstring states it, one radius and one point at a time."""
+    d = [math.hypot(x - pos[0], y - pos[1]) for x, y in path]
+    best = len(path) - 1 if d[-1] < l_init else None
+    k = 0
+    while l_init + l_step * k <= l_max + 1e-9 * l_step:
+        r = l_init + l_step * k
+        j = next((i for i, di in enumerate(d) if di >= r), None)
+        if j is None:
+            return len(path) - 1  # the whole remaining path is within the radius
+        bx, by = path[j, 0] - pos[0], path[j, 1] - pos[1]
+        off = 0.0
+        for qx, qy in path[:j] - np.asarray(pos[:2]):
+            t = min(max((qx * bx + qy * by) / max(bx * bx + by * by, 1e-12), 0.0), 1.0)
+            off = max(off, math.hypot(qx - t * bx, qy - t * by))
+        if best is not None and j > 0 and off > corridor:
+            break
+        best = j
+        k += 1
+    return best if best is not None else 0
+
+
+def test_lookahead_equals_the_plain_per_radius_search():
+    """The vectorised lookahead (running maximum, one chord matrix) picks the point of the plain search
+    on random paths, including ones that double back, straight lines and radii that overshoot l_max."""
+    rng = np.random.default_rng(7)
+    differ = 0
+    for case in range(600):
+        n = int(rng.integers(1, 50))
+        walk = np.cumsum(rng.normal(0, 0.12, (n, 2)), axis=0)
+        path = walk if case % 3 else np.linspace((0, 0), rng.normal(0, 2, 2), n)
+        pos = rng.normal(0, 0.4, 2)
+        l_init, l_step = float(rng.uniform(0.05, 0.5)), float(rng.uniform(0.05, 0.3))
+        l_max = l_init + float(rng.uniform(-0.1, 3.0))
+        pp = PurePursuit(C, lookahead_dist_init=l_init, lookahead_dist_max=l_max, lookahead_step=l_step,
+                         gains="tight" if case % 2 else "loose")
+        pp.set_path(path)
+        got = pp._choose_lookahead(pos)
+        want = path[lookahead_reference(path, pos, l_init, l_max, l_step, pp.gains.corridor)]
+        differ += not np.allclose(got, want, atol=0, rtol=0)
+    assert differ == 0
+
+
 def run(planner: Planner, grid: OccupancyGrid, pose, steps: int, rng=None, stop=None):
     """Closed loop with motion.move; returns (final pose, steps, collisions, poses)."""
     pose = np.asarray(pose, dtype=float)

@@ -73,6 +73,8 @@ class PurePursuit:
         self.slow_near_goal = True
         self._path = np.zeros((0, 2))
         self.lookahead: np.ndarray | None = None
+        self._radii_for: tuple[float, float, float] | None = None
+        self._radii_cache = np.zeros(0)
 
     # -- path handling --------------------------------------------------------------------------
     def set_path(self, path) -> None:
@@ -106,51 +108,70 @@ class PurePursuit:
         p = self._path
         if len(p) <= 1:
             return
-        window = p[: min(len(p), 40)]
-        d = np.linalg.norm(window - pos, axis=1)
-        i = int(np.argmin(d))
-        while i < len(p) - 1 and np.linalg.norm(p[i] - pos) < self.pare_radius:
+        w = p[: min(len(p), 40)]
+        dx, dy = w[:, 0] - pos[0], w[:, 1] - pos[1]
+        d = np.sqrt(dx * dx + dy * dy)
+        i = int(d.argmin())
+        # Then past the points still within pare_radius (their distances are in d while inside the window).
+        dl = d.tolist()
+        x0, y0 = float(pos[0]), float(pos[1])
+        while i < len(p) - 1:
+            di = dl[i] if i < len(dl) else math.sqrt((float(p[i, 0]) - x0) ** 2 + (float(p[i, 1]) - y0) ** 2)
+            if di >= self.pare_radius:
+                break
             i += 1
-        self._path = p[i:]
+        if i:
+            self._path = p[i:]
+
+    def _radii(self) -> np.ndarray:
+        """The lookahead radii l_init, l_init + l_step, ... up to l_max (kept while the three stay the same)."""
+        key = (self.l_init, self.l_max, self.l_step)
+        if self._radii_for != key:
+            n_r = int(np.floor((self.l_max - self.l_init) / self.l_step + 1e-9)) + 1
+            self._radii_cache = self.l_init + self.l_step * np.arange(max(n_r, 0))
+            self._radii_for = key
+        return self._radii_cache
 
     def _choose_lookahead(self, pos: np.ndarray) -> np.ndarray:
         """Grow the radius from l_init by l_step up to l_max; the lookahead point is the first path
         point at least that far, as long as the chord to it stays within the corridor of the path.
 
         All radii are evaluated in a few array operations on x and y apart (this runs every step of the
-        closed loop, on small arrays: fewer numpy calls is what makes it fast).
+        closed loop, on small arrays: the number of numpy calls, not the arithmetic, is its cost).
         """
         p = self._path
         px, py = p[:, 0] - pos[0], p[:, 1] - pos[1]  # path points relative to the vehicle
         d = np.sqrt(px * px + py * py)
         last = len(p) - 1
         best = last if d[-1] < self.l_init else None
-        n_r = int(np.floor((self.l_max - self.l_init) / self.l_step + 1e-9)) + 1
-        radii = self.l_init + self.l_step * np.arange(max(n_r, 0))
-        if len(radii):
-            beyond = np.flatnonzero(d >= radii[-1])
-            if len(beyond):  # no radius looks past the first point beyond the largest: the same answer
-                n = beyond[0] + 1
-                px, py, d = px[:n], py[:n], d[:n]
-        far = d[None, :] >= radii[:, None]  # (radii, points)
-        has = far.any(axis=1)
-        first = far.argmax(axis=1)  # first point at least that far (valid where has)
-        jmax = int(first[has].max()) if has.any() else 0
+        radii = self._radii()
+        if not len(radii):
+            return p[best if best is not None else 0]
+        # The first point at least r away is the first where the running maximum of d reaches r.
+        reach = np.maximum.accumulate(d)
+        if reach[-1] >= radii[-1]:  # no radius looks past the first point beyond the largest: the same answer
+            n = int(reach.searchsorted(radii[-1])) + 1
+            px, py, d, reach = px[:n], py[:n], d[:n], reach[:n]
+        first_at = reach.searchsorted(radii)  # len(d) where no point is that far
+        first = first_at.tolist()
+        k_has = int(first_at.searchsorted(len(d)))  # radii with a point that far (a prefix: first grows)
+        jmax = first[k_has - 1] if k_has else 0
+        off: list[float] = []
         if jmax > 0:
             # Distance of each earlier point q = p[:jmax] to each chord from the vehicle to p[first[k]].
-            bx, by = px[first][:, None], py[first][:, None]
+            tgt = first_at[:k_has, None]
+            bx, by = px[tgt], py[tgt]
             denom = np.maximum(bx * bx + by * by, 1e-12)
             qx, qy = px[None, :jmax], py[None, :jmax]
-            t = np.clip((qx * bx + qy * by) / denom, 0.0, 1.0)
+            t = (qx * bx + qy * by) / denom
+            np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)  # clip to the segment (np.clip costs more)
             ex, ey = qx - t * bx, qy - t * by
             dist = np.sqrt(ex * ex + ey * ey)
-            dist[np.arange(jmax)[None, :] >= first[:, None]] = 0.0  # only the points before each target
+            dist *= np.arange(jmax)[None, :] < tgt  # only the points before each target
             off = dist.max(axis=1).tolist()
-        else:
-            off = [0.0] * len(radii)
         corridor = self.gains.corridor
-        for k, (h, j) in enumerate(zip(has.tolist(), first.tolist(), strict=True)):
-            if not h:
+        for k, j in enumerate(first):
+            if k >= k_has:
                 best = last  # the whole remaining path is within the radius
                 break
             if best is not None and j > 0 and off[k] > corridor:
