@@ -274,6 +274,21 @@ class Meas:
 
     @classmethod
     def from_wire(cls, d: dict) -> Meas:
+        cmd, ids, ranges, bearings = d.get("cmd"), d.get("ids"), d.get("ranges"), d.get("bearings")
+        # The usual payload in one pass over all its numbers (a step has a handful: the per-field checks'
+        # calls were most of the decode); anything unusual takes the field-by-field path for its message.
+        if (type(cmd) is list and type(ids) is list and type(ranges) is list and type(bearings) is list
+                and len(cmd) == 2 and len(ids) == len(ranges) == len(bearings) <= MAX_ITEMS):
+            nums = cmd + ranges + bearings
+            if (set(map(type, nums)) <= _NUMBERS and _all_finite(nums) and set(map(type, ids)) <= {int}
+                    and (not ids or (min(ids) >= -1 and max(ids) < 2**53 and min(ranges) >= 0))):
+                return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])),
+                           np.array(ids, dtype=np.int64), np.array(ranges, dtype=float),
+                           np.array(bearings, dtype=float), _run(d))
+        return cls._checked(d)
+
+    @classmethod
+    def _checked(cls, d: dict) -> Meas:
         cmd = _floats(_req(d, "cmd"), "cmd", 2)
         ids = _ints(_req(d, "ids"), "ids")
         ranges = _floats(_req(d, "ranges"), "ranges")

@@ -126,3 +126,33 @@ def test_random_bytes_never_raise_anything_but_decode_error(data):
 def test_namespaced():
     assert P.namespaced("", "sim/cmd") == "sim/cmd"
     assert P.namespaced("lab/a/", "sim/cmd") == "lab/a/sim/cmd"
+
+
+_ELEMENTS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-3, 2**54), st.booleans(),
+                      st.none(), st.text(max_size=2), st.lists(st.floats(), max_size=2))
+
+
+@settings(max_examples=400, deadline=None)
+@given(cmd=st.lists(_ELEMENTS, max_size=3), ids=st.lists(st.one_of(st.integers(-3, 2**54), _ELEMENTS), max_size=4),
+       ranges=st.lists(st.one_of(st.floats(-1, 50), _ELEMENTS), max_size=4),
+       bearings=st.lists(st.one_of(st.floats(-4, 4), _ELEMENTS), max_size=4))
+def test_meas_fast_path_accepts_and_rejects_as_the_field_by_field_checks(cmd, ids, ranges, bearings):
+    """Meas.from_wire checks a usual payload in one pass and hands anything else to the field-by-field
+    checks: on every payload, valid or not, both give the same message or both reject it."""
+    d = {"v": 1, "step": 3, "t": 0.15, "cmd": cmd, "ids": ids, "ranges": ranges, "bearings": bearings}
+    n = min(len(ranges), len(bearings))
+    fixed = {**d, "cmd": [0.1, 0.0], "ids": list(range(n)), "ranges": ranges[:n], "bearings": bearings[:n]}
+    for trial in (d, {**d, "cmd": [0.1, 0.0]}, fixed):
+        try:
+            want = P.Meas._checked(trial)
+        except (P.DecodeError, TypeError, ValueError, OverflowError):
+            want = None
+        try:
+            got = P.Meas.from_wire(trial)
+        except (P.DecodeError, TypeError, ValueError, OverflowError):
+            got = None
+        assert (got is None) == (want is None), trial
+        if got is not None:
+            assert got.cmd == want.cmd and got.step == want.step and got.run == want.run
+            for a, b in ((got.ids, want.ids), (got.ranges, want.ranges), (got.bearings, want.bearings)):
+                assert a.dtype == b.dtype and np.array_equal(a, b)
