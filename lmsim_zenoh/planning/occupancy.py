@@ -9,6 +9,7 @@ y = origin[1] + (rows - r - 0.5) * res.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,9 +96,9 @@ class OccupancyGrid:
 
     def world_to_cell(self, x: float, y: float) -> tuple[int, int]:
         """The (row, col) containing world point (x, y); may be off the grid (see :meth:`in_bounds`)."""
-        res = self.resolution
-        col = int(np.floor((x - self.origin[0]) / res))
-        row = self.rows - 1 - int(np.floor((y - self.origin[1]) / res))
+        res = 2.0 * self.bound / self.raw.shape[1]  # self.resolution, inline: the sim asks every step
+        col = math.floor((x + self.bound) / res)  # origin = (-bound, -bound)
+        row = self.raw.shape[0] - 1 - math.floor((y + self.bound) / res)
         return row, col
 
     def cell_to_world(self, row: int, col: int) -> tuple[float, float]:
