@@ -48,6 +48,10 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="lmsim-rev-") as tmp:
         base = Path(tmp) / "rev"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(base), a.rev], check=True)
+        # The editable install maps lmsim_zenoh.nodes to this tree's nodes/ (the package-dir mapping), which
+        # the revision's own lmsim_zenoh package would fall back to: give it its own nodes/ inside it.
+        if (base / "nodes").is_dir() and not (base / "lmsim_zenoh" / "nodes").exists():
+            (base / "lmsim_zenoh" / "nodes").symlink_to("../nodes", target_is_directory=True)
         try:
             res: dict[str, list[float]] = {"this tree": [], a.rev: []}
             trees = [("this tree", ROOT), (a.rev, base)]
