@@ -90,6 +90,8 @@ class Planner:
         self.status = "idle: waiting for a goal" if mode in ("goal", "direct") else "starting"
         self._steps = 0
         self._free_cells: np.ndarray | None = None
+        self._fan_for: tuple | None = None
+        self._fan_cache: tuple = ()
 
     # -- goals ----------------------------------------------------------------------------------
     def _check_goal(self, x: float, y: float) -> str:
@@ -164,14 +166,25 @@ class Planner:
         x, y = choices[int(self.rng.integers(len(choices)))]
         return float(x), float(y)
 
+    def _fan(self) -> tuple[np.ndarray, np.ndarray, list[float], list[float]]:
+        """The local fan: ray angles relative to the heading, sample distances along each ray (kept while the
+        parameters and the grid's resolution stay the same)."""
+        p, g = self.params, self.grid
+        key = (p, g.resolution)
+        if self._fan_for != key:
+            rel = np.linspace(-p.fan_half_angle, p.fan_half_angle, p.fan_rays)
+            # Skip the first samples: near a wall the vehicle's own surroundings may be inflated.
+            skip = min(0.4, 0.5 * p.local_planner_dist)
+            dists = np.arange(skip, p.local_planner_dist + 1e-9, 0.5 * g.resolution)
+            self._fan_cache = (rel, dists, rel.tolist(), np.abs(rel).tolist())
+            self._fan_for = key
+        return self._fan_cache
+
     def _local_target(self, pose) -> tuple[float, float] | None:
         """The free point local_planner_dist ahead in the clear direction nearest the heading."""
         g, p = self.grid, self.params
         x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
-        rel = np.linspace(-p.fan_half_angle, p.fan_half_angle, p.fan_rays)
-        # Skip the first samples: near a wall the vehicle's own surroundings may be inflated.
-        skip = min(0.4, 0.5 * p.local_planner_dist)
-        dists = np.arange(skip, p.local_planner_dist + 1e-9, 0.5 * g.resolution)
+        rel, dists, rel_l, abs_rel = self._fan()
         ang = th + rel
         px = x + np.cos(ang)[:, None] * dists[None, :]
         py = y + np.sin(ang)[:, None] * dists[None, :]
@@ -180,16 +193,27 @@ class Planner:
         inside = (rows >= 0) & (rows < g.rows) & (cols >= 0) & (cols < g.cols)
         occ = np.ones_like(inside)
         occ[inside] = g.inflated[rows[inside], cols[inside]]
-        clear = ~occ.any(axis=1)
-        if not clear.any():
+        clear = (~occ.any(axis=1)).tolist()
+        # Runs of consecutive clear rays; pick the run holding the ray nearest the heading (the first such).
+        best: tuple[float, int, int] | None = None
+        i, n = 0, len(clear)
+        while i < n:
+            if not clear[i]:
+                i += 1
+                continue
+            j = i
+            while j + 1 < n and clear[j + 1]:
+                j += 1
+            near = min(abs_rel[i : j + 1])
+            if best is None or near < best[0]:
+                best = (near, i, j)
+            i = j + 1
+        if best is None:
             return None
-        # Runs of consecutive clear rays; pick the run holding the ray nearest the heading.
-        idx = np.nonzero(clear)[0]
-        runs = np.split(idx, np.nonzero(np.diff(idx) > 1)[0] + 1)
-        run = min(runs, key=lambda r: float(np.abs(rel[r]).min()))
-        a = th + 0.5 * (rel[run[0]] + rel[run[-1]])
-        if not clear[(run[0] + run[-1]) // 2]:  # cannot happen for a run, but stay safe
-            a = th + rel[run[len(run) // 2]]
+        _, r0, r1 = best
+        a = th + 0.5 * (rel_l[r0] + rel_l[r1])
+        if not clear[(r0 + r1) // 2]:  # cannot happen for a run, but stay safe
+            a = th + rel_l[r0 + (r1 - r0 + 1) // 2]
         d = p.local_planner_dist
         return x + d * math.cos(a), y + d * math.sin(a)
 
