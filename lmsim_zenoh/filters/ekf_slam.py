@@ -109,6 +109,9 @@ class EkfSlam(SlamAssociation, Filter):
         self._next_id = 0  # own ids in "nearest" mode
         self._steps = 0  # update() calls, for candidate ages and periodic symmetrization
         self._wblocks: dict[int, np.ndarray] = {}
+        self._layout = 0  # bumped whenever slots are added or removed
+        self._order_for: tuple[int, int] | None = None  # estimate(): (layout, next id) its slot order is for
+        self._order: tuple[np.ndarray, np.ndarray, np.ndarray] = ()  # type: ignore[assignment]
         self._x[:3] = self.init_pose
         self._x[2] = wrap(self._x[2])
         if P0 is not None:
@@ -200,6 +203,7 @@ class EkfSlam(SlamAssociation, Filter):
             kept = arr[:n][keep_slot]
             arr[: kept.size] = kept
         self._n = int(keep_slot.sum())
+        self._layout += 1
         self._x[: self.dim] = x_new
         self.cov[...] = P_new
 
@@ -300,6 +304,7 @@ class EkfSlam(SlamAssociation, Filter):
                 hi = lo
             buf[N_old * N_new : N_new * N_new] = 0.0
         self._n = n_new
+        self._layout += 1
 
     def _insert(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
         """Append landmarks from readings at the current pose (cross-covariances with everything)."""
@@ -329,16 +334,25 @@ class EkfSlam(SlamAssociation, Filter):
     # ------------------------------------------------------------------ output
 
     def estimate(self) -> Estimate:
-        P = self.cov
-        if self.association == "known":  # every landmark is confirmed: in id order
-            slots = np.argsort(self._ids[: self._n], kind="stable")
-        else:
-            slots = np.flatnonzero(self._ids[: self._n] >= 0)  # confirmed landmarks only, in id order
-            slots = slots[np.argsort(self._ids[slots], kind="stable")]
-        m = self._n
-        lcov = P[3 : 3 + 2 * m, 3 : 3 + 2 * m].reshape(m, 2, m, 2)[slots, :, slots, :]  # (n, 2, 2) diagonal blocks
-        lcov[:, 0, 1] = lcov[:, 1, 0] = 0.5 * (lcov[:, 0, 1] + lcov[:, 1, 0])
+        """The pose, its covariance and every confirmed landmark with its 2x2 marginal, in id order."""
+        n, N = self._n, self.dim
+        if self._order_for != (self._layout, self._next_id):
+            # Which slots are published, and where, changes only when landmarks are inserted or pruned (the
+            # layout moves) or confirmed (the next own id moves).
+            if self.association == "known":  # every landmark is confirmed
+                slots = np.argsort(self._ids[:n], kind="stable")
+            else:
+                slots = np.flatnonzero(self._ids[:n] >= 0)
+                slots = slots[np.argsort(self._ids[slots], kind="stable")]
+            r = 3 + 2 * slots
+            blocks = np.stack([r * N + r, r * N + r + 1, (r + 1) * N + r, (r + 1) * N + r + 1], axis=1)
+            xy = np.stack([r, r + 1], axis=1)
+            self._order = (slots, blocks, xy)
+            self._order_for = (self._layout, self._next_id)
+        slots, blocks, xy = self._order
+        lcov = self._pbuf.take(blocks)  # (n, 4): the diagonal 2x2 blocks of P, row-major
+        lcov[:, 1] = lcov[:, 2] = 0.5 * (lcov[:, 1] + lcov[:, 2])
+        P = self._pbuf[: N * N].reshape(N, N)
         Pxx = P[:3, :3]
-        return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots].copy(),
-                        self._x[3 : self.dim].reshape(-1, 2)[slots].copy(), lcov,
-                        "filter" if self.association == "nearest" else "truth")
+        return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots], self._x.take(xy),
+                        lcov.reshape(-1, 2, 2), "filter" if self.association == "nearest" else "truth")
