@@ -60,11 +60,14 @@ class Simulator:
         self.step_count = 0
         self.collisions = 0
         self._occupied = occupied
+        n = cfg.noise  # the noise scales as arrays once (a tuple would be converted every step)
+        self._sigma_motion = np.array([n.sigma_fwd, n.sigma_ang], dtype=float)
+        self._sigma_sensor = np.array([n.sigma_range, n.sigma_bearing], dtype=float)
 
     def step(self, fwd: float, ang: float) -> StepResult:
-        c, n, s = self.cfg.constraints, self.cfg.noise, self.cfg.sensor
+        c, s = self.cfg.constraints, self.cfg.sensor
         cf, ca = c.clip(fwd, ang)
-        v = self.rng.normal(0.0, 1.0, size=2) * (n.sigma_fwd, n.sigma_ang)  # drawn always: same stream
+        v = self.rng.normal(0.0, 1.0, size=2) * self._sigma_motion  # drawn always: same stream
         if not is_stop(cf, ca):
             self.pose = move(self.pose, cf + v[0], ca + v[1])
         self.step_count += 1
@@ -72,8 +75,8 @@ class Simulator:
         self.collisions += collided
         r, b = range_bearing(self.pose, self.landmarks.xy)
         mask = visible(r, b, s)
-        k = int(mask.sum())
-        w = self.rng.normal(0.0, 1.0, size=(k, 2)) * (n.sigma_range, n.sigma_bearing)
+        k = int(np.count_nonzero(mask))
+        w = self.rng.normal(0.0, 1.0, size=(k, 2)) * self._sigma_sensor
         ranges = np.abs(r[mask] + w[:, 0])  # a range can't be negative
         bearings = wrap_angle(b[mask] + w[:, 1])
         ids = self.landmarks.ids[mask] if not self.cfg.hide_ids else np.full(k, -1, dtype=np.int64)
