@@ -16,8 +16,8 @@ batched update; new landmarks are inserted afterwards, from the updated pose
 the same step). The pose covariance starts at ``P0`` (default zero: the map
 frame is anchored at the initial pose).
 
-Cost per step is O(n^2) for m readings (P H^T and the rank-2m update of P are
-O(n^2 m); H, 2m x N, is formed densely in O(n m)) and predict is O(n). P is
+Cost per step is O(n^2) for m readings (the rank-2m update of P is O(n^2 m);
+P H^T is O(n m^2): H is never formed densely) and predict is O(n). P is
 stored C-contiguous in a flat buffer whose landmark capacity doubles; a step
 that inserts landmarks re-lays the rows out in place (one O(n^2) pass, no
 reallocation) - contiguous P makes the update about twice as fast as a strided
@@ -222,9 +222,12 @@ class EkfSlam(SlamAssociation, Filter):
     def _batch_update(self, slots: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
         """One EKF update with the m readings of the landmarks in ``slots`` (duplicates allowed).
 
-        H (2m x N) is formed densely from the Jacobians in Python floats, so P H^T is one BLAS product:
-        a step sees a few landmarks, and there numpy's per-call overhead (a few microseconds a call),
-        not the O(N^2 m) arithmetic, is the cost - fewer calls made the update about twice as fast.
+        H = Hs E: E picks the state columns a reading involves (the pose, then each reading's landmark;
+        3 + 2m columns, a landmark read twice twice) and Hs (2m x (3 + 2m)) holds the Jacobians, built in
+        Python floats. So P H^T = P[:, cols] Hs^T and H P H^T = Hs (P H^T)[cols] are two small products,
+        O(N m^2), and the step's cost is the O(N^2 m) downdate of P: a step sees a few landmarks, and
+        numpy's per-call overhead (a few microseconds a call), not the arithmetic, was the cost of the
+        small maps' update - fewer calls made it about twice as fast.
         """
         m = len(slots)
         if m == 0:
@@ -233,21 +236,24 @@ class EkfSlam(SlamAssociation, Filter):
         x, P = self._x, self.cov
         x0, y0, th = x[:3].tolist()
         lms = x[3:N].tolist()
-        H = np.zeros((2 * m, N))
+        slots_l = np.asarray(slots).tolist()
+        cols = [0, 1, 2]
+        Hs = np.zeros((2 * m, 3 + 2 * m))
         nu = [0.0] * (2 * m)
-        for i, (s, r, b) in enumerate(zip(np.asarray(slots).tolist(), np.asarray(ranges).tolist(),
-                                          np.asarray(bearings).tolist(), strict=True)):
+        for i, (s, r, b) in enumerate(zip(slots_l, np.asarray(ranges).tolist(), np.asarray(bearings).tolist(),
+                                          strict=True)):
             dx, dy = lms[2 * s] - x0, lms[2 * s + 1] - y0
             q = dx * dx + dy * dy
             rq = math.sqrt(q)
-            c = 3 + 2 * s
-            hr, hb = H[2 * i], H[2 * i + 1]
+            cols += (3 + 2 * s, 4 + 2 * s)
+            c = 3 + 2 * i
+            hr, hb = Hs[2 * i], Hs[2 * i + 1]
             hr[0], hr[1], hr[c], hr[c + 1] = -dx / rq, -dy / rq, dx / rq, dy / rq
             hb[0], hb[1], hb[2], hb[c], hb[c + 1] = dy / q, -dx / q, -1.0, -dy / q, dx / q
             nu[2 * i] = r - rq
             nu[2 * i + 1] = wrap(b - wrap(math.atan2(dy, dx) - th))
-        PHt = P @ H.T  # (N x 2m)
-        S = H @ PHt  # Cholesky reads its lower triangle only: no symmetrisation needed
+        PHt = P[:, cols] @ Hs.T  # (N x 2m)
+        S = Hs @ PHt[cols]  # Cholesky reads its lower triangle only: no symmetrisation needed
         S += self._noise_blocks(m)
         # S = L L^T;  A = L^-1 (P H^T)^T  =>  K nu = A^T L^-1 nu,  K S K^T = A^T A.  The inverse of the small
         # triangular L times the (2m x N) right-hand side is one product (np.linalg.solve costs more per call).
