@@ -4,9 +4,12 @@
     python benchmarks/closed_loop.py --repeats 5 --steps 3000
 
 Each run is `lmsim demo --headless` (the command for step k+1 is computed from the
-filter's state at step k, so every step crosses the bus three times). The baseline,
-measured in the same run, is the identical loop of core objects in this process with
-no bus: the ratio is what distribution costs.
+filter's state at step k), with the launch file's nodes in three arrangements
+(trace_step.launch_variant): separate processes (every step crosses the bus three times),
+the filter and the planner composed with the sim alone (twice), and the launch file as
+shipped (sim, filter and planner in one process: no hop on the loop, every key still
+published). The baseline, measured in the same run, is the identical loop of core objects
+in this process with no bus: the ratio is what distribution costs.
 
 In the same run (issue 14's figures side by side): the bare three-process ring (peer links and
 through the router) as the transport's limit; per case, one traced run separate and one composed
@@ -28,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lmsim_zenoh.config import load_sim_config, resolve_path
+from lmsim_zenoh.config import load_sim_config
 from lmsim_zenoh.filters import make_filter, noise_covariances
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.planning.planner import Planner, PlannerParams
@@ -63,15 +66,6 @@ def in_process(scenario: str, mode: str, goal, tol, steps: int, seed: int) -> fl
     return steps / (time.perf_counter() - t0)
 
 
-def separate_launch(name: str, tmp: Path) -> str:
-    """The launch file with every node alone (its ``process`` lines dropped); the built-in file composes
-    the filter and the planner (``process = "nav"``)."""
-    text = resolve_path(name).read_text()
-    out = tmp / f"separate_{name}"
-    out.write_text("\n".join(ln for ln in text.splitlines() if not ln.startswith("process")) + "\n")
-    return str(out)
-
-
 def distributed(launch: str, goal, steps: int, seed: int, out: Path) -> dict:
     cmd = [sys.executable, "-m", "lmsim_zenoh", "demo", "--config", launch, "--headless", "--steps", str(steps),
            "--seed", str(seed), "--out", str(out)]
@@ -94,7 +88,7 @@ def main() -> int:
     sys.path.insert(0, str(Path(__file__).parent))
     from headless_seeds import seeds
     from ring import loops_per_s
-    from trace_step import pct, traced_run
+    from trace_step import launch_variant, pct, traced_run
 
     ring = {r: loops_per_s(r) for r in (False, True)}
     for r, lps in ring.items():
@@ -104,22 +98,22 @@ def main() -> int:
     checks: list[tuple[str, float, float, bool]] = []  # (label, value, limit, the value must not exceed it)
     for name in a.cases.split(","):
         launch, scenario, mode, goal, tol = CASES[name]
-        dist, comp, local = [], [], []
+        dist, comp, shipped, local = [], [], [], []
+        variants = {v: launch_variant(launch, v, tmp) for v in ("separate", "composed", "shipped")}
         for k in range(a.repeats):
-            s = distributed(separate_launch(launch, tmp), goal, a.steps, k, tmp / f"{name}{k}")
-            c = distributed(launch, goal, a.steps, k, tmp / f"{name}{k}c")
-            dist.append(s["steps_per_s"])
-            comp.append(c["steps_per_s"])
+            for v, out in (("separate", dist), ("composed", comp), ("shipped", shipped)):
+                out.append(distributed(variants[v], goal, a.steps, k, tmp / f"{name}{k}{v}")["steps_per_s"])
             local.append(in_process(scenario, mode, goal, tol, a.steps, k))
             print(f"{name} run {k}: separate processes {dist[-1]:.0f} steps/s, filter+planner composed "
-                  f"{comp[-1]:.0f}, one process {local[-1]:.0f} steps/s", flush=True)
-        md, mc, ml = statistics.median(dist), statistics.median(comp), statistics.median(local)
-        print(f"{name}: median {md:.0f} steps/s separate, {mc:.0f} composed, {ml:.0f} in one process: "
-              f"ratios {md / ml:.2f}, {mc / ml:.2f}")
+                  f"{comp[-1]:.0f}, all three composed (as shipped) {shipped[-1]:.0f}, core objects in one "
+                  f"process {local[-1]:.0f} steps/s", flush=True)
+        md, mc, msh, ml = (statistics.median(x) for x in (dist, comp, shipped, local))
+        print(f"{name}: median {md:.0f} steps/s separate, {mc:.0f} composed, {msh:.0f} as shipped, {ml:.0f} core "
+              f"in one process: ratios {md / ml:.2f}, {mc / ml:.2f}, {msh / ml:.2f}")
         checks.append((f"{name} separate >= 700 steps/s", md, 700.0, False))
         checks.append((f"{name} composed >= 1000 steps/s", mc, 1000.0, False))
-        for label, cfg in (("separate", separate_launch(launch, tmp)), ("composed", launch)):
-            res = traced_run(cfg, min(a.steps, 2000), 0, goal, tmp / f"{name}-trace-{label}")
+        for label in ("separate", "composed"):
+            res = traced_run(variants[label], min(a.steps, 2000), 0, goal, tmp / f"{name}-trace-{label}")
             hops = [(k, res[k]["hop"]) for k in ("sim/cmd", "sim/meas", "filter/state/ekf_slam") if res[k]["hop"]]
             print(f"{name} {label}, traced: step p50 {statistics.median(res['step']['step']):.0f} us; per hop p50 / "
                   "p99 (us, x the ring's peer hop): " + ", ".join(

@@ -1,7 +1,12 @@
 """Where one closed-loop step's time goes: a traced `lmsim demo --headless` (LMSIM_TRACE) broken down per hop.
 
-    python benchmarks/trace_step.py                        # track_demo, 2000 steps
-    python benchmarks/trace_step.py --config configs/track_compose.toml
+    python benchmarks/trace_step.py                        # track_demo, filter+planner composed, 2000 steps
+    python benchmarks/trace_step.py --variant separate     # every node in its own process
+    python benchmarks/trace_step.py --config goal_demo.toml --goal 8 -8 --variant shipped
+
+``--variant`` picks the processes: ``composed`` the filter and the planner in one process and the sim
+alone, ``separate`` every node alone, ``shipped`` the launch file as it is (the built-in closed-loop
+files run sim, filter and planner in one process: their hops are direct calls).
 
 Each hop (sim/cmd: planner -> sim, sim/meas: sim -> filter, filter/state/ekf_slam: filter -> planner) is
 split into encode+put (the sender's encoding, on-disk history and Zenoh put), transit (put returned ->
@@ -20,12 +25,38 @@ import sys
 import tempfile
 from pathlib import Path
 
+from lmsim_zenoh.config import resolve_path
 from lmsim_zenoh.trace import STAGES, loop_breakdown, read_traces
 
 
 def pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
+
+
+VARIANTS = ("composed", "separate", "shipped")
+
+
+def launch_variant(config: str, variant: str, tmp: Path) -> str:
+    """A copy of launch file ``config`` with the processes of ``variant`` (see the module docstring): the
+    ``process`` lines dropped, of every node (separate) or of the sim only (composed)."""
+    if variant == "shipped":
+        return config
+    out, block = [], []
+
+    def flush() -> None:
+        sim = any(ln.strip() == 'command = "sim"' for ln in block)
+        out.extend(ln for ln in block if not (ln.startswith("process") and (variant == "separate" or sim)))
+        block.clear()
+
+    for ln in resolve_path(config).read_text().splitlines():
+        if ln.strip() == "[[node]]":
+            flush()
+        block.append(ln)
+    flush()
+    path = tmp / f"{variant}_{Path(config).name}"
+    path.write_text("\n".join(out) + "\n")
+    return str(path)
 
 
 def traced_run(config: str, steps: int, seed: int, goal, out: Path) -> dict:
@@ -57,9 +88,11 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--goal", type=float, nargs=2, default=None)
+    ap.add_argument("--variant", choices=VARIANTS, default="composed")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="lmsim-trace-") as tmp:
-        report(traced_run(a.config, a.steps, a.seed, a.goal, Path(tmp)), a.config)
+        config = launch_variant(a.config, a.variant, Path(tmp))
+        report(traced_run(config, a.steps, a.seed, a.goal, Path(tmp)), f"{a.config} ({a.variant})")
     return 0
 
 

@@ -1,6 +1,7 @@
-"""Composed nodes (filter and planner in one process, ``process = "nav"``, as the built-in closed-loop launch
-files have them): every key is still on the bus, nothing is delivered twice, and the closed loop's TUM files
-are bit-identical to separate processes and to the same logics on LocalBus."""
+"""Composed nodes: the built-in closed-loop launch files run sim, filter and planner in one process
+(``process = "loop"``), and the filter and the planner alone can share one with the sim apart. Every key
+is still on the bus, nothing is delivered twice, and the closed loop's TUM files are bit-identical to
+separate processes and to the same logics on LocalBus."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import msgpack
 import pytest
 from test_faults import Demo, kill_at, separate_launch
 
+from lmsim_zenoh.config import resolve_path
 from lmsim_zenoh.node import LocalBus
 from lmsim_zenoh.nodes import definition
 from lmsim_zenoh.options import from_table
@@ -23,6 +25,7 @@ from lmsim_zenoh.trace import read_traces
 
 STEPS, SEED = 400, 2
 STATE = "filter/state/ekf_slam"
+MEAS, CMD = "sim/meas", "sim/cmd"
 
 
 def demo(tmp: Path, out: str, config: str, *extra: str, env: dict | None = None, steps: int = STEPS) -> Path:
@@ -48,32 +51,49 @@ def inproc(tmp: Path, scenario: str, planner: dict) -> Path:
     return out
 
 
+def filter_and_planner(tmp: Path, name: str) -> Path:
+    """A built-in closed-loop launch file with only the filter and the planner composed (the sim's ``process``
+    line dropped)."""
+    blocks = resolve_path(name).read_text().split("[[node]]")
+    out = tmp / f"nav_{name}"
+    out.write_text("[[node]]".join(
+        "\n".join(ln for ln in b.splitlines() if not ('command = "sim"' in b and ln.startswith("process")))
+        + "\n" for b in blocks))
+    return out
+
+
 def same_tum(a: Path, b: Path) -> None:
     for name in ("truth", "ekf_slam"):
         x, y = (a / f"{name}.tum").read_bytes(), (b / f"{name}.tum").read_bytes()
         assert len(x.splitlines()) == STEPS and x == y, (name, a, b)
 
 
-def test_track_composed_equals_separate_and_inproc_and_delivers_once(tmp_path):
+@pytest.mark.parametrize("arrangement", ["all-three", "filter-and-planner"])
+def test_track_composed_equals_separate_and_inproc_and_delivers_once(tmp_path, arrangement):
     traces = tmp_path / "trace"
-    composed = demo(tmp_path, "composed", "track_demo.toml", env={**os.environ, "LMSIM_TRACE": str(traces)})
+    launch = "track_demo.toml" if arrangement == "all-three" else str(filter_and_planner(tmp_path, "track_demo.toml"))
+    composed = demo(tmp_path, "composed", launch, env={**os.environ, "LMSIM_TRACE": str(traces)})
     separate = demo(tmp_path, "separate", str(separate_launch(tmp_path, "track_demo.toml")))
     same_tum(composed, separate)
     same_tum(composed, inproc(tmp_path, "scenarios/track.toml", {"plan_mode": "local"}))
-    nav = [evs for name, evs in read_traces(traces).items() if name.startswith("nav-")]
-    assert len(nav) == 1
-    calls = Counter((k, s) for _, e, k, s in nav[0] if e == "locked" and k == STATE)
-    assert len(calls) >= STEPS and set(calls.values()) == {1}  # every state handed to the planner once
-    assert not [1 for _, e, k, _ in nav[0] if e == "wake" and k == STATE]  # never back from the bus
+    loop = [evs for name, evs in read_traces(traces).items() if name.startswith("loop-")]
+    assert len(loop) == 1
+    local = [STATE] + ([MEAS, CMD] if arrangement == "all-three" else [])  # handed over by direct calls
+    for key in local:
+        calls = Counter((k, s) for _, e, k, s in loop[0] if e == "locked" and k == key)
+        assert len(calls) >= STEPS and set(calls.values()) == {1}, key  # every message handed over once
+        assert not [1 for _, e, k, _ in loop[0] if e == "wake" and k == key], key  # never back from the bus
     demo_trace = [evs for name, evs in read_traces(traces).items() if name.startswith("demo-")][0]
-    seen = {s for _, e, k, s in demo_trace if e == "decoded" and k == STATE}
-    assert set(range(1, STEPS + 1)) <= seen  # the recorder (another process) saw every state on the bus
+    for key in (STATE, "sim/truth/pose"):  # the recorder (another process) saw every step of its keys on the bus
+        seen = {s for _, e, k, s in demo_trace if e == "decoded" and k == key}
+        assert set(range(1, STEPS + 1)) <= seen, key
 
 
 def test_goal_composed_equals_separate(tmp_path):
     goal = ("--goal", "8", "-8")
-    same_tum(demo(tmp_path, "composed", "goal_demo.toml", *goal),
-             demo(tmp_path, "separate", str(separate_launch(tmp_path, "goal_demo.toml")), *goal))
+    separate = demo(tmp_path, "separate", str(separate_launch(tmp_path, "goal_demo.toml")), *goal)
+    same_tum(demo(tmp_path, "composed", "goal_demo.toml", *goal), separate)
+    same_tum(demo(tmp_path, "nav", str(filter_and_planner(tmp_path, "goal_demo.toml")), *goal), separate)
 
 
 def test_outside_subscriber_sees_every_key_of_the_composed_process(tmp_path):
@@ -84,7 +104,9 @@ def test_outside_subscriber_sees_every_key_of_the_composed_process(tmp_path):
     try:
         from conftest import wait_for
 
-        wait_for(lambda: "started sim" in d.text(), 60, "the demo to start")
+        # Subscribed as soon as the demo's router is up, before its nodes start (the composed loop runs 400
+        # steps in a fraction of a second); the first steps may still be missed, every later one must come.
+        wait_for(lambda: "router on" in d.text(), 60, "the demo's router")
 
         import json
 
@@ -111,14 +133,18 @@ def test_outside_subscriber_sees_every_key_of_the_composed_process(tmp_path):
     assert got["plan/path"] >= 1
 
 
-@pytest.mark.parametrize("composed", [False, True], ids=["filter-alone", "filter-and-planner"])
-def test_kill_9_of_the_filter_in_the_closed_loop_changes_nothing(tmp_path, composed):
+@pytest.mark.parametrize("arrangement", ["filter-alone", "filter-and-planner", "all-three"])
+def test_kill_9_of_the_filter_in_the_closed_loop_changes_nothing(tmp_path, arrangement):
     """The filter that the planner follows is killed mid-run and the supervisor restarts it: alone, it
-    replays the run from the history and the loop goes on; composed with the planner (the built-in
-    track_demo.toml), both die, the filter's replay reaches the new planner state by state and the planner
-    answers each step again as the first one did (the sim drops the commands it already executed)."""
-    launch = "track_demo.toml" if composed else str(separate_launch(tmp_path, "track_demo.toml"))
-    proc = "nav" if composed else "ekf_slam"
+    replays the run from the history and the loop goes on; composed with the planner, both die, the
+    filter's replay reaches the new planner state by state and the planner answers each step again as the
+    first one did (the sim drops the commands it already executed); composed with the planner and the sim
+    (the built-in track_demo.toml), all three die and the sim resumes from its journal, replaying every
+    step to the new filter by direct calls."""
+    launch = {"filter-alone": lambda: str(separate_launch(tmp_path, "track_demo.toml")),
+              "filter-and-planner": lambda: str(filter_and_planner(tmp_path, "track_demo.toml")),
+              "all-three": lambda: "track_demo.toml"}[arrangement]()
+    proc = "ekf_slam" if arrangement == "filter-alone" else "loop"
     clean = demo(tmp_path, "clean", launch, steps=1500)
     d = kill_at(tmp_path, "killed", proc, STATE, 600, f"started {proc}", "--config", launch,
                 "--steps", "1500", "--seed", str(SEED))
