@@ -56,3 +56,21 @@ def test_ekf_slam_estimate_is_the_confirmed_part_of_the_state_at_every_step(asso
             assert np.array_equal(e.landmark_cov[k], 0.5 * (block + block.T))
         assert np.array_equal(e.pose, mean[:3])
     assert association == "known" or pruned > 0
+
+
+def test_ekf_slam_keeps_a_bounded_number_of_stacked_noise_matrices():
+    """A step's stacked noise matrix is kept per reading count only for small counts: steps of every count up
+    to 120 readings (what forged measurements could send) leave at most NOISE_BLOCKS_KEPT of them, 0.4 MB."""
+    from lmsim_zenoh.filters import ekf_slam
+
+    run = simulate_tour(seed=1, steps=5)
+    f = EkfSlam(run.poses[0], run.V, run.W)
+    ids = np.arange(120)
+    r, b = np.full(120, 2.0), np.linspace(-1.5, 1.5, 120)
+    f.update(ids, r, b)
+    for m in range(1, 121):
+        f.predict(0.01, 0.0)
+        f.update(ids[:m], r[:m], b[:m])
+    assert len(f._wblocks) <= ekf_slam.NOISE_BLOCKS_KEPT
+    assert sum(a.nbytes for a in f._wblocks.values()) <= 0.4e6
+    assert np.isfinite(f.cov).all()

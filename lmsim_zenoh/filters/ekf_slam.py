@@ -60,6 +60,8 @@ from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
 from lmsim_zenoh.geometry import wrap
 from lmsim_zenoh.options import opt
 
+NOISE_BLOCKS_KEPT = 32  # readings per step up to which the stacked noise matrix is kept (0.4 MB in all)
+
 
 class EkfSlam(SlamAssociation, Filter):
     """EKF-SLAM with known ids or gated nearest-neighbour association (see the module docstring)."""
@@ -268,11 +270,14 @@ class EkfSlam(SlamAssociation, Filter):
             P[r0 : r0 + step] -= At[r0 : r0 + step] @ A
 
     def _noise_blocks(self, m: int) -> np.ndarray:
-        """blockdiag(W, ..., W) of m readings (kept per m: a step sees few distinct counts)."""
+        """blockdiag(W, ..., W) of m readings, kept for the small counts a step usually has (a bounded
+        cache: a step of hundreds of readings, genuine or forged, is rare and costs far more than this)."""
         blk = self._wblocks.get(m)
         if blk is None:
-            blk = self._wblocks[m] = np.kron(np.eye(m), self.W)
-            blk.flags.writeable = False
+            blk = np.kron(np.eye(m), self.W)
+            if m <= NOISE_BLOCKS_KEPT:
+                blk.flags.writeable = False
+                self._wblocks[m] = blk
         return blk
 
     # ------------------------------------------------------------------ insertion
