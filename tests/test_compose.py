@@ -145,9 +145,10 @@ def test_kill_9_of_the_filter_in_the_closed_loop_changes_nothing(tmp_path, arran
               "filter-and-planner": lambda: str(filter_and_planner(tmp_path, "track_demo.toml")),
               "all-three": lambda: "track_demo.toml"}[arrangement]()
     proc = "ekf_slam" if arrangement == "filter-alone" else "loop"
-    clean = demo(tmp_path, "clean", launch, steps=1500)
+    steps = 4000 if arrangement == "all-three" else 1500  # the one-process loop is fast: room after step 600
+    clean = demo(tmp_path, "clean", launch, steps=steps)
     d = kill_at(tmp_path, "killed", proc, STATE, 600, f"started {proc}", "--config", launch,
-                "--steps", "1500", "--seed", str(SEED))
+                "--steps", str(steps), "--seed", str(SEED))
     assert re.search(rf"{proc} failed \(exit -9\); restart 1/", d.text())
     for name in ("truth", "ekf_slam"):
         assert (clean / f"{name}.tum").read_bytes() == (d.out / f"{name}.tum").read_bytes(), name
