@@ -16,7 +16,6 @@ import msgpack
 import pytest
 from test_faults import Demo, kill_at, separate_launch
 
-from lmsim_zenoh.config import resolve_path
 from lmsim_zenoh.node import LocalBus
 from lmsim_zenoh.nodes import definition
 from lmsim_zenoh.options import from_table
@@ -52,14 +51,8 @@ def inproc(tmp: Path, scenario: str, planner: dict) -> Path:
 
 
 def filter_and_planner(tmp: Path, name: str) -> Path:
-    """A built-in closed-loop launch file with only the filter and the planner composed (the sim's ``process``
-    line dropped)."""
-    blocks = resolve_path(name).read_text().split("[[node]]")
-    out = tmp / f"nav_{name}"
-    out.write_text("[[node]]".join(
-        "\n".join(ln for ln in b.splitlines() if not ('command = "sim"' in b and ln.startswith("process")))
-        + "\n" for b in blocks))
-    return out
+    """A built-in closed-loop launch file with only the filter and the planner composed."""
+    return separate_launch(tmp, name, commands=("sim",))
 
 
 def same_tum(a: Path, b: Path) -> None:

@@ -120,11 +120,14 @@ def process_of(node: str, launch: str = "ekf_demo.toml") -> str:
     return next(nd.get("process") or nd["name"] for nd in nodes if nd["name"] == node)
 
 
-def separate_launch(tmp: Path, name: str = "ekf_demo.toml") -> Path:
-    """A built-in launch file with every node in its own process (its ``process`` lines dropped)."""
-    out = tmp / f"separate_{name}"
-    out.write_text("\n".join(ln for ln in resolve_path(name).read_text().splitlines()
-                             if not ln.startswith("process")) + "\n")
+def separate_launch(tmp: Path, name: str = "ekf_demo.toml", commands: tuple[str, ...] | None = None) -> Path:
+    """A built-in launch file with every node in its own process (its ``process`` lines dropped), or only the
+    nodes running one of ``commands`` (``("sim",)``: the closed loop's filter and planner stay composed)."""
+    blocks = resolve_path(name).read_text().split("[[node]]")
+    keep = [b if commands is not None and not any(f'command = "{c}"' in b for c in commands) else
+            "\n".join(ln for ln in b.splitlines() if not ln.startswith("process")) + "\n" for b in blocks]
+    out = tmp / f"separate_{'_'.join(commands or ())}{name}"
+    out.write_text("[[node]]".join(keep))
     return out
 
 
