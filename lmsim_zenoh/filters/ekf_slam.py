@@ -363,7 +363,6 @@ class EkfSlam(SlamAssociation, Filter):
         slots, blocks, xy = self._order
         lcov = self._pbuf.take(blocks)  # (n, 4): the diagonal 2x2 blocks of P, row-major
         lcov[:, 1] = lcov[:, 2] = 0.5 * (lcov[:, 1] + lcov[:, 2])
-        P = self._pbuf[: N * N].reshape(N, N)
-        Pxx = P[:3, :3]
+        Pxx = self.cov[:3, :3]
         return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots], self._x.take(xy),
                         lcov.reshape(-1, 2, 2), "filter" if self.association == "nearest" else "truth")
