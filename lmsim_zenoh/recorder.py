@@ -236,11 +236,14 @@ class Recorder:
         self.goals_reached = 0
         self.reached_at: list[tuple[int, tuple[float, float] | None]] = []  # (step, goal) per goal reached
         self._handlers = self._handler_table()
+        self._written = False  # write() closed the TUM streams
 
     def on_message(self, key: str, msg: Any) -> None:
         now = time.monotonic()
         handler = self._handlers.get(P.key_spec(key).key)
         with self._lock:
+            if self._written:  # the files are finished: what still arrives (the nodes are stopping) is not kept
+                return
             if handler is not None:
                 handler(msg, now)
             self.last_time = now
@@ -478,6 +481,7 @@ class Recorder:
         dt = self.init.dt if self.init else 0.05
         with self._lock:
             streamed = self.out_dir is not None and self.out_dir.resolve() == d.resolve()
+            self._written = streamed  # a stream closed here must not be written to again
             if streamed:
                 for stream in [self.truth_tum, *(tr.tum for tr in self.filters.values())]:
                     if stream is not None:

@@ -123,3 +123,22 @@ def test_tum_files_are_exact_when_sim_truth_init_comes_after_the_first_steps(tmp
         early = (tmp_path / "1" / name).read_bytes()
         assert len(early.splitlines()) == 50, name
         assert (tmp_path / "30" / name).read_bytes() == early and (tmp_path / "51" / name).read_bytes() == early
+
+
+def test_states_arriving_after_the_files_are_written_are_ignored(tmp_path: Path) -> None:
+    """The demo writes the run's files while its nodes stop (a run stopped before its last step): a pose or
+    state still in flight must neither write to a closed TUM stream (it raised in the Zenoh callback) nor
+    change what was written."""
+    rec = Recorder(tmp_path, steps=50)
+    rec.on_message(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, bound=10.0))
+    state = lambda k: P.FilterState(k, 0.05 * k, "ekf", np.zeros(3), np.eye(3) * 0.01,  # noqa: E731
+                                    np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2, 2)))
+    for k in range(1, 21):
+        rec.on_message(P.TRUTH_POSE, P.TruthPose(k, 0.05 * k, np.array([0.1 * k, 0.0, 0.0])))
+        rec.on_message("filter/state/ekf", state(k))
+    summary = rec.write(tmp_path, 20, 0)
+    files = {n: (tmp_path / n).read_bytes() for n in ("truth.tum", "ekf.tum")}
+    rec.on_message(P.TRUTH_POSE, P.TruthPose(21, 1.05, np.array([2.1, 0.0, 0.0])))  # the next step, late
+    rec.on_message("filter/state/ekf", state(21))
+    assert {n: (tmp_path / n).read_bytes() for n in files} == files
+    assert rec.summary(20, 0)["filters"]["ekf"] == summary["filters"]["ekf"]
