@@ -4,24 +4,28 @@
     python benchmarks/closed_loop.py --repeats 5 --steps 3000
 
 Each run is `lmsim demo --headless` (the command for step k+1 is computed from the
-filter's state at step k), with the launch file's nodes in three arrangements
+filter's state at step k), with the launch file's nodes in five arrangements
 (trace_step.launch_variant): separate processes (every step crosses the bus three times),
-the filter and the planner composed with the sim alone (twice), and the launch file as
+the filter and the planner composed with the sim alone (twice), the launch file as
 shipped (sim, filter and planner in one process: no hop on the loop, every key still
-published). The baseline, measured in the same run, is the identical loop of core objects
-in this process with no bus: the ratio is what distribution costs.
+published), and the first two again with the loop's processes on one CPU (``cpus``: a
+hop then wakes no other CPU; the recorder keeps the rest). The baseline, measured in the
+same run, is the identical loop of core objects in this process with no bus: the ratio is
+what distribution costs.
 
-In the same run (issue 14's figures side by side): the bare three-process ring (peer links and
-through the router) as the transport's limit; per case, one traced run separate and one composed
-(LMSIM_TRACE, see trace_step.py) for the pipeline's per-hop latency p50/p99 against the ring's
-per-hop time; and the open loop, `lmsim demo --headless --steps 1000` over ``--open-seeds``.
-Ends with issue 14's acceptance checks.
+In the same run (issue 14's figures side by side): the bare three-process ring (peer links
+and through the router, free and on one CPU) as the transport's limit; per case, traced
+runs (LMSIM_TRACE, see trace_step.py) separate, composed and separate on one CPU for the
+pipeline's per-hop latency p50/p99 against the ring's per-hop time (the free ring's, and
+for the pinned run also the pinned ring's); and the open loop, `lmsim demo --headless
+--steps 1000` over ``--open-seeds``. Ends with issue 14's acceptance checks.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -90,45 +94,54 @@ def main() -> int:
     from ring import loops_per_s
     from trace_step import launch_variant, pct, traced_run
 
-    ring = {r: loops_per_s(r) for r in (False, True)}
-    for r, lps in ring.items():
-        print(f"bare 3-process ring, {'through the router' if r else 'peer links'}: {lps:.0f} loops/s, "
-              f"{1e6 / lps / 3:.0f} us per hop", flush=True)
-    hop_ring = 1e6 / ring[False] / 3
+    cpu = max(os.sched_getaffinity(0))  # the loop's CPU in the pinned arrangements (the launch file's cpus)
+    ring = {(r, c): loops_per_s(r, cpu=c) for c in (None, cpu) for r in (False, True)}
+    for (r, c), lps in ring.items():
+        print(f"bare 3-process ring, {'through the router' if r else 'peer links'}"
+              f"{'' if c is None else f', members on CPU {c}'}: {lps:.0f} loops/s, {1e6 / lps / 3:.0f} us per hop",
+              flush=True)
+    hop_ring, hop_ring_pinned = 1e6 / ring[False, None] / 3, 1e6 / ring[False, cpu] / 3
     checks: list[tuple[str, float, float, bool]] = []  # (label, value, limit, the value must not exceed it)
+    arrangements = {"separate": ("separate", None), "composed": ("composed", None), "shipped": ("shipped", None),
+                    "separate, one CPU": ("separate", cpu), "composed, one CPU": ("composed", cpu)}
     for name in a.cases.split(","):
         launch, scenario, mode, goal, tol = CASES[name]
-        dist, comp, shipped, local = [], [], [], []
-        variants = {v: launch_variant(launch, v, tmp) for v in ("separate", "composed", "shipped")}
+        rates: dict[str, list[float]] = {k: [] for k in arrangements}
+        files = {k: launch_variant(launch, v, tmp, c) for k, (v, c) in arrangements.items()}
+        local = []
         for k in range(a.repeats):
-            for v, out in (("separate", dist), ("composed", comp), ("shipped", shipped)):
-                out.append(distributed(variants[v], goal, a.steps, k, tmp / f"{name}{k}{v}")["steps_per_s"])
+            for arr in arrangements:
+                rates[arr].append(distributed(files[arr], goal, a.steps, k, tmp / f"{name}{k}{arr}")["steps_per_s"])
             local.append(in_process(scenario, mode, goal, tol, a.steps, k))
-            print(f"{name} run {k}: separate processes {dist[-1]:.0f} steps/s, filter+planner composed "
-                  f"{comp[-1]:.0f}, all three composed (as shipped) {shipped[-1]:.0f}, core objects in one "
-                  f"process {local[-1]:.0f} steps/s", flush=True)
-        md, mc, msh, ml = (statistics.median(x) for x in (dist, comp, shipped, local))
-        print(f"{name}: median {md:.0f} steps/s separate, {mc:.0f} composed, {msh:.0f} as shipped, {ml:.0f} core "
-              f"in one process: ratios {md / ml:.2f}, {mc / ml:.2f}, {msh / ml:.2f}")
-        checks.append((f"{name} separate >= 700 steps/s", md, 700.0, False))
-        checks.append((f"{name} composed >= 1000 steps/s", mc, 1000.0, False))
-        for label in ("separate", "composed"):
-            res = traced_run(variants[label], min(a.steps, 2000), 0, goal, tmp / f"{name}-trace-{label}")
+            print(f"{name} run {k}: " + ", ".join(f"{arr} {r[-1]:.0f}" for arr, r in rates.items())
+                  + f", core objects in one process {local[-1]:.0f} steps/s", flush=True)
+        med = {arr: statistics.median(r) for arr, r in rates.items()}
+        ml = statistics.median(local)
+        print(f"{name}: median steps/s " + ", ".join(f"{arr} {m:.0f} ({m / ml:.2f})" for arr, m in med.items())
+              + f", core in one process {ml:.0f} (in brackets: the ratio to it)")
+        for where in ("", ", one CPU"):
+            checks.append((f"{name} separate{where} >= 700 steps/s", med["separate" + where], 700.0, False))
+            checks.append((f"{name} composed{where} >= 1000 steps/s", med["composed" + where], 1000.0, False))
+        for arr in ("separate", "composed", "separate, one CPU"):
+            res = traced_run(files[arr], min(a.steps, 2000), 0, goal, tmp / f"{name}-trace-{arr}")
             hops = [(k, res[k]["hop"]) for k in ("sim/cmd", "sim/meas", "filter/state/ekf_slam") if res[k]["hop"]]
-            print(f"{name} {label}, traced: step p50 {statistics.median(res['step']['step']):.0f} us; per hop p50 / "
-                  "p99 (us, x the ring's peer hop): " + ", ".join(
-                      f"{k} {statistics.median(h):.0f} / {pct(h, 0.99):.0f} ({statistics.median(h) / hop_ring:.2f}x)"
+            ref = hop_ring_pinned if "CPU" in arr else hop_ring
+            print(f"{name} {arr}, traced: step p50 {statistics.median(res['step']['step']):.0f} us; per hop p50 / "
+                  f"p99 (us, x the ring's peer hop{', members on one CPU' if 'CPU' in arr else ''}): " + ", ".join(
+                      f"{k} {statistics.median(h):.0f} / {pct(h, 0.99):.0f} ({statistics.median(h) / ref:.2f}x)"
                       for k, h in hops), flush=True)
-            if label == "separate":
+            if arr.startswith("separate"):
                 worst = max(statistics.median(h) for _, h in hops)
-                checks.append((f"{name} separate: slowest hop p50 <= 1.5 x the ring's ({hop_ring:.0f} us)",
+                checks.append((f"{name} {arr}: slowest hop p50 <= 1.5 x the ring's ({hop_ring:.0f} us)",
                                worst, 1.5 * hop_ring, True))
-    rates = []
-    for sd in seeds(a.open_seeds):
-        rates.append(distributed("ekf_demo.toml", None, 1000, sd, tmp / f"open{sd}")["steps_per_s"])
-    mo = statistics.median(rates)
+                if "CPU" in arr:
+                    checks.append((f"{name} {arr}: slowest hop p50 <= 1.5 x the ring's on one CPU "
+                                   f"({hop_ring_pinned:.0f} us)", worst, 1.5 * hop_ring_pinned, True))
+    open_rates = [distributed("ekf_demo.toml", None, 1000, sd, tmp / f"open{sd}")["steps_per_s"]
+                  for sd in seeds(a.open_seeds)]
+    mo = statistics.median(open_rates)
     print(f"open loop (ekf_demo, 1000 steps, seeds {a.open_seeds}): median {mo:.0f} steps/s "
-          f"(min {min(rates):.0f}, max {max(rates):.0f})")
+          f"(min {min(open_rates):.0f}, max {max(open_rates):.0f})")
     checks.append(("open loop median >= 2500 steps/s", mo, 2500.0, False))
     print("\nacceptance (issue 14)")
     for label, v, lim, at_most in checks:

@@ -4,6 +4,7 @@
     python benchmarks/trace_step.py --variant separate     # every node in its own process
     python benchmarks/trace_step.py --config goal_demo.toml --goal 8 -8 --variant shipped
 
+``--cpu N`` runs the loop's processes (sim, filter, planner) on CPU N only (the launch file's ``cpus``).
 ``--variant`` picks the processes: ``composed`` the filter and the planner in one process and the sim
 alone, ``separate`` every node alone, ``shipped`` the launch file as it is (the built-in closed-loop
 files run sim, filter and planner in one process: their hops are direct calls).
@@ -37,16 +38,23 @@ def pct(xs: list[float], q: float) -> float:
 VARIANTS = ("composed", "separate", "shipped")
 
 
-def launch_variant(config: str, variant: str, tmp: Path) -> str:
+LOOP_COMMANDS = ('command = "sim"', 'command = "filter"', 'command = "planner"')
+
+
+def launch_variant(config: str, variant: str, tmp: Path, cpu: int | None = None) -> str:
     """A copy of launch file ``config`` with the processes of ``variant`` (see the module docstring): the
-    ``process`` lines dropped, of every node (separate) or of the sim only (composed)."""
-    if variant == "shipped":
+    ``process`` lines dropped, of every node (separate) or of the sim only (composed); with ``cpu``, the
+    loop's nodes (sim, filter, planner) get ``cpus = [cpu]``."""
+    if variant == "shipped" and cpu is None:
         return config
     out, block = [], []
 
     def flush() -> None:
         sim = any(ln.strip() == 'command = "sim"' for ln in block)
-        out.extend(ln for ln in block if not (ln.startswith("process") and (variant == "separate" or sim)))
+        out.extend(ln for ln in block if not (ln.startswith("process") and variant != "shipped"
+                                              and (variant == "separate" or sim)))
+        if cpu is not None and any(ln.strip() in LOOP_COMMANDS for ln in block):
+            out.append(f"cpus = [{cpu}]")
         block.clear()
 
     for ln in resolve_path(config).read_text().splitlines():
@@ -54,7 +62,7 @@ def launch_variant(config: str, variant: str, tmp: Path) -> str:
             flush()
         block.append(ln)
     flush()
-    path = tmp / f"{variant}_{Path(config).name}"
+    path = tmp / f"{variant}{'' if cpu is None else f'_cpu{cpu}'}_{Path(config).name}"
     path.write_text("\n".join(out) + "\n")
     return str(path)
 
@@ -89,10 +97,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--goal", type=float, nargs=2, default=None)
     ap.add_argument("--variant", choices=VARIANTS, default="composed")
+    ap.add_argument("--cpu", type=int, default=None, help="run the loop's processes on this CPU only (cpus)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="lmsim-trace-") as tmp:
-        config = launch_variant(a.config, a.variant, Path(tmp))
-        report(traced_run(config, a.steps, a.seed, a.goal, Path(tmp)), f"{a.config} ({a.variant})")
+        config = launch_variant(a.config, a.variant, Path(tmp), a.cpu)
+        where = "" if a.cpu is None else f", loop on CPU {a.cpu}"
+        report(traced_run(config, a.steps, a.seed, a.goal, Path(tmp)), f"{a.config} ({a.variant}{where})")
     return 0
 
 

@@ -16,6 +16,7 @@ A launch file (TOML) lists nodes::
     wait_for = ["sim"]           # start after these nodes are alive
     when = "always"              # always | live | headless
     process = "nav"              # run in one OS process with the other nodes of process "nav" (composed)
+    cpus = [1]                   # run only on these CPUs (Linux; e.g. a closed loop's processes on one)
 
     [[node]]                     # any program, e.g. your own filter in another language
     name = "myfilter"
@@ -28,7 +29,8 @@ own OS process (``python -m lmsim_zenoh <command> ...``, or its ``exec`` argv wi
 LMSIM_NAMESPACE and LMSIM_NODE_NAME in its environment) in its own process group; its output
 lines are prefixed with its name. Nodes with the same ``process`` run composed in one process
 (``lmsim compose``): they exchange messages by direct calls and share one Zenoh session; the process is
-restarted as a whole, with all its nodes.
+restarted as a whole, with all its nodes. ``cpus`` pins the node's process (with every thread it
+starts) to those CPUs; the nodes of one ``process`` that give ``cpus`` must give the same.
 """
 
 from __future__ import annotations
@@ -47,11 +49,12 @@ from pathlib import Path
 from typing import IO, Any
 
 from lmsim_zenoh.config import ConfigError, resolve_path
+from lmsim_zenoh.guard import argv_cpus
 
 RESTART_POLICIES = ("never", "on-failure")
 STOP_TIMEOUT_S = 3.0  # SIGTERM, then SIGKILL after this; the whole stop stays within 5 s
 NODE_KEYS = {"name", "command", "args", "options", "restart", "max_restarts", "required", "wait_for", "when",
-             "exec", "filters", "process"}
+             "exec", "filters", "process", "cpus"}
 # command, launch-file args, launch-file options table -> the command's typed options (raises ValueError)
 OptionsResolver = Callable[[str, list[str], dict[str, Any]], Any]
 
@@ -71,6 +74,7 @@ class NodeSpec:
     filters: tuple[str, ...] = ()  # filter/state names an exec node publishes
     process: str = ""  # composed: the OS process this node shares with the others of the same name
     members: tuple[NodeSpec, ...] = ()  # a composed process's nodes (its own spec then runs `lmsim compose`)
+    cpus: tuple[int, ...] = ()  # the CPUs its process may run on (empty: any)
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,9 @@ def load_launch(path: str | Path, resolve: OptionsResolver) -> LaunchSpec:
     for n in nodes:
         if n.process and n.process in names:
             raise ConfigError(f"{p}: node {n.name!r}: process {n.process!r} is also a node's name")
+    for proc in {n.process for n in nodes if n.process}:
+        if len({n.cpus for n in nodes if n.process == proc and n.cpus}) > 1:
+            raise ConfigError(f"{p}: the nodes of process {proc!r} give different cpus (one process, one set)")
     scenario = data.get("scenario")
     if scenario is not None:
         scenario = str(resolve_path(scenario, p.parent))
@@ -133,7 +140,7 @@ def _node_spec(p: Path, i: int, nd: dict[str, Any], resolve: OptionsResolver) ->
                     restart=str(nd.get("restart", "never")), max_restarts=int(nd.get("max_restarts", 3)),
                     required=bool(nd.get("required", True)),
                     wait_for=tuple(str(w) for w in nd.get("wait_for", ())), when=str(nd.get("when", "always")),
-                    process=str(nd.get("process", "")))
+                    process=str(nd.get("process", "")), cpus=_cpus(p, name, nd["cpus"]) if "cpus" in nd else ())
     if "process" in nd and (spec.exec or not _valid_name(spec.process)):
         raise ConfigError(f"{p}: node {spec.name!r}: process must be a name (letters, digits, '_', '-', '.') and "
                           "only lmsim commands can share one")
@@ -144,6 +151,22 @@ def _node_spec(p: Path, i: int, nd: dict[str, Any], resolve: OptionsResolver) ->
     return spec
 
 
+def _cpus(p: Path, name: str, value: Any) -> tuple[int, ...]:
+    """A node's ``cpus`` (a CPU number or a list of them), checked against the CPUs this process may use."""
+    items = value if isinstance(value, list) else [value]
+    if not items or any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in items):
+        raise ConfigError(f"{p}: node {name!r}: cpus must be a CPU number or a non-empty list of them, "
+                          f"got {value!r}")
+    if not hasattr(os, "sched_setaffinity"):
+        raise ConfigError(f"{p}: node {name!r}: cpus needs CPU affinity (Linux); drop it on this system")
+    allowed = os.sched_getaffinity(0)
+    missing = sorted(set(items) - allowed)
+    if missing:
+        raise ConfigError(f"{p}: node {name!r}: no CPU {', '.join(map(str, missing))} here "
+                          f"(the CPUs this demo may use: {', '.join(map(str, sorted(allowed)))})")
+    return tuple(sorted(set(items)))
+
+
 def _valid_name(name: str) -> bool:
     return bool(name) and all(c.isalnum() and c.isascii() or c in "_-." for c in name)
 
@@ -151,7 +174,8 @@ def _valid_name(name: str) -> bool:
 def compose(specs: list[NodeSpec]) -> list[NodeSpec]:
     """The processes to start: a node alone, or one spec per ``process`` whose ``members`` are its nodes
     (in launch order, at the place of its first node). It restarts when any of its nodes would (as often
-    as the most patient of those), is required when any is, and waits for what its nodes wait for outside it."""
+    as the most patient of those), is required when any is, waits for what its nodes wait for outside it, and
+    runs on its nodes' cpus."""
     out: list[NodeSpec] = []
     groups: dict[str, list[NodeSpec]] = {}
     for s in specs:
@@ -172,7 +196,7 @@ def compose(specs: list[NodeSpec]) -> list[NodeSpec]:
                           restart="on-failure" if any(m.restart == "on-failure" for m in ms) else "never",
                           max_restarts=max((m.max_restarts for m in ms if m.restart == "on-failure"), default=0),
                           required=any(m.required for m in ms),
-                          wait_for=waits, when=ms[0].when)
+                          wait_for=waits, when=ms[0].when, cpus=next((m.cpus for m in ms if m.cpus), ()))
     return out
 
 
@@ -232,7 +256,9 @@ class Supervisor:
         env.setdefault("PYTHONUNBUFFERED", "1")
         env["LMSIM_NODE_NAME"] = p.spec.name
         # The guard arms the parent-death signal, then execs the node: it dies with us, even on kill -9.
-        argv = [sys.executable, "-m", "lmsim_zenoh.guard", str(os.getpid()), *p.argv]
+        # It also pins the process to the launch file's cpus before the node has a thread.
+        cpus = ["--cpus", argv_cpus(p.spec.cpus)] if p.spec.cpus else []
+        argv = [sys.executable, "-m", "lmsim_zenoh.guard", str(os.getpid()), *cpus, *p.argv]
         p.popen = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                    env=env, start_new_session=True, text=True, bufsize=1, errors="replace")
         t = threading.Thread(target=self._pump, args=(p.spec.name, p.popen.stdout), daemon=True)

@@ -214,3 +214,55 @@ def test_a_composed_process_restarts_as_its_restarting_nodes_say():
     assert filters is specs[1]
     never, = compose([NodeSpec("a", "sim", process="p"), NodeSpec("b", "trajectory", process="p")])
     assert never.restart == "never" and never.max_restarts == 0
+
+
+def test_launch_file_cpus_are_checked(tmp_path):
+    f = tmp_path / "l.toml"
+    allowed = sorted(os.sched_getaffinity(0))
+    for bad, needle in [('"1"', "cpus must be"), ("[]", "cpus must be"), ("[-1]", "cpus must be"),
+                        ("[true]", "cpus must be"), ("[100000]", "no CPU 100000 here")]:
+        f.write_text(f'[[node]]\nname = "a"\ncommand = "sim"\ncpus = {bad}\n')
+        with pytest.raises(ConfigError, match=re.escape(needle)):
+            load_launch(f, launch_options)
+    f.write_text(f'[[node]]\nname = "a"\ncommand = "sim"\ncpus = {allowed[-1]}\n'
+                 f'[[node]]\nname = "b"\ncommand = "trajectory"\ncpus = [{allowed[-1]}, {allowed[0]}, {allowed[0]}]\n')
+    a, b = load_launch(f, launch_options).nodes
+    assert a.cpus == (allowed[-1],) and b.cpus == tuple(sorted({allowed[0], allowed[-1]}))
+    if len(allowed) > 1:
+        f.write_text(f'[[node]]\nname = "a"\ncommand = "sim"\nprocess = "p"\ncpus = [{allowed[0]}]\n'
+                     f'[[node]]\nname = "b"\ncommand = "trajectory"\nprocess = "p"\ncpus = [{allowed[1]}]\n')
+        with pytest.raises(ConfigError, match="give different cpus"):
+            load_launch(f, launch_options)
+
+
+def test_a_composed_process_runs_on_its_nodes_cpus():
+    from lmsim_zenoh.supervisor import compose
+
+    loop, = compose([NodeSpec("sim", "sim", process="loop"), NodeSpec("f", "filter", process="loop", cpus=(1,))])
+    assert loop.cpus == (1,)
+
+
+def test_a_node_and_every_thread_it_starts_run_on_its_cpus():
+    """The guard pins the process before the program runs: its threads inherit the launch file's cpus."""
+    out = io.StringIO()
+    cpu = max(os.sched_getaffinity(0))
+    code = ("import os, threading\n"
+            "def show(who): print(who, sorted(os.sched_getaffinity(0)), flush=True)\n"
+            "t = threading.Thread(target=show, args=('thread',)); t.start(); t.join(); show('main')\n"
+            "import time; time.sleep(30)")
+    sup = Supervisor([NodeSpec("pinned", "x", cpus=(cpu,)), NodeSpec("free", "x")], lambda s: _py(code), out=out)
+    sup.poll()
+    wait_for(lambda: out.getvalue().count("main") == 2, 20, "both children to report")
+    text = out.getvalue()
+    assert f"[pinned] thread [{cpu}]" in text and f"[pinned] main [{cpu}]" in text
+    assert f"[free] main {sorted(os.sched_getaffinity(0))}" in text
+    sup.stop()
+
+
+def test_a_launch_file_with_bad_cpus_is_one_line_and_exit_2(tmp_path):
+    f = tmp_path / "l.toml"
+    f.write_text('[[node]]\nname = "sim"\ncommand = "sim"\ncpus = [100000]\n')
+    r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "demo", "--config", str(f), "--headless"],
+                       capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "no CPU 100000 here" in lines[0], r.stderr
