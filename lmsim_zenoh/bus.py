@@ -374,11 +374,13 @@ class Bus:
             except Exception:
                 pass
         self._tokens.clear()
+        if self.trace is not None:  # before the close, which can hang past the process's stop deadline
+            self.trace.dump()
         try:
             self._session.close()
         finally:
             self._session = None
-            if self.trace is not None:
+            if self.trace is not None:  # what callbacks still marked while the session closed
                 self.trace.dump()
 
     @property

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
+from conftest import wait_for
 from test_faults import Demo, kill_at, separate_launch
 
 from lmsim_zenoh.node import LocalBus
@@ -188,3 +189,31 @@ def test_a_fast_tour_composed_with_the_sim_keeps_within_its_lead_of_the_filters(
     paced = ahead[next(i for i, a in enumerate(ahead) if a <= lead and i > 0 and ahead[i - 1] > lead) if
                   max(ahead) > lead + 100 else 0:]
     assert len(paced) > steps // 2 and max(paced) <= lead + 100, (max(ahead), len(paced))
+
+
+def test_a_trace_is_written_even_when_the_session_close_hangs(tmp_path):
+    """The trace files are written before the session closes: a close that hangs past the process's stop
+    deadline (see docs/security.md) would otherwise lose the process's trace."""
+    import threading
+
+    from lmsim_zenoh.bus import Bus, BusConfig
+    from lmsim_zenoh.trace import Tracer
+
+    release = threading.Event()
+
+    class HangingSession:
+        def close(self) -> None:
+            release.wait(30)
+
+    bus = Bus(BusConfig(), "n")
+    bus.trace = Tracer(tmp_path, "n")
+    bus.trace.mark("put", "sim/cmd", 7)
+    bus._session = HangingSession()
+    t = threading.Thread(target=bus.close, daemon=True)
+    t.start()
+    try:
+        wait_for(lambda: read_traces(tmp_path), 10, "the trace file while close() still hangs")
+        assert [e[1:] for e in next(iter(read_traces(tmp_path).values()))] == [("put", "sim/cmd", 7)]
+    finally:
+        release.set()
+        t.join(10)
