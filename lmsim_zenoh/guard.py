@@ -21,9 +21,12 @@ PR_SET_PDEATHSIG = 1
 def main(argv: list[str]) -> int:
     cpus = None
     if len(argv) > 2 and argv[1] == "--cpus":
-        cpus = {int(c) for c in argv[2].split(",")}
-        argv = [argv[0], *argv[3:]]
-    if len(argv) < 2:
+        try:
+            cpus = {int(c) for c in argv[2].split(",")}
+        except ValueError:
+            cpus = set()
+        argv = [argv[0], *argv[3:]] if cpus else []
+    if len(argv) < 2 or not argv[0].isdigit():
         print("usage: python -m lmsim_zenoh.guard PARENT_PID [--cpus LIST] PROGRAM [ARGS...]", file=sys.stderr)
         return 2
     parent, program = int(argv[0]), argv[1:]
