@@ -56,6 +56,19 @@ def filter_and_planner(tmp: Path, name: str) -> Path:
     return separate_launch(tmp, name, commands=("sim",))
 
 
+def on_one_cpu(launch: Path) -> Path:
+    """Launch file ``launch`` with the loop's nodes (sim, filter, planner) on one CPU (``cpus``)."""
+    cpu = max(os.sched_getaffinity(0))
+    lines = []
+    for ln in launch.read_text().splitlines():
+        lines.append(ln)
+        if ln.strip() in ('command = "sim"', 'command = "filter"', 'command = "planner"'):
+            lines.append(f"cpus = [{cpu}]")
+    out = launch.with_name("one_cpu_" + launch.name)
+    out.write_text("\n".join(lines) + "\n")
+    return out
+
+
 def same_tum(a: Path, b: Path) -> None:
     for name in ("truth", "ekf_slam"):
         x, y = (a / f"{name}.tum").read_bytes(), (b / f"{name}.tum").read_bytes()
@@ -88,6 +101,9 @@ def test_goal_composed_equals_separate(tmp_path):
     separate = demo(tmp_path, "separate", str(separate_launch(tmp_path, "goal_demo.toml")), *goal)
     same_tum(demo(tmp_path, "composed", "goal_demo.toml", *goal), separate)
     same_tum(demo(tmp_path, "nav", str(filter_and_planner(tmp_path, "goal_demo.toml")), *goal), separate)
+    pinned = on_one_cpu(separate_launch(tmp_path, "goal_demo.toml"))
+    assert pinned.read_text().count("cpus = [") == 3
+    same_tum(demo(tmp_path, "pinned", str(pinned), *goal), separate)  # where a process runs changes nothing
 
 
 def test_outside_subscriber_sees_every_key_of_the_composed_process(tmp_path):
