@@ -117,7 +117,11 @@ class TrajectoryLogic(LogicBase):
                 self._ahead(msg)
         elif key.startswith(P.FILTER_STATE + "/") and self.init is not None and msg.run in (None, self.init.run) \
                 and msg.filter in self.follow:
-            self._follow(msg.filter, msg.step, now)
+            if msg.step <= self.sent:
+                self._follow(msg.filter, msg.step, now)
+            else:  # no filter is past the commands sent: believed, it would end the pacing for good
+                self.ctx.warn("state-ahead", f"{key} at step {msg.step}, past the {self.sent} commands this tour "
+                              "sent (forged, or a run this tour has not caught up with): not paced by it")
         return self._pump(now)
 
     def _ahead(self, msg: P.Meas) -> None:

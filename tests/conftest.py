@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,15 +21,18 @@ SCHEMAS = ROOT / "schemas"
 
 class LogicCtx:
     """The context a node logic gets from the bus adapter, for driving a logic directly in a test: every
-    output is matched, warnings are dropped."""
+    output is matched, warnings are counted by topic."""
 
     log = logging.getLogger("test.logic")
+
+    def __init__(self) -> None:
+        self.warnings: Counter[str] = Counter()
 
     def matched(self, key: str) -> bool:
         return True
 
     def warn(self, topic: str, msg: str) -> None:
-        pass
+        self.warnings[topic] += 1
 
 
 def free_port() -> int:

@@ -175,3 +175,13 @@ def test_a_forged_measurement_ahead_of_a_restarted_tour_does_not_make_it_skip():
     again.handle(P.MEAS, _executed(P.Cmd(0.05, 0.01, 301, RUN)), 0.1)
     resent = [m for _, m in again.tick(1.0)]  # unanswered: sent again, no skip
     assert [c.step for c in resent] == list(range(1, 9)) and again.sent == 8 and again.caught_up == 0
+
+
+def test_a_followed_state_past_the_commands_sent_does_not_end_the_pacing():
+    """A forged state far ahead would make the filter look done and then hide its real, older states."""
+    t, cmds = _tour(lead=20, filters=("a",), follow="a")
+    assert t.handle(f"{P.FILTER_STATE}/a", _state("a", 10**9), 0.0) == []
+    assert t.followers["a"].step == 0 and t.ctx.warnings["state-ahead"] == 1
+    assert _run_until_paced(t, cmds, 0.0) == 20  # still held by the real filter, at step 0
+    more = [m for _, m in t.handle(f"{P.FILTER_STATE}/a", _state("a", 5), 0.1)]
+    assert [c.step for c in more] == list(range(21, 26))
