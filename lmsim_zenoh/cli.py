@@ -17,7 +17,7 @@ from lmsim_zenoh import __version__
 from lmsim_zenoh.bus import Shutdown, UsageError, add_bus_args, bus_config_from_args, install_signal_handlers
 from lmsim_zenoh.config import ConfigError
 from lmsim_zenoh.options import OptionError, add_to_parser, from_namespace
-from lmsim_zenoh.session import SessionError, exit_process, install_stop_deadline
+from lmsim_zenoh.session import STOP_DEADLINE_S, SessionError, StopDeadline, exit_process, install_stop_deadline
 
 
 class _Parser(argparse.ArgumentParser):
@@ -46,7 +46,8 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, stop: StopDeadline | None = None) -> int:
+    """Run one ``lmsim`` command; ``stop``: the process's stop deadline, set to what the command needs."""
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         args = build_parser(argv).parse_args(argv)
@@ -60,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s.%(msecs)03d %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
     install_signal_handlers()
+    if stop is not None:
+        stop.seconds = getattr(args.definition, "stop_deadline", None) or STOP_DEADLINE_S
     try:
         opts = from_namespace(args.options_type, args)
         bc = bus_config_from_args(args)  # bad endpoints and names are rejected before the node does any work
@@ -97,5 +100,5 @@ def entry() -> None:
     """The ``lmsim`` program: :func:`main`, stopping within a deadline once signalled, then ``os._exit``
     (interpreter teardown with Zenoh objects alive can hang; see :mod:`lmsim_zenoh.session`)."""
     limit_malloc_arenas()
-    install_stop_deadline()
-    exit_process(main())
+    stop = install_stop_deadline()
+    exit_process(main(stop=stop))

@@ -134,12 +134,14 @@ class NodeDef:
 @dataclass(frozen=True)
 class Tool:
     """A command that is not a pipeline node (the supervisor, the router, echo, ...): declared options
-    and a ``run(options, bus_config) -> exit status``."""
+    and a ``run(options, bus_config) -> exit status``; ``stop_deadline``: the seconds it may take to stop
+    after a stop signal, if it needs more than a node (see :mod:`lmsim_zenoh.session`)."""
 
     command: str
     summary: str
     options: type
     run: Callable[[Any, Any], int]
+    stop_deadline: float | None = None
 
     def options_type(self, given: list[str] | dict[str, Any] | None = None) -> type:
         return self.options

@@ -13,7 +13,8 @@ forever, deaf to SIGINT and SIGTERM. So here:
   (missing or wrong user/password, TLS): Zenoh's own error says only "Unable to connect".
 * :func:`close_with_deadline` closes on a helper thread and stops waiting after a deadline.
 * :func:`install_stop_deadline` (the ``lmsim`` command only): once SIGINT, SIGTERM or SIGHUP
-  arrived, the process is gone within :data:`STOP_DEADLINE_S` whatever the main thread is
+  arrived, the process is gone within the returned :class:`StopDeadline`'s ``seconds``
+  (:data:`STOP_DEADLINE_S`, or the command's ``Tool.stop_deadline``) whatever the main thread is
   stuck in (a blocking put, a close, a callback). It watches the signal wakeup fd from a
   thread, so it works even when the main thread cannot run Python.
 * :func:`exit_process` ends the process with ``os._exit`` after joining threads and running
@@ -38,7 +39,7 @@ from typing import Any, NoReturn
 import zenoh
 
 DEFAULT_CONNECT_TIMEOUT = 10.0
-STOP_DEADLINE_S = 1.5  # after a stop signal; lmsim demo raises it (its children need up to 5 s)
+STOP_DEADLINE_S = 1.5  # after a stop signal; lmsim demo asks for more (its children need up to 5 s)
 CLOSE_DEADLINE_S = 1.0
 EXIT_DEADLINE_S = 1.5  # joining threads and atexit handlers in exit_process
 WAIT_LOG_EVERY_S = 3.0
@@ -46,8 +47,6 @@ RETRY_EVERY_S = 0.5
 
 _STOP_SIGNALS = {int(signal.SIGINT), int(signal.SIGTERM)} | (
     {int(signal.SIGHUP)} if hasattr(signal, "SIGHUP") else set())
-_stop_deadline = [STOP_DEADLINE_S]
-_keep: list[Any] = []  # the wakeup socketpair lives as long as the process
 
 
 class SessionError(Exception):
@@ -340,20 +339,39 @@ def close_with_deadline(close: Callable[[], None], log: logging.Logger | None = 
     return True
 
 
-def set_stop_deadline(seconds: float) -> None:
-    """How long a process may take to stop after a stop signal (see :func:`install_stop_deadline`)."""
-    _stop_deadline[0] = seconds
+class StopDeadline:
+    """The deadline of a process's stop: ``seconds`` after the first stop signal it exits, whatever it is
+    doing. Holds the signal wakeup socket pair, which must live as long as the process."""
+
+    def __init__(self, seconds: float, r: socket.socket, w: socket.socket) -> None:
+        self.seconds = seconds  # may be changed until the signal comes (the command asks for its own)
+        self._r, self._w = r, w
+
+    def watch(self) -> None:
+        while True:
+            try:
+                data = self._r.recv(64)
+            except OSError:
+                return
+            if not data:
+                return
+            if any(b in _STOP_SIGNALS for b in data):
+                break
+        seconds = self.seconds
+        time.sleep(seconds)
+        _force_exit(0, f"still stopping {seconds:g} s after the signal; exiting now")
 
 
-def install_stop_deadline() -> None:
-    """After SIGINT, SIGTERM or SIGHUP, ``os._exit(0)`` once the stop deadline has passed.
+def install_stop_deadline(seconds: float = STOP_DEADLINE_S) -> StopDeadline | None:
+    """After SIGINT, SIGTERM or SIGHUP, ``os._exit(0)`` once the returned deadline's ``seconds`` have passed
+    (None: not the main thread, or the wakeup fd cannot be set).
 
-    Call from the main thread of a command-line process (not a test runner: it ends the process).
+    Call once, from the main thread of a command-line process (not a test runner: it ends the process).
     Python's C-level signal handler writes each signal number to the wakeup fd whichever thread
     received it and whatever the main thread is blocked in; a daemon thread reads it.
     """
-    if threading.current_thread() is not threading.main_thread() or _keep:
-        return
+    if threading.current_thread() is not threading.main_thread():
+        return None
     r, w = socket.socketpair()
     w.setblocking(False)
     try:
@@ -361,23 +379,10 @@ def install_stop_deadline() -> None:
     except (ValueError, OSError):
         r.close()
         w.close()
-        return
-    _keep.extend((r, w))
-    threading.Thread(target=_watch_stop, args=(r,), name="lmsim-stop-deadline", daemon=True).start()
-
-
-def _watch_stop(r: socket.socket) -> None:
-    while True:
-        try:
-            data = r.recv(64)
-        except OSError:
-            return
-        if not data:
-            return
-        if any(b in _STOP_SIGNALS for b in data):
-            break
-    time.sleep(_stop_deadline[0])
-    _force_exit(0, f"still stopping {_stop_deadline[0]:g} s after the signal; exiting now")
+        return None
+    deadline = StopDeadline(seconds, r, w)
+    threading.Thread(target=deadline.watch, name="lmsim-stop-deadline", daemon=True).start()
+    return deadline
 
 
 def _force_exit(code: int, why: str) -> NoReturn:

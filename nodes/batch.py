@@ -24,7 +24,6 @@ from lmsim_zenoh.batch.runner import run_batch
 from lmsim_zenoh.batch.sweep import load_sweep
 from lmsim_zenoh.bus import Shutdown
 from lmsim_zenoh.node import Tool
-from lmsim_zenoh.session import set_stop_deadline
 
 log = logging.getLogger("lmsim.batch")
 
@@ -51,7 +50,6 @@ class BatchOptions:
 
 
 def run(o: BatchOptions, bc) -> int:
-    set_stop_deadline(30.0)  # after Ctrl-C: stop the cluster and write the results of the runs made
     sweep = load_sweep(o.sweep)
     executor = dask_executor(o.workers, o.scheduler)
     where = o.scheduler or f"{o.workers or default_workers()} local worker(s)"
@@ -72,4 +70,5 @@ def run(o: BatchOptions, bc) -> int:
     return 1 if res.failed else 0
 
 
-TOOL = Tool("batch", "run a sweep of headless runs (seeds x noise x launch files) on Dask", BatchOptions, run)
+TOOL = Tool("batch", "run a sweep of headless runs (seeds x noise x launch files) on Dask", BatchOptions, run,
+            stop_deadline=30.0)  # after Ctrl-C: stop the cluster and write the results of the runs made

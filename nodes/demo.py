@@ -47,7 +47,6 @@ from lmsim_zenoh.mcap_io import McapWriter
 from lmsim_zenoh.node import Tool
 from lmsim_zenoh.nodes.record import open_writer, subscribe_recording
 from lmsim_zenoh.recorder import Recorder
-from lmsim_zenoh.session import set_stop_deadline
 from lmsim_zenoh.supervisor import NodeSpec, Supervisor, compose, lmsim_argv
 
 log = logging.getLogger("lmsim.demo")
@@ -117,7 +116,6 @@ class AliveNodes:
 
 
 def run(o: DemoOptions, bc: BusConfig) -> int:
-    set_stop_deadline(8.0)  # the supervisor's own stop takes up to 5 s
     if o.node_zenoh_config and not Path(o.node_zenoh_config).is_file():
         raise UsageError(f"--node-zenoh-config: no such file: {o.node_zenoh_config}")
     req = o.request()
@@ -285,4 +283,5 @@ def _progress_line(top: int, steps: int, fs: dict[str, int], rate: float | None,
 
 
 
-TOOL = Tool("demo", "launch a set of nodes from a launch file (the supervisor)", DemoOptions, run)
+TOOL = Tool("demo", "launch a set of nodes from a launch file (the supervisor)", DemoOptions, run,
+            stop_deadline=8.0)  # after a stop signal: the supervisor's own stop of its nodes takes up to 5 s

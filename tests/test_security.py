@@ -18,6 +18,8 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, free_port, wait_for, wait_port
 
+from lmsim_zenoh.session import STOP_DEADLINE_S
+
 STOP_LIMIT_S = 2.0
 
 
@@ -304,3 +306,18 @@ def test_tls_setup_runs_a_demo_that_remote_nodes_join_over_tls(zdir, tmp_path):
             os.killpg(demo.pid, signal.SIGKILL)
             err = demo.communicate(timeout=5)[1]
     assert "refused" not in err and "Traceback" not in err, err[-3000:]
+
+
+@pytest.mark.parametrize("argv,seconds", [
+    (["demo", "--config", "missing.toml"], 8.0),  # the supervisor stops its nodes within 5 s first
+    (["batch", "no-such-sweep.toml", "--out", "x"], 30.0),
+    (["nodes", "--connect", "localhost:7447"], STOP_DEADLINE_S),  # a bad endpoint: exit 2 after the parse
+])
+def test_each_command_gets_the_stop_deadline_it_declares(argv, seconds):
+    """main() sets the deadline install_stop_deadline returned (here a stand-in without its watcher) to what
+    the command declares. In a child: main() installs signal handlers and logging."""
+    code = ("import sys; from lmsim_zenoh.cli import main\n"
+            "class Deadline: seconds = -1.0\n"
+            "d = Deadline(); rc = main(sys.argv[1:], stop=d); print(rc, d.seconds)")
+    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.stdout.split() == ["2", str(seconds)], r.stderr
