@@ -77,3 +77,24 @@ def test_a_late_filter_replays_the_run_from_the_disk_history_and_equals_the_live
     assert "from the history" in procs.log(late)
     assert "malformed query" in procs.log(sim)
     cap.close()
+
+
+def test_a_filter_started_past_the_end_of_a_short_history_takes_what_it_keeps(procs, router, zsession):
+    """The history keeps only the last --history steps of a finished run: a filter started then resumes from
+    the first step kept (marked lost: the earlier steps are gone) instead of waiting for step 1 forever."""
+    keep, steps = 700, 2500
+    cap = Capture(zsession, "filter/state/**")
+    sim = procs.start("sim", "--connect", router, "--seed", "3", "--history", str(keep))
+    traj = procs.start("trajectory", "--connect", router, "--steps", str(steps), "--fast", "--seed", "3")
+    assert traj.wait(300) == 0, procs.log(traj)
+    late = procs.start("filter", "--connect", router, "--type", "ekf_slam", "--name", "late")
+    wait_for(lambda: steps in cap.steps("filter/state/late"), 60, "the late filter to reach the last step")
+    got = cap.steps("filter/state/late")
+    first = steps - keep + 1
+    assert got == [0, *range(first, steps + 1)], (got[:3], got[-3:])
+    states = [P.decode("filter/state/late", p) for p in cap.by_key("filter/state/late")]
+    assert [s.lost for s in states] == [False] + [True] * keep  # every state after the gap says so
+    for p in (late, sim):
+        assert procs.stop(p) == 0
+    assert f"expected step 1, next received is {first}" in procs.log(late)
+    cap.close()
