@@ -12,7 +12,9 @@ files run sim, filter and planner in one process: their hops are direct calls).
 Each hop (sim/cmd: planner -> sim, sim/meas: sim -> filter, filter/state/ekf_slam: filter -> planner) is
 split into encode+put (the sender's encoding, on-disk history and Zenoh put), transit (put returned ->
 the receiver's callback: routing and wake-up), decode (msgpack + validation), lock and compute (the
-receiver's logic); hop is put -> logic called. Medians and p99 in microseconds over every step after
+receiver's logic); hop is put -> logic called. With the loop on one CPU (``--cpu``) the woken receiver
+often runs before the sender's put has returned (wake-up preemption): encode+put then holds the
+receiver's start and transit is negative; the hop (put -> logic called) is what compares. Medians and p99 in microseconds over every step after
 the first 50.
 """
 
