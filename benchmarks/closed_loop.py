@@ -17,8 +17,9 @@ In the same run (issue 14's figures side by side): the bare three-process ring (
 and through the router, free and on one CPU) as the transport's limit; per case, traced
 runs (LMSIM_TRACE, see trace_step.py) separate, composed and separate on one CPU for the
 pipeline's per-hop latency p50/p99 against the ring's per-hop time (the free ring's, and
-for the pinned run also the pinned ring's); and the open loop, `lmsim demo --headless
---steps 1000` over ``--open-seeds``. Ends with issue 14's acceptance checks.
+for the pinned run also the pinned ring's; for context, the ring whose members each read
+4 MB before a put, as a node's step leaves the caches cold for its next hop); and the open
+loop, `lmsim demo --headless --steps 1000` over ``--open-seeds``. Ends with issue 14's acceptance checks.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ from lmsim_zenoh.filters import make_filter, noise_covariances
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.planning.planner import Planner, PlannerParams
 from lmsim_zenoh.simulator import Simulator
+
+TOUCH_MB = 4.0  # the loaded ring's members read this much memory before each put
 
 CASES = {  # launch file, scenario, planner mode, goal, goal tolerance
     "track": ("track_demo.toml", "scenarios/track.toml", "local", None, None),
@@ -91,7 +94,7 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="lmsim-loop-"))
     sys.path.insert(0, str(Path(__file__).parent))
     from headless_seeds import seeds
-    from ring import loops_per_s
+    from ring import loops_per_s, ring_stats
     from trace_step import launch_variant, pct, traced_run
 
     cpu = max(os.sched_getaffinity(0))  # the loop's CPU in the pinned arrangements (the launch file's cpus)
@@ -101,6 +104,12 @@ def main() -> int:
               f"{'' if c is None else f', members on CPU {c}'}: {lps:.0f} loops/s, {1e6 / lps / 3:.0f} us per hop",
               flush=True)
     hop_ring, hop_ring_pinned = 1e6 / ring[False, None] / 3, 1e6 / ring[False, cpu] / 3
+    # Context, not the issue's measure: the same ring whose members read TOUCH_MB before each put, as a
+    # node's step evicts the caches its next hop runs in; its hop latency (put -> decoded) p50.
+    loaded = {c: ring_stats(False, cpu=c, touch_mb=TOUCH_MB)["hop_us"] for c in (None, cpu)}
+    for c, h in loaded.items():
+        print(f"the ring, peer links{'' if c is None else f', members on CPU {c}'}, each member reading "
+              f"{TOUCH_MB:g} MB before each put: hop (put -> decoded) p50 {h:.0f} us", flush=True)
     checks: list[tuple[str, float, float, bool]] = []  # (label, value, limit, the value must not exceed it)
     arrangements = {"separate": ("separate", None), "composed": ("composed", None), "shipped": ("shipped", None),
                     "separate, one CPU": ("separate", cpu), "composed, one CPU": ("composed", cpu)}
@@ -126,10 +135,12 @@ def main() -> int:
             res = traced_run(files[arr], min(a.steps, 2000), 0, goal, tmp / f"{name}-trace-{arr}")
             hops = [(k, res[k]["hop"]) for k in ("sim/cmd", "sim/meas", "filter/state/ekf_slam") if res[k]["hop"]]
             ref = hop_ring_pinned if "CPU" in arr else hop_ring
+            busy = loaded[cpu if "CPU" in arr else None]
             print(f"{name} {arr}, traced: step p50 {statistics.median(res['step']['step']):.0f} us; per hop p50 / "
-                  f"p99 (us, x the ring's peer hop{', members on one CPU' if 'CPU' in arr else ''}): " + ", ".join(
-                      f"{k} {statistics.median(h):.0f} / {pct(h, 0.99):.0f} ({statistics.median(h) / ref:.2f}x)"
-                      for k, h in hops), flush=True)
+                  f"p99 (us; x the ring's peer hop{', members on one CPU' if 'CPU' in arr else ''}, x the "
+                  f"{TOUCH_MB:g} MB ring's hop): " + ", ".join(
+                      f"{k} {statistics.median(h):.0f} / {pct(h, 0.99):.0f} ({statistics.median(h) / ref:.2f}x, "
+                      f"{statistics.median(h) / busy:.2f}x)" for k, h in hops), flush=True)
             if arr.startswith("separate"):
                 worst = max(statistics.median(h) for _, h in hops)
                 checks.append((f"{name} {arr}: slowest hop p50 <= 1.5 x the ring's ({hop_ring:.0f} us)",

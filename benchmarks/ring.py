@@ -3,8 +3,10 @@ Zenoh (each subscribes to its key and publishes to the next; one message in flig
 
     python benchmarks/ring.py --loops 3000            # peer links, then every hop through a router
     python benchmarks/ring.py --cpu 1                 # the three members on CPU 1 only
+    python benchmarks/ring.py --touch-mb 4            # each member reads 4 MB before each put (cold caches)
 
-Prints loops/s and the time per hop for each topology; ``loops_per_s(routed)`` is importable.
+Prints loops/s, the time per hop (a loop / 3) and the hop's latency (put -> decoded, p50) for each
+topology; ``loops_per_s`` and ``ring_stats`` are importable.
 """
 
 from __future__ import annotations
@@ -12,11 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
 
 import msgpack
+import numpy as np
 import zenoh
 
 from lmsim_zenoh.bus import free_tcp_port
@@ -31,25 +35,35 @@ def _conf(mode: str, connect: list[str], listen: list[str]) -> zenoh.Config:
     return c
 
 
-def member(i: int, router: str, routed: bool, loops: int, cpu: int | None = None) -> None:
-    """Ring member i: takes ring/i, puts ring/(i+1)%3; member 0 starts and times the loops. With ``cpu``, the
-    member runs on that CPU only (set before Zenoh starts its threads, which inherit it)."""
+def member(i: int, router: str, routed: bool, loops: int, cpu: int | None = None, touch_mb: float = 0.0) -> None:
+    """Ring member i: takes ring/i, puts ring/(i+1)%3; member 0 starts and times the loops, and the hops it
+    receives (the sender's put -> decoded here, one clock per machine). With ``cpu``, the member runs on that
+    CPU only (set before Zenoh starts its threads, which inherit it); with ``touch_mb``, it reads that much
+    memory before each put (not timed in the hop), as a node's step evicts the caches a hop then runs in."""
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
+    work = np.ones(int(touch_mb * (1 << 20) / 8)) if touch_mb > 0 else None
     with zenoh.open(_conf("client" if routed else "peer", [router], [] if routed else ["tcp/127.0.0.1:0"])) as s:
         pub = s.declare_publisher(f"ring/{(i + 1) % 3}", congestion_control=zenoh.CongestionControl.BLOCK)
         done = []
         t = {}
+        hops: list[int] = []
 
         def cb(sample: zenoh.Sample) -> None:
             m = msgpack.unpackb(sample.payload.to_bytes())
+            t_dec = time.monotonic_ns()
             if i == 0:
+                if m["n"] >= 10:
+                    hops.append(t_dec - m["ts"])
                 if m["n"] == 10:
                     t["0"] = time.perf_counter()
                 if m["n"] >= loops + 10:
                     done.append(time.perf_counter())
                     return
                 m["n"] += 1
+            if work is not None:
+                work.sum()
+            m["ts"] = time.monotonic_ns()
             pub.put(msgpack.packb(m))
 
         sub = s.declare_subscriber(f"ring/{i}", cb)
@@ -57,10 +71,11 @@ def member(i: int, router: str, routed: bool, loops: int, cpu: int | None = None
             while not pub.matching_status.matching:
                 time.sleep(0.01)
             time.sleep(0.5)  # the others' subscriptions propagate
-            pub.put(msgpack.packb({"v": 1, "n": 0, "pad": [0.0] * 8}))
+            pub.put(msgpack.packb({"v": 1, "n": 0, "ts": time.monotonic_ns(), "pad": [0.0] * 8}))
             while not done:
                 time.sleep(0.005)
-            print(json.dumps({"loops_per_s": loops / (done[0] - t["0"])}), flush=True)
+            print(json.dumps({"loops_per_s": loops / (done[0] - t["0"]), "hop_us": statistics.median(hops) / 1e3}),
+                  flush=True)
         else:
             sys.stdin.read()  # until member 0's parent closes our stdin
         sub.undeclare()
@@ -68,8 +83,13 @@ def member(i: int, router: str, routed: bool, loops: int, cpu: int | None = None
 
 def loops_per_s(routed: bool, loops: int = 3000, cpu: int | None = None) -> float:
     """Loops/s of the ring (through the router or peer links), its members on CPU ``cpu`` only if given."""
+    return ring_stats(routed, loops, cpu)["loops_per_s"]
+
+
+def ring_stats(routed: bool, loops: int = 3000, cpu: int | None = None, touch_mb: float = 0.0) -> dict:
+    """``loops_per_s`` and ``hop_us`` (p50 of put -> decoded) of the ring; see :func:`member`."""
     port = free_tcp_port()
-    pin = [] if cpu is None else ["--cpu", str(cpu)]
+    pin = ([] if cpu is None else ["--cpu", str(cpu)]) + (["--touch-mb", str(touch_mb)] if touch_mb else [])
     ep = f"tcp/127.0.0.1:{port}"
     with zenoh.open(_conf("router", [], [ep])):
         others = [subprocess.Popen([sys.executable, __file__, "--member", str(i), "--router", ep, "--loops",
@@ -80,7 +100,7 @@ def loops_per_s(routed: bool, loops: int = 3000, cpu: int | None = None) -> floa
             r = subprocess.run([sys.executable, __file__, "--member", "0", "--router", ep, "--loops", str(loops)]
                                + (["--routed"] if routed else []) + pin, capture_output=True, text=True,
                                timeout=300)
-            return json.loads(r.stdout.strip().splitlines()[-1])["loops_per_s"]
+            return json.loads(r.stdout.strip().splitlines()[-1])
         finally:
             for p in others:
                 p.stdin.close()
@@ -94,15 +114,17 @@ def main() -> int:
     ap.add_argument("--routed", action="store_true")
     ap.add_argument("--loops", type=int, default=3000)
     ap.add_argument("--cpu", type=int, default=None, help="every member on this CPU only")
+    ap.add_argument("--touch-mb", type=float, default=0.0, help="each member reads this many MB before each put")
     a = ap.parse_args()
     if a.member is not None:
-        member(a.member, a.router, a.routed, a.loops, a.cpu)
+        member(a.member, a.router, a.routed, a.loops, a.cpu, a.touch_mb)
         return 0
     for routed in (False, True):
-        lps = loops_per_s(routed, a.loops, a.cpu)
-        where = "" if a.cpu is None else f", members on CPU {a.cpu}"
-        print(f"ring {'through the router' if routed else 'peer links'}{where}: {lps:.0f} loops/s, "
-              f"{1e6 / lps / 3:.0f} us per hop")
+        st = ring_stats(routed, a.loops, a.cpu, a.touch_mb)
+        where = ("" if a.cpu is None else f", members on CPU {a.cpu}") + \
+            (f", {a.touch_mb:g} MB read before each put" if a.touch_mb else "")
+        print(f"ring {'through the router' if routed else 'peer links'}{where}: {st['loops_per_s']:.0f} loops/s, "
+              f"{1e6 / st['loops_per_s'] / 3:.0f} us per loop / 3, hop (put -> decoded) p50 {st['hop_us']:.0f} us")
     return 0
 
 

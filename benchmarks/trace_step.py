@@ -14,8 +14,8 @@ split into encode+put (the sender's encoding, on-disk history and Zenoh put), tr
 the receiver's callback: routing and wake-up), decode (msgpack + validation), lock and compute (the
 receiver's logic); hop is put -> logic called. With the loop on one CPU (``--cpu``) the woken receiver
 often runs before the sender's put has returned (wake-up preemption): encode+put then holds the
-receiver's start and transit is negative; the hop (put -> logic called) is what compares. Medians and p99 in microseconds over every step after
-the first 50.
+receiver's start and transit is negative; the hop (put -> logic called) is what compares. Medians and
+p99 in microseconds over every step after the first 50.
 """
 
 from __future__ import annotations
