@@ -188,7 +188,10 @@ def test_closed_loop_payloads_validate_grid_path_goal_hidden_ids(procs, router, 
     procs.start("sim", *common, "--scenario", "scenarios/building.toml", "--hide-ids", "--seed", "2")
     procs.start("filter", *common, "--type", "ekf_slam,ekf_map")
     planner = procs.start("planner", *common, "--plan-mode", "goal", "--filter", "ekf_slam", "--steps", "400")
-    wait_for(lambda: cap.by_key(P.GRID) and cap.by_key("filter/state/ekf_map"), 20, "sim and filters")
+    # The planner's first command: its subscriptions are in place (this test's capture of every key matches
+    # plan/goal too, so `lmsim goal` would not wait for the planner).
+    wait_for(lambda: cap.by_key(P.GRID) and cap.by_key("filter/state/ekf_map") and cap.by_key(P.CMD), 20,
+             "sim, filters and planner")
     r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "goal", "3", "-7", *common], capture_output=True,
                        text=True, timeout=30)
     assert r.returncode == 0, r.stderr
