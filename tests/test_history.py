@@ -93,7 +93,7 @@ def test_a_filter_started_past_the_end_of_a_short_history_takes_what_it_keeps(pr
     # It resumes at the first kept step Zenoh's cache hands it: under load the cache may hand over only its
     # newest samples (then the steps before them are skipped too, though on disk: README, Faults).
     first = got[1]
-    assert steps - keep + 1 <= first < steps and got == [0, *range(first, steps + 1)], (got[:3], got[-3:])
+    assert steps - keep + 1 <= first <= steps - 3 and got == [0, *range(first, steps + 1)], (got[:3], got[-3:])
     states = [P.decode("filter/state/late", p) for p in cap.by_key("filter/state/late")]
     assert [s.lost for s in states] == [False] + [True] * (steps - first + 1)  # every state after the gap says so
     for p in (late, sim):
