@@ -430,7 +430,7 @@ class Bus:
                 query.reply_err(str(e))
                 return
             try:
-                for _, payload in store.read(lo, hi):
+                for _, payload in store.read(lo, hi, max_count=protocol.MAX_FETCH):
                     query.reply(qkey, payload)
             except Exception as e:  # the querier left, or the session is closing
                 self._errlog.warning(qkey, f"history reply on {qkey} failed: {e}")

@@ -91,8 +91,10 @@ class StepHistory:
             self._segs[-1].append(step, payload)
             self._last = step
 
-    def read(self, lo: int, hi: int, max_bytes: int = 8 << 20) -> list[tuple[int, bytes]]:
-        """The kept payloads of steps ``lo``..``hi`` (inclusive), in step order, up to ``max_bytes``."""
+    def read(self, lo: int, hi: int, max_bytes: int = 8 << 20,
+             max_count: int | None = None) -> list[tuple[int, bytes]]:
+        """The kept payloads of steps ``lo``..``hi`` (inclusive), in step order: the first ``max_count`` of them,
+        up to ``max_bytes``."""
         out: list[tuple[int, bytes]] = []
         total = 0
         with self._lock:
@@ -104,7 +106,7 @@ class StepHistory:
                 if p is None:
                     continue
                 total += len(p)
-                if out and total > max_bytes:
+                if out and (total > max_bytes or len(out) == max_count):
                     break
                 out.append((step, p))
         return out

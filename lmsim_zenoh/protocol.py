@@ -702,9 +702,10 @@ class Fetch:
     """Steps ``lo``..``hi`` (inclusive) of per-step ``key``, asked of its publisher's history.
 
     On the wire: a query on ``history/<key>`` whose payload is ``{"v": 1, "from": lo, "to": hi}``;
-    the replies are the kept payloads of those steps (at most ``MAX_FETCH``), each as published on
-    ``key``. A logic returns ``(FETCH, Fetch(...))``; the replies come back to it as ordinary inputs
-    of ``key``, then ``(FETCHED/<key>, Fetched(...))``.
+    the replies are the kept payloads of those steps (the first ``MAX_FETCH`` kept ones), each as
+    published on ``key``: a query from a step the history no longer keeps gets its first kept steps.
+    A logic returns ``(FETCH, Fetch(...))``; the replies come back to it as ordinary inputs of
+    ``key``, then ``(FETCHED/<key>, Fetched(...))``.
     """
 
     key: str
@@ -725,7 +726,8 @@ class Fetched:
 
 
 def decode_history_query(payload: bytes | None) -> tuple[int, int]:
-    """``(lo, hi)`` of a history query, clamped to ``MAX_FETCH`` steps; DecodeError if malformed."""
+    """``(lo, hi)`` of a history query (the reply holds its first ``MAX_FETCH`` kept steps); DecodeError if
+    malformed."""
     if not payload:
         raise DecodeError("a history query needs a payload {v, from, to}")
     try:
@@ -737,7 +739,7 @@ def decode_history_query(payload: bytes | None) -> tuple[int, int]:
     lo, hi = d.get("from"), d.get("to")
     if not (type(lo) is int and type(hi) is int) or lo < 1 or hi < lo:
         raise DecodeError("from and to must be integers with 1 <= from <= to")
-    return lo, min(hi, lo + MAX_FETCH - 1)
+    return lo, hi
 
 
 def decode(rel_key: str, payload: bytes):

@@ -34,6 +34,7 @@ from lmsim_zenoh.plausibility import meas_problem, pose_problem
 REORDER_WINDOW = 64  # measurements held while waiting for a missing step
 REORDER_WAIT_S = 1.0
 FETCH_TRIES = 3  # history queries for a missing step before it counts as lost
+OPEN_END = 2**62  # the "to" of a history query for whatever the history keeps from a step on
 MAX_AHEAD = 1024  # a measurement further ahead of the next step than this is held aside (forged or a jump)
 JUMP_MIN = 4  # consecutive far-ahead steps, while nothing else comes, that make a jump (the history did not
 # cover what was missed; under load it may deliver only its last few samples): one forged step never does
@@ -189,7 +190,10 @@ class FilterRunner:
         self.unfetchable: tuple[int, int, float] | None = None  # (step, tries, when): the history lacked it
         self.pose_wait_since: float | None = None
         self.fetched = 0  # steps recovered from the history
-        self.more_history = False  # the last history answer was full: ask for the next steps at once
+        # Ask the history for the next steps at once: after a full answer, after an empty one (asked again,
+        # open-ended), or when nothing came for REORDER_WAIT_S since the start (see ready()).
+        self.more_history = False
+        self.t_started: float | None = None
 
     @property
     def lost(self) -> bool:
@@ -231,6 +235,9 @@ class FilterRunner:
         if m.step >= self.next_step + MAX_AHEAD:
             if len(self.ahead) < REORDER_WINDOW:
                 self.ahead[m.step] = m
+            elif m.step < (top := max(self.ahead)):  # the lowest are kept: a jump goes to the earliest step
+                del self.ahead[top]
+                self.ahead[m.step] = m
             return "far-ahead", f"held sim/meas for step {m.step} aside: next is {self.next_step}"
         self.pending[m.step] = m
         return None
@@ -271,6 +278,8 @@ class FilterRunner:
             if self.next_step == res.lo:  # the history did not have the step that was asked for
                 tries = self.unfetchable[1] + 1 if self.unfetchable and self.unfetchable[0] == res.lo else 1
                 self.unfetchable = (res.lo, tries, now)
+                if res.count == 0 and tries < FETCH_TRIES:
+                    self.more_history = True  # ask again, for whatever it keeps from there (_ask_history)
 
     def _ask_history(self, now: float) -> bool:
         """Ask for the missing steps from ``next_step``; False when the history was asked
@@ -284,7 +293,13 @@ class FilterRunner:
             if now - u[2] < REORDER_WAIT_S / FETCH_TRIES:
                 return True  # ask again a little later (a history that was not reachable yet)
         first = min(self.pending) if self.pending else min(self.ahead) if self.ahead else math.inf
-        hi = int(min(first - 1, self.next_step + P.MAX_FETCH - 1))
+        if u is not None and u[0] == self.next_step:
+            # The history lacked this step: ask up to what came next, and it answers with the first steps it
+            # still keeps (a filter started past the start of a short history takes those, not only what
+            # Zenoh's cache handed it, and does not wait for a step that is gone when nothing else comes).
+            hi = int(min(first - 1, OPEN_END))
+        else:
+            hi = int(min(first - 1, self.next_step + P.MAX_FETCH - 1))
         self._fetch(P.MEAS, self.next_step, hi)
         if self.need_pose:
             self._fetch(P.TRUTH_POSE, self.next_step, hi)
@@ -298,6 +313,13 @@ class FilterRunner:
     def ready(self, now: float, log_gap) -> list[P.Meas]:
         """The measurements that can be processed now, in step order."""
         out = []
+        if self.t_started is None:
+            self.t_started = now
+        idle = not (self.pending or self.ahead or self.fetching)
+        if idle and self.t_last_step is None and self.unfetchable is None and now - self.t_started >= REORDER_WAIT_S:
+            # Nothing came since the start: the run may be over and the history all there is (Zenoh's cache
+            # hands a late subscriber its newest samples only, and under load perhaps none).
+            self.more_history = True
         while self.pending or self.ahead or self.more_history:
             for k in [k for k in self.ahead if k < self.next_step + MAX_AHEAD]:  # within the window now
                 m = self.ahead.pop(k)

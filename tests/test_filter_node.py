@@ -37,8 +37,9 @@ def _ready(r: FilterRunner, now: float, log_gap=lambda s: None, history: dict[in
         reqs = r.take_requests()
         if not reqs:
             return out
-        for f in reqs:
-            got = [history[k] for k in range(f.lo, f.hi + 1) if history and k in history] if f.key == P.MEAS else []
+        for f in reqs:  # as the history's queryable: the first MAX_FETCH kept steps of the range
+            kept = sorted(k for k in (history or {}) if f.lo <= k <= f.hi)[:P.MAX_FETCH]
+            got = [history[k] for k in kept] if f.key == P.MEAS else []
             for m in got:
                 r.add_meas(m)
             r.on_fetched(f.key, P.Fetched(f.lo, f.hi, len(got)), now)
@@ -175,3 +176,20 @@ def test_samples_reported_missed_make_the_filter_ask_the_history_at_once():
     out = f.handle(f"{P.MISSED}/{P.MEAS}", 40, 0.1)
     fetches = [m for k, m in out if k == P.FETCH and m.key == P.MEAS]
     assert len(fetches) == 1 and fetches[0].lo == 4 and fetches[0].hi >= 4
+
+
+@pytest.mark.parametrize("live", [(), tuple(range(2281, 2501))])
+def test_a_filter_started_past_the_start_of_a_short_history_resumes_at_its_first_kept_step(live):
+    """The run is over and the history keeps 1801..2500; Zenoh's cache handed the new filter nothing, or only
+    its newest steps. It asks from step 1, then for what the history keeps, and resumes at 1801 (lost)."""
+    r = _runner()
+    history = {k: _meas(k) for k in range(1801, 2501)}
+    for k in live:
+        r.add_meas(history[k])
+    gaps: list[str] = []
+    got = []
+    for t in range(12):
+        got += [m.step for m in _ready(r, t * REORDER_WAIT_S / 2, gaps.append, history=history)]
+    assert got == list(range(1801, 2501))
+    assert r.lost and r.lost_at == 1801 and r.missed == 1800 and len(gaps) == 1
+    assert "expected step 1, next received is 1801" in gaps[0]

@@ -43,8 +43,15 @@ def test_malformed_history_queries_are_rejected(payload):
         P.decode_history_query(payload)
 
 
-def test_history_queries_are_clamped():
-    assert P.decode_history_query(P.Fetch(P.MEAS, 7, 10**12).query_payload()) == (7, 7 + P.MAX_FETCH - 1)
+def test_history_answers_the_first_max_fetch_steps_it_keeps_of_a_range():
+    assert P.decode_history_query(P.Fetch(P.MEAS, 7, 10**12).query_payload()) == (7, 10**12)
+    h = StepHistory(3000)
+    for k in range(1, 5001):
+        h.append(k, msgpack.packb(k))
+    assert [s for s, _ in h.read(1, 10**12, max_count=P.MAX_FETCH)] == list(range(2001, 2001 + P.MAX_FETCH))
+    assert [s for s, _ in h.read(4990, 10**12, max_count=P.MAX_FETCH)] == list(range(4990, 5001))
+    assert h.read(1, 2000, max_count=P.MAX_FETCH) == []
+    h.close()
 
 
 STEPS = P.MEMORY_CACHE + 1500  # beyond what Zenoh's in-memory cache holds: the start of the run is on disk
@@ -90,10 +97,10 @@ def test_a_filter_started_past_the_end_of_a_short_history_takes_what_it_keeps(pr
     late = procs.start("filter", "--connect", router, "--type", "ekf_slam", "--name", "late")
     wait_for(lambda: steps in cap.steps("filter/state/late"), 60, "the late filter to reach the last step")
     got = cap.steps("filter/state/late")
-    # It resumes at the first kept step Zenoh's cache hands it: under load the cache may hand over only its
-    # newest samples (then the steps before them are skipped too, though on disk: README, Faults).
-    first = got[1]
-    assert steps - keep + 1 <= first <= steps - 3 and got == [0, *range(first, steps + 1)], (got[:3], got[-3:])
+    # It resumes at the first step the history keeps, whatever Zenoh's cache handed it (under load only its
+    # newest samples, or none).
+    first = steps - keep + 1
+    assert got == [0, *range(first, steps + 1)], (got[:3], got[-3:])
     states = [P.decode("filter/state/late", p) for p in cap.by_key("filter/state/late")]
     assert [s.lost for s in states] == [False] + [True] * (steps - first + 1)  # every state after the gap says so
     for p in (late, sim):
