@@ -96,10 +96,9 @@ class OccupancyGrid:
 
     def world_to_cell(self, x: float, y: float) -> tuple[int, int]:
         """The (row, col) containing world point (x, y); may be off the grid (see :meth:`in_bounds`)."""
-        res = 2.0 * self.bound / self.raw.shape[1]  # self.resolution, inline: the sim asks every step
-        col = math.floor((x + self.bound) / res)  # origin = (-bound, -bound)
-        row = self.raw.shape[0] - 1 - math.floor((y + self.bound) / res)
-        return row, col
+        res = self.resolution
+        ox, oy = self.origin
+        return self.rows - 1 - math.floor((y - oy) / res), math.floor((x - ox) / res)
 
     def cell_to_world(self, row: int, col: int) -> tuple[float, float]:
         """World coordinates of the centre of cell (row, col)."""
