@@ -104,17 +104,20 @@ def load_run_launch(req: RunRequest) -> LaunchSpec:
 
 
 def run_values(req: RunRequest, launch: LaunchSpec, steps: int | None, journal: Path | None) -> dict[str, Any]:
-    """The run-wide values given to every node whose options declare them (``opt(run=...)``)."""
+    """The run-wide values given to every node whose options declare them (``opt(run=...)``); a callable
+    value is one per node, of its name. ``journal`` is the sim's; each planner keeps its own next to it."""
     return {"seed": req.seed, "steps": steps, "fast": True if req.headless else None, "scenario": launch.scenario,
             "noise": req.noise, "goal": req.goal or None, "save": req.rrd,
-            "journal": str(journal) if journal is not None else None}
+            "journal": str(journal) if journal is not None else None,
+            "planner_journal": (lambda name: str(journal.with_name(f"planner-{name}.journal")))
+            if journal is not None else None}
 
 
 def node_options(spec: NodeSpec, values: dict[str, Any]) -> Any:
     """A node's options with the run-wide values filled in, except those its launch file sets."""
     fill = {s.name: values[s.run] for s in O.specs(type(spec.options))
             if s.run and values.get(s.run) is not None and s.name not in spec.set_options}
-    return replace(spec.options, **fill)
+    return replace(spec.options, **{k: v(spec.name) if callable(v) else v for k, v in fill.items()})
 
 
 def filter_names(spec: NodeSpec, key: str = P.FILTER_STATE) -> list[str]:

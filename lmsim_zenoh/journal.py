@@ -1,5 +1,9 @@
-"""The simulator's journal: the commands it executed, one line per step, so a restarted sim rebuilds
-the same run (its state is a pure function of the seed, the scenario and these commands).
+"""Journals: what a node took in, one line per event, so a restarted node rebuilds its state exactly.
+
+:class:`Journal`, the simulator's: the commands it executed, one line per step, so a restarted sim
+rebuilds the same run (its state is a pure function of the seed, the scenario and these commands).
+:class:`PlannerJournal`, the planner's: the goals it was given and the pose it answered each step with
+(its state is a pure function of its options, the run's map and these).
 
 File format (text, append-only, flushed per step)::
 
@@ -29,6 +33,16 @@ def config_digest(cfg: object) -> str:
     return hashlib.sha256(repr(cfg).encode()).hexdigest()[:16]
 
 
+def complete_lines(path: Path) -> list[str]:
+    """The lines of ``path``; a last line cut short by a crash (no newline) is dropped from the file too."""
+    data = path.read_bytes()
+    complete = data[: data.rfind(b"\n") + 1]
+    if len(complete) < len(data):
+        with open(path, "r+b") as fh:
+            fh.truncate(len(complete))
+    return complete.decode("utf-8", errors="replace").splitlines()
+
+
 class Journal:
     """Open (or create) ``path`` for the run ``digest``; ``commands`` are the steps already executed."""
 
@@ -45,12 +59,7 @@ class Journal:
         self._fh: IO[str] = open(self.path, "a")  # noqa: SIM115 - kept open for the run, closed in close()
 
     def _read(self, digest: str) -> None:
-        data = self.path.read_bytes()
-        complete = data[: data.rfind(b"\n") + 1]  # a line cut short by a crash is dropped
-        if len(complete) < len(data):
-            with open(self.path, "r+b") as fh:
-                fh.truncate(len(complete))
-        lines = complete.decode("utf-8", errors="replace").splitlines()
+        lines = complete_lines(self.path)
         try:
             head = json.loads(lines[0])
             if head.get("journal") != VERSION:
@@ -74,3 +83,81 @@ class Journal:
     def __len__(self) -> int:
         return len(self.commands)
 
+
+
+PLANNER_VERSION = 1
+
+
+class PlannerJournal:
+    """The planner's journal at ``path``, for the planner options of digest ``digest``::
+
+        {"planner_journal": 1, "run": "3fa2...", "options": "<digest of the options>"}
+        f ekf_slam                  the filter it follows (when it chose the first one seen)
+        g 3.0 -7.0                  a goal handed to the planner core (accepted or not)
+        s 412 1.25 -0.5 0.0312      the state of step 412 answered, with this pose
+
+    ``records`` are those of an existing file (the header's run in ``run``); :meth:`begin` starts writing,
+    on top of them for the same run, afresh for another. Every record reaches the OS before the node
+    publishes what it decided (a kill -9 loses nothing that anyone saw)."""
+
+    def __init__(self, path: str | Path, digest: str) -> None:
+        self.path = Path(path)
+        self.digest = digest
+        self.run: str | None = None
+        self.records: list[tuple] = []
+        self._fh: IO[str] | None = None
+        if self.path.exists() and self.path.stat().st_size > 0:
+            self._read()
+
+    def _read(self) -> None:
+        lines = complete_lines(self.path)
+        try:
+            head = json.loads(lines[0])
+            if head.get("planner_journal") != PLANNER_VERSION:
+                raise ValueError("unknown journal version")
+            for ln in lines[1:]:
+                kind, *f = ln.split()
+                if kind == "s":
+                    self.records.append(("s", int(f[0]), float(f[1]), float(f[2]), float(f[3])))
+                elif kind == "g":
+                    self.records.append(("g", float(f[0]), float(f[1])))
+                elif kind == "f" and len(f) == 1:
+                    self.records.append(("f", f[0]))
+                else:
+                    raise ValueError(f"unknown line {ln[:40]!r}")
+        except (ValueError, IndexError, AttributeError, TypeError) as e:
+            raise ConfigError(f"journal {self.path}: not a planner journal ({e})") from None
+        if head.get("options") != self.digest:
+            raise ConfigError(f"journal {self.path} was written by a planner with other options; remove it or give "
+                              "another --journal")
+        self.run = str(head.get("run"))
+
+    def begin(self, run: str) -> list[tuple]:
+        """Open for writing in the run ``run``; returns the records to replay (none from another run)."""
+        replay = self.records if self.run == run else []
+        if not replay:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.path, "w") as fh:
+                fh.write(json.dumps({"planner_journal": PLANNER_VERSION, "run": run, "options": self.digest}) + "\n")
+        self.run = run
+        self._fh = open(self.path, "a")  # noqa: SIM115 - kept open for the run, closed in close()
+        return replay
+
+    def _write(self, line: str) -> None:
+        if self._fh is not None:
+            self._fh.write(line)
+            self._fh.flush()
+
+    def follow(self, name: str) -> None:
+        self._write(f"f {name}\n")
+
+    def goal(self, x: float, y: float) -> None:
+        self._write(f"g {x!r} {y!r}\n")
+
+    def state(self, step: int, x: float, y: float, th: float) -> None:
+        self._write(f"s {step} {x!r} {y!r} {th!r}\n")
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None

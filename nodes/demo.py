@@ -122,11 +122,13 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
     launch = load_run_launch(req)
     out_dir = Path(o.out or Path("out") / launch.path.stem)
     with tempfile.TemporaryDirectory(prefix="lmsim-demo-") as tmp:
-        # The sim's journal lives for this run only: a restarted sim resumes it, a new demo starts afresh.
+        # The journals (the sim's, each planner's) live for this run only: a restarted node resumes them, a
+        # new demo starts afresh.
         run_dir = out_dir if o.headless else Path(tmp)
         if o.headless:
             out_dir.mkdir(parents=True, exist_ok=True)
-            (out_dir / "sim.journal").unlink(missing_ok=True)
+            for old in [out_dir / "sim.journal", *out_dir.glob("planner-*.journal")]:
+                old.unlink(missing_ok=True)
         return _run(o, bc, plan_run(req, out_dir, journal=run_dir / "sim.journal", launch=launch))
 
 

@@ -5,6 +5,13 @@ loop runs as fast as sim -> filter -> planner allows. Modes: goal (plan to each
 ``plan/goal``; further goals queue), auto (random reachable goals), local (sees
 only local_planner_dist ahead: laps a track), direct (straight to each goal).
 With no path the planner logs why, sends zero commands and waits for a goal.
+
+With ``--journal FILE`` (the demo gives one) the planner writes down every goal it is given and the pose
+it answers each step with, before it publishes the command. Started again on that file in the same run
+(a restart after a crash), it replays them through a new planner core, which then holds exactly the
+state the dead one had (its path, its queue, the goals it reached, the auto mode's random draws), and
+goes on from the last command: the run is the same as an uninterrupted one. Without a journal a restarted
+planner starts afresh from the newest state, with the goals of its command line.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from lmsim_zenoh import protocol as P
+from lmsim_zenoh.journal import PlannerJournal, config_digest
 from lmsim_zenoh.motion import Constraints
 from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
 from lmsim_zenoh.options import PAIRS, opt
@@ -42,6 +50,9 @@ class PlannerOptions:
     goal_tolerance: float = opt(PlannerParams.goal_tolerance, "a goal is reached when the estimate is this close (m)")
     no_diagonal: bool = opt(False, "4-connected A* instead of 8-connected")
     wait: float = opt(30.0, "seconds to wait for the simulator")
+    journal: str | None = opt(None, "record goals and answered poses in FILE; a planner started on an existing "
+                              "journal of the same run resumes where it stopped", metavar="FILE",
+                              run="planner_journal")
 
     def check(self) -> None:
         if self.steps < 0:
@@ -54,6 +65,10 @@ class PlannerOptions:
     def params(self) -> PlannerParams:
         return PlannerParams(local_planner_dist=self.local_planner_dist, diagonal=not self.no_diagonal,
                              goal_tolerance=self.goal_tolerance, **({"gains": self.gains} if self.gains else {}))
+
+    def digest(self) -> str:
+        """What a journal's replay depends on: every option but the run's length, pacing and patience."""
+        return config_digest(replace(self, steps=0, fast=False, wait=0.0, journal=None))
 
 
 class PlannerLogic(LogicBase):
@@ -82,6 +97,8 @@ class PlannerLogic(LogicBase):
         # States before the planner could be built, without their maps: a planner restarted with its filter (one
         # process) gets the filter's replay of the whole run before the grid comes, and must answer each step.
         self.early: list[P.FilterState] = []
+        self.journal = PlannerJournal(o.journal, o.digest()) if o.journal else None
+        self.quiet = False  # replaying the journal: no log lines for what the first planner already said
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -95,20 +112,50 @@ class PlannerLogic(LogicBase):
         params = self.params if self.grid is not None else replace(self.params, bound=bound)
         self.planner = Planner(self.grid, self.init.constraints or Constraints(), self.o.plan_mode,
                                np.random.default_rng(self.o.seed), params)
+        out: list[Out] = []
+        replay = self.journal.begin(str(self.init.run)) if self.journal is not None else []
+        if replay:
+            del self.pending_goals[: len(self.o.goal)]  # the command line's goals are in the journal
+            out += self._replay(replay, now)
         for g in self.pending_goals:
             self._add_goal(*g)
         self.pending_goals.clear()
         self.ready_since = now
         early, self.early = self.early, []
-        out: list[Out] = []
         for st in early:  # in order, as if they came now: a restarted planner replays the same steps
             out += self._on_state(st, now)
         return out
 
+    def _replay(self, records: list[tuple], now: float) -> list[Out]:
+        """Feed the journal's records to the new planner core as the first planner did, and send the last
+        command again (it may not have left before the crash; the sim drops it if it executed it)."""
+        self.quiet = True
+        for rec in records:
+            if rec[0] == "s":
+                self._command(rec[1], np.array(rec[2:]), now)
+            elif rec[0] == "g":
+                self._add_goal(rec[1], rec[2])
+            else:
+                self.follow = rec[1]
+        self.quiet = False
+        self.ctx.log.info("resuming from %s: %d goals and %d steps replayed, %d goals reached; next step %d",
+                          self.journal.path, sum(r[0] == "g" for r in records), self.sent,
+                          self.planner.goals_reached, self.last_cmd_step + 1 if self.sent else 0)
+        self.held = []
+        if self.sent and not self.o.fast:  # real-time pacing goes on from now
+            self.t0 = now - (self.sent - 1) * self.init.dt
+        if self.last_cmd is None or self.finished:
+            return []
+        self.t_cmd = self.t_answer = now
+        return [(P.CMD, self.last_cmd), (P.PLAN_PATH, self._path_msg(self.last_cmd_step - 1))]
+
     def _add_goal(self, x: float, y: float) -> None:
+        if self.journal is not None and not self.quiet:
+            self.journal.goal(x, y)
         ok, reason = self.planner.add_goal(x, y)
-        (self.ctx.log.info if ok else self.ctx.log.warning)(
-            "goal (%.2f, %.2f) %s", x, y, reason if ok else f"rejected: {reason}")
+        if not self.quiet:
+            (self.ctx.log.info if ok else self.ctx.log.warning)(
+                "goal (%.2f, %.2f) %s", x, y, reason if ok else f"rejected: {reason}")
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
         if key == P.TRUTH_INIT and self.init is None:
@@ -139,6 +186,8 @@ class PlannerLogic(LogicBase):
         if self.follow is None:
             self.follow = msg.filter
             self.ctx.log.info("following filter/state/%s", self.follow)
+            if self.journal is not None:
+                self.journal.follow(self.follow)
         if msg.filter == self.follow and self.planner is not None and self._answers(msg) and not self.held:
             return self._command(msg.step, msg.pose, now)
         return []
@@ -190,6 +239,8 @@ class PlannerLogic(LogicBase):
         if self.o.steps and self.sent >= self.o.steps:
             self.finished = True
             return []
+        if self.journal is not None and not self.quiet:  # before anyone sees the command
+            self.journal.state(step, float(pose[0]), float(pose[1]), float(pose[2]))
         fwd, ang, changed = self.planner.step(pose)
         self.last_cmd = P.Cmd(fwd, ang, step + 1, self.init.run)
         self.t_cmd = self.t_answer = now
@@ -198,11 +249,11 @@ class PlannerLogic(LogicBase):
         self.last_cmd_step = step + 1
         self.sent += 1
         if changed:
-            out.append((P.PLAN_PATH, P.PlanPath(step, step * self.init.dt, self.planner.path, self.planner.goal,
-                                                self.o.plan_mode, self.planner.goals_reached)))
+            out.append((P.PLAN_PATH, self._path_msg(step)))
         if self.planner.status != self.last_status:
             self.last_status = self.planner.status
-            self.ctx.log.info("step %d: %s", step, self.planner.status)
+            if not self.quiet:
+                self.ctx.log.info("step %d: %s", step, self.planner.status)
         if self.o.steps and self.sent >= self.o.steps:
             self.finished = True
         if not self.o.fast:  # real time: step k+1 goes out no earlier than k * dt after the first
@@ -212,6 +263,14 @@ class PlannerLogic(LogicBase):
                 self.held = out
                 return []
         return out
+
+    def _path_msg(self, step: int) -> P.PlanPath:
+        return P.PlanPath(step, step * self.init.dt, self.planner.path, self.planner.goal, self.o.plan_mode,
+                          self.planner.goals_reached)
+
+    def close(self) -> None:
+        if self.journal is not None:
+            self.journal.close()
 
     def deadline_for(self, sent: int) -> float:
         return self.t0 + (sent - 1) * self.init.dt

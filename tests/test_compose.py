@@ -233,3 +233,23 @@ def test_a_trace_is_written_even_when_the_session_close_hangs(tmp_path):
     finally:
         release.set()
         t.join(10)
+
+
+@pytest.mark.parametrize("launch,goals", [("track_demo.toml", ()),
+                                          ("goal_demo.toml", ("--goal", "-4", "0", "--goal", "8", "-8"))],
+                         ids=["track", "goal"])
+def test_kill_9_of_the_planner_alone_changes_nothing(tmp_path, launch, goals):
+    """The planner in its own process is killed mid-run (in goal_demo, past both its goals: reached at steps
+    ~56 and ~313) and the supervisor restarts it: it replays its journal and sends the next command as the
+    first one would have. Before the journal, the new planner drove to both goals again."""
+    sep = separate_launch(tmp_path, launch)
+    assert 'command = "planner"\nrestart = "on-failure"' in sep.read_text()
+    steps = 1500
+    clean = demo(tmp_path, "clean", str(sep), *goals, steps=steps)
+    d = kill_at(tmp_path, "killed", "planner", STATE, 600, "started planner", "--config", str(sep),
+                "--steps", str(steps), "--seed", str(SEED), *goals)
+    assert re.search(r"planner failed \(exit -9\); restart 1/", d.text())
+    resumed = re.search(r"planner: resuming from .*: \d+ goals and (\d+) steps replayed", d.text())
+    assert resumed and 600 <= int(resumed.group(1)) < steps, d.text()[-3000:]
+    for name in ("truth", "ekf_slam"):
+        assert (clean / f"{name}.tum").read_bytes() == (d.out / f"{name}.tum").read_bytes(), name

@@ -3,10 +3,20 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
+from pathlib import Path
 
+import pytest
 from conftest import wait_for
+
+from lmsim_zenoh import protocol as P
+from lmsim_zenoh.config import ConfigError
+from lmsim_zenoh.journal import PlannerJournal
+from lmsim_zenoh.node import LocalBus, Port
+from lmsim_zenoh.nodes import definition
+from lmsim_zenoh.options import from_table
 
 
 def test_goal_demo_reaches_a_goal_through_doorways(tmp_path):
@@ -44,3 +54,79 @@ def test_lmsim_goal_without_planner_fails_clearly(router):
     r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "goal", "1", "2", "--connect", router, "--timeout",
                         "1"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 1 and "no planner is listening" in r.stderr
+
+
+class GoalAt:
+    """Sends ``goal`` on plan/goal once the command of ``step`` went out (a user's goal during the run)."""
+
+    finished, exit_code = False, 0
+
+    def __init__(self, step: int, goal: tuple[float, float]) -> None:
+        self.step, self.goal = step, goal
+
+    def start(self, ctx, now):
+        return []
+
+    def handle(self, key, msg, now):
+        return [(P.PLAN_GOAL, P.PlanGoal(*self.goal))] if msg.step == self.step else []
+
+    def tick(self, now):
+        return []
+
+    def deadline(self):
+        return math.inf
+
+
+def closed_loop(tmp: Path, steps: int, stop_at: int | None = None) -> list[str]:
+    """sim, ekf_slam and a goal planner (each with its journal in ``tmp``) by direct calls, a second goal sent
+    at step 150; ``stop_at``: everything is dropped once the planner has sent that many commands (a crash).
+    Returns the commands the sim's journal holds."""
+    bus = LocalBus()
+    tables = (("sim", {"seed": 2, "scenario": "scenarios/building.toml", "journal": str(tmp / "sim.journal")}),
+              ("filter", {"type": "ekf_slam"}),
+              ("planner", {"steps": steps, "fast": True, "plan_mode": "goal", "goal": ((-4.0, 0.0),),
+                           "journal": str(tmp / "planner.journal")}))
+    logics = {}
+    for command, table in tables:
+        d = definition(command)
+        logics[command] = bus.add_node(d, from_table(d.options_type(table), table))
+    bus.add(GoalAt(150, (8.0, -8.0)), (Port(P.CMD),), "goal")
+    bus.run(until=(lambda: logics["planner"].sent >= stop_at) if stop_at else None)
+    bus.close()
+    return (tmp / "sim.journal").read_text().splitlines()[1:]
+
+
+@pytest.mark.parametrize("stop_at", [1, 149, 150, 400])
+def test_a_planner_restarted_on_its_journal_continues_the_same_run(tmp_path, stop_at):
+    """The whole loop crashes after ``stop_at`` commands and starts again on its journals (sim and planner):
+    the commands executed equal an uninterrupted run's, with the goal given at step 150 and the goal
+    reached before it (not pursued twice)."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    clean = closed_loop(tmp_path / "a", 600)
+    closed_loop(tmp_path / "b", 600, stop_at=stop_at)
+    resumed = closed_loop(tmp_path / "b", 600)
+    assert len(clean) == 600 and resumed == clean
+    assert sum(1 for ln in (tmp_path / "b" / "planner.journal").read_text().splitlines() if ln.startswith("g ")) == 2
+
+
+def test_a_planner_journal_of_other_options_is_refused_and_another_runs_is_replaced(tmp_path):
+    j = tmp_path / "p.journal"
+    d = definition("planner")
+    mk = lambda **kw: d.options_type({})(**kw)  # noqa: E731
+    first = PlannerJournal(j, mk(plan_mode="goal").digest())
+    first.begin("run-a")
+    first.goal(1.0, 2.0)
+    first.state(0, 0.0, 0.0, 0.0)
+    first.close()
+    assert PlannerJournal(j, mk(plan_mode="goal", steps=5, fast=True).digest()).records  # pacing is not replayed
+    with pytest.raises(ConfigError, match="other options"):
+        PlannerJournal(j, mk(plan_mode="auto").digest())
+    again = PlannerJournal(j, mk(plan_mode="goal").digest())
+    assert again.begin("run-b") == []  # another run: afresh
+    again.close()
+    assert PlannerJournal(j, mk(plan_mode="goal").digest()).records == []
+    with open(j, "a") as fh:
+        fh.write("s 3 1.0")  # cut short by a crash
+    assert PlannerJournal(j, mk(plan_mode="goal").digest()).records == []
+    assert j.read_text().endswith("\n")
