@@ -93,7 +93,7 @@ class PlannerJournal:
 
         {"planner_journal": 1, "run": "3fa2...", "options": "<digest of the options>"}
         f ekf_slam                  the filter it follows (when it chose the first one seen)
-        g 3.0 -7.0                  a goal handed to the planner core (accepted or not)
+        g 3.0 -7.0 5e1f-1           a goal handed to the planner core (accepted or not), with its token if any
         s 412 1.25 -0.5 0.0312      the state of step 412 answered, with this pose
 
     ``records`` are those of an existing file (the header's run in ``run``); :meth:`begin` starts writing,
@@ -119,8 +119,8 @@ class PlannerJournal:
                 kind, *f = ln.split()
                 if kind == "s":
                     self.records.append(("s", int(f[0]), float(f[1]), float(f[2]), float(f[3])))
-                elif kind == "g":
-                    self.records.append(("g", float(f[0]), float(f[1])))
+                elif kind == "g" and len(f) in (2, 3):
+                    self.records.append(("g", float(f[0]), float(f[1]), f[2] if len(f) == 3 else None))
                 elif kind == "f" and len(f) == 1:
                     self.records.append(("f", f[0]))
                 else:
@@ -151,8 +151,8 @@ class PlannerJournal:
     def follow(self, name: str) -> None:
         self._write(f"f {name}\n")
 
-    def goal(self, x: float, y: float) -> None:
-        self._write(f"g {x!r} {y!r}\n")
+    def goal(self, x: float, y: float, token: str | None = None) -> None:
+        self._write(f"g {x!r} {y!r}{'' if token is None else ' ' + token}\n")
 
     def state(self, step: int, x: float, y: float, th: float) -> None:
         self._write(f"s {step} {x!r} {y!r} {th!r}\n")

@@ -93,6 +93,9 @@ class ClickToGoal:
         last = self.logic.clicks[-1] if self.logic.clicks else None
         tail = "" if last is None else (f"; last goal ({last.goal[0]:.2f}, {last.goal[1]:.2f})" if last.goal else
                                         f"; last click ignored: {last.reason}")
+        answer = self.logic.answers[-1] if self.logic.answers else None
+        if answer is not None and not answer.accepted:  # e.g. a click on a wall: the planner says why
+            tail += f"; the planner rejected goal ({answer.x:.2f}, {answer.y:.2f}): {answer.reason}"
         return self.logic.status() + tail
 
     def close(self, timeout: float = 5.0) -> None:

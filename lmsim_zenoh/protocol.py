@@ -44,6 +44,7 @@ GRID = "sim/grid"
 FILTER_STATE = "filter/state"  # + "/<name>"
 FILTER_SMOOTHED = "filter/smoothed"  # + "/<name>": a smoother's trajectory at the end of the run
 PLAN_GOAL = "plan/goal"
+PLAN_GOAL_ACK = "plan/goal_ack"
 PLAN_PATH = "plan/path"
 NODES = "lmsim/nodes"  # liveliness tokens: lmsim/nodes/<name>/<host>/<pid>
 MISSED = "lmsim/missed"  # not on the wire: the adapter reports samples of <key> that history could not recover
@@ -553,16 +554,23 @@ class Grid:
 
 @dataclass(frozen=True)
 class PlanGoal:
-    """``plan/goal``: a goal point for the planner (the reference's clicked point)."""
+    """``plan/goal``: a goal point for the planner (the reference's clicked point).
+
+    ``id`` (optional): the sender's goal number. ``token`` (optional): a word the planner echoes in its
+    ``plan/goal_ack``, so the sender knows which of its goals was taken or rejected.
+    """
 
     x: float
     y: float
     id: int | None = None
+    token: str | None = None
 
     def to_wire(self) -> dict:
         d = {"v": VERSION, "x": float(self.x), "y": float(self.y)}
         if self.id is not None:
             d["id"] = int(self.id)
+        if self.token is not None:
+            d["token"] = self.token
         return d
 
     @classmethod
@@ -570,7 +578,53 @@ class PlanGoal:
         x, y = _num(d, "x"), _num(d, "y")
         if max(abs(x), abs(y)) > MAX_COORD:
             raise DecodeError(f"goal ({x:g}, {y:g}) beyond +-{MAX_COORD:g} m")
-        return cls(x, y, _int(d, "id", default=None))
+        return cls(x, y, _int(d, "id", default=None), _token(d))
+
+
+def _token(d: dict) -> str | None:
+    if "token" not in d:
+        return None
+    t = d["token"]
+    if not isinstance(t, str) or len(t) > MAX_TOKEN or not valid_name(t):
+        raise DecodeError(f"'token' must be 1-{MAX_TOKEN} of {NAME_CHARS}")
+    return t
+
+
+MAX_TOKEN = 64
+MAX_REASON = 300
+
+
+@dataclass(frozen=True)
+class PlanGoalAck:
+    """``plan/goal_ack``: a planner's answer to one ``plan/goal``, once its planning core had it: taken
+    (``accepted``; ``reason`` "accepted", or "queued" behind the current goal) or rejected (``reason`` why).
+    ``x``, ``y``, ``id`` and ``token`` are the goal's."""
+
+    x: float
+    y: float
+    accepted: bool
+    reason: str
+    id: int | None = None
+    token: str | None = None
+
+    def to_wire(self) -> dict:
+        d = {"v": VERSION, "x": float(self.x), "y": float(self.y), "accepted": bool(self.accepted),
+             "reason": self.reason[:MAX_REASON]}
+        if self.id is not None:
+            d["id"] = int(self.id)
+        if self.token is not None:
+            d["token"] = self.token
+        return d
+
+    @classmethod
+    def from_wire(cls, d: dict) -> PlanGoalAck:
+        ok = _req(d, "accepted")
+        if not isinstance(ok, bool):
+            raise DecodeError("'accepted' must be true or false")
+        reason = _str(d, "reason")
+        if len(reason) > MAX_REASON:
+            raise DecodeError(f"'reason' longer than {MAX_REASON} characters")
+        return cls(_num(d, "x"), _num(d, "y"), ok, reason, _int(d, "id", default=None), _token(d))
 
 
 @dataclass(frozen=True)
@@ -649,7 +703,7 @@ KEYS: MappingProxyType[str, KeySpec] = MappingProxyType({k.key: k for k in (
     KeySpec(TRUTH_LANDMARKS, TruthLandmarks, latched=True), KeySpec(TRUTH_INIT, TruthInit, latched=True),
     KeySpec(GRID, Grid, latched=True), KeySpec(FILTER_STATE, FilterState, history="last"),
     KeySpec(FILTER_SMOOTHED, FilterSmoothed, history="last"), KeySpec(PLAN_GOAL, PlanGoal),
-    KeySpec(PLAN_PATH, PlanPath))})
+    KeySpec(PLAN_GOAL_ACK, PlanGoalAck), KeySpec(PLAN_PATH, PlanPath))})
 CODECS: MappingProxyType[str, Codec] = MappingProxyType({k: Codec(k, spec.cls) for k, spec in KEYS.items()})
 LATCHED: tuple[str, ...] = tuple(k for k, spec in KEYS.items() if spec.latched)
 

@@ -29,7 +29,7 @@ EVENTS_MAX = 1000  # viewer events held before the oldest are dropped (a flood f
 
 @dataclass(frozen=True)
 class ClickGoalOptions:
-    timeout: float = opt(5.0, "seconds a click's goal waits for a planner before it is dropped")
+    timeout: float = opt(5.0, "seconds a click's goal waits for a planner to take it before it is dropped")
 
     def check(self) -> None:
         if not (self.timeout > 0 and math.isfinite(self.timeout)):
@@ -69,6 +69,8 @@ class ClickGoalLogic(GoalLogic):
         return out
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
+        if key == P.PLAN_GOAL_ACK:
+            return super().handle(key, msg, now)
         if key == P.TRUTH_INIT:
             self.init = msg
         elif key == P.GRID:
@@ -128,9 +130,11 @@ class ClickGoalLogic(GoalLogic):
     def status(self) -> str:
         ok = sum(c.goal is not None for c in self.clicks)
         shown = "" if self.viewer_time is None else f"; the viewer shows {self.timeline} {self.viewer_time:g}"
-        return f"{len(self.clicks)} clicks, {ok} goals, {len(self.sent)} sent, {len(self.dropped)} dropped{shown}"
+        taken = sum(a.accepted for a in self.answers)
+        return (f"{len(self.clicks)} clicks, {ok} goals, {len(self.sent)} sent, {taken} taken, "
+                f"{len(self.answers) - taken} rejected, {len(self.dropped)} dropped{shown}")
 
 
 NODE = NodeDef(command="click-goal", summary="clicks in Rerun's notebook viewer -> plan/goal",
-               options=ClickGoalOptions, inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.GRID)),
+               options=ClickGoalOptions, inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.GRID), Port(P.PLAN_GOAL_ACK)),
                outputs=lambda o: (Port(P.PLAN_GOAL),), make=ClickGoalLogic)

@@ -1,14 +1,16 @@
-"""``lmsim goal X Y``: send a goal point to the planner on ``plan/goal`` (the reference's click).
+"""``lmsim goal X Y``: send a goal point to the planner on ``plan/goal`` (the reference's click), and
+say what the planner made of it.
 
-:class:`GoalLogic` is also the goal publisher of click-to-goal (nodes/click_goal.py), which feeds it
-one goal per click instead of one from the command line.
+Each goal carries a token; the planner answers it on ``plan/goal_ack`` once its planning core had the
+goal (taken, or rejected and why). :class:`GoalLogic` is also the goal publisher of click-to-goal
+(nodes/click_goal.py), which feeds it one goal per click instead of one from the command line.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
-from dataclasses import dataclass
+import secrets
+from dataclasses import dataclass, replace
 
 from lmsim_zenoh import protocol as P
 from lmsim_zenoh.geometry import MAX_COORD
@@ -16,73 +18,124 @@ from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
 from lmsim_zenoh.options import opt
 
 POLL_S = 0.01
+RESEND_S = 0.5  # no answer this long after a goal went out: send it again (then after twice as long, ...)
 
 
 @dataclass(frozen=True)
 class GoalOptions:
     x: float = opt(0.0, "goal x (m)", positional=True)
     y: float = opt(0.0, "goal y (m)", positional=True)
-    timeout: float = opt(5.0, "seconds to wait for a planner")
+    timeout: float = opt(5.0, "seconds to wait for a planner to take the goal")
 
     def check(self) -> None:
         if not all(math.isfinite(v) and abs(v) <= MAX_COORD for v in (self.x, self.y)):
             raise ValueError(f"the goal must be finite numbers within +-{MAX_COORD:g} m")
 
 
+@dataclass
+class _Pending:
+    goal: P.PlanGoal
+    give_up: float
+    sent: bool = False
+    resend_at: float = math.inf
+    wait: float = RESEND_S
+
+
 class GoalLogic(LogicBase):
-    """Publishes each queued goal as soon as a planner listens. ``once`` (the command line): the goal of
-    the options, then the node ends, with exit status 1 if no planner listens within the timeout; else
-    goals come from :meth:`send` and one no planner took in time is dropped with a warning."""
+    """Publishes each queued goal once something listens on plan/goal, then waits for a planner's
+    plan/goal_ack with the goal's token. ``once`` (the command line): the goal of the options; the node
+    ends with exit status 0 when a planner took it, else 1 with one line: the planner's reason for
+    rejecting it, no one listening, or no planner answering within the timeout (what listened was not a
+    planner: a viewer or a recorder). Else goals come from :meth:`send` and each outcome is logged.
+
+    A goal without an answer goes out again with the same token after 0.5 s, then 1 s, 2 s, ... until the
+    timeout: what matched plan/goal first may not have been the planner (Zenoh peers on one machine link
+    up one by one, and a router does not relay between them). lmsim's planner takes a token once and
+    answers a repeat with its first answer; a planner of your own that does not answer sees the goal up to
+    four times in the default 5 s."""
 
     def __init__(self, o: GoalOptions, once: bool = True) -> None:
         self.o = o
         self.once = once
-        self.queue: deque[tuple[P.PlanGoal, float]] = deque()  # goal, give-up time
+        self.pending: list[_Pending] = []
         self.sent: list[P.PlanGoal] = []
         self.dropped: list[P.PlanGoal] = []
+        self.answers: list[P.PlanGoalAck] = []
+        self.resent = 0
         self.next_poll = math.inf
+        self._prefix = secrets.token_hex(4)  # tokens <prefix>-<n>: this sender's, unlike any other's
+        self._n = 0
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
         if self.once:
             self.send(P.PlanGoal(self.o.x, self.o.y), now)
-        return self.tick(now)
+        return []  # sent from tick, once the answers' subscription is in place
 
     def send(self, goal: P.PlanGoal, now: float) -> None:
         """Queue a goal (from the logic's own thread: the one that calls start/handle/tick)."""
-        self.queue.append((goal, now + self.o.timeout))
+        self._n += 1
+        self.pending.append(_Pending(replace(goal, token=f"{self._prefix}-{self._n}"), now + self.o.timeout))
         self.next_poll = now
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
+        if key != P.PLAN_GOAL_ACK:
+            return []
+        p = next((p for p in self.pending if p.sent and msg.token is not None and p.goal.token == msg.token), None)
+        if p is None:
+            return []  # another sender's goal
+        self.pending.remove(p)
+        self.answers.append(msg)
+        g = p.goal
+        at = f"({g.x:.2f}, {g.y:.2f})"
+        if msg.accepted:
+            self.ctx.log.info("the planner took goal %s: %s", at, msg.reason)
+            self.finished = self.finished or self.once
+            return []
+        # lmsim's planner names the goal in its reason; one of your own may not
+        why = f"the planner rejected the goal: {msg.reason}" if at in msg.reason else \
+            f"the planner rejected goal {at}: {msg.reason}"
+        if self.once:
+            return list(self.fail(why))
+        self.ctx.log.warning("%s", why)
         return []
 
     def tick(self, now: float) -> list[Out]:
-        if not self.queue:
+        if not self.pending:
             self.next_poll = math.inf
             return []
         self.next_poll = now + POLL_S
-        if self.ctx.matched(P.PLAN_GOAL):
-            out: list[Out] = []
-            while self.queue:
-                g, _ = self.queue.popleft()
-                self.ctx.log.info("sent goal (%.2f, %.2f) on plan/goal", g.x, g.y)
-                self.sent.append(g)
-                out.append((P.PLAN_GOAL, g))
-            self.finished = self.once
-            return out
-        if now > self.queue[0][1]:
+        out: list[Out] = []
+        if any(not p.sent or now >= p.resend_at for p in self.pending) and self.ctx.matched(P.PLAN_GOAL):
+            for p in self.pending:
+                if not p.sent:
+                    p.sent = True
+                    self.ctx.log.info("sent goal (%.2f, %.2f) on plan/goal", p.goal.x, p.goal.y)
+                    self.sent.append(p.goal)
+                elif now >= p.resend_at:
+                    self.resent += 1
+                    self.ctx.log.info("no answer to goal (%.2f, %.2f) yet: sent again", p.goal.x, p.goal.y)
+                    p.wait *= 2
+                else:
+                    continue
+                p.resend_at = now + p.wait
+                out.append((P.PLAN_GOAL, p.goal))
+        for p in [p for p in self.pending if now > p.give_up]:
+            self.pending.remove(p)
+            g = p.goal
+            why = (f"no planner answered on plan/goal_ack within {self.o.timeout:g} s (what listens on plan/goal "
+                   "is not a planner, or one that does not answer)" if p.sent else
+                   f"no planner is listening on plan/goal (waited {self.o.timeout:g} s)")
             if self.once:
-                return list(self.fail(f"no planner is listening on plan/goal (waited {self.o.timeout:.0f} s)"))
-            while self.queue and now > self.queue[0][1]:
-                g, _ = self.queue.popleft()
-                self.dropped.append(g)
-                self.ctx.log.warning("goal (%.2f, %.2f) dropped: no planner is listening on plan/goal (waited "
-                                     "%.0f s)", g.x, g.y, self.o.timeout)
-        return []
+                return out + list(self.fail(f"goal ({g.x:.2f}, {g.y:.2f}): {why}"))
+            self.dropped.append(g)
+            self.ctx.log.warning("goal (%.2f, %.2f) dropped: %s", g.x, g.y, why)
+        return out
 
     def deadline(self) -> float:
         return self.next_poll
 
 
-NODE = NodeDef(command="goal", summary="send a goal point to the planner (plan/goal)", options=GoalOptions,
-               inputs=lambda o: (), outputs=lambda o: (Port(P.PLAN_GOAL),), make=GoalLogic)
+NODE = NodeDef(command="goal", summary="send a goal point to the planner (plan/goal) and wait for its answer",
+               options=GoalOptions, inputs=lambda o: (Port(P.PLAN_GOAL_ACK),),
+               outputs=lambda o: (Port(P.PLAN_GOAL),), make=GoalLogic)

@@ -17,6 +17,7 @@ planner starts afresh from the newest state, with the goals of its command line.
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -34,6 +35,7 @@ REANCHOR_S = 3.0  # no state answers the last command this long: take the next s
 STATE_WINDOW = 64  # a filter state this far beyond the last command's step is ignored (forged)
 EARLY_MAX = P.DEFAULT_HISTORY  # states kept until the planner is built (a restart's replay: all of them)
 RESEND_S = 0.5  # no filter state for the last command this long: send it again (lost in a fault)
+ANSWERS_KEPT = 10_000  # goal tokens remembered (a sender repeating a goal gets the first answer again)
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,8 @@ class PlannerLogic(LogicBase):
         self.grid: OccupancyGrid | None = None
         self.planner: Planner | None = None
         self.follow: str | None = o.filter
-        self.pending_goals: list[tuple[float, float]] = list(o.goal)
+        # Goals before the planner core exists: the command line's, then those of plan/goal (acked when taken).
+        self.pending_goals: list[tuple[P.PlanGoal, bool]] = [(P.PlanGoal(x, y), False) for x, y in o.goal]
         self.last_cmd_step = 0
         self.sent = 0
         self.t_started = 0.0
@@ -97,6 +100,7 @@ class PlannerLogic(LogicBase):
         # States before the planner could be built, without their maps: a planner restarted with its filter (one
         # process) gets the filter's replay of the whole run before the grid comes, and must answer each step.
         self.early: list[P.FilterState] = []
+        self.answered: OrderedDict[str, P.PlanGoalAck] = OrderedDict()  # goal token -> its answer (repeats)
         self.journal = PlannerJournal(o.journal, o.digest()) if o.journal else None
         self.quiet = False  # replaying the journal: no log lines for what the first planner already said
 
@@ -117,8 +121,8 @@ class PlannerLogic(LogicBase):
         if replay:
             del self.pending_goals[: len(self.o.goal)]  # the command line's goals are in the journal
             out += self._replay(replay, now)
-        for g in self.pending_goals:
-            self._add_goal(*g)
+        for g, ack in self.pending_goals:
+            out += self._add_goal(g, ack)
         self.pending_goals.clear()
         self.ready_since = now
         early, self.early = self.early, []
@@ -134,7 +138,7 @@ class PlannerLogic(LogicBase):
             if rec[0] == "s":
                 self._command(rec[1], np.array(rec[2:]), now)
             elif rec[0] == "g":
-                self._add_goal(rec[1], rec[2])
+                self._add_goal(P.PlanGoal(rec[1], rec[2], token=rec[3]), ack=False)
             else:
                 self.follow = rec[1]
         self.quiet = False
@@ -149,13 +153,23 @@ class PlannerLogic(LogicBase):
         self.t_cmd = self.t_answer = now
         return [(P.CMD, self.last_cmd), (P.PLAN_PATH, self._path_msg(self.last_cmd_step - 1))]
 
-    def _add_goal(self, x: float, y: float) -> None:
+    def _add_goal(self, g: P.PlanGoal, ack: bool) -> list[Out]:
+        """Hand a goal to the planner core; ``ack``: answer its sender on plan/goal_ack. A token seen before
+        is a sender repeating a goal it had no answer to: it gets the first answer again."""
+        if g.token is not None and g.token in self.answered:
+            return [(P.PLAN_GOAL_ACK, self.answered[g.token])] if ack else []
         if self.journal is not None and not self.quiet:
-            self.journal.goal(x, y)
-        ok, reason = self.planner.add_goal(x, y)
+            self.journal.goal(g.x, g.y, g.token)
+        ok, reason = self.planner.add_goal(g.x, g.y)
         if not self.quiet:
             (self.ctx.log.info if ok else self.ctx.log.warning)(
-                "goal (%.2f, %.2f) %s", x, y, reason if ok else f"rejected: {reason}")
+                "goal (%.2f, %.2f) %s", g.x, g.y, reason if ok else f"rejected: {reason}")
+        answer = P.PlanGoalAck(g.x, g.y, ok, reason, g.id, g.token)
+        if g.token is not None:
+            self.answered[g.token] = answer
+            if len(self.answered) > ANSWERS_KEPT:
+                self.answered.popitem(last=False)
+        return [(P.PLAN_GOAL_ACK, answer)] if ack else []
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
         if key == P.TRUTH_INIT and self.init is None:
@@ -170,9 +184,9 @@ class PlannerLogic(LogicBase):
                 return self._build(now)
         elif key == P.PLAN_GOAL:
             if self.planner is None:
-                self.pending_goals.append((msg.x, msg.y))
+                self.pending_goals.append((msg, True))
             else:
-                self._add_goal(msg.x, msg.y)
+                return self._add_goal(msg, ack=True)
         elif key.startswith(P.FILTER_STATE + "/"):
             if self.planner is None and (self.follow is None or msg.filter == self.follow):
                 if len(self.early) < EARLY_MAX:
@@ -286,5 +300,5 @@ NODE = NodeDef(
     options=PlannerOptions,
     inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.GRID), Port(f"{P.FILTER_STATE}/{o.filter or '*'}"),
                       Port(P.PLAN_GOAL)),
-    outputs=lambda o: (Port(P.CMD), Port(P.PLAN_PATH)),
+    outputs=lambda o: (Port(P.CMD), Port(P.PLAN_PATH), Port(P.PLAN_GOAL_ACK)),
     make=PlannerLogic)

@@ -110,7 +110,8 @@ def test_click_to_goal_in_process_drives_the_planner_there():
     assert [(g.x, g.y, g.id) for g in goals] == [(-6.0450974, -5.7807207, 1)]
     last = truth[-1].pose
     assert np.hypot(last[0] + 6.0450974, last[1] + 5.7807207) < 0.5
-    assert click.status().startswith("1 clicks, 1 goals, 1 sent")
+    assert click.status().startswith("1 clicks, 1 goals, 1 sent, 1 taken, 0 rejected, 0 dropped")
+    assert [(a.accepted, a.reason, a.id, a.token) for a in click.answers] == [(True, "accepted", 1, goals[0].token)]
     assert any(p.goal is not None and tuple(p.goal) == pytest.approx((-6.0450974, -5.7807207)) for p in paths)
 
 

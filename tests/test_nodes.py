@@ -194,7 +194,7 @@ def test_closed_loop_payloads_validate_grid_path_goal_hidden_ids(procs, router, 
              "sim, filters and planner")
     r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "goal", "3", "-7", *common], capture_output=True,
                        text=True, timeout=30)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 0, r.stderr + procs.log(planner)
     assert planner.wait(60) == 0, procs.log(planner)
     wait_for(lambda: 400 in cap.steps("filter/state/ekf_slam"), 15, "filters to reach step 400")
     with cap.lock:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import subprocess
 import sys
@@ -40,14 +41,29 @@ def test_lmsim_goal_is_accepted_or_rejected_with_a_reason(procs, router):
                                       capture_output=True, text=True, timeout=30)
     wait_for(lambda: "following filter/state/ekf_slam" in procs.log(planner) or "idle" in procs.log(planner), 20,
              "planner running")
-    assert goal("50", "0").returncode == 0
-    assert goal("-3", "1.2").returncode == 0  # on the corridor wall
-    assert goal("3", "-7").returncode == 0
+    off, wall, ok = goal("50", "0"), goal("-3", "1.2"), goal("3", "-7")  # -3, 1.2: on the corridor wall
+    errors = lambda r: [ln.split("lmsim.goal: ", 1)[1] for ln in r.stderr.splitlines() if " ERROR " in ln]  # noqa: E731
+    assert off.returncode == 1 and errors(off) == [
+        "the planner rejected the goal: goal (50.00, 0.00) is off the map (+-10 m)"], off.stderr
+    assert wall.returncode == 1 and errors(wall) == [
+        "the planner rejected the goal: goal (-3.00, 1.20) is inside an obstacle"], wall.stderr
+    assert ok.returncode == 0 and "the planner took goal (3.00, -7.00): accepted" in ok.stderr, ok.stderr
     wait_for(lambda: "goal reached" in procs.log(planner), 120, "the planner to reach the goal")
     log = procs.log(planner)
     assert "goal (50.00, 0.00) rejected: goal (50.00, 0.00) is off the map" in log
     assert "goal (-3.00, 1.20) rejected: goal (-3.00, 1.20) is inside an obstacle" in log
     assert planner.poll() is None
+
+
+def test_lmsim_goal_heard_only_by_a_recorder_says_no_planner_answered(procs, router):
+    """Something listens on plan/goal, but not a planner: the goal is not reported as delivered."""
+    procs.start("echo", "plan/goal", "--connect", router)
+    r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "goal", "1", "2", "--connect", router, "--timeout",
+                        "3"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1, r.stderr
+    assert [ln for ln in r.stderr.splitlines() if " ERROR " in ln][0].endswith(
+        "goal (1.00, 2.00): no planner answered on plan/goal_ack within 3 s (what listens on plan/goal is not a "
+        "planner, or one that does not answer)"), r.stderr
 
 
 def test_lmsim_goal_without_planner_fails_clearly(router):
@@ -68,7 +84,7 @@ class GoalAt:
         return []
 
     def handle(self, key, msg, now):
-        return [(P.PLAN_GOAL, P.PlanGoal(*self.goal))] if msg.step == self.step else []
+        return [(P.PLAN_GOAL, P.PlanGoal(*self.goal, token="user-1"))] if msg.step == self.step else []
 
     def tick(self, now):
         return []
@@ -107,7 +123,8 @@ def test_a_planner_restarted_on_its_journal_continues_the_same_run(tmp_path, sto
     closed_loop(tmp_path / "b", 600, stop_at=stop_at)
     resumed = closed_loop(tmp_path / "b", 600)
     assert len(clean) == 600 and resumed == clean
-    assert sum(1 for ln in (tmp_path / "b" / "planner.journal").read_text().splitlines() if ln.startswith("g ")) == 2
+    goals = [ln for ln in (tmp_path / "b" / "planner.journal").read_text().splitlines() if ln.startswith("g ")]
+    assert goals == ["g -4.0 0.0", "g 8.0 -8.0 user-1"]
 
 
 def test_a_planner_journal_of_other_options_is_refused_and_another_runs_is_replaced(tmp_path):
@@ -130,3 +147,58 @@ def test_a_planner_journal_of_other_options_is_refused_and_another_runs_is_repla
         fh.write("s 3 1.0")  # cut short by a crash
     assert PlannerJournal(j, mk(plan_mode="goal").digest()).records == []
     assert j.read_text().endswith("\n")
+
+
+class _Ctx:
+    """A logic's context off any bus: everything matches."""
+
+    log = logging.getLogger("lmsim.test")
+
+    def matched(self, key):
+        return True
+
+    def warn(self, topic, msg):
+        self.log.warning("%s", msg)
+
+    def decode_errors(self):
+        return {}
+
+
+def test_a_goal_without_an_answer_is_sent_again_with_its_token_until_one_comes():
+    from lmsim_zenoh.nodes.goal import GoalLogic, GoalOptions
+
+    g = GoalLogic(GoalOptions(3.0, -7.0, timeout=5.0))
+    assert g.start(_Ctx(), 0.0) == []  # nothing before the answers' subscription is in place
+    sent = [(t, out) for t in (0.0, 0.1, 0.5, 1.0, 1.5, 3.0, 3.5) for out in g.tick(t)]
+    assert [t for t, _ in sent] == [0.0, 0.5, 1.5, 3.5]  # 0.5 s, then 1 s, then 2 s
+    tokens = {m.token for _, (k, m) in sent}
+    assert len(tokens) == 1 and all(k == P.PLAN_GOAL for _, (k, _) in sent)
+    (token,) = tokens
+    g.handle(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", token="someone-else"), 3.6)
+    assert not g.finished  # another sender's answer
+    g.handle(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", token=token), 3.7)
+    assert g.finished and g.exit_code == 0 and g.tick(10.0) == []
+
+
+def test_the_planner_takes_a_token_once_and_answers_a_repeat_alike():
+    planner = closed_loop_logic()
+    goal = P.PlanGoal(3.0, -7.0, id=4, token="abc-1")
+    first = planner.handle(P.PLAN_GOAL, goal, 1.0)
+    again = planner.handle(P.PLAN_GOAL, goal, 1.5)
+    assert first == again == [(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", 4, "abc-1"))]
+    assert list(planner.planner.queue) == [(3.0, -7.0)]
+    other = planner.handle(P.PLAN_GOAL, P.PlanGoal(50.0, 0.0, token="abc-2"), 2.0)
+    assert other[0][1].accepted is False and "off the map" in other[0][1].reason
+
+
+def closed_loop_logic():
+    """A goal-mode planner logic with its core built on the building's grid, from the sim's own messages."""
+    sim_def, plan_def = definition("sim"), definition("planner")
+    sim = sim_def.make(from_table(sim_def.options_type({}), {"scenario": "scenarios/building.toml"}))
+    outs = dict(sim.start(_Ctx(), 0.0))
+    planner = plan_def.make(from_table(plan_def.options_type({}), {"plan_mode": "goal"}))
+    planner.start(_Ctx(), 0.0)
+    planner.handle(P.TRUTH_INIT, outs[P.TRUTH_INIT], 0.0)
+    planner.handle(P.GRID, outs[P.GRID], 0.0)
+    assert planner.planner is not None
+    return planner
