@@ -93,7 +93,7 @@ class PlannerJournal:
 
         {"planner_journal": 1, "run": "3fa2...", "options": "<digest of the options>"}
         f ekf_slam                  the filter it follows (when it chose the first one seen)
-        g 3.0 -7.0 5e1f-1           a goal handed to the planner core (accepted or not), with its token if any
+        g 3.0 -7.0 5e1f-1           a goal the planner core accepted, with its token if any
         s 412 1.25 -0.5 0.0312      the state of step 412 answered, with this pose
 
     ``records`` are those of an existing file (the header's run in ``run``); :meth:`begin` starts writing,

@@ -158,9 +158,9 @@ class PlannerLogic(LogicBase):
         is a sender repeating a goal it had no answer to: it gets the first answer again."""
         if g.token is not None and g.token in self.answered:
             return [(P.PLAN_GOAL_ACK, self.answered[g.token])] if ack else []
-        if self.journal is not None and not self.quiet:
-            self.journal.goal(g.x, g.y, g.token)
         ok, reason = self.planner.add_goal(g.x, g.y)
+        if ok and self.journal is not None and not self.quiet:  # a rejected goal changed nothing to replay
+            self.journal.goal(g.x, g.y, g.token)
         if not self.quiet:
             (self.ctx.log.info if ok else self.ctx.log.warning)(
                 "goal (%.2f, %.2f) %s", g.x, g.y, reason if ok else f"rejected: {reason}")

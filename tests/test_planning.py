@@ -13,7 +13,7 @@ from lmsim_zenoh import maps
 from lmsim_zenoh.motion import Constraints, move
 from lmsim_zenoh.planning.astar import astar, astar_reference, path_length
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
-from lmsim_zenoh.planning.planner import Planner, PlannerParams
+from lmsim_zenoh.planning.planner import MAX_QUEUED_GOALS, Planner, PlannerParams
 from lmsim_zenoh.planning.pursuit import PurePursuit
 from lmsim_zenoh.world import load_csv
 
@@ -289,6 +289,10 @@ def test_planner_rejects_and_reports(building):
     assert not ok and "off the map" in why
     ok, why = pl.add_goal(-9.5, 0.0)  # on the outer wall
     assert not ok and "obstacle" in why
+    flood = [pl.add_goal(3.0, -7.0) for _ in range(MAX_QUEUED_GOALS + 5)]  # a bounded queue
+    assert all(ok for ok, _ in flood[:MAX_QUEUED_GOALS]) and len(pl.queue) == MAX_QUEUED_GOALS
+    assert flood[-1] == (False, f"{MAX_QUEUED_GOALS} goals are queued already")
+    pl.queue.clear()
     # A goal in a closed-off pocket: accepted (free) but unreachable -> zero commands and a reason.
     g = OccupancyGrid(building.raw.copy(), building.inflated.copy(), building.bound)
     r, c = g.world_to_cell(7.0, 5.0)

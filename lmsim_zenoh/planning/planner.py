@@ -32,6 +32,7 @@ from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.planning.pursuit import PurePursuit
 
 MODES = ("goal", "auto", "local", "direct")
+MAX_QUEUED_GOALS = 1000  # goals waiting behind the current one; more are rejected
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,8 @@ class Planner:
         reason = self._check_goal(float(x), float(y))
         if reason:
             return False, reason
+        if len(self.queue) >= MAX_QUEUED_GOALS:  # a flood of goals (forged, or a script gone wrong)
+            return False, f"{MAX_QUEUED_GOALS} goals are queued already"
         self.queue.append((float(x), float(y)))
         return True, "queued" if self.goal is not None or len(self.queue) > 1 else "accepted"
 
