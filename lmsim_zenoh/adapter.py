@@ -137,11 +137,14 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
 
         observers = [u for u in units if any(p.observe for p in u.inputs)] if composed else []
 
+        stop = threading.Event()
+
         def deliver_local() -> None:
             # Each output goes on the bus right after its co-located nodes took it, not once the queue is
             # empty: nodes that feed each other (the sim and its tour) would otherwise run the whole tour
-            # before anything left the process. Such a chain holds the lock for as long as it goes on, so
-            # the observed inputs (a fast tour's view of the filters' progress) are read within it.
+            # before anything left the process. Such a chain holds the lock for as long as it goes on (a
+            # --fast closed loop in one process: the whole run), so the observed inputs (a fast tour's view
+            # of the filters' progress, the planner's goals) are read within it, and a stop ends it.
             n = 0
             while local_q:
                 key, msg, pub = local_q.popleft()
@@ -151,6 +154,8 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
                 n += 1
                 if n % OBSERVE_EVERY == 0:
                     _drain_rings(observers, call)
+                    if stop.is_set():
+                        return
 
         def on_message(u: _Unit, key: str, msg: Any) -> None:
             with lock:
@@ -165,24 +170,27 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
         for u in units:
             u.rings = [bus.subscribe_ring(p.key, p.keep, p.newest) for p in u.inputs
                        if p.observe and not p.key.startswith(P.NODES)]
-        with lock:
-            for u in units:
-                ulog = logging.getLogger(f"lmsim.{u.nd.command}")
-                publish(u, u.logic.start(_BusContext(bus, u.pubs, ulog, lambda k: bool(local_targets(k))),
-                                         time.monotonic()))
-            deliver_local()  # latched keys of a co-located node (the sim's world) reach the others here
-        for u in units:
-            for p in u.inputs:
-                if p.key.startswith(P.NODES):
-                    bus.watch_nodes(functools.partial(on_message, u))
-                elif not p.observe:
-                    bus.subscribe(p.key, functools.partial(on_message, u), latched=p.latched, history=p.history,
-                                  on_miss=functools.partial(_on_miss, on_message, u),
-                                  remote_only=composed and published_here(p.key))
-        bus.announce([u.name for u in units] if composed else None)
-        stop = threading.Event()
         restore = _stop_on_signals(stop)
         try:
+            with lock:
+                for u in units:
+                    ulog = logging.getLogger(f"lmsim.{u.nd.command}")
+                    publish(u, u.logic.start(_BusContext(bus, u.pubs, ulog, lambda k: bool(local_targets(k))),
+                                             time.monotonic()))
+            # Subscribed and announced before the co-located nodes take what start() gave them: from there a
+            # chain of direct calls may run a whole --fast closed loop, and until it ends nothing declared
+            # after it would exist (no goal could reach the planner, `lmsim nodes` would not list it).
+            for u in units:
+                for p in u.inputs:
+                    if p.key.startswith(P.NODES):
+                        bus.watch_nodes(functools.partial(on_message, u))
+                    elif not p.observe:
+                        bus.subscribe(p.key, functools.partial(on_message, u), latched=p.latched,
+                                      history=p.history, on_miss=functools.partial(_on_miss, on_message, u),
+                                      remote_only=composed and published_here(p.key))
+            bus.announce([u.name for u in units] if composed else None)
+            with lock:
+                deliver_local()  # latched keys of a co-located node (the sim's world) reach the others here
             _main_loop(units, lock, publish, deliver_local, on_message, bus, log, stop)
         finally:
             restore()

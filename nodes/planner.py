@@ -28,7 +28,7 @@ from lmsim_zenoh.motion import Constraints
 from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
 from lmsim_zenoh.options import PAIRS, opt
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
-from lmsim_zenoh.planning.planner import MODES, Planner, PlannerParams
+from lmsim_zenoh.planning.planner import MAX_QUEUED_GOALS, MODES, Planner, PlannerParams
 
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
 REANCHOR_S = 3.0  # no state answers the last command this long: take the next state of any step
@@ -298,7 +298,9 @@ class PlannerLogic(LogicBase):
 NODE = NodeDef(
     command="planner", summary="goal pursuit: A* + pure pursuit, autonomous or local planning",
     options=PlannerOptions,
+    # Goals through a ring read between steps: composed with the sim and the filter, a --fast loop is one
+    # chain of direct calls for the whole run, which an ordinary input would wait for.
     inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.GRID), Port(f"{P.FILTER_STATE}/{o.filter or '*'}"),
-                      Port(P.PLAN_GOAL)),
+                      Port(P.PLAN_GOAL, observe=True, keep=MAX_QUEUED_GOALS)),
     outputs=lambda o: (Port(P.CMD), Port(P.PLAN_PATH), Port(P.PLAN_GOAL_ACK)),
     make=PlannerLogic)

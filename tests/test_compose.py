@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
 from collections import Counter
@@ -253,3 +254,27 @@ def test_kill_9_of_the_planner_alone_changes_nothing(tmp_path, launch, goals):
     assert resumed and 600 <= int(resumed.group(1)) < steps, d.text()[-3000:]
     for name in ("truth", "ekf_slam"):
         assert (clean / f"{name}.tum").read_bytes() == (d.out / f"{name}.tum").read_bytes(), name
+
+
+def test_a_fast_loop_in_one_process_is_listed_and_takes_goals_while_it_runs(tmp_path):
+    """goal_demo headless: sim, filter and planner in one process run the whole --fast loop as one chain of
+    direct calls. Its nodes are on the bus while it runs (they were declared only once the chain ended: `lmsim
+    nodes` did not list them and `lmsim goal` found no planner), and a goal reaches the planner mid-run."""
+    d = Demo(tmp_path, "fast", "--config", "goal_demo.toml", "--steps", "1000000", "--seed", str(SEED))
+    try:
+        wait_for(lambda: "idle: waiting for a goal" in d.text(), 60, "the loop to run")
+        bus = ["--connect", f"tcp/127.0.0.1:{d.port}"]
+        lmsim = lambda *a: subprocess.run([sys.executable, "-m", "lmsim_zenoh", *a, *bus],  # noqa: E731
+                                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        listed = {ln.split()[0] for ln in lmsim("nodes").stdout.splitlines() if ln.strip()}
+        assert {"sim", "ekf_slam", "planner"} <= listed, listed
+        r = lmsim("goal", "3", "-7")
+        assert r.returncode == 0 and "the planner took goal (3.00, -7.00): accepted" in r.stderr, r.stderr
+        wait_for(lambda: "goal reached (1 so far)" in d.text(), 60, "the planner to reach the goal")
+        step = int(re.search(r"step (\d+): following a \d+-point path to \(3\.00, -7\.00\)", d.text()).group(1))
+        assert step > 0  # taken mid-run
+        os.kill(d.p.pid, signal.SIGINT)  # the demo stops its nodes: the chain ends at the stop, cleanly
+        d.wait(60)
+        assert re.search(r"planner: sent \d+ commands; goals reached 1", d.text()), d.text()[-2000:]
+    finally:
+        d.kill()

@@ -237,3 +237,19 @@ def test_a_remote_filter_cut_off_for_5_s_recovers_and_ends_identical(two_hosts: 
     assert final == clean, log[-3000:]  # bit-identical final estimate
     assert stall < 1.0, f"the simulation stalled {stall:.2f} s"
     assert f"processed {steps} steps" in log and " 0 gap(s)" in log.split(f"processed {steps} steps")[-1][:30], log
+
+
+def test_a_goal_from_b_is_answered_by_the_planner_on_a(two_hosts: TwoHosts, tmp_path: Path) -> None:  # noqa: F811
+    """goal_demo on A (`--listen tcp/0.0.0.0:7447`), `lmsim goal` on B: the planner's answer crosses back."""
+    A, B = two_hosts.a, two_hosts.b
+    demo = A.lmsim("demo", "--config", "goal_demo.toml", "--headless", "--steps", "1000000", "--seed", "1",
+                   "--out", str(tmp_path / "goal"), "--listen", "tcp/0.0.0.0:7447", name="demo")
+    demo.wait_log("idle: waiting for a goal", 60)
+    on_b = ["--connect", f"tcp/{A.addr}:7447"]
+    off = B.run_lmsim("goal", "50", "0", *on_b, timeout=60)
+    assert off.returncode == 1 and "the planner rejected the goal: goal (50.00, 0.00) is off the map" in off.stderr, \
+        off.stderr
+    ok = B.run_lmsim("goal", "3", "-7", *on_b, timeout=60)
+    assert ok.returncode == 0 and "the planner took goal (3.00, -7.00): accepted" in ok.stderr, ok.stderr
+    demo.wait_log("following a", 30)
+    assert demo.stop(timeout=10) == 0, demo.log()
