@@ -170,13 +170,17 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
         for u in units:
             u.rings = [bus.subscribe_ring(p.key, p.keep, p.newest) for p in u.inputs
                        if p.observe and not p.key.startswith(P.NODES)]
-        restore = _stop_on_signals(stop)
+        restore = _stop_on_signals(stop)  # before the chain below, which a stop must be able to end
         try:
             with lock:
                 for u in units:
                     ulog = logging.getLogger(f"lmsim.{u.nd.command}")
                     publish(u, u.logic.start(_BusContext(bus, u.pubs, ulog, lambda k: bool(local_targets(k))),
                                              time.monotonic()))
+        except BaseException:
+            restore()
+            raise
+        try:
             # Subscribed and announced before the co-located nodes take what start() gave them: from there a
             # chain of direct calls may run a whole --fast closed loop, and until it ends nothing declared
             # after it would exist (no goal could reach the planner, `lmsim nodes` would not list it).

@@ -17,6 +17,7 @@ planner starts afresh from the newest state, with the goals of its command line.
 from __future__ import annotations
 
 import math
+import secrets
 from collections import OrderedDict
 from dataclasses import dataclass, replace
 
@@ -117,7 +118,9 @@ class PlannerLogic(LogicBase):
         self.planner = Planner(self.grid, self.init.constraints or Constraints(), self.o.plan_mode,
                                np.random.default_rng(self.o.seed), params)
         out: list[Out] = []
-        replay = self.journal.begin(str(self.init.run)) if self.journal is not None else []
+        # A sim without run ids (not ours) cannot tell a restart from a new run: its journal starts afresh.
+        run = str(self.init.run) if self.init.run is not None else f"unknown-{secrets.token_hex(8)}"
+        replay = self.journal.begin(run) if self.journal is not None else []
         if replay:
             del self.pending_goals[: len(self.o.goal)]  # the command line's goals are in the journal
             out += self._replay(replay, now)
