@@ -191,12 +191,27 @@ def test_the_planner_takes_a_token_once_and_answers_a_repeat_alike():
     assert other[0][1].accepted is False and "off the map" in other[0][1].reason
 
 
-def closed_loop_logic():
-    """A goal-mode planner logic with its core built on the building's grid, from the sim's own messages."""
+def test_a_restarted_planner_still_knows_the_tokens_it_took(tmp_path):
+    """A sender repeating a goal the dead planner took (its answer was lost with it) gets the same answer, and
+    the goal is not queued twice."""
+    goal = P.PlanGoal(3.0, -7.0, token="abc-1")
+    first = closed_loop_logic(tmp_path)
+    taken = first.handle(P.PLAN_GOAL, goal, 1.0)
+    first.close()
+    again = closed_loop_logic(tmp_path)  # the same run (the sim's journal keeps its run id): the journal replays
+    assert list(again.planner.queue) == [(3.0, -7.0)]
+    assert again.handle(P.PLAN_GOAL, goal, 2.0) == taken and list(again.planner.queue) == [(3.0, -7.0)]
+
+
+def closed_loop_logic(journals: Path | None = None):
+    """A goal-mode planner logic with its core built on the building's grid, from the sim's own messages;
+    ``journals``: the directory of the sim's and the planner's journals."""
     sim_def, plan_def = definition("sim"), definition("planner")
-    sim = sim_def.make(from_table(sim_def.options_type({}), {"scenario": "scenarios/building.toml"}))
+    table = {"scenario": "scenarios/building.toml", **({"journal": str(journals / "sim.j")} if journals else {})}
+    sim = sim_def.make(from_table(sim_def.options_type(table), table))
     outs = dict(sim.start(_Ctx(), 0.0))
-    planner = plan_def.make(from_table(plan_def.options_type({}), {"plan_mode": "goal"}))
+    table = {"plan_mode": "goal", **({"journal": str(journals / "planner.j")} if journals else {})}
+    planner = plan_def.make(from_table(plan_def.options_type(table), table))
     planner.start(_Ctx(), 0.0)
     planner.handle(P.TRUTH_INIT, outs[P.TRUTH_INIT], 0.0)
     planner.handle(P.GRID, outs[P.GRID], 0.0)
