@@ -134,6 +134,12 @@ def main() -> int:
         for arr in ("separate", "composed", "separate, one CPU"):
             res = traced_run(files[arr], min(a.steps, 2000), 0, goal, tmp / f"{name}-trace-{arr}")
             hops = [(k, res[k]["hop"]) for k in ("sim/cmd", "sim/meas", "filter/state/ekf_slam") if res[k]["hop"]]
+            if not res["step"]["step"] or len(hops) < 3:
+                traces = sorted(p.name for p in (tmp / f"{name}-trace-{arr}" / "trace").glob("*"))
+                print(f"{name} {arr}, traced: the traces ({', '.join(traces) or 'none'}) lack a hop's marks; "
+                      "no figures from this run", flush=True)
+                checks.append((f"{name} {arr}: traced", 0.0, 1.0, False))
+                continue
             ref = hop_ring_pinned if "CPU" in arr else hop_ring
             busy = loaded[cpu if "CPU" in arr else None]
             print(f"{name} {arr}, traced: step p50 {statistics.median(res['step']['step']):.0f} us; per hop p50 / "
