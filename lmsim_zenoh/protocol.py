@@ -566,12 +566,7 @@ class PlanGoal:
     token: str | None = None
 
     def to_wire(self) -> dict:
-        d = {"v": VERSION, "x": float(self.x), "y": float(self.y)}
-        if self.id is not None:
-            d["id"] = int(self.id)
-        if self.token is not None:
-            d["token"] = self.token
-        return d
+        return _with_goal_refs({"v": VERSION, "x": float(self.x), "y": float(self.y)}, self.id, self.token)
 
     @classmethod
     def from_wire(cls, d: dict) -> PlanGoal:
@@ -579,6 +574,10 @@ class PlanGoal:
         if max(abs(x), abs(y)) > MAX_COORD:
             raise DecodeError(f"goal ({x:g}, {y:g}) beyond +-{MAX_COORD:g} m")
         return cls(x, y, _int(d, "id", default=None), _token(d))
+
+
+MAX_TOKEN = 64  # characters of a goal's token
+MAX_REASON = 300  # characters of a planner's answer
 
 
 def _token(d: dict) -> str | None:
@@ -590,8 +589,13 @@ def _token(d: dict) -> str | None:
     return t
 
 
-MAX_TOKEN = 64
-MAX_REASON = 300
+def _with_goal_refs(d: dict, goal_id: int | None, token: str | None) -> dict:
+    """``d`` with a goal's optional ``id`` and ``token`` (plan/goal and its answer carry both)."""
+    if goal_id is not None:
+        d["id"] = int(goal_id)
+    if token is not None:
+        d["token"] = token
+    return d
 
 
 @dataclass(frozen=True)
@@ -608,13 +612,8 @@ class PlanGoalAck:
     token: str | None = None
 
     def to_wire(self) -> dict:
-        d = {"v": VERSION, "x": float(self.x), "y": float(self.y), "accepted": bool(self.accepted),
-             "reason": self.reason[:MAX_REASON]}
-        if self.id is not None:
-            d["id"] = int(self.id)
-        if self.token is not None:
-            d["token"] = self.token
-        return d
+        return _with_goal_refs({"v": VERSION, "x": float(self.x), "y": float(self.y), "accepted": bool(self.accepted),
+                                "reason": self.reason[:MAX_REASON]}, self.id, self.token)
 
     @classmethod
     def from_wire(cls, d: dict) -> PlanGoalAck:

@@ -42,6 +42,9 @@ def samples() -> list[tuple[str, object]]:
         ("filter/smoothed/g", P.FilterSmoothed(5, 0.25, "g", 5, np.array([[1.0, 2.0, 0.5]]), lost=True)),
         (P.GRID, P.Grid(3, 2, 0.5, (-0.5, -0.75), np.eye(3, 2, dtype=bool), np.ones((3, 2), bool), b"\x89PNG")),
         (P.PLAN_GOAL, P.PlanGoal(3.0, -2.0)),
+        (P.PLAN_GOAL, P.PlanGoal(3.0, -2.0, id=2, token="5e1f09aa-2")),
+        (P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -2.0, True, "queued", 2, "5e1f09aa-2")),
+        (P.PLAN_GOAL_ACK, P.PlanGoalAck(50.0, 0.0, False, "goal (50.00, 0.00) is off the map (+-10 m)")),
         (P.PLAN_PATH, P.PlanPath(7, 0.35, np.array([[0.0, 0.0], [1.0, 1.0]]), (1.0, 1.0), "goal")),
     ]
 
@@ -156,3 +159,18 @@ def test_meas_fast_path_accepts_and_rejects_as_the_field_by_field_checks(cmd, id
             assert got.cmd == want.cmd and got.step == want.step and got.run == want.run
             for a, b in ((got.ids, want.ids), (got.ranges, want.ranges), (got.bearings, want.bearings)):
                 assert a.dtype == b.dtype and np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("token", ["", "a b", "x" * 65, 7, "ü", "a/b", "*"])
+def test_a_goal_token_is_one_short_key_chunk(token):
+    for key, extra in ((P.PLAN_GOAL, {}), (P.PLAN_GOAL_ACK, {"accepted": True, "reason": "accepted"})):
+        with pytest.raises(P.DecodeError, match="token"):
+            P.decode(key, msgpack.packb({"v": 1, "x": 1.0, "y": 2.0, "token": token, **extra}))
+
+
+def test_a_goal_answer_needs_a_boolean_and_a_short_reason():
+    base = {"v": 1, "x": 1.0, "y": 2.0}
+    for bad, match in (({"accepted": 1, "reason": "accepted"}, "accepted"), ({"accepted": True}, "reason"),
+                       ({"accepted": True, "reason": "r" * 301}, "reason")):
+        with pytest.raises(P.DecodeError, match=match):
+            P.decode(P.PLAN_GOAL_ACK, msgpack.packb({**base, **bad}))
