@@ -239,7 +239,7 @@ class SimViewer:
 
     def _misc_handler_table(self) -> dict[str, Callable[[Any], None]]:
         return {P.TRUTH_INIT: self._on_init, P.TRUTH_LANDMARKS: self._on_landmarks, P.GRID: self._on_grid,
-                P.PLAN_PATH: self._on_plan_path, P.PLAN_GOAL: self._on_plan_goal}
+                P.PLAN_PATH: self._on_plan_path, P.PLAN_GOAL: self._on_plan_goal, P.PLAN_GOAL_ACK: self._on_goal_ack}
 
     def _on_init(self, msg: P.TruthInit) -> None:
         if msg.bound is not None and msg.bound != self.bound:
@@ -269,6 +269,17 @@ class SimViewer:
         self._set_time(*self._time)
         self.rec.log("world/plan/goal", rr.Points2D([[msg.x, msg.y]], colors=[PLAN_COLOR], radii=[0.2],
                                                     labels=["goal" if msg.id is None else f"goal {msg.id}"]))
+
+    def _on_goal_ack(self, msg: P.PlanGoalAck) -> None:
+        """The planner's answer: a line in the log; a rejected goal's marker goes (the planner's own goal, on
+        plan/path, stays drawn)."""
+        at = f"({msg.x:.2f}, {msg.y:.2f})"
+        if msg.accepted:
+            self.event(f"the planner took goal {at}: {msg.reason}")
+            return
+        self.event(f"the planner rejected goal {at}: {msg.reason}", "WARN")
+        self._set_time(*self._time)
+        self.rec.log("world/plan/goal", rr.Clear(recursive=False))
 
     def _log_grid(self, g: P.Grid) -> None:
         img = grid_rgb(g)

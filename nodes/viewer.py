@@ -272,7 +272,7 @@ NODE = NodeDef(
     command="viewer", summary="Rerun live viewer of truth and estimates", options=ViewerNodeOptions,
     inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.GRID),
                       *(Port(k, observe=True) for k in (P.TRUTH_POSE, P.MEAS, f"{P.FILTER_STATE}/*", P.PLAN_PATH,
-                                                        P.PLAN_GOAL)),
+                                                        P.PLAN_GOAL, P.PLAN_GOAL_ACK)),
                       Port(f"{P.NODES}/**", observe=True)),
     outputs=lambda o: (),
     make=ViewerLogic)

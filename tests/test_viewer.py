@@ -147,6 +147,30 @@ def test_batches_log_every_pose_and_one_heavy_frame(tmp_path: Path) -> None:
     assert ca.to_pylist() != cb.to_pylist()
 
 
+def test_the_planners_answers_to_goals_are_in_the_log_and_a_rejected_goal_is_not_drawn(tmp_path: Path) -> None:
+    from lmsim_zenoh.viewer import SimViewer
+
+    rec = rr.RecordingStream("lmsim-test")
+    path = tmp_path / "goals.rrd"
+    rec.save(path)
+    v = SimViewer(rec)
+    v.start()
+    v.push(P.PLAN_GOAL, P.PlanGoal(-3.0, 1.2, token="t-1"))
+    v.push(P.PLAN_GOAL_ACK, P.PlanGoalAck(-3.0, 1.2, False, "goal (-3.00, 1.20) is inside an obstacle", token="t-1"))
+    v.drain()
+    v.push(P.PLAN_GOAL, P.PlanGoal(3.0, -7.0, token="t-2"))
+    v.push(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", token="t-2"))
+    v.drain()
+    rec.flush(timeout_sec=5)
+    rec.disconnect()
+    by = read_rrd(path)
+    texts = log_texts(by["/log"])
+    assert "the planner rejected goal (-3.00, 1.20): goal (-3.00, 1.20) is inside an obstacle" in texts, texts
+    assert "the planner took goal (3.00, -7.00): accepted" in texts, texts
+    assert has_component(by["/world/plan/goal"], "Clear:is_recursive")
+    assert has_component(by["/world/plan/goal"], "Points2D:positions")
+
+
 # --------------------------------------------------------------------------- processes
 
 LAUNCH = """
