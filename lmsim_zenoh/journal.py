@@ -84,7 +84,6 @@ class Journal:
         return len(self.commands)
 
 
-
 PLANNER_VERSION = 1
 
 
@@ -111,6 +110,8 @@ class PlannerJournal:
 
     def _read(self) -> None:
         lines = complete_lines(self.path)
+        if not lines:
+            return  # killed while writing the header: nothing to replay
         try:
             head = json.loads(lines[0])
             if head.get("planner_journal") != PLANNER_VERSION:

@@ -147,6 +147,8 @@ def test_a_planner_journal_of_other_options_is_refused_and_another_runs_is_repla
         fh.write("s 3 1.0")  # cut short by a crash
     assert PlannerJournal(j, mk(plan_mode="goal").digest()).records == []
     assert j.read_text().endswith("\n")
+    j.write_text('{"planner_journal": 1, "ru')  # killed while writing its header
+    assert PlannerJournal(j, mk(plan_mode="goal").digest()).records == []
 
 
 class _Ctx:
