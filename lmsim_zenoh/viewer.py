@@ -106,6 +106,7 @@ class SimViewer:
         self._meas_q: deque[P.Meas] = deque(maxlen=QUEUE_MAX)
         self._state_q: deque[P.FilterState] = deque(maxlen=QUEUE_MAX)
         self._misc_q: deque[Any] = deque(maxlen=1000)
+        self._path_goal: tuple[float, float] | None = None  # the goal of the last plan/path
         self._events: deque[tuple[str, str]] = deque(maxlen=1000)
         self._overflow_lock = threading.Lock()
         self.overflowed = 0  # samples dropped because a queue was full
@@ -261,6 +262,7 @@ class SimViewer:
         self._set_time(msg.step, msg.t)
         self.rec.log("world/plan/path", rr.LineStrips2D([msg.path] if len(msg.path) >= 2 else [],
                                                         colors=[PLAN_COLOR], radii=[0.04]))
+        self._path_goal = msg.goal
         if msg.goal is not None:
             self.rec.log("world/plan/goal", rr.Points2D([msg.goal], colors=[PLAN_COLOR], radii=[0.2],
                                                         labels=["goal"]))
@@ -271,15 +273,19 @@ class SimViewer:
                                                     labels=["goal" if msg.id is None else f"goal {msg.id}"]))
 
     def _on_goal_ack(self, msg: P.PlanGoalAck) -> None:
-        """The planner's answer: a line in the log; a rejected goal's marker goes (the planner's own goal, on
-        plan/path, stays drawn)."""
+        """The planner's answer: a line in the log; a rejected goal's marker gives way to the goal the planner
+        pursues (the last plan/path's), or to none."""
         at = f"({msg.x:.2f}, {msg.y:.2f})"
         if msg.accepted:
             self.event(f"the planner took goal {at}: {msg.reason}")
             return
         self.event(f"the planner rejected goal {at}: {msg.reason}", "WARN")
         self._set_time(*self._time)
-        self.rec.log("world/plan/goal", rr.Clear(recursive=False))
+        if self._path_goal is not None:
+            self.rec.log("world/plan/goal", rr.Points2D([self._path_goal], colors=[PLAN_COLOR], radii=[0.2],
+                                                        labels=["goal"]))
+        else:
+            self.rec.log("world/plan/goal", rr.Clear(recursive=False))
 
     def _log_grid(self, g: P.Grid) -> None:
         img = grid_rgb(g)

@@ -169,6 +169,21 @@ def test_the_planners_answers_to_goals_are_in_the_log_and_a_rejected_goal_is_not
     assert "the planner took goal (3.00, -7.00): accepted" in texts, texts
     assert has_component(by["/world/plan/goal"], "Clear:is_recursive")
     assert has_component(by["/world/plan/goal"], "Points2D:positions")
+    # While the planner pursues a goal, a rejected one gives way to it.
+    rec = rr.RecordingStream("lmsim-test")
+    rec.save(tmp_path / "pursued.rrd")
+    v = SimViewer(rec)
+    v.start()
+    v.push(P.PLAN_PATH, P.PlanPath(3, 0.15, np.array([[0.0, 0.0], [3.0, -7.0]]), (3.0, -7.0), "goal"))
+    v.push(P.PLAN_GOAL, P.PlanGoal(-3.0, 1.2, token="t-3"))
+    v.push(P.PLAN_GOAL_ACK, P.PlanGoalAck(-3.0, 1.2, False, "inside an obstacle", token="t-3"))
+    v.drain()
+    rec.flush(timeout_sec=5)
+    rec.disconnect()
+    goal = read_rrd(tmp_path / "pursued.rrd")["/world/plan/goal"]
+    assert not has_component(goal, "Clear:is_recursive")
+    last = [c for c in goal if not c.is_static][-1].to_record_batch().column("Points2D:positions").to_pylist()[-1]
+    assert last == [[3.0, -7.0]]
 
 
 # --------------------------------------------------------------------------- processes
