@@ -111,14 +111,27 @@ def test_unreachable_viewer_url_is_an_error_at_start(tmp_path: Path) -> None:
     assert time.monotonic() - t0 < 15
 
 
-def test_batches_log_every_pose_and_one_heavy_frame(tmp_path: Path) -> None:
+def saved_viewer(path: Path):
+    """A SimViewer whose recording goes to ``path``; returns (recording, viewer)."""
     from lmsim_zenoh.viewer import SimViewer
 
     rec = rr.RecordingStream("lmsim-test")
-    path = tmp_path / "unit.rrd"
     rec.save(path)
     v = SimViewer(rec)
     v.start()
+    return rec, v
+
+
+def saved(rec, path: Path) -> dict[str, list]:
+    """Finish the recording of :func:`saved_viewer` and read it back."""
+    rec.flush(timeout_sec=5)
+    rec.disconnect()
+    return read_rrd(path)
+
+
+def test_batches_log_every_pose_and_one_heavy_frame(tmp_path: Path) -> None:
+    path = tmp_path / "unit.rrd"
+    rec, v = saved_viewer(path)
     v.push(P.TRUTH_LANDMARKS, P.TruthLandmarks(np.arange(4), np.array([[0, 1], [1, 1], [2, 1], [3, 1.0]])))
     for k in range(1, 51):  # one batch, as when the viewer falls behind
         v.push(P.TRUTH_POSE, truth(k))
@@ -129,9 +142,7 @@ def test_batches_log_every_pose_and_one_heavy_frame(tmp_path: Path) -> None:
     assert st.skipped == 2 * 49  # heavy frames drawn for the latest state of each filter only
     v.push(P.TRUTH_POSE, truth(53))  # a gap: 51, 52 missing
     v.drain()
-    rec.flush(timeout_sec=5)
-    rec.disconnect()
-    by = read_rrd(path)
+    by = saved(rec, path)
     assert len(static_points(by["/world/landmarks/true"])) == 4
     for f in ("a", "b"):
         assert list(temporal_steps(by[f"/world/filters/{f}/pose"])) == list(range(1, 51))
@@ -148,39 +159,27 @@ def test_batches_log_every_pose_and_one_heavy_frame(tmp_path: Path) -> None:
 
 
 def test_the_planners_answers_to_goals_are_in_the_log_and_a_rejected_goal_is_not_drawn(tmp_path: Path) -> None:
-    from lmsim_zenoh.viewer import SimViewer
-
-    rec = rr.RecordingStream("lmsim-test")
     path = tmp_path / "goals.rrd"
-    rec.save(path)
-    v = SimViewer(rec)
-    v.start()
+    rec, v = saved_viewer(path)
     v.push(P.PLAN_GOAL, P.PlanGoal(-3.0, 1.2, token="t-1"))
     v.push(P.PLAN_GOAL_ACK, P.PlanGoalAck(-3.0, 1.2, False, "goal (-3.00, 1.20) is inside an obstacle", token="t-1"))
     v.drain()
     v.push(P.PLAN_GOAL, P.PlanGoal(3.0, -7.0, token="t-2"))
     v.push(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", token="t-2"))
     v.drain()
-    rec.flush(timeout_sec=5)
-    rec.disconnect()
-    by = read_rrd(path)
+    by = saved(rec, path)
     texts = log_texts(by["/log"])
     assert "the planner rejected goal (-3.00, 1.20): goal (-3.00, 1.20) is inside an obstacle" in texts, texts
     assert "the planner took goal (3.00, -7.00): accepted" in texts, texts
     assert has_component(by["/world/plan/goal"], "Clear:is_recursive")
     assert has_component(by["/world/plan/goal"], "Points2D:positions")
     # While the planner pursues a goal, a rejected one gives way to it.
-    rec = rr.RecordingStream("lmsim-test")
-    rec.save(tmp_path / "pursued.rrd")
-    v = SimViewer(rec)
-    v.start()
+    rec, v = saved_viewer(tmp_path / "pursued.rrd")
     v.push(P.PLAN_PATH, P.PlanPath(3, 0.15, np.array([[0.0, 0.0], [3.0, -7.0]]), (3.0, -7.0), "goal"))
     v.push(P.PLAN_GOAL, P.PlanGoal(-3.0, 1.2, token="t-3"))
     v.push(P.PLAN_GOAL_ACK, P.PlanGoalAck(-3.0, 1.2, False, "inside an obstacle", token="t-3"))
     v.drain()
-    rec.flush(timeout_sec=5)
-    rec.disconnect()
-    goal = read_rrd(tmp_path / "pursued.rrd")["/world/plan/goal"]
+    goal = saved(rec, tmp_path / "pursued.rrd")["/world/plan/goal"]
     assert not has_component(goal, "Clear:is_recursive")
     last = [c for c in goal if not c.is_static][-1].to_record_batch().column("Points2D:positions").to_pylist()[-1]
     assert last == [[3.0, -7.0]]
