@@ -54,11 +54,13 @@ def tracer(node: str) -> Tracer | None:
 
 
 def read_traces(out_dir: str | Path) -> dict[str, list[tuple[int, str, str, int]]]:
-    """Every ``*.trace`` file of a directory: node file stem -> its events."""
+    """Every ``*.trace`` file of a directory: node file stem -> its events (read while a process still
+    writes, a last line without its newline is left for later)."""
     res: dict[str, list[tuple[int, str, str, int]]] = {}
     for p in sorted(Path(out_dir).glob("*.trace")):
         evs = []
-        for line in p.read_text().splitlines():
+        text = p.read_text()
+        for line in text[: text.rfind("\n") + 1].splitlines():
             t, e, k, s = line.split(" ")
             evs.append((int(t), e, k, int(s)))
         res[p.stem] = evs

@@ -229,7 +229,7 @@ def test_a_trace_is_written_even_when_the_session_close_hangs(tmp_path):
     t = threading.Thread(target=bus.close, daemon=True)
     t.start()
     try:
-        wait_for(lambda: read_traces(tmp_path), 10, "the trace file while close() still hangs")
+        wait_for(lambda: any(read_traces(tmp_path).values()), 10, "the trace while close() still hangs")
         assert [e[1:] for e in next(iter(read_traces(tmp_path).values()))] == [("put", "sim/cmd", 7)]
     finally:
         release.set()

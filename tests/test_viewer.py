@@ -286,10 +286,13 @@ def test_malformed_payloads_on_every_key_do_not_crash_it(procs: Procs, router: s
         raw = {k: bus.session.declare_publisher(k) for k in keys}  # bytes as they are, no encoding
         for pub in pubs.values():
             pub.wait_matched(5.0)
+        # The raw publishers too: a latched key's encoded publisher can match before a plain one does.
+        wait_for(lambda: all(pub.matching_status.matching for pub in raw.values()), 10, "raw publishers matched")
         for k, pub in raw.items():
             for payload in _garbage_for(k):
                 pub.put(payload)
-        time.sleep(1.0)
+        wait_for(lambda: all(f"malformed payload on {k}" in procs.log(viewer) for k in keys), 20,
+                 "the viewer to drop the garbage of every key")
         assert viewer.poll() is None, procs.log(viewer)
         # Valid data afterwards is still logged.
         pubs[P.TRUTH_LANDMARKS].put(P.TruthLandmarks(np.arange(3), np.array([[1.0, 1.0], [2, 2], [3, 3]])))
