@@ -6,8 +6,8 @@ loop runs as fast as sim -> filter -> planner allows. Modes: goal (plan to each
 only local_planner_dist ahead: laps a track), direct (straight to each goal).
 With no path the planner logs why, sends zero commands and waits for a goal.
 
-With ``--journal FILE`` (the demo gives one) the planner writes down every goal it is given and the pose
-it answers each step with, before it publishes the command. Started again on that file in the same run
+With ``--journal FILE`` (the demo gives one) the planner writes down every goal its core accepts and the
+pose it answers each step with, before it publishes the command. Started again on that file in the same run
 (a restart after a crash), it replays them through a new planner core, which then holds exactly the
 state the dead one had (its path, its queue, the goals it reached, the auto mode's random draws), and
 goes on from the last command: the run is the same as an uninterrupted one. Without a journal a restarted
