@@ -264,13 +264,11 @@ class SimViewer:
                                                         colors=[PLAN_COLOR], radii=[0.04]))
         self._path_goal = msg.goal
         if msg.goal is not None:
-            self.rec.log("world/plan/goal", rr.Points2D([msg.goal], colors=[PLAN_COLOR], radii=[0.2],
-                                                        labels=["goal"]))
+            self._log_goal(msg.goal, "goal")
 
     def _on_plan_goal(self, msg: P.PlanGoal) -> None:
         self._set_time(*self._time)
-        self.rec.log("world/plan/goal", rr.Points2D([[msg.x, msg.y]], colors=[PLAN_COLOR], radii=[0.2],
-                                                    labels=["goal" if msg.id is None else f"goal {msg.id}"]))
+        self._log_goal((msg.x, msg.y), "goal" if msg.id is None else f"goal {msg.id}")
 
     def _on_goal_ack(self, msg: P.PlanGoalAck) -> None:
         """The planner's answer: a line in the log; a rejected goal's marker gives way to the goal the planner
@@ -282,10 +280,13 @@ class SimViewer:
         self.event(f"the planner rejected goal {at}: {msg.reason}", "WARN")
         self._set_time(*self._time)
         if self._path_goal is not None:
-            self.rec.log("world/plan/goal", rr.Points2D([self._path_goal], colors=[PLAN_COLOR], radii=[0.2],
-                                                        labels=["goal"]))
+            self._log_goal(self._path_goal, "goal")
         else:
             self.rec.log("world/plan/goal", rr.Clear(recursive=False))
+
+    def _log_goal(self, xy, label: str) -> None:
+        """The goal marker (one at a time: the goal sent last, or the one the planner pursues)."""
+        self.rec.log("world/plan/goal", rr.Points2D([xy], colors=[PLAN_COLOR], radii=[0.2], labels=[label]))
 
     def _log_grid(self, g: P.Grid) -> None:
         img = grid_rgb(g)
