@@ -157,10 +157,17 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
                     if stop.is_set():
                         return
 
+        # Until the main thread has begun delivering start()'s outputs, an input only queues what it yields: the
+        # chain of direct calls must not begin on a Zenoh callback thread (a liveliness callback comes as soon
+        # as the watch is declared), which it would hold for as long as it runs, and with it the delivery of
+        # what the chain's own observed rings wait for (a fast tour's view of the filters).
+        chain_open = threading.Event()
+
         def on_message(u: _Unit, key: str, msg: Any) -> None:
             with lock:
                 call(u, key, msg)
-                deliver_local()
+                if chain_open.is_set():
+                    deliver_local()
 
         fetcher = threading.Thread(target=_fetcher, args=(bus, fetches, on_message, log), daemon=True,
                                    name="lmsim-fetch")
@@ -194,6 +201,7 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
                                       remote_only=composed and published_here(p.key))
             bus.announce([u.name for u in units] if composed else None)
             with lock:
+                chain_open.set()
                 deliver_local()  # latched keys of a co-located node (the sim's world) reach the others here
             _main_loop(units, lock, publish, deliver_local, on_message, bus, log, stop)
         finally:
