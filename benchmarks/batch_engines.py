@@ -30,11 +30,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from lmsim_zenoh.batch.cluster import dask_executor
-from lmsim_zenoh.batch.engines import execute
-from lmsim_zenoh.batch.results import RunStore
-from lmsim_zenoh.batch.runner import run_batch
-from lmsim_zenoh.batch.sweep import RunSpec, load_sweep
+from lmsim_zenoh.sweeps.cluster import dask_executor
+from lmsim_zenoh.sweeps.engines import execute
+from lmsim_zenoh.sweeps.results import RunStore
+from lmsim_zenoh.sweeps.runner import run_batch
+from lmsim_zenoh.sweeps.sweep import RunSpec, load_sweep
 
 CASES = ("ekf_demo.toml", "track_demo.toml")
 

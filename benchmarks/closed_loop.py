@@ -36,11 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from lmsim_zenoh.config import load_sim_config
+from lmsim_zenoh.core.config import load_sim_config
+from lmsim_zenoh.core.simulator import Simulator
 from lmsim_zenoh.filters import make_filter, noise_covariances
+from lmsim_zenoh.planning.goal_planner import Planner, PlannerParams
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
-from lmsim_zenoh.planning.planner import Planner, PlannerParams
-from lmsim_zenoh.simulator import Simulator
 
 TOUCH_MB = 4.0  # the loaded ring's members read this much memory before each put
 

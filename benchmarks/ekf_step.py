@@ -17,10 +17,10 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from lmsim_zenoh import motion, sensing  # noqa: E402
-from lmsim_zenoh.config import NOISE_PROFILES  # noqa: E402
+from lmsim_zenoh.core import motion, sensing  # noqa: E402
+from lmsim_zenoh.core.config import NOISE_PROFILES  # noqa: E402
+from lmsim_zenoh.core.geometry import wrap, wrap_angle  # noqa: E402
 from lmsim_zenoh.filters import EkfSlam, noise_covariances  # noqa: E402
-from lmsim_zenoh.geometry import wrap, wrap_angle  # noqa: E402
 
 M = 8  # observations per step
 V, W = noise_covariances(NOISE_PROFILES["low"])

@@ -30,7 +30,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from filter_sim import simulate_tour  # noqa: E402
 
-from lmsim_zenoh import metrics  # noqa: E402
+from lmsim_zenoh.core import metrics  # noqa: E402
 from lmsim_zenoh.filters import EkfLoc, EkfMap, EkfSlam, Naive  # noqa: E402
 from lmsim_zenoh.filters.graph_slam import GraphSlam  # noqa: E402
 from lmsim_zenoh.filters.ukf_loc import UkfLoc  # noqa: E402

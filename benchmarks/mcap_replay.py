@@ -33,9 +33,9 @@ from pathlib import Path
 
 import zenoh
 
-from lmsim_zenoh import mcap_io as M
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import free_tcp_port
+from lmsim_zenoh.runtime.bus import free_tcp_port
+from lmsim_zenoh.tools import mcap_io as M
+from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("bench.mcap")
 LMSIM = [sys.executable, "-m", "lmsim_zenoh"]

@@ -23,7 +23,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from lmsim_zenoh.bus import free_tcp_port
+from lmsim_zenoh.runtime.bus import free_tcp_port
 
 
 def _conf(mode: str, connect: list[str], listen: list[str]) -> zenoh.Config:

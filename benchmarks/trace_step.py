@@ -28,8 +28,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from lmsim_zenoh.config import resolve_path
-from lmsim_zenoh.trace import STAGES, loop_breakdown, read_traces
+from lmsim_zenoh.core.config import resolve_path
+from lmsim_zenoh.runtime.trace import STAGES, loop_breakdown, read_traces
 
 
 def pct(xs: list[float], q: float) -> float:

@@ -1,6 +1,6 @@
 """The ``lmsim`` command: one subcommand per node or tool, each built from its declaration.
 
-A node's flags come from its options dataclass (:mod:`lmsim_zenoh.options`); every command also
+A node's flags come from its options dataclass (:mod:`lmsim_zenoh.core.options`); every command also
 takes the Zenoh flags. A user mistake (bad flag, missing file, bad value) is reported as one
 line on stderr with exit status 2, never a traceback.
 """
@@ -12,12 +12,12 @@ import ctypes
 import logging
 import sys
 
-import lmsim_zenoh.blas_threads  # noqa: F401  (first of the package's imports: before anything imports numpy)
+import lmsim_zenoh.runtime.blas_threads  # noqa: F401  (first of the package's imports: before anything imports numpy)
 from lmsim_zenoh import __version__
-from lmsim_zenoh.bus import Shutdown, UsageError, add_bus_args, bus_config_from_args, install_signal_handlers
-from lmsim_zenoh.config import ConfigError
-from lmsim_zenoh.options import OptionError, add_to_parser, from_namespace
-from lmsim_zenoh.session import STOP_DEADLINE_S, SessionError, StopDeadline, exit_process, install_stop_deadline
+from lmsim_zenoh.core.config import ConfigError
+from lmsim_zenoh.core.options import OptionError, add_to_parser, from_namespace
+from lmsim_zenoh.runtime.bus import Shutdown, UsageError, add_bus_args, bus_config_from_args, install_signal_handlers
+from lmsim_zenoh.runtime.session import STOP_DEADLINE_S, SessionError, StopDeadline, exit_process, install_stop_deadline
 
 
 class _Parser(argparse.ArgumentParser):
@@ -27,15 +27,15 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """The parser; the options of the invoked command may depend on its words (``filter --type``)."""
-    from lmsim_zenoh import nodes
+    from lmsim_zenoh.runtime import registry
 
     p = _Parser(prog="lmsim", description="lmsim-zenoh: a distributed 2D landmark-SLAM simulator over Zenoh.")
     p.add_argument("--version", action="version", version=f"lmsim-zenoh {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     invoked = next((a for a in argv if not a.startswith("-")), None)
-    for command in nodes.COMMANDS:
-        d = nodes.definition(command)
-        sp = sub.add_parser(command, help=d.summary, description=nodes.module_doc(command).strip(),
+    for command in registry.commands():
+        d = registry.definition(command)
+        sp = sub.add_parser(command, help=d.summary, description=registry.module_doc(command).strip(),
                             formatter_class=argparse.RawDescriptionHelpFormatter)
         cls = d.options_type(argv[argv.index(command) + 1:] if command == invoked else None)
         add_to_parser(sp, cls)
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None, stop: StopDeadline | None = None) -> int
         bc = bus_config_from_args(args)  # bad endpoints and names are rejected before the node does any work
         d = args.definition
         if hasattr(d, "make"):
-            from lmsim_zenoh.adapter import run_node
+            from lmsim_zenoh.runtime.adapter import run_node
 
             return int(run_node(d, opts, bc) or 0)
         return int(d.run(opts, bc) or 0)
@@ -98,7 +98,7 @@ def limit_malloc_arenas(n: int = 2) -> None:
 
 def entry() -> None:
     """The ``lmsim`` program: :func:`main`, stopping within a deadline once signalled, then ``os._exit``
-    (interpreter teardown with Zenoh objects alive can hang; see :mod:`lmsim_zenoh.session`)."""
+    (interpreter teardown with Zenoh objects alive can hang; see :mod:`lmsim_zenoh.runtime.session`)."""
     limit_malloc_arenas()
     stop = install_stop_deadline()
     exit_process(main(stop=stop))

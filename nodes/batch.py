@@ -17,13 +17,13 @@ import shlex
 import sys
 from dataclasses import dataclass
 
-from lmsim_zenoh import options as O
-from lmsim_zenoh.batch.cluster import ClusterError, dask_executor, default_workers
-from lmsim_zenoh.batch.engines import ENGINES
-from lmsim_zenoh.batch.runner import run_batch
-from lmsim_zenoh.batch.sweep import load_sweep
-from lmsim_zenoh.bus import Shutdown
-from lmsim_zenoh.node import Tool
+from lmsim_zenoh.core import options as O
+from lmsim_zenoh.runtime.bus import Shutdown
+from lmsim_zenoh.runtime.node import Tool
+from lmsim_zenoh.sweeps.cluster import ClusterError, dask_executor, default_workers
+from lmsim_zenoh.sweeps.engines import ENGINES
+from lmsim_zenoh.sweeps.runner import run_batch
+from lmsim_zenoh.sweeps.sweep import load_sweep
 
 log = logging.getLogger("lmsim.batch")
 

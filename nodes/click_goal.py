@@ -1,9 +1,9 @@
 """Click-to-goal's bus part: clicks in Rerun's notebook viewer become goals on ``plan/goal``.
 
 Not an ``lmsim`` command: it runs inside the notebook kernel that shows the viewer (started by
-:class:`lmsim_zenoh.notebook.ClickToGoal`, on the bus through the one adapter). It reads the latched
+:class:`lmsim_zenoh.tools.notebook.ClickToGoal`, on the bus through the one adapter). It reads the latched
 ``sim/truth/init`` and ``sim/grid`` for the map's extent, turns each viewer event with
-:func:`lmsim_zenoh.click.click_from_event` and sends the goals with :class:`nodes.goal.GoalLogic`
+:func:`lmsim_zenoh.tools.goal_click.click_from_event` and sends the goals with :class:`nodes.goal.GoalLogic`
 (the code of ``lmsim goal``). The planner then drives there as its mode says (A* + pure pursuit in
 ``goal`` mode, straight in ``direct``). Each goal carries the click's number as its id.
 """
@@ -17,11 +17,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.click import Click, MapArea, click_from_event
-from lmsim_zenoh.node import NodeDef, Out, Port
+from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.nodes.goal import GoalLogic, GoalOptions
-from lmsim_zenoh.options import opt
+from lmsim_zenoh.runtime.node import NodeDef, Out, Port
+from lmsim_zenoh.tools.goal_click import Click, MapArea, click_from_event
+from lmsim_zenoh.wire import protocol as P
 
 EVENT_POLL_S = 0.05  # how often queued viewer events are looked at
 EVENTS_MAX = 1000  # viewer events held before the oldest are dropped (a flood from a broken front end)

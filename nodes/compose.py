@@ -14,9 +14,9 @@ from __future__ import annotations
 import shlex
 from dataclasses import dataclass
 
-from lmsim_zenoh.node import NodeDef, Tool
-from lmsim_zenoh.options import WORDS, OptionError, opt, parse_argv
-from lmsim_zenoh.protocol import NAME_CHARS, valid_name
+from lmsim_zenoh.core.options import WORDS, OptionError, opt, parse_argv
+from lmsim_zenoh.runtime.node import NodeDef, Tool
+from lmsim_zenoh.wire.protocol import NAME_CHARS, valid_name
 
 
 @dataclass(frozen=True)
@@ -31,13 +31,13 @@ class ComposeOptions:
 
 def members(o: ComposeOptions) -> list[tuple[NodeDef, object, str | None]]:
     """The nodes of the process: (definition, options, liveliness name or None)."""
-    from lmsim_zenoh.nodes import COMMANDS, definition
+    from lmsim_zenoh.runtime.registry import commands, definition
 
     out = []
     for line in o.nodes:
         words = shlex.split(line)
-        if not words or words[0] not in COMMANDS:
-            raise OptionError(f"compose: {line!r}: expected a node command first ({', '.join(COMMANDS)})")
+        if not words or words[0] not in commands():
+            raise OptionError(f"compose: {line!r}: expected a node command first ({', '.join(commands())})")
         d = definition(words[0])
         if not isinstance(d, NodeDef):
             raise OptionError(f"compose: {words[0]!r} is not a node (a tool cannot be composed)")
@@ -58,7 +58,7 @@ def members(o: ComposeOptions) -> list[tuple[NodeDef, object, str | None]]:
 
 
 def run(o: ComposeOptions, bc) -> int:
-    from lmsim_zenoh.adapter import run_nodes
+    from lmsim_zenoh.runtime.adapter import run_nodes
 
     return run_nodes(members(o), bc)
 

@@ -15,9 +15,9 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from lmsim_zenoh.config import CONFIG_DIR
-from lmsim_zenoh.node import Tool
-from lmsim_zenoh.options import UsageError, opt
+from lmsim_zenoh.core.config import CONFIG_DIR
+from lmsim_zenoh.core.options import UsageError, opt
+from lmsim_zenoh.runtime.node import Tool
 
 KINDS = (("launch files (lmsim demo --config NAME)", "*.toml"), ("scenarios (launch files' scenario = ...)",
          "scenarios/*"), ("maps", "maps/*"), ("Zenoh configs (--zenoh-config)", "zenoh/*"),

@@ -28,9 +28,12 @@ from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from lmsim_zenoh import options as O
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import (
+from lmsim_zenoh.core import options as O
+from lmsim_zenoh.core.config import NOISE_PROFILES
+from lmsim_zenoh.launch.headless import RunPlan, RunRequest, load_run_launch, plan_run, write_outputs
+from lmsim_zenoh.launch.supervisor import NodeSpec, Supervisor, compose, lmsim_argv
+from lmsim_zenoh.nodes.record import open_writer, subscribe_recording
+from lmsim_zenoh.runtime.bus import (
     DEFAULT_PORT,
     Bus,
     BusConfig,
@@ -41,13 +44,10 @@ from lmsim_zenoh.bus import (
     port_is_free,
     split_endpoint,
 )
-from lmsim_zenoh.config import NOISE_PROFILES
-from lmsim_zenoh.headless import RunPlan, RunRequest, load_run_launch, plan_run, write_outputs
-from lmsim_zenoh.mcap_io import McapWriter
-from lmsim_zenoh.node import Tool
-from lmsim_zenoh.nodes.record import open_writer, subscribe_recording
-from lmsim_zenoh.recorder import Recorder
-from lmsim_zenoh.supervisor import NodeSpec, Supervisor, compose, lmsim_argv
+from lmsim_zenoh.runtime.node import Tool
+from lmsim_zenoh.tools.mcap_io import McapWriter
+from lmsim_zenoh.tools.scoring import Recorder
+from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("lmsim.demo")
 STALL_S = 60.0  # headless: fail when no step has progressed for this long

@@ -21,10 +21,10 @@ from dataclasses import dataclass
 import msgpack
 import zenoh
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, BusConfig, UsageError
-from lmsim_zenoh.node import Tool
-from lmsim_zenoh.options import opt
+from lmsim_zenoh.core.options import opt
+from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
+from lmsim_zenoh.runtime.node import Tool
+from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("lmsim.echo")
 

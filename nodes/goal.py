@@ -12,10 +12,10 @@ import math
 import secrets
 from dataclasses import dataclass, replace
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.geometry import MAX_COORD
-from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
-from lmsim_zenoh.options import opt
+from lmsim_zenoh.core.geometry import MAX_COORD
+from lmsim_zenoh.core.options import opt
+from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.wire import protocol as P
 
 POLL_S = 0.01
 RESEND_S = 0.5  # no answer this long after a goal went out: send it again (then after twice as long, ...)

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import zenoh
 
-from lmsim_zenoh.bus import Bus, BusConfig, UsageError
-from lmsim_zenoh.hz import RateWindow
-from lmsim_zenoh.node import Tool
-from lmsim_zenoh.options import opt
+from lmsim_zenoh.core.options import opt
+from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
+from lmsim_zenoh.runtime.node import Tool
+from lmsim_zenoh.tools.rates import RateWindow
 
 log = logging.getLogger("lmsim.hz")
 

@@ -23,13 +23,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.journal import PlannerJournal, config_digest
-from lmsim_zenoh.motion import Constraints
-from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
-from lmsim_zenoh.options import PAIRS, opt
+from lmsim_zenoh.core.motion import Constraints
+from lmsim_zenoh.core.options import PAIRS, opt
+from lmsim_zenoh.planning.goal_planner import MAX_QUEUED_GOALS, MODES, Planner, PlannerParams
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
-from lmsim_zenoh.planning.planner import MAX_QUEUED_GOALS, MODES, Planner, PlannerParams
+from lmsim_zenoh.runtime.journal import PlannerJournal, config_digest
+from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.wire import protocol as P
 
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
 REANCHOR_S = 3.0  # no state answers the last command this long: take the next state of any step

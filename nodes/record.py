@@ -21,11 +21,11 @@ from typing import Any
 
 import zenoh
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, BusConfig, UsageError
-from lmsim_zenoh.mcap_io import CHUNK_SIZE, COMPRESSION, FLUSH_S, McapWriter
-from lmsim_zenoh.node import Tool
-from lmsim_zenoh.options import WORDS, opt
+from lmsim_zenoh.core.options import WORDS, opt
+from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
+from lmsim_zenoh.runtime.node import Tool
+from lmsim_zenoh.tools.mcap_io import CHUNK_SIZE, COMPRESSION, FLUSH_S, McapWriter
+from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("lmsim.record")
 REPORT_S = 10.0

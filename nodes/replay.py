@@ -21,12 +21,12 @@ from pathlib import Path
 
 import zenoh
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, BusConfig, Publisher, UsageError
-from lmsim_zenoh.mcap_io import RecordingError
-from lmsim_zenoh.node import Tool
-from lmsim_zenoh.options import WORDS, opt
-from lmsim_zenoh.replay import Pacer, payload_step, plan, replay_stream
+from lmsim_zenoh.core.options import WORDS, opt
+from lmsim_zenoh.runtime.bus import Bus, BusConfig, Publisher, UsageError
+from lmsim_zenoh.runtime.node import Tool
+from lmsim_zenoh.tools.mcap_io import RecordingError
+from lmsim_zenoh.tools.playback import Pacer, payload_step, plan, replay_stream
+from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("lmsim.replay")
 MATCH_WAIT_S = 1.0  # for subscribers of keys without history (their first payloads would be lost)

@@ -13,8 +13,8 @@ import logging
 import time
 from dataclasses import dataclass, replace
 
-from lmsim_zenoh.bus import Bus, BusConfig, zenoh_config
-from lmsim_zenoh.node import Tool
+from lmsim_zenoh.runtime.bus import Bus, BusConfig, zenoh_config
+from lmsim_zenoh.runtime.node import Tool
 
 log = logging.getLogger("lmsim.router")
 

@@ -7,13 +7,13 @@ import time
 from collections import Counter
 from dataclasses import dataclass, replace
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.config import NOISE_PROFILES, ConfigError, SimConfig, load_sim_config
-from lmsim_zenoh.journal import Journal, config_digest
-from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
-from lmsim_zenoh.options import opt
+from lmsim_zenoh.core.config import NOISE_PROFILES, ConfigError, SimConfig, load_sim_config
+from lmsim_zenoh.core.options import opt
+from lmsim_zenoh.core.simulator import Simulator
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
-from lmsim_zenoh.simulator import Simulator
+from lmsim_zenoh.runtime.journal import Journal, config_digest
+from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.wire import protocol as P
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ CMD_WINDOW = 64  # commands held while an earlier step's command is still on its
 
 
 class SimLogic(LogicBase):
-    """Owns the :class:`~lmsim_zenoh.simulator.Simulator`: one step per command, in order.
+    """Owns the :class:`~lmsim_zenoh.core.simulator.Simulator`: one step per command, in order.
 
     A command with a step number is executed only as the next step: up to ``CMD_WINDOW`` early ones
     wait, stale ones (already executed: a command source re-sending after a fault) are dropped

@@ -25,11 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.motion import Constraints
-from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
-from lmsim_zenoh.options import comma_list, opt
-from lmsim_zenoh.trajectory import Tour, TourConfig
+from lmsim_zenoh.core.motion import Constraints
+from lmsim_zenoh.core.options import comma_list, opt
+from lmsim_zenoh.core.tour import Tour, TourConfig
+from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.wire import protocol as P
 
 DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
 STALL_WARN_S = 5.0

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.node import LogicBase, NodeDef, Out, Port
-from lmsim_zenoh.options import UsageError, opt
+from lmsim_zenoh.core.options import UsageError, opt
+from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("lmsim.viewer")
 RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://", "http://", "https://")
@@ -132,7 +132,7 @@ class ViewerNodeOptions:
 
 
 class ViewerLogic(LogicBase):
-    """Feeds decoded messages to :class:`~lmsim_zenoh.viewer.SimViewer` and draws at most ``fps`` batches/s."""
+    """Feeds decoded messages to :class:`~lmsim_zenoh.tools.rerun_log.SimViewer` and draws at most ``fps`` batches/s."""
 
     linger_s = FINAL_MAX_S  # on stop, draw what still arrives (the last steps of a headless run)
     linger_quiet_s = FINAL_QUIET_S
@@ -198,7 +198,7 @@ class ViewerLogic(LogicBase):
         exe = _rerun_binary()
         argv = [exe, "--serve-web", "--bind", o.serve_host, "--port", str(o.grpc_port), "--web-viewer-port",
                 str(o.web_port), "--server-memory-limit", o.memory_limit]
-        self.server = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh.guard", str(os.getpid()), *argv],
+        self.server = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh.runtime.guard", str(os.getpid()), *argv],
                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                        stdin=subprocess.DEVNULL, start_new_session=True)
         local = "127.0.0.1" if o.serve_host in ("0.0.0.0", "::", "localhost") else o.serve_host
@@ -238,7 +238,7 @@ class ViewerLogic(LogicBase):
     def _open_recording(self):
         import rerun as rr
 
-        from lmsim_zenoh.viewer import SimViewer, ViewerOptions
+        from lmsim_zenoh.tools.rerun_log import SimViewer, ViewerOptions
 
         o, log = self.o, self.ctx.log
         rec = rr.RecordingStream("lmsim", recording_id=None)

@@ -36,7 +36,7 @@ class LogicCtx:
 
 
 def free_port() -> int:
-    from lmsim_zenoh.bus import free_tcp_port
+    from lmsim_zenoh.runtime.bus import free_tcp_port
 
     return free_tcp_port()
 
@@ -120,7 +120,7 @@ def wait_for(cond, timeout: float = 10.0, what: str = "condition") -> None:
 
 
 def schema_for(rel_key: str) -> dict:
-    from lmsim_zenoh import protocol as P
+    from lmsim_zenoh.wire import protocol as P
 
     return json.loads((SCHEMAS / P.key_spec(rel_key).schema).read_text())
 

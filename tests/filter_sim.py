@@ -11,12 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmsim_zenoh import metrics, motion, sensing
-from lmsim_zenoh.config import NOISE_PROFILES, NoiseProfile, SimConfig, WorldConfig
+from lmsim_zenoh.core import metrics, motion, sensing
+from lmsim_zenoh.core.config import NOISE_PROFILES, NoiseProfile, SimConfig, WorldConfig
+from lmsim_zenoh.core.geometry import wrap
+from lmsim_zenoh.core.simulator import Simulator
+from lmsim_zenoh.core.world import LandmarkMap
 from lmsim_zenoh.filters import Filter, noise_covariances
-from lmsim_zenoh.geometry import wrap
-from lmsim_zenoh.simulator import Simulator
-from lmsim_zenoh.world import LandmarkMap
 
 CONSTRAINTS = motion.Constraints(0.1, 0.0546)
 LIMITS = sensing.SensorLimits(3.0, -1.57, 1.57)
@@ -111,9 +111,9 @@ def run_filter(f: Filter, run: Run, meas: list | None = None) -> Result:
 def simulate_tour(seed: int = 0, steps: int = 1000, noise: str = "low",
                   scenario: str = "scenarios/default.toml") -> Run:
     """The headless demo's run without the bus: the scenario's world and noise profile, driven open-loop by
-    the nearest-neighbour :class:`~lmsim_zenoh.trajectory.Tour` seeded with ``seed`` (as ``lmsim trajectory``)."""
-    from lmsim_zenoh.config import load_sim_config
-    from lmsim_zenoh.trajectory import Tour, TourConfig
+    the nearest-neighbour :class:`~lmsim_zenoh.core.tour.Tour` seeded with ``seed`` (as ``lmsim trajectory``)."""
+    from lmsim_zenoh.core.config import load_sim_config
+    from lmsim_zenoh.core.tour import Tour, TourConfig
 
     cfg = load_sim_config(scenario, noise=noise, seed=seed)
     sim = Simulator(cfg)

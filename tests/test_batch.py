@@ -16,13 +16,13 @@ from pathlib import Path
 import pytest
 from conftest import ROOT
 
-from lmsim_zenoh.batch.engines import RunResult
-from lmsim_zenoh.batch.results import RunStore, collect, write_markdown
-from lmsim_zenoh.batch.runner import run_batch, serial
-from lmsim_zenoh.batch.sweep import RunSpec, Sweep, load_sweep, parse_seeds
-from lmsim_zenoh.config import ConfigError
-from lmsim_zenoh.headless import RunRequest, apply_overrides, load_run_launch, parse_override
-from lmsim_zenoh.options import WORDS, OptionError, from_table, opt, parse_argv, to_argv
+from lmsim_zenoh.core.config import ConfigError
+from lmsim_zenoh.core.options import WORDS, OptionError, from_table, opt, parse_argv, to_argv
+from lmsim_zenoh.launch.headless import RunRequest, apply_overrides, load_run_launch, parse_override
+from lmsim_zenoh.sweeps.engines import RunResult
+from lmsim_zenoh.sweeps.results import RunStore, collect, write_markdown
+from lmsim_zenoh.sweeps.runner import run_batch, serial
+from lmsim_zenoh.sweeps.sweep import RunSpec, Sweep, load_sweep, parse_seeds
 
 SMALL = """
 description = "two launch files, two seeds"
@@ -149,7 +149,7 @@ def test_medians_and_p90(tmp_path):
     assert "Failed runs" in text and "boom" in text
     import cv2
 
-    from lmsim_zenoh.batch.plot import PANEL_H, PANEL_W, write_results_png
+    from lmsim_zenoh.sweeps.plot import PANEL_H, PANEL_W, write_results_png
 
     img = cv2.imread(str(write_results_png(rows, tmp_path / "r.png", "t")))
     assert img.shape[:2] == (40 + 2 * PANEL_H, 2 * PANEL_W)  # a row per condition, a panel per metric

@@ -17,14 +17,14 @@ from rerun.notebook import (
     _viewer_event_from_json_str,
 )
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.click import MapArea, click_from_event, view_to_world
-from lmsim_zenoh.node import LocalBus
-from lmsim_zenoh.nodes import definition
+from lmsim_zenoh.core.options import from_table
 from lmsim_zenoh.nodes.click_goal import NODE, ClickGoalLogic, ClickGoalOptions
-from lmsim_zenoh.options import from_table
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
-from lmsim_zenoh.viewer import WORLD_VIEW, SimViewer
+from lmsim_zenoh.runtime.node import LocalBus
+from lmsim_zenoh.runtime.registry import definition
+from lmsim_zenoh.tools.goal_click import MapArea, click_from_event, view_to_world
+from lmsim_zenoh.tools.rerun_log import WORLD_VIEW, SimViewer
+from lmsim_zenoh.wire import protocol as P
 
 # What the notebook viewer's front end sent for a click in the lower-left room of the building map
 # (recorded in headless Chromium: a 2D view reports [x, y, null] in the view's y-down space).
@@ -118,7 +118,7 @@ def test_click_to_goal_in_process_drives_the_planner_there():
 def test_a_click_goes_out_on_plan_goal_over_the_bus(procs, router, tmp_path):
     """The notebook helper on the bus: a click event in, `lmsim echo plan/goal` prints the goal; a click off
     the map sends nothing."""
-    from lmsim_zenoh.notebook import ClickToGoal
+    from lmsim_zenoh.tools.notebook import ClickToGoal
 
     procs.start("sim", "--connect", router, "--scenario", "scenarios/building.toml")
     echo = procs.start("echo", "plan/goal", "-n", "1", "--connect", router)
@@ -139,7 +139,7 @@ def test_the_notebook_viewer_hands_its_events_to_the_click_node():
     """rerun.notebook.Viewer (the widget that runs in Jupyter) delivers the front end's JSON message through
     on_event to the click node: the path a browser click takes, short of the browser."""
     pytest.importorskip("rerun_notebook")
-    from lmsim_zenoh.notebook import ClickToGoal
+    from lmsim_zenoh.tools.notebook import ClickToGoal
 
     ctg = ClickToGoal.__new__(ClickToGoal)  # no bus: only the viewer's wiring is under test here
     ctg.logic = ClickGoalLogic(ClickGoalOptions())

@@ -18,11 +18,11 @@ import pytest
 from conftest import wait_for
 from test_faults import Demo, kill_at, separate_launch
 
-from lmsim_zenoh.node import LocalBus
-from lmsim_zenoh.nodes import definition
-from lmsim_zenoh.options import from_table
-from lmsim_zenoh.recorder import Recorder
-from lmsim_zenoh.trace import read_traces
+from lmsim_zenoh.core.options import from_table
+from lmsim_zenoh.runtime.node import LocalBus
+from lmsim_zenoh.runtime.registry import definition
+from lmsim_zenoh.runtime.trace import read_traces
+from lmsim_zenoh.tools.scoring import Recorder
 
 STEPS, SEED = 400, 2
 STATE = "filter/state/ekf_slam"
@@ -213,8 +213,8 @@ def test_a_trace_is_written_even_when_the_session_close_hangs(tmp_path):
     deadline (see docs/security.md) would otherwise lose the process's trace."""
     import threading
 
-    from lmsim_zenoh.bus import Bus, BusConfig
-    from lmsim_zenoh.trace import Tracer
+    from lmsim_zenoh.runtime.bus import Bus, BusConfig
+    from lmsim_zenoh.runtime.trace import Tracer
 
     release = threading.Event()
 

@@ -19,7 +19,7 @@ import msgpack
 import pytest
 from conftest import free_port, wait_for
 
-from lmsim_zenoh.config import resolve_path
+from lmsim_zenoh.core.config import resolve_path
 
 STEPS = 4000
 

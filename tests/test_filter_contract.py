@@ -16,10 +16,10 @@ import pytest
 from conftest import ROOT, schema_for
 from filter_sim import run_filter, simulate
 
-from lmsim_zenoh import protocol as P
+from lmsim_zenoh.core.options import specs
 from lmsim_zenoh.filters import FILTERS, Filter, make_filter, noise_covariances
 from lmsim_zenoh.nodes.filter import FilterOptions, options_for
-from lmsim_zenoh.options import specs
+from lmsim_zenoh.wire import protocol as P
 
 KINDS = sorted(FILTERS)
 V, W = noise_covariances(P.NoiseProfile())

@@ -6,19 +6,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.config import NOISE_PROFILES
-from lmsim_zenoh.motion import Constraints
-from lmsim_zenoh.nodes.filter import JUMP_MIN, MAX_AHEAD, REORDER_WAIT_S, FilterOptions, FilterRunner
-from lmsim_zenoh.plausibility import MAX_DETECTIONS
-from lmsim_zenoh.sensing import SensorLimits
+from lmsim_zenoh.core.config import NOISE_PROFILES
+from lmsim_zenoh.core.motion import Constraints
+from lmsim_zenoh.core.sensing import SensorLimits
+from lmsim_zenoh.nodes.filter import FilterOptions, build_filters
+from lmsim_zenoh.runtime.filter_runner import JUMP_MIN, MAX_AHEAD, REORDER_WAIT_S, FilterRunner
+from lmsim_zenoh.wire import protocol as P
+from lmsim_zenoh.wire.plausibility import MAX_DETECTIONS
 
 RUN = "abc123"
 INIT = P.TruthInit(np.zeros(3), 0.05, NOISE_PROFILES["low"], Constraints(), SensorLimits(), False, 10.0, RUN)
 
 
 def _runner(kind: str = "naive") -> FilterRunner:
-    r = FilterRunner(FilterOptions(type=kind), INIT)
+    r = FilterRunner(INIT, build_filters(FilterOptions(type=kind), INIT))
     r.set_landmarks(P.TruthLandmarks(np.arange(5), np.array([[1.0, 0.0], [2, 0], [0, 2], [5, 5], [-1, -1]])))
     return r
 
@@ -165,9 +166,9 @@ def test_samples_reported_missed_make_the_filter_ask_the_history_at_once():
     its next step, without waiting for a later sample to show the gap (none may come: the sim may be done)."""
     from conftest import LogicCtx
 
-    from lmsim_zenoh.nodes.filter import FilterLogic
+    from lmsim_zenoh.nodes.filter import NODE
 
-    f = FilterLogic(FilterOptions(type="naive"))
+    f = NODE.make(FilterOptions(type="naive"))
     f.start(LogicCtx(), 0.0)
     f.handle(P.TRUTH_INIT, INIT, 0.0)
     for k in (1, 2, 3):

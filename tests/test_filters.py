@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from filter_sim import run_filter, simulate
 
-from lmsim_zenoh import protocol
+from lmsim_zenoh.core.geometry import wrap
 from lmsim_zenoh.filters import FILTERS, EkfLoc, EkfMap, EkfSlam, Estimate, Filter, Naive, make_filter
-from lmsim_zenoh.geometry import wrap
+from lmsim_zenoh.wire import protocol
 
 V = np.diag([0.01**2, 0.001**2])
 W = np.diag([0.01**2, 0.01**2])
@@ -290,7 +290,7 @@ def test_bad_arguments():
 def test_the_batched_observation_jacobians_equal_the_one_landmark_ones_bit_for_bit():
     """EKF-SLAM computes a step's readings at once (sensing.observation_jacobians_many); its estimates
     must stay those of the one-landmark version, to the last bit."""
-    from lmsim_zenoh import sensing
+    from lmsim_zenoh.core import sensing
 
     rng = np.random.default_rng(7)
     for _ in range(300):

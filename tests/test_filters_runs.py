@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from filter_sim import Run, hide_ids, run_filter, simulate
 
+from lmsim_zenoh.core.world import LandmarkMap, random_map
 from lmsim_zenoh.filters import EkfMap, make_filter
-from lmsim_zenoh.world import LandmarkMap, random_map
 
 SEEDS = (0, 1, 2, 3, 4)
 

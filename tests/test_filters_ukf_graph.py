@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from filter_sim import Run, hide_ids, run_filter, simulate, simulate_tour
 
-from lmsim_zenoh import metrics, motion, sensing
-from lmsim_zenoh.config import NOISE_PROFILES
+from lmsim_zenoh.core import metrics, motion, sensing
+from lmsim_zenoh.core.config import NOISE_PROFILES
+from lmsim_zenoh.core.geometry import wrap_angle
 from lmsim_zenoh.filters import EkfLoc, EkfSlam
 from lmsim_zenoh.filters.ukf_loc import UkfLoc
 from lmsim_zenoh.filters.ukf_slam import UkfSlam
 from lmsim_zenoh.filters.unscented import marginal_update, sqrt_psd, unscented_transform, weighted_mean
-from lmsim_zenoh.geometry import wrap_angle
 
 try:  # graph_slam needs gtsam; the UKF tests run without it
     from lmsim_zenoh.filters.graph_slam import GraphSlam

@@ -11,11 +11,12 @@ import numpy as np
 from conftest import wait_for
 from test_nodes import Capture, without_run
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.config import NOISE_PROFILES
-from lmsim_zenoh.motion import Constraints
-from lmsim_zenoh.nodes.filter import FilterOptions, FilterRunner
-from lmsim_zenoh.sensing import SensorLimits
+from lmsim_zenoh.core.config import NOISE_PROFILES
+from lmsim_zenoh.core.motion import Constraints
+from lmsim_zenoh.core.sensing import SensorLimits
+from lmsim_zenoh.nodes.filter import FilterOptions, build_filters
+from lmsim_zenoh.runtime.filter_runner import FilterRunner
+from lmsim_zenoh.wire import protocol as P
 
 FILTERS = ("ekf_slam", "ekf_map", "ekf_loc")
 STEPS = 150
@@ -105,7 +106,7 @@ def test_forged_payloads_change_nothing(procs, router, zsession):
 
 def test_a_forged_step_costs_no_more_than_a_genuine_one():
     init = P.TruthInit(np.zeros(3), 0.05, NOISE_PROFILES["low"], Constraints(), SensorLimits(), False, 10.0, "ab")
-    r = FilterRunner(FilterOptions(type="ekf_slam"), init)
+    r = FilterRunner(init, build_filters(FilterOptions(type="ekf_slam"), init))
     r.set_landmarks(P.TruthLandmarks(np.arange(20), np.random.default_rng(0).uniform(-9, 9, (20, 2))))
     big = [P.decode(P.MEAS, p) for k, p in forged("ab", 1) if k == P.MEAS]
     t0 = time.perf_counter()
@@ -143,7 +144,7 @@ def test_a_newest_only_ring_decodes_the_newest_valid_sample_of_each_key(router):
     only the newest valid state of each key; a malformed newest one is counted and the one before it taken."""
     from test_viewer import state
 
-    from lmsim_zenoh.bus import Bus, BusConfig
+    from lmsim_zenoh.runtime.bus import Bus, BusConfig
 
     with Bus(BusConfig(connect=(router,), mode="client"), "reader") as reader, \
             Bus(BusConfig(connect=(router,), mode="client"), "writer") as writer:

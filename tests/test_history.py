@@ -9,8 +9,8 @@ import pytest
 from conftest import wait_for
 from test_nodes import Capture
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.history import StepHistory
+from lmsim_zenoh.runtime.history import StepHistory
+from lmsim_zenoh.wire import protocol as P
 
 
 def test_step_history_keeps_the_last_size_steps_in_order():

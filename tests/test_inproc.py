@@ -8,8 +8,8 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 from conftest import ROOT
 
-from lmsim_zenoh.batch.engines import execute
-from lmsim_zenoh.batch.sweep import RunSpec
+from lmsim_zenoh.sweeps.engines import execute
+from lmsim_zenoh.sweeps.sweep import RunSpec
 
 STEPS, SEED = 150, 5
 GOALS = {"goal_demo": ((3.0, -7.0),)}  # goal mode without a goal stands still: give it one

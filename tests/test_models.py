@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lmsim_zenoh.config import load_sim_config
-from lmsim_zenoh.geometry import wrap, wrap_angle
-from lmsim_zenoh.motion import Constraints, jacobians, move, pose_cov_step, propagate
-from lmsim_zenoh.sensing import SensorLimits, range_bearing, range_bearing_many, visible
-from lmsim_zenoh.simulator import Simulator
-from lmsim_zenoh.world import demo_map, grid_map, load_csv, random_map
+from lmsim_zenoh.core.config import load_sim_config
+from lmsim_zenoh.core.geometry import wrap, wrap_angle
+from lmsim_zenoh.core.motion import Constraints, jacobians, move, pose_cov_step, propagate
+from lmsim_zenoh.core.sensing import SensorLimits, range_bearing, range_bearing_many, visible
+from lmsim_zenoh.core.simulator import Simulator
+from lmsim_zenoh.core.world import demo_map, grid_map, load_csv, random_map
 
 
 def test_wrap_is_half_open_at_pi():

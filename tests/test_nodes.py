@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, schema_for, wait_for
 
-from lmsim_zenoh import protocol as P
+from lmsim_zenoh.wire import protocol as P
 
 
 class Capture:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
-from lmsim_zenoh.protocol import Grid
+from lmsim_zenoh.wire.protocol import Grid
 
 REF_MAPS = Path(__file__).resolve().parents[2] / "shared" / "reference" / "maps"
 if not REF_MAPS.is_dir():

@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 from conftest import wait_for
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.config import ConfigError
-from lmsim_zenoh.journal import PlannerJournal
-from lmsim_zenoh.node import LocalBus, Port
-from lmsim_zenoh.nodes import definition
-from lmsim_zenoh.options import from_table
+from lmsim_zenoh.core.config import ConfigError
+from lmsim_zenoh.core.options import from_table
+from lmsim_zenoh.runtime.journal import PlannerJournal
+from lmsim_zenoh.runtime.node import LocalBus, Port
+from lmsim_zenoh.runtime.registry import definition
+from lmsim_zenoh.wire import protocol as P
 
 
 def test_goal_demo_reaches_a_goal_through_doorways(tmp_path):

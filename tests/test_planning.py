@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lmsim_zenoh import maps
-from lmsim_zenoh.motion import Constraints, move
+from lmsim_zenoh.core import maps
+from lmsim_zenoh.core.motion import Constraints, move
+from lmsim_zenoh.core.world import load_csv
 from lmsim_zenoh.planning.astar import astar, astar_reference, path_length
+from lmsim_zenoh.planning.goal_planner import MAX_QUEUED_GOALS, Planner, PlannerParams
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
-from lmsim_zenoh.planning.planner import MAX_QUEUED_GOALS, Planner, PlannerParams
 from lmsim_zenoh.planning.pursuit import PurePursuit
-from lmsim_zenoh.world import load_csv
 
 OUR_MAPS = Path(__file__).resolve().parents[1] / "configs" / "maps"
 C = Constraints()

@@ -13,10 +13,10 @@ from conftest import SCHEMAS, schema_for
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.config import NoiseProfile
-from lmsim_zenoh.motion import Constraints
-from lmsim_zenoh.sensing import SensorLimits
+from lmsim_zenoh.core.config import NoiseProfile
+from lmsim_zenoh.core.motion import Constraints
+from lmsim_zenoh.core.sensing import SensorLimits
+from lmsim_zenoh.wire import protocol as P
 
 
 def samples() -> list[tuple[str, object]]:

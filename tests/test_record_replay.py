@@ -19,13 +19,13 @@ import pytest
 from conftest import ROOT, schema_for, wait_for
 from mcap.reader import make_reader
 
-from lmsim_zenoh import mcap_io as M
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.hz import RateWindow
-from lmsim_zenoh.node import LocalBus
-from lmsim_zenoh.nodes import definition
-from lmsim_zenoh.options import from_table, parse_argv, to_argv
-from lmsim_zenoh.replay import Pacer, plan, replay_stream
+from lmsim_zenoh.core.options import from_table, parse_argv, to_argv
+from lmsim_zenoh.runtime.node import LocalBus
+from lmsim_zenoh.runtime.registry import definition
+from lmsim_zenoh.tools import mcap_io as M
+from lmsim_zenoh.tools.playback import Pacer, plan, replay_stream
+from lmsim_zenoh.tools.rates import RateWindow
+from lmsim_zenoh.wire import protocol as P
 
 STEPS = 300
 

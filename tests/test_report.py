@@ -7,9 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.recorder import Recorder
-from lmsim_zenoh.report import PALETTE, TRUTH_RGB, render_summary, write_summary_png
+from lmsim_zenoh.tools.report import PALETTE, TRUTH_RGB, render_summary, write_summary_png
+from lmsim_zenoh.tools.scoring import Recorder
+from lmsim_zenoh.wire import protocol as P
 
 
 def _recorder(with_grid: bool) -> Recorder:
@@ -69,7 +69,7 @@ def test_summary_without_grid_or_filters_still_draws(tmp_path: Path) -> None:
 
 
 def test_error_plots_title_and_estimates_above_the_true_marks(tmp_path: Path) -> None:
-    from lmsim_zenoh.report import render_errors, summary_title
+    from lmsim_zenoh.tools.report import render_errors, summary_title
 
     rec = _recorder(with_grid=False)
     plain = render_summary(rec, size=600)

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, free_port, wait_for, wait_port
 
-from lmsim_zenoh.session import STOP_DEADLINE_S
+from lmsim_zenoh.runtime.session import STOP_DEADLINE_S
 
 STOP_LIMIT_S = 2.0
 
@@ -238,8 +238,8 @@ def test_tls_router_and_nodes_run_a_pipeline(procs, zdir):
 
 STUCK = """
 import json, zenoh
-from lmsim_zenoh.bus import install_signal_handlers
-from lmsim_zenoh.session import install_stop_deadline
+from lmsim_zenoh.runtime.bus import install_signal_handlers
+from lmsim_zenoh.runtime.session import install_stop_deadline
 install_signal_handlers(); install_stop_deadline()
 c = zenoh.Config()
 c.insert_json5("mode", '"client"'); c.insert_json5("connect/endpoints", json.dumps([%r]))

@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.node import LocalBus
-from lmsim_zenoh.nodes import definition
-from lmsim_zenoh.options import from_table
-from lmsim_zenoh.recorder import Recorder
+from lmsim_zenoh.core.options import from_table
+from lmsim_zenoh.runtime.node import LocalBus
+from lmsim_zenoh.runtime.registry import definition
+from lmsim_zenoh.tools.scoring import Recorder
+from lmsim_zenoh.wire import protocol as P
 
 
 def run_inproc(out, steps: int, filter_table: dict, expect: tuple[str, ...]) -> tuple[Recorder, list[str]]:

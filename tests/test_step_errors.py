@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lmsim_zenoh import metrics as M
+from lmsim_zenoh.core import metrics as M
 
 
 def test_step_errors_equal_the_array_versions():

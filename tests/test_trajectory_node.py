@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 from conftest import LogicCtx
 
-from lmsim_zenoh import protocol as P
 from lmsim_zenoh.nodes.trajectory import FOLLOW_S, TrajectoryLogic, TrajectoryOptions
+from lmsim_zenoh.wire import protocol as P
 
 RUN = "0123abcd"
 

@@ -20,7 +20,7 @@ EXAMPLE = ROOT / "docs" / "examples" / "foreign_filter.py"
 # (liveliness), so once `lmsim nodes` lists it, every later state reaches it.
 PROBE = r"""
 import sys, threading
-from lmsim_zenoh.bus import Bus, bus_config_from_args, add_bus_args
+from lmsim_zenoh.runtime.bus import Bus, bus_config_from_args, add_bus_args
 import argparse
 ap = argparse.ArgumentParser(); ap.add_argument("steps", type=int); ap.add_argument("names"); add_bus_args(ap)
 a = ap.parse_args()
@@ -170,8 +170,8 @@ def test_unreachable_router_is_said_in_one_line_and_sigterm_ends_the_wait(two_ho
 # filter's final state once it reaches the last step (its payload without the run id, as hex).
 OBSERVER = r"""
 import argparse, dataclasses, sys, threading, time
-from lmsim_zenoh import protocol as P
-from lmsim_zenoh.bus import Bus, bus_config_from_args, add_bus_args
+from lmsim_zenoh.wire import protocol as P
+from lmsim_zenoh.runtime.bus import Bus, bus_config_from_args, add_bus_args
 ap = argparse.ArgumentParser(); ap.add_argument("steps", type=int); ap.add_argument("name"); add_bus_args(ap)
 a = ap.parse_args()
 lock, done = threading.Lock(), threading.Event()

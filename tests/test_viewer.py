@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import Procs, free_port, wait_for
 
-from lmsim_zenoh import protocol as P
+from lmsim_zenoh.wire import protocol as P
 
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
@@ -69,7 +69,7 @@ def truth(step: int) -> P.TruthPose:
 # --------------------------------------------------------------------------- unit
 
 def test_ellipse_strips_are_n_sigma_and_rotated() -> None:
-    from lmsim_zenoh.report import ellipse_strips
+    from lmsim_zenoh.tools.report import ellipse_strips
 
     th = 0.5
     R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
@@ -113,7 +113,7 @@ def test_unreachable_viewer_url_is_an_error_at_start(tmp_path: Path) -> None:
 
 def saved_viewer(path: Path):
     """A SimViewer whose recording goes to ``path``; returns (recording, viewer)."""
-    from lmsim_zenoh.viewer import SimViewer
+    from lmsim_zenoh.tools.rerun_log import SimViewer
 
     rec = rr.RecordingStream("lmsim-test")
     rec.save(path)
@@ -274,7 +274,7 @@ def _garbage_for(key: str) -> list[bytes]:
 
 
 def test_malformed_payloads_on_every_key_do_not_crash_it(procs: Procs, router: str, tmp_path: Path) -> None:
-    from lmsim_zenoh.bus import Bus, BusConfig
+    from lmsim_zenoh.runtime.bus import Bus, BusConfig
 
     rrd = tmp_path / "bad.rrd"
     viewer = procs.start("viewer", "--save", str(rrd), "--connect", router, name="viewer")

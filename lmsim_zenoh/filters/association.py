@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lmsim_zenoh.geometry import wrap_angle
+from lmsim_zenoh.core.geometry import wrap_angle
 
 CHI2_2DOF_99 = 9.21  # 99% gate for a 2-D innovation
 

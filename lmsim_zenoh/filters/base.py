@@ -21,13 +21,13 @@ from typing import ClassVar
 
 import numpy as np
 
-from lmsim_zenoh.config import NoiseProfile
-from lmsim_zenoh.protocol import FilterState
+from lmsim_zenoh.core.config import NoiseProfile
+from lmsim_zenoh.wire.protocol import FilterState
 
 
 @dataclass(frozen=True)
 class Estimate:
-    """A filter's published state: maps 1:1 onto :class:`~lmsim_zenoh.protocol.FilterState`.
+    """A filter's published state: maps 1:1 onto :class:`~lmsim_zenoh.wire.protocol.FilterState`.
 
     ``landmark_cov[k]`` is the 2x2 marginal covariance of ``landmarks[k]`` (id ``ids[k]``).
     """
@@ -75,7 +75,7 @@ class Filter(abc.ABC):
 
     Subclasses set ``name`` (the filter kind, e.g. ``"ekf_slam"``), declare their constructor's
     keyword options in a nested frozen dataclass ``Options`` (fields made with
-    :func:`lmsim_zenoh.options.opt`: the CLI flags and launch-file options of the kind come from
+    :func:`lmsim_zenoh.core.options.opt`: the CLI flags and launch-file options of the kind come from
     it), and implement :meth:`predict`, :meth:`update` and :meth:`estimate`. ``V`` is the 2x2
     covariance of the command noise (fwd, ang), ``W`` the 2x2 covariance of a
     reading's noise (range, bearing).

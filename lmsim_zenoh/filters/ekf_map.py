@@ -25,11 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmsim_zenoh import sensing
+from lmsim_zenoh.core import sensing
+from lmsim_zenoh.core.geometry import wrap
+from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, CandidateTracker, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
-from lmsim_zenoh.geometry import wrap
-from lmsim_zenoh.options import opt
 
 
 class EkfMap(Filter):

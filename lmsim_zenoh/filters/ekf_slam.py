@@ -2,7 +2,7 @@
 
 State ``mean`` = [x, y, theta, l0x, l0y, l1x, l1y, ...] (N = 3 + 2n), ``cov`` = P (N x N).
 
-Model (see :mod:`lmsim_zenoh.motion` and :mod:`lmsim_zenoh.sensing`):
+Model (see :mod:`lmsim_zenoh.core.motion` and :mod:`lmsim_zenoh.core.sensing`):
 
     predict   x' = move(x, u),  u = (fwd, ang) + v,  v ~ N(0, V)
               P_xx = F P_xx F^T + G V G^T,  P_xm = F P_xm        (F, G = motion.jacobians)
@@ -54,11 +54,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmsim_zenoh import motion, sensing
+from lmsim_zenoh.core import motion, sensing
+from lmsim_zenoh.core.geometry import wrap
+from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, SlamAssociation
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
-from lmsim_zenoh.geometry import wrap
-from lmsim_zenoh.options import opt
 
 NOISE_BLOCKS_KEPT = 32  # readings per step up to which the stacked noise matrix is kept (0.4 MB in all)
 

@@ -12,7 +12,7 @@ one Point2 l_j per landmark id. Factors:
               rank 2: the vehicle cannot move sideways)
     reading   BearingRangeFactor2D(x_k, l_j): (beta, r) = (bearing, range) of l_j from x_k + w,  w ~ N(0, W)
 
-A stop command (:func:`~lmsim_zenoh.motion.is_stop`) adds no pose: the
+A stop command (:func:`~lmsim_zenoh.core.motion.is_stop`) adds no pose: the
 vehicle stood still, so the step's readings attach to the previous pose. New
 poses are initialised by composing the last estimate with T(u), new landmarks
 by the inverse observation from that prediction. Each step is one
@@ -54,7 +54,7 @@ from types import ModuleType
 
 import numpy as np
 
-from lmsim_zenoh import motion, sensing
+from lmsim_zenoh.core import motion, sensing
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
 
 

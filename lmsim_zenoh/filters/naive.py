@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmsim_zenoh import motion
+from lmsim_zenoh.core import motion
+from lmsim_zenoh.core.geometry import wrap
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
-from lmsim_zenoh.geometry import wrap
 
 
 class Naive(Filter):

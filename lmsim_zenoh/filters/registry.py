@@ -1,4 +1,8 @@
-"""The filter registry: kind name -> class. Register a new filter by adding its class here.
+"""The filter registry: kind name -> class. Register a built-in filter by adding its class to BUILTIN here;
+another installed package adds one through an entry point (group ``lmsim.filters``)::
+
+    [project.entry-points."lmsim.filters"]
+    my_kind = "my_pkg.my_filter:MyFilter"   # a Filter class whose ``name`` is the entry's name
 
 Everything else about a kind is derived from its class: ``lmsim filter --type KIND`` flags and
 launch-file options from ``KIND.Options``, the truth keys the node subscribes to from
@@ -8,7 +12,9 @@ run over every registered kind.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import fields
+from importlib.metadata import entry_points
 from types import MappingProxyType
 
 from lmsim_zenoh.filters.base import Filter
@@ -20,8 +26,34 @@ from lmsim_zenoh.filters.naive import Naive
 from lmsim_zenoh.filters.ukf_loc import UkfLoc
 from lmsim_zenoh.filters.ukf_slam import UkfSlam
 
+GROUP = "lmsim.filters"
+BUILTIN: tuple[type[Filter], ...] = (EkfSlam, Naive, EkfLoc, EkfMap, UkfSlam, UkfLoc, GraphSlam)
+
+
+def _plugins(builtin: set[str]) -> dict[str, type[Filter]]:
+    """Filter classes of other installed packages, by kind name; a broken or misnamed one is left out (logged)."""
+    log = logging.getLogger("lmsim.filters")
+    out: dict[str, type[Filter]] = {}
+    for ep in entry_points(group=GROUP):
+        where = ep.dist.name if ep.dist else ep.value
+        if ep.name in builtin:
+            log.warning("ignoring the %s entry point %r of %s: a built-in kind has that name", GROUP, ep.name, where)
+            continue
+        try:
+            cls = ep.load()
+        except Exception as e:  # a broken plug-in must not take the built-in filters down with it
+            log.warning("ignoring the %s entry point %r of %s: %s", GROUP, ep.name, where, e)
+            continue
+        if not (isinstance(cls, type) and issubclass(cls, Filter) and cls.name == ep.name):
+            log.warning("ignoring the %s entry point %r of %s: not a Filter class named %r", GROUP, ep.name, where,
+                        ep.name)
+            continue
+        out[ep.name] = cls
+    return out
+
+
 FILTERS: MappingProxyType[str, type[Filter]] = MappingProxyType(
-    {cls.name: cls for cls in (EkfSlam, Naive, EkfLoc, EkfMap, UkfSlam, UkfLoc, GraphSlam)})
+    {**{cls.name: cls for cls in BUILTIN}, **_plugins({cls.name for cls in BUILTIN})})
 
 
 def filter_class(kind: str) -> type[Filter]:

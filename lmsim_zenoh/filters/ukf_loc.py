@@ -11,7 +11,7 @@ State: the pose x = (x, y, theta) and its 3x3 covariance P.
 Scaled sigma points (``alpha``, ``beta``, ``kappa``; see
 :mod:`~lmsim_zenoh.filters.unscented`); the heading and the bearings are
 averaged as circular means and their residuals wrapped. A stop command
-(:func:`~lmsim_zenoh.motion.is_stop`) skips the prediction.
+(:func:`~lmsim_zenoh.core.motion.is_stop`) skips the prediction.
 
 Association is EkfLoc's: all of a step's readings are fused in one batched
 update, readings with an id not in the true map are skipped, and with hidden ids
@@ -27,12 +27,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lmsim_zenoh import motion
+from lmsim_zenoh.core import motion
+from lmsim_zenoh.core.geometry import wrap, wrap_angle
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
 from lmsim_zenoh.filters.ukf_slam import SIGMA_HELP, move_points
 from lmsim_zenoh.filters.unscented import marginal_update, unscented_transform
-from lmsim_zenoh.geometry import wrap, wrap_angle
 
 
 def observe_map(X: np.ndarray, xy: np.ndarray) -> np.ndarray:

@@ -3,7 +3,7 @@
 State ``mean`` = [x, y, theta, l0x, l0y, l1x, l1y, ...] (N = 3 + 2n), ``cov`` = P (N x N),
 the same layout and conventions as :class:`~lmsim_zenoh.filters.ekf_slam.EkfSlam`.
 
-Model (see :mod:`lmsim_zenoh.motion` and :mod:`lmsim_zenoh.sensing`):
+Model (see :mod:`lmsim_zenoh.core.motion` and :mod:`lmsim_zenoh.core.sensing`):
 
     predict   x' = move(x, u + v),  v ~ N(0, V)        sigma points over (pose, v): 5-D, 11 points
               A = P_{x'x} P_xx^+ (the statistical linearisation),  Q = P_x'x' - A P_xx A^T (noise + residual)
@@ -65,7 +65,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lmsim_zenoh import motion
+from lmsim_zenoh.core import motion
+from lmsim_zenoh.core.geometry import wrap, wrap_angle
 from lmsim_zenoh.filters.association import (
     CHI2_2DOF_99,
     SlamAssociation,
@@ -81,7 +82,6 @@ from lmsim_zenoh.filters.unscented import (
     unscented_transform,
     weighted_mean,
 )
-from lmsim_zenoh.geometry import wrap, wrap_angle
 
 SIGMA_HELP = {
     "alpha": "sigma-point spread (small: close to the EKF linearisation; 1: unscaled)",

@@ -34,7 +34,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from lmsim_zenoh.geometry import wrap_angle
+from lmsim_zenoh.core.geometry import wrap_angle
 
 
 @dataclass(frozen=True)

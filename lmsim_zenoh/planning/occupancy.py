@@ -1,6 +1,6 @@
 """Occupancy grid of the square world [-bound, bound]^2 built from a map image.
 
-Convention (the same as :class:`lmsim_zenoh.protocol.Grid`): the image covers the
+Convention (the same as :class:`lmsim_zenoh.wire.protocol.Grid`): the image covers the
 whole world, row 0 is the top of the map (largest y), ``origin`` is the world's
 lower-left corner (-bound, -bound) and ``resolution = 2 * bound / size``. Cell
 (r, c) has its centre at x = origin[0] + (c + 0.5) * res,
@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lmsim_zenoh.protocol import Grid
+from lmsim_zenoh.wire.protocol import Grid
 
 
 def _load_bgr(src: str | Path | np.ndarray) -> np.ndarray:

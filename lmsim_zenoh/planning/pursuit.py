@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmsim_zenoh.geometry import wrap
-from lmsim_zenoh.motion import Constraints
+from lmsim_zenoh.core.geometry import wrap
+from lmsim_zenoh.core.motion import Constraints
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,223 @@
+"""One run of a launch file, whatever wires its nodes: which nodes it starts with which options (the
+run-wide values filled in, ``--set`` overrides applied), the filters it waits for, and the files a
+headless run writes (truth.tum, <filter>.tum, summary.json, summary.png).
+
+``lmsim demo`` runs a plan's nodes as processes on Zenoh; :func:`run_inproc` runs the very same node
+logics (each node's ``NodeDef.make``) by direct calls in one process (:class:`~lmsim_zenoh.runtime.node.LocalBus`),
+fed to the same :class:`~lmsim_zenoh.tools.scoring.Recorder` and written by the same :func:`write_outputs`,
+so both write the same files. No Zenoh here.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from lmsim_zenoh.core import options as O
+from lmsim_zenoh.core.config import ConfigError, load_sim_config, resolve_path
+from lmsim_zenoh.launch.launchfile import launch_options
+from lmsim_zenoh.launch.supervisor import LaunchSpec, NodeSpec, compose, load_launch
+from lmsim_zenoh.runtime.node import LocalBus, NodeDef
+from lmsim_zenoh.runtime.registry import definition
+from lmsim_zenoh.tools.scoring import Recorder
+from lmsim_zenoh.wire import protocol as P
+
+log = logging.getLogger("lmsim.headless")
+INPROC_IDLE_ROUNDS = 20_000  # in-process: rounds without a message (200 s of the LocalBus clock) = stalled
+
+
+class RunError(Exception):
+    """A run that could not complete (a node failed, the pipeline stalled); ``str(e)`` says why."""
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    """What a run is asked for: the launch file and the run-wide values ``lmsim demo`` takes."""
+
+    config: str = "ekf_demo.toml"
+    headless: bool = True
+    steps: int | None = None
+    seed: int | None = None
+    noise: str | None = None
+    scenario: str | None = None
+    goal: O.PAIRS = ()
+    rrd: str | None = None
+    overrides: O.WORDS = ()  # NODE.OPTION=VALUE, as the launch file would set them
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    launch: LaunchSpec
+    steps: int | None
+    seed: int | None  # what the summary records (the scenario's when none is given)
+    specs: tuple[NodeSpec, ...]
+    out_dir: Path
+    filters: tuple[str, ...] = field(default=())  # the filter/state/<name> keys the run waits for
+    smoothed: tuple[str, ...] = field(default=())  # the filter/smoothed/<name> trajectories that follow the last step
+
+
+def parse_override(word: str) -> tuple[str, str, str]:
+    """``NODE.OPTION=VALUE`` -> (node name or command, option, raw value)."""
+    target, eq, raw = word.partition("=")
+    node, dot, option = target.partition(".")
+    if not (eq and dot and node and option):
+        raise O.OptionError(f"--set {word!r}: expected NODE.OPTION=VALUE (NODE: a node name or a command)")
+    return node, option.replace("-", "_"), raw
+
+
+def apply_overrides(launch: LaunchSpec, words: tuple[str, ...]) -> LaunchSpec:
+    """The launch with ``NODE.OPTION=VALUE`` overrides applied to every node of that name or command, as if
+    its launch file set them (so the run-wide values do not replace them). An override no node takes is an
+    error."""
+    sets = [parse_override(w) for w in words]
+    for node, option, _ in sets:
+        if not any(node in (n.name, n.command) for n in launch.nodes):
+            raise O.OptionError(f"--set {node}.{option}: {launch.path.name} has no node named or running {node!r} "
+                                f"(nodes: {', '.join(n.name for n in launch.nodes)})")
+    nodes = []
+    for n in launch.nodes:
+        table = {option: raw for node, option, raw in sets if node in (n.name, n.command)}
+        if table and n.exec:
+            raise O.OptionError(f"--set {n.name}.*: {n.name} is an exec node; its options are in its exec line")
+        if table:
+            try:
+                opts = launch_options(n.command, O.to_argv(n.options), table, words=True)
+            except ValueError as e:
+                raise O.OptionError(f"--set for node {n.name!r}: {e}") from None
+            n = replace(n, options=opts, set_options=n.set_options | frozenset(table))
+        nodes.append(n)
+    return replace(launch, nodes=tuple(nodes))
+
+
+def load_run_launch(req: RunRequest) -> LaunchSpec:
+    """The launch file of ``req`` with its scenario and overrides; a mistake is a ConfigError/OptionError."""
+    launch = load_launch(req.config, launch_options)
+    if req.scenario:
+        launch = replace(launch, scenario=str(resolve_path(req.scenario)))
+    if launch.scenario:
+        load_sim_config(launch.scenario)  # a mistake in the scenario is one line, before any node starts
+    if req.goal and not any(n.command == "planner" for n in launch.nodes):
+        raise O.UsageError(f"--goal needs a planner node; {launch.path.name} has none")
+    return apply_overrides(launch, req.overrides) if req.overrides else launch
+
+
+def run_values(req: RunRequest, launch: LaunchSpec, steps: int | None, journal: Path | None) -> dict[str, Any]:
+    """The run-wide values given to every node whose options declare them (``opt(run=...)``); a callable
+    value is one per node, of its name. ``journal`` is the sim's; each planner keeps its own next to it."""
+    return {"seed": req.seed, "steps": steps, "fast": True if req.headless else None, "scenario": launch.scenario,
+            "noise": req.noise, "goal": req.goal or None, "save": req.rrd,
+            "journal": str(journal) if journal is not None else None,
+            "planner_journal": (lambda name: str(journal.with_name(f"planner-{name}.journal")))
+            if journal is not None else None}
+
+
+def node_options(spec: NodeSpec, values: dict[str, Any]) -> Any:
+    """A node's options with the run-wide values filled in, except those its launch file sets."""
+    fill = {s.name: values[s.run] for s in O.specs(type(spec.options))
+            if s.run and values.get(s.run) is not None and s.name not in spec.set_options}
+    return replace(spec.options, **{k: v(spec.name) if callable(v) else v for k, v in fill.items()})
+
+
+def filter_names(spec: NodeSpec, key: str = P.FILTER_STATE) -> list[str]:
+    """The ``key``/<name> keys a node publishes (its declared outputs, or an exec node's list of states)."""
+    if spec.members:
+        return [n for m in spec.members for n in filter_names(m, key)]
+    if spec.exec:
+        return list(spec.filters) if key == P.FILTER_STATE else []
+    d = definition(spec.command)
+    prefix = key + "/"
+    return [p.key[len(prefix):] for p in d.outputs(spec.options) if p.key.startswith(prefix)]
+
+
+def smoothed_names(spec: NodeSpec) -> list[str]:
+    """The filter/smoothed/<name> trajectories a node will send at the end of a run of known length."""
+    if spec.members:
+        return [n for m in spec.members for n in smoothed_names(m)]
+    steps = getattr(spec.options, "steps", None) if spec.options is not None else None
+    return filter_names(spec, P.FILTER_SMOOTHED) if steps else []
+
+
+def plan_run(req: RunRequest, out_dir: Path, journal: Path | None = None, launch: LaunchSpec | None = None) -> RunPlan:
+    """The nodes this run starts (by ``when``; the viewer headless only with --rrd), with the run's values.
+    ``journal``: where the sim keeps its journal (the bus demo's restarts resume from it)."""
+    launch = launch or load_run_launch(req)
+    steps = req.steps if req.steps is not None else (1000 if req.headless else None)
+    mode = "headless" if req.headless else "live"
+    values = run_values(req, launch, steps, journal)
+    specs = tuple(replace(n, options=node_options(n, values)) if n.options is not None else n for n in launch.nodes
+                  if n.when in ("always", mode) and not (n.command == "viewer" and req.headless and not req.rrd))
+    seed = req.seed
+    if seed is None and launch.scenario:
+        seed = load_sim_config(launch.scenario).seed
+    return RunPlan(launch, steps, seed, specs, out_dir, tuple(f for s in specs for f in filter_names(s)),
+                   tuple(f for s in specs for f in smoothed_names(s)) if req.headless else ())
+
+
+def write_outputs(rec: Recorder, plan: RunPlan, restarts: dict[str, int], png: bool = True) -> dict:
+    """A headless run's TUM files, summary.json and (with ``png``) summary.png; returns the summary."""
+    from lmsim_zenoh.tools.report import summary_title, write_summary_png  # OpenCV, only when drawing
+
+    summary = rec.write(plan.out_dir, plan.steps, plan.seed,
+                        extra={"config": plan.launch.path.name,
+                               "nodes": {n: {"restarts": k} for n, k in restarts.items()}})
+    if png:
+        write_summary_png(rec, plan.out_dir / "summary.png",
+                          title=summary_title(rec, plan.launch.path.name, plan.launch.scenario, plan.seed))
+    return summary
+
+
+class _Errors(logging.Handler):
+    """The error lines logged by this thread's node logics (why a node failed)."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.ERROR)
+        self.thread = threading.get_ident()
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.thread == self.thread:
+            self.lines.append(f"{record.name.removeprefix('lmsim.')}: {record.getMessage()}")
+
+
+def run_inproc(plan: RunPlan, png: bool = True) -> dict:
+    """Run ``plan``'s nodes in this process by direct calls (no Zenoh, no serialisation) until every step of
+    truth and of every filter is recorded; write the run's files like ``lmsim demo --headless`` does.
+    Returns the summary; raises :class:`RunError` when a node fails or the pipeline stalls."""
+    if plan.steps is None:
+        raise O.UsageError("an in-process run needs a number of steps")
+    exec_nodes = [s.name for s in plan.specs if s.exec]
+    if exec_nodes:
+        raise O.UsageError(f"exec node(s) {', '.join(exec_nodes)} run only as processes: use the bus engine")
+    plan.out_dir.mkdir(parents=True, exist_ok=True)
+    bus = LocalBus()
+    rec = Recorder(plan.out_dir, plan.steps, plan.smoothed)
+    bus.taps.append(rec.on_message)
+    errors = _Errors()
+    logging.getLogger("lmsim").addHandler(errors)
+    try:
+        for s in plan.specs:
+            d = definition(s.command)
+            if not isinstance(d, NodeDef):
+                raise ConfigError(f"{plan.launch.path.name}: node {s.name!r}: {s.command!r} is not a pipeline node")
+            bus.add(d.make(s.options), d.inputs(s.options), s.name)
+        required = {s.name for s in plan.specs if s.required}
+        failed = lambda: [(n, rc) for n, rc in bus.failed() if n in required]  # noqa: E731
+        # Checked before every message: the truth's top step first, a cheap test that rules out most. The
+        # smoothed trajectories come right after the last states (in the same round of messages).
+        bus.run(until=lambda: (rec.truth.top() >= plan.steps and rec.complete(plan.steps, len(plan.filters))
+                               and not rec.smoothed_missing()) or bool(failed()), max_ticks=INPROC_IDLE_ROUNDS)
+    finally:
+        bus.close()
+        logging.getLogger("lmsim").removeHandler(errors)
+    failed = failed()
+    if failed or not rec.complete(plan.steps, len(plan.filters)):
+        top, fs = rec.progress()
+        why = (", ".join(f"required node {n} failed (exit {rc})" for n, rc in failed) if failed
+               else f"stalled: truth at step {top}/{plan.steps}, filters {fs}")
+        raise RunError("; ".join([why, *errors.lines[-3:]]))
+    # Restarts per process, as the bus demo counts them (the nodes of one `process = NAME` are one process).
+    return write_outputs(rec, plan, {s.name: 0 for s in compose(list(plan.specs))}, png=png)
+

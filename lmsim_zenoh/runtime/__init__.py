@@ -1,0 +1,3 @@
+"""Running a declared node: the logic contract, the Zenoh bus and its sessions, the one adapter, LocalBus,
+histories, journals.
+"""

@@ -1,0 +1,2 @@
+"""The tools around runs: scoring (TUM files, summary.json), reports, MCAP recordings, replay, rates, Rerun drawing.
+"""

@@ -1,0 +1,813 @@
+"""Wire protocol v1: one message dataclass and one decoder per key.
+
+Payloads are msgpack maps carrying ``"v": 1``. The JSON Schemas in ``schemas/``
+are the contract for filters written in other languages; this module is the
+Python side of it. Every decoder validates types, lengths and finiteness and
+raises :class:`DecodeError` with a reason, so a node can drop bad input with
+its state untouched.
+
+Keys are relative (``sim/meas``); :func:`namespaced` puts them under a namespace.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, fields
+from types import MappingProxyType
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+
+from lmsim_zenoh.core.config import NoiseProfile
+from lmsim_zenoh.core.geometry import MAX_COORD
+from lmsim_zenoh.core.motion import Constraints
+from lmsim_zenoh.core.sensing import SensorLimits
+
+VERSION = 1
+MAX_ITEMS = 100_000  # longest array any payload may carry (landmarks, detections, path points)
+MAX_GRID_CELLS = 4096 * 4096
+MAX_DT = 1e3  # seconds per step
+MIN_DT = 1e-6
+DEFAULT_HISTORY = 100_000  # steps of each per-step key a publisher keeps (on disk) for late joiners and recovery
+MEMORY_CACHE = 4096  # of which the newest are also in Zenoh's in-memory cache (sample-miss recovery)
+MAX_FETCH = 1000  # steps per history query
+
+# Relative keys of the protocol.
+CMD = "sim/cmd"
+MEAS = "sim/meas"
+TRUTH_POSE = "sim/truth/pose"
+TRUTH_LANDMARKS = "sim/truth/landmarks"
+TRUTH_INIT = "sim/truth/init"
+GRID = "sim/grid"
+FILTER_STATE = "filter/state"  # + "/<name>"
+FILTER_SMOOTHED = "filter/smoothed"  # + "/<name>": a smoother's trajectory at the end of the run
+PLAN_GOAL = "plan/goal"
+PLAN_GOAL_ACK = "plan/goal_ack"
+PLAN_PATH = "plan/path"
+NODES = "lmsim/nodes"  # liveliness tokens: lmsim/nodes/<name>/<host>/<pid>
+MISSED = "lmsim/missed"  # not on the wire: the adapter reports samples of <key> that history could not recover
+# as a logic input "lmsim/missed/<key>" whose message is their number
+HISTORY = "history"  # queryable history/<key> of a publisher with full history: replies are the key's payloads
+FETCH = "lmsim/fetch"  # not on the wire: a logic output asking for steps of a key from its history (Fetch)
+FETCHED = "lmsim/fetched"  # not on the wire: the logic input after a Fetch's replies ("lmsim/fetched/<key>")
+
+
+class DecodeError(ValueError):
+    """A payload does not follow the protocol; ``str(e)`` is the reason."""
+
+
+def namespaced(namespace: str, key: str) -> str:
+    ns = namespace.strip("/")
+    return f"{ns}/{key}" if ns else key
+
+
+# --------------------------------------------------------------------------- validation helpers
+
+def _unpack(payload: bytes) -> dict:
+    try:
+        d = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=MAX_GRID_CELLS * 2,
+                            max_array_len=MAX_ITEMS * 4, max_map_len=64, max_str_len=1 << 16)
+    except Exception as e:  # msgpack raises many types; all mean "not a valid payload"
+        raise DecodeError(f"not msgpack: {type(e).__name__}: {e}"[:200]) from None
+    if not isinstance(d, dict):
+        raise DecodeError(f"payload is a {type(d).__name__}, expected a map")
+    v = d.get("v")
+    if v != VERSION:
+        raise DecodeError(f"unsupported protocol version {v!r} (expected {VERSION})")
+    return d
+
+
+def _req(d: dict, k: str) -> Any:
+    if k not in d:
+        raise DecodeError(f"missing field {k!r}")
+    return d[k]
+
+
+def _int(d: dict, k: str, lo: int | None = 0, default: Any = ...) -> int:
+    if default is not ... and k not in d:
+        return default
+    x = _req(d, k)
+    if isinstance(x, bool) or not isinstance(x, int):
+        raise DecodeError(f"{k!r} must be an integer, got {type(x).__name__}")
+    if lo is not None and x < lo:
+        raise DecodeError(f"{k!r} must be >= {lo}, got {x}")
+    return x
+
+
+def _num(d: dict, k: str, default: Any = ...) -> float:
+    if default is not ... and k not in d:
+        return default
+    return _finite(_req(d, k), k)
+
+
+def _finite(x: Any, what: str) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise DecodeError(f"{what!r} must be a number, got {type(x).__name__}")
+    x = float(x)
+    if not math.isfinite(x):
+        raise DecodeError(f"{what!r} must be finite, got {x}")
+    return x
+
+
+def _str(d: dict, k: str) -> str:
+    x = _req(d, k)
+    if not isinstance(x, str) or not x:
+        raise DecodeError(f"{k!r} must be a non-empty string")
+    return x
+
+
+def _array(x: Any, what: str) -> None:
+    if not isinstance(x, (list, tuple)):
+        raise DecodeError(f"{what!r} must be an array, got {type(x).__name__}")
+    if len(x) > MAX_ITEMS:
+        raise DecodeError(f"{what!r} has {len(x)} items (max {MAX_ITEMS})")
+
+
+# Element types are checked as a set (C-speed ``map``), so validating a large state stays cheap;
+# bool is its own type here, so True/False are rejected where numbers are expected.
+_NUMBERS = frozenset((int, float))
+_SEQUENCES = frozenset((list, tuple))
+_HEX = frozenset("0123456789abcdef")
+
+
+def _all_finite(x: list) -> bool:
+    """Whether every number of a list of ints and floats is finite. A NaN or an infinity makes the sum
+    non-finite, so the sum alone clears the usual case in one C loop; only a sum that overflowed (or is
+    NaN) looks at each value."""
+    try:
+        if math.isfinite(sum(x)):
+            return True
+    except OverflowError:  # an int sum beyond float range is still finite
+        pass
+    return all(math.isfinite(v) for v in x)
+
+
+def _finite_array(x: Any, what: str) -> np.ndarray:
+    a = np.array(x, dtype=float)
+    if not np.isfinite(a).all():
+        raise DecodeError(f"{what!r} contains a non-finite value")
+    return a
+
+
+def _floats(x: Any, what: str, n: int | None = None) -> np.ndarray:
+    """A flat list of finite numbers (optionally of length n)."""
+    _array(x, what)
+    if n is not None and len(x) != n:
+        raise DecodeError(f"{what!r} must have {n} items, got {len(x)}")
+    if not set(map(type, x)) <= _NUMBERS:
+        raise DecodeError(f"{what!r} must contain only numbers")
+    if not _all_finite(x):
+        raise DecodeError(f"{what!r} contains a non-finite value")
+    return np.array(x, dtype=float)
+
+
+def _ints(x: Any, what: str, lo: int = -1) -> np.ndarray:
+    _array(x, what)
+    if not set(map(type, x)) <= {int}:
+        raise DecodeError(f"{what!r} must contain only integers")
+    if x and (min(x) < lo or max(x) >= 2**53):
+        raise DecodeError(f"{what!r} has an id out of range [{lo}, 2^53)")
+    return np.array(x, dtype=np.int64)
+
+
+def _rows(x: Any, what: str, width: int) -> np.ndarray:
+    """A list of fixed-width rows of finite numbers -> (n, width) array."""
+    _array(x, what)
+    if not x:
+        return np.zeros((0, width))
+    if not set(map(type, x)) <= _SEQUENCES or set(map(len, x)) != {width}:
+        raise DecodeError(f"{what!r} must be a list of {width}-element arrays")
+    flat = list(itertools.chain.from_iterable(x))
+    if not set(map(type, flat)) <= _NUMBERS:
+        raise DecodeError(f"{what!r} must contain only numbers")
+    if not _all_finite(flat):
+        raise DecodeError(f"{what!r} contains a non-finite value")
+    return np.array(flat, dtype=float).reshape(-1, width)
+
+
+def _pose(x: Any, what: str = "pose", bounded: bool = False) -> np.ndarray:
+    p = _floats(x, what, 3)
+    if not -math.pi - 1e-9 <= x[2] <= math.pi + 1e-9:
+        raise DecodeError(f"{what!r} yaw {x[2]} outside [-pi, pi]")
+    if bounded and max(abs(x[0]), abs(x[1])) > MAX_COORD:
+        raise DecodeError(f"{what!r} position {p[:2].tolist()} beyond +-{MAX_COORD:g} m")
+    return p
+
+
+def _same_len(**arrays: np.ndarray) -> None:
+    lens = {k: len(v) for k, v in arrays.items()}
+    if len(set(lens.values())) > 1:
+        raise DecodeError("length mismatch: " + ", ".join(f"{k}={n}" for k, n in lens.items()))
+
+
+def _run(d: dict) -> str | None:
+    """The optional run id: the simulator's random id of one run, stamped on its per-step payloads."""
+    r = d.get("run")
+    if r is None:
+        return None
+    if not isinstance(r, str) or not 1 <= len(r) <= 32 or not set(r) <= _HEX:
+        raise DecodeError("'run' must be 1-32 lowercase hex digits")
+    return r
+
+
+def _with_run(d: dict, run: str | None) -> dict:
+    if run is not None:
+        d["run"] = run
+    return d
+
+
+def _pack(d: dict) -> bytes:
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def _fl(a) -> list:
+    return np.asarray(a, dtype=float).tolist()
+
+
+# --------------------------------------------------------------------------- messages
+
+@dataclass(frozen=True)
+class Cmd:
+    """``sim/cmd``: commanded motion for one step (metres, radians).
+
+    ``step`` (optional): the step this command makes (the sim executes step k+1 only, holds a few
+    early ones and drops stale ones); ``run`` (optional): the run it is meant for (the sim drops
+    commands for another run).
+    """
+
+    fwd: float
+    ang: float
+    step: int | None = None
+    run: str | None = None
+
+    def to_wire(self) -> dict:
+        d = {"v": VERSION, "fwd": float(self.fwd), "ang": float(self.ang)}
+        if self.step is not None:
+            d["step"] = int(self.step)
+        return _with_run(d, self.run)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> Cmd:
+        return cls(_num(d, "fwd"), _num(d, "ang"), _int(d, "step", default=None), _run(d))
+
+
+@dataclass(frozen=True)
+class Meas:
+    """``sim/meas``: executed (clipped, noise-free) command and detections at one step.
+
+    ``run`` (optional): the id of the simulator's run (see :class:`TruthInit`).
+    """
+
+    step: int
+    t: float
+    cmd: tuple[float, float]
+    ids: np.ndarray
+    ranges: np.ndarray
+    bearings: np.ndarray
+    run: str | None = None
+
+    def to_wire(self) -> dict:
+        return _with_run({"v": VERSION, "step": int(self.step), "t": float(self.t), "cmd": _fl(self.cmd),
+                          "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "ranges": _fl(self.ranges),
+                          "bearings": _fl(self.bearings)}, self.run)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> Meas:
+        cmd, ids, ranges, bearings = d.get("cmd"), d.get("ids"), d.get("ranges"), d.get("bearings")
+        # The usual payload in one pass over all its numbers (a step has a handful: the per-field checks'
+        # calls were most of the decode); anything unusual takes the field-by-field path for its message.
+        if (type(cmd) is list and type(ids) is list and type(ranges) is list and type(bearings) is list
+                and len(cmd) == 2 and len(ids) == len(ranges) == len(bearings) <= MAX_ITEMS):
+            nums = cmd + ranges + bearings
+            if (set(map(type, nums)) <= _NUMBERS and _all_finite(nums) and set(map(type, ids)) <= {int}
+                    and (not ids or (min(ids) >= -1 and max(ids) < 2**53 and min(ranges) >= 0))):
+                return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])),
+                           np.array(ids, dtype=np.int64), np.array(ranges, dtype=float),
+                           np.array(bearings, dtype=float), _run(d))
+        return cls._checked(d)
+
+    @classmethod
+    def _checked(cls, d: dict) -> Meas:
+        cmd = _floats(_req(d, "cmd"), "cmd", 2)
+        ids = _ints(_req(d, "ids"), "ids")
+        ranges = _floats(_req(d, "ranges"), "ranges")
+        bearings = _floats(_req(d, "bearings"), "bearings")
+        _same_len(ids=ids, ranges=ranges, bearings=bearings)
+        if ranges.size and ranges.min() < 0:
+            raise DecodeError("'ranges' must be >= 0")
+        return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])), ids, ranges, bearings, _run(d))
+
+
+@dataclass(frozen=True)
+class TruthPose:
+    """``sim/truth/pose``: the true pose after a step.
+
+    ``collisions`` (optional): steps so far whose true pose lay in an occupied cell.
+    ``run`` (optional): the id of the simulator's run.
+    """
+
+    step: int
+    t: float
+    pose: np.ndarray
+    collisions: int | None = None
+    run: str | None = None
+
+    def to_wire(self) -> dict:
+        d = {"v": VERSION, "step": int(self.step), "t": float(self.t), "pose": _fl(self.pose)}
+        if self.collisions is not None:
+            d["collisions"] = int(self.collisions)
+        return _with_run(d, self.run)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> TruthPose:
+        return cls(_int(d, "step"), _num(d, "t"), _pose(_req(d, "pose"), bounded=True),
+                   _int(d, "collisions", default=None), _run(d))
+
+
+@dataclass(frozen=True)
+class TruthLandmarks:
+    """``sim/truth/landmarks`` (latched): the true map."""
+
+    ids: np.ndarray
+    xy: np.ndarray
+
+    def to_wire(self) -> dict:
+        return {"v": VERSION, "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "xy": _fl(self.xy)}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> TruthLandmarks:
+        ids = _ints(_req(d, "ids"), "ids", lo=0)
+        xy = _rows(_req(d, "xy"), "xy", 2)
+        _same_len(ids=ids, xy=xy)
+        if len(set(ids.tolist())) != len(ids):
+            raise DecodeError("'ids' must be unique")
+        return cls(ids, xy)
+
+
+@dataclass(frozen=True)
+class TruthInit:
+    """``sim/truth/init`` (latched): initial pose, step length and, optionally, the sim's models.
+
+    ``noise``, ``constraints`` and ``sensor`` are the simulator's own typed structures
+    (:class:`~lmsim_zenoh.core.config.NoiseProfile`, :class:`~lmsim_zenoh.core.motion.Constraints`,
+    :class:`~lmsim_zenoh.core.sensing.SensorLimits`); on the wire each is a map of its fields. They are
+    optional so that a filter can default to the simulator's models when they are there. Every
+    value is range-checked like a scenario file (positive dt and sigmas, finite bounded pose).
+    ``run`` (optional): a random id of this run, stamped on every per-step payload of the sim, so
+    that filters and the planner follow one run and drop payloads of another.
+    """
+
+    pose: np.ndarray
+    dt: float
+    noise: NoiseProfile | None = None
+    constraints: Constraints | None = None
+    sensor: SensorLimits | None = None
+    hide_ids: bool = False
+    bound: float | None = None
+    run: str | None = None
+
+    _GROUPS: ClassVar[dict[str, type]] = {"noise": NoiseProfile, "constraints": Constraints, "sensor": SensorLimits}
+
+    def to_wire(self) -> dict:
+        d: dict[str, Any] = {"v": VERSION, "pose": _fl(self.pose), "dt": float(self.dt),
+                             "hide_ids": bool(self.hide_ids)}
+        for g in self._GROUPS:
+            val = getattr(self, g)
+            if val is not None:
+                d[g] = {f.name: float(getattr(val, f.name)) for f in fields(val)}
+        if self.bound is not None:
+            d["bound"] = float(self.bound)
+        return _with_run(d, self.run)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> TruthInit:
+        groups: dict[str, Any] = {}
+        for g, typ in cls._GROUPS.items():
+            if g not in d:
+                groups[g] = None
+                continue
+            sub = d[g]
+            if not isinstance(sub, dict):
+                raise DecodeError(f"{g!r} must be a map")
+            val = typ(**{f.name: _num(sub, f.name) for f in fields(typ)})
+            try:
+                val.check()
+            except ValueError as e:
+                raise DecodeError(f"{g}: {e}") from None
+            groups[g] = val
+        hide = d.get("hide_ids", False)
+        if not isinstance(hide, bool):
+            raise DecodeError("'hide_ids' must be a boolean")
+        dt = _num(d, "dt")
+        if not MIN_DT <= dt <= MAX_DT:
+            raise DecodeError(f"'dt' must be in [{MIN_DT:g}, {MAX_DT:g}] s, got {dt}")
+        bound = _num(d, "bound", default=None)
+        if bound is not None and not 0 < bound <= MAX_COORD:
+            raise DecodeError(f"'bound' must be in (0, {MAX_COORD:g}], got {bound}")
+        return cls(_pose(_req(d, "pose"), bounded=True), dt, groups["noise"], groups["constraints"],
+                   groups["sensor"], hide, bound, _run(d))
+
+
+@dataclass(frozen=True)
+class FilterState:
+    """``filter/state/<name>``: a filter's estimate after processing one step.
+
+    ``landmark_cov`` holds each landmark's 2x2 marginal covariance, row-major.
+    ``id_source`` (optional, default "truth") says whether ``ids`` are the
+    simulator's landmark ids or ids the filter assigned itself ("filter", when
+    it associates hidden-id detections on its own).
+    ``lost`` (optional, default false): the filter missed steps it could not recover (the history
+    did not cover them), so this estimate is not the filter's answer to the whole run; from the
+    first lost step on every state says so. ``run`` (optional): the run the filter follows.
+    """
+
+    step: int
+    t: float
+    filter: str
+    pose: np.ndarray
+    pose_cov: np.ndarray  # 3x3
+    ids: np.ndarray
+    landmarks: np.ndarray  # n x 2
+    landmark_cov: np.ndarray  # n x 2 x 2
+    id_source: str = "truth"
+    lost: bool = False
+    run: str | None = None
+
+    def to_wire(self) -> dict:
+        d = {"v": VERSION, "step": int(self.step), "t": float(self.t), "filter": self.filter,
+             "pose": _fl(self.pose), "pose_cov": _fl(np.asarray(self.pose_cov).reshape(9)),
+             "ids": np.asarray(self.ids, dtype=np.int64).tolist(),
+             "landmarks": _fl(np.asarray(self.landmarks).reshape(-1, 2)),
+             "landmark_cov": _fl(np.asarray(self.landmark_cov).reshape(-1, 4))}
+        if self.id_source != "truth":
+            d["id_source"] = self.id_source
+        if self.lost:
+            d["lost"] = True
+        return _with_run(d, self.run)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> FilterState:
+        ids = _ints(_req(d, "ids"), "ids", lo=0)
+        lms = _rows(_req(d, "landmarks"), "landmarks", 2)
+        lcov = _rows(_req(d, "landmark_cov"), "landmark_cov", 4)
+        _same_len(ids=ids, landmarks=lms, landmark_cov=lcov)
+        src = d.get("id_source", "truth")
+        if src not in ("truth", "filter"):
+            raise DecodeError("'id_source' must be 'truth' or 'filter'")
+        lost = d.get("lost", False)
+        if not isinstance(lost, bool):
+            raise DecodeError("'lost' must be a boolean")
+        return cls(_int(d, "step"), _num(d, "t"), _str(d, "filter"), _pose(_req(d, "pose"), bounded=True),
+                   _floats(_req(d, "pose_cov"), "pose_cov", 9).reshape(3, 3), ids, lms,
+                   lcov.reshape(-1, 2, 2), src, lost, _run(d))
+
+
+@dataclass(frozen=True)
+class FilterSmoothed:
+    """``filter/smoothed/<name>``: a smoother's trajectory of steps ``first_step`` .. ``step``, one pose each.
+
+    Published by a filter that smooths (graph SLAM) once it has processed the run's last step (and
+    again should it process it again after a restart): the poses of all steps given all the data.
+    A run longer than ``MAX_ITEMS`` steps sends its last ``MAX_ITEMS``. ``lost`` and ``run`` as on
+    :class:`FilterState`.
+    """
+
+    step: int
+    t: float
+    filter: str
+    first_step: int
+    poses: np.ndarray  # (step - first_step + 1) x 3
+    lost: bool = False
+    run: str | None = None
+
+    def to_wire(self) -> dict:
+        d = {"v": VERSION, "step": int(self.step), "t": float(self.t), "filter": self.filter,
+             "first_step": int(self.first_step), "poses": _fl(np.asarray(self.poses).reshape(-1, 3))}
+        if self.lost:
+            d["lost"] = True
+        return _with_run(d, self.run)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> FilterSmoothed:
+        step, first = _int(d, "step", lo=1), _int(d, "first_step", lo=1)
+        poses = _rows(_req(d, "poses"), "poses", 3)
+        if len(poses) != step - first + 1:
+            raise DecodeError(f"'poses' has {len(poses)} rows for steps {first}..{step}")
+        if np.abs(poses[:, 2]).max() > math.pi + 1e-9:
+            raise DecodeError("'poses' has a yaw outside [-pi, pi]")
+        if np.abs(poses[:, :2]).max() > MAX_COORD:
+            raise DecodeError(f"'poses' has a position beyond +-{MAX_COORD:g} m")
+        lost = d.get("lost", False)
+        if not isinstance(lost, bool):
+            raise DecodeError("'lost' must be a boolean")
+        return cls(step, _num(d, "t"), _str(d, "filter"), first, poses, lost, _run(d))
+
+
+@dataclass(frozen=True)
+class Grid:
+    """``sim/grid`` (latched): occupancy grid of the square world [-bound, bound]^2.
+
+    ``raw`` and ``inflated`` are row-major uint8 arrays (1 = occupied) of
+    ``rows x cols`` cells; row 0 is the top of the map (largest y). Cell (r, c)
+    has its centre at x = origin[0] + (c + 0.5) * resolution,
+    y = origin[1] + (rows - r - 0.5) * resolution, with origin the world's
+    lower-left corner. ``image_png`` is the colour map image for display.
+    """
+
+    rows: int
+    cols: int
+    resolution: float
+    origin: tuple[float, float]
+    raw: np.ndarray  # rows x cols bool
+    inflated: np.ndarray  # rows x cols bool
+    image_png: bytes = b""
+
+    def to_wire(self) -> dict:
+        return {"v": VERSION, "rows": int(self.rows), "cols": int(self.cols),
+                "resolution": float(self.resolution), "origin": _fl(self.origin),
+                "raw": np.ascontiguousarray(self.raw, dtype=np.uint8).tobytes(),
+                "inflated": np.ascontiguousarray(self.inflated, dtype=np.uint8).tobytes(),
+                "image_png": bytes(self.image_png)}
+
+    @classmethod
+    def from_wire(cls, d: dict) -> Grid:
+        rows, cols = _int(d, "rows", lo=1), _int(d, "cols", lo=1)
+        if rows * cols > MAX_GRID_CELLS:
+            raise DecodeError(f"grid of {rows}x{cols} cells is too large")
+        res = _num(d, "resolution")
+        if res <= 0:
+            raise DecodeError("'resolution' must be positive")
+        origin = _floats(_req(d, "origin"), "origin", 2)
+        cells = []
+        for k in ("raw", "inflated"):
+            b = _req(d, k)
+            if not isinstance(b, bytes) or len(b) != rows * cols:
+                raise DecodeError(f"{k!r} must be {rows * cols} bytes")
+            cells.append(np.frombuffer(b, dtype=np.uint8).reshape(rows, cols) != 0)
+        png = d.get("image_png", b"")
+        if not isinstance(png, bytes):
+            raise DecodeError("'image_png' must be bytes")
+        return cls(rows, cols, res, (float(origin[0]), float(origin[1])), cells[0], cells[1], png)
+
+
+@dataclass(frozen=True)
+class PlanGoal:
+    """``plan/goal``: a goal point for the planner (the reference's clicked point).
+
+    ``id`` (optional): the sender's goal number. ``token`` (optional): a word the planner echoes in its
+    ``plan/goal_ack``, so the sender knows which of its goals was taken or rejected.
+    """
+
+    x: float
+    y: float
+    id: int | None = None
+    token: str | None = None
+
+    def to_wire(self) -> dict:
+        return _with_goal_refs({"v": VERSION, "x": float(self.x), "y": float(self.y)}, self.id, self.token)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> PlanGoal:
+        x, y = _num(d, "x"), _num(d, "y")
+        if max(abs(x), abs(y)) > MAX_COORD:
+            raise DecodeError(f"goal ({x:g}, {y:g}) beyond +-{MAX_COORD:g} m")
+        return cls(x, y, _int(d, "id", default=None), _token(d))
+
+
+MAX_TOKEN = 64  # characters of a goal's token
+MAX_REASON = 300  # characters of a planner's answer
+
+
+def _token(d: dict) -> str | None:
+    if "token" not in d:
+        return None
+    t = d["token"]
+    if not isinstance(t, str) or len(t) > MAX_TOKEN or not valid_name(t):
+        raise DecodeError(f"'token' must be 1-{MAX_TOKEN} of {NAME_CHARS}")
+    return t
+
+
+def _with_goal_refs(d: dict, goal_id: int | None, token: str | None) -> dict:
+    """``d`` with a goal's optional ``id`` and ``token`` (plan/goal and its answer carry both)."""
+    if goal_id is not None:
+        d["id"] = int(goal_id)
+    if token is not None:
+        d["token"] = token
+    return d
+
+
+@dataclass(frozen=True)
+class PlanGoalAck:
+    """``plan/goal_ack``: a planner's answer to one ``plan/goal``, once its planning core had it: taken
+    (``accepted``; ``reason`` "accepted", or "queued" behind the current goal) or rejected (``reason`` why).
+    ``x``, ``y``, ``id`` and ``token`` are the goal's."""
+
+    x: float
+    y: float
+    accepted: bool
+    reason: str
+    id: int | None = None
+    token: str | None = None
+
+    def to_wire(self) -> dict:
+        return _with_goal_refs({"v": VERSION, "x": float(self.x), "y": float(self.y), "accepted": bool(self.accepted),
+                                "reason": self.reason[:MAX_REASON]}, self.id, self.token)
+
+    @classmethod
+    def from_wire(cls, d: dict) -> PlanGoalAck:
+        ok = _req(d, "accepted")
+        if not isinstance(ok, bool):
+            raise DecodeError("'accepted' must be true or false")
+        reason = _str(d, "reason")
+        if len(reason) > MAX_REASON:
+            raise DecodeError(f"'reason' longer than {MAX_REASON} characters")
+        return cls(_num(d, "x"), _num(d, "y"), ok, reason, _int(d, "id", default=None), _token(d))
+
+
+@dataclass(frozen=True)
+class PlanPath:
+    """``plan/path``: the planner's current path in world coordinates, and its goal.
+
+    ``goals_reached`` (optional): how many goals the planner has reached so far.
+    """
+
+    step: int
+    t: float
+    path: np.ndarray  # n x 2
+    goal: tuple[float, float] | None = None
+    mode: str = ""
+    goals_reached: int | None = None
+
+    def to_wire(self) -> dict:
+        d = {"v": VERSION, "step": int(self.step), "t": float(self.t),
+             "path": _fl(np.asarray(self.path).reshape(-1, 2))}
+        if self.goal is not None:
+            d["goal"] = _fl(self.goal)
+        if self.mode:
+            d["mode"] = self.mode
+        if self.goals_reached is not None:
+            d["goals_reached"] = int(self.goals_reached)
+        return d
+
+    @classmethod
+    def from_wire(cls, d: dict) -> PlanPath:
+        g = tuple(_floats(d["goal"], "goal", 2).tolist()) if "goal" in d else None
+        mode = d.get("mode", "")
+        if not isinstance(mode, str):
+            raise DecodeError("'mode' must be a string")
+        return cls(_int(d, "step"), _num(d, "t"), _rows(_req(d, "path"), "path", 2), g, mode,
+                   _int(d, "goals_reached", default=None))
+
+
+@dataclass(frozen=True)
+class Codec:
+    key: str
+    cls: type
+
+    def decode(self, payload: bytes):
+        d = _unpack(payload)
+        try:
+            return self.cls.from_wire(d)
+        except DecodeError:
+            raise
+        except (TypeError, ValueError, OverflowError) as e:
+            raise DecodeError(f"{type(e).__name__}: {e}"[:200]) from None
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    """One key of the protocol: its message class, whether it is latched, its history, its schema file.
+
+    ``history``: "" none; "full" the publisher caches every sample (up to its history size) and
+    subscribers fetch what they missed (late joiners, restarts, partitions); "last" only the newest
+    sample is cached (a restarted follower resumes from it).
+    """
+
+    key: str
+    cls: type
+    latched: bool = False
+    history: str = ""
+
+    @property
+    def schema(self) -> str:
+        """The JSON Schema's file name in schemas/."""
+        return self.key.replace("/", "_") + ".json"
+
+
+# The protocol's keys, in one place: codecs, latched-ness and schema files all come from here.
+KEYS: MappingProxyType[str, KeySpec] = MappingProxyType({k.key: k for k in (
+    KeySpec(CMD, Cmd), KeySpec(MEAS, Meas, history="full"), KeySpec(TRUTH_POSE, TruthPose, history="full"),
+    KeySpec(TRUTH_LANDMARKS, TruthLandmarks, latched=True), KeySpec(TRUTH_INIT, TruthInit, latched=True),
+    KeySpec(GRID, Grid, latched=True), KeySpec(FILTER_STATE, FilterState, history="last"),
+    KeySpec(FILTER_SMOOTHED, FilterSmoothed, history="last"), KeySpec(PLAN_GOAL, PlanGoal),
+    KeySpec(PLAN_GOAL_ACK, PlanGoalAck), KeySpec(PLAN_PATH, PlanPath))})
+CODECS: MappingProxyType[str, Codec] = MappingProxyType({k: Codec(k, spec.cls) for k, spec in KEYS.items()})
+LATCHED: tuple[str, ...] = tuple(k for k, spec in KEYS.items() if spec.latched)
+
+
+PER_FILTER = (FILTER_STATE, FILTER_SMOOTHED)  # keys with a "/<name>" chunk per filter
+
+
+def key_spec(rel_key: str) -> KeySpec:
+    """The spec of a relative key; ``filter/state/<name>`` is the filter-state key (so for filter/smoothed)."""
+    for k in PER_FILTER:
+        if rel_key.startswith(k + "/"):
+            return KEYS[k]
+    try:
+        return KEYS[rel_key]
+    except KeyError:
+        raise KeyError(f"no codec for key {rel_key!r}") from None
+
+
+def is_latched(rel_key: str) -> bool:
+    return rel_key in KEYS and KEYS[rel_key].latched
+
+
+def history_of(rel_key: str) -> str:
+    """The history kind of a relative key or key pattern ("" for wildcards over several keys)."""
+    for k in PER_FILTER:
+        if rel_key.startswith(k + "/"):
+            return KEYS[k].history
+    return KEYS[rel_key].history if rel_key in KEYS else ""
+
+
+def codec_for(rel_key: str) -> Codec:
+    """The codec of a relative key; ``filter/state/<name>`` uses the filter-state codec."""
+    return CODECS[key_spec(rel_key).key]
+
+
+NAME_CHARS = "letters, digits, '_', '-' and '.'"
+
+
+def valid_name(name: str) -> bool:
+    """A node, filter or namespace chunk name: one key chunk with no wildcard or special character."""
+    return bool(name) and all(c.isalnum() and c.isascii() or c in "_-." for c in name)
+
+
+def encode(msg) -> bytes:
+    return _pack(msg.to_wire())
+
+
+@dataclass(frozen=True)
+class Fetch:
+    """Steps ``lo``..``hi`` (inclusive) of per-step ``key``, asked of its publisher's history.
+
+    On the wire: a query on ``history/<key>`` whose payload is ``{"v": 1, "from": lo, "to": hi}``;
+    the replies are the kept payloads of those steps (the first ``MAX_FETCH`` kept ones), each as
+    published on ``key``: a query from a step the history no longer keeps gets its first kept steps.
+    A logic returns ``(FETCH, Fetch(...))``; the replies come back to it as ordinary inputs of
+    ``key``, then ``(FETCHED/<key>, Fetched(...))``.
+    """
+
+    key: str
+    lo: int
+    hi: int
+
+    def query_payload(self) -> bytes:
+        return _pack({"v": VERSION, "from": int(self.lo), "to": int(self.hi)})
+
+
+@dataclass(frozen=True)
+class Fetched:
+    """The end of a :class:`Fetch`: how many of its steps arrived."""
+
+    lo: int
+    hi: int
+    count: int
+
+
+def decode_history_query(payload: bytes | None) -> tuple[int, int]:
+    """``(lo, hi)`` of a history query (the reply holds its first ``MAX_FETCH`` kept steps); DecodeError if
+    malformed."""
+    if not payload:
+        raise DecodeError("a history query needs a payload {v, from, to}")
+    try:
+        d = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several types on garbage
+        raise DecodeError(f"not msgpack: {e}") from None
+    if not isinstance(d, dict) or d.get("v") != VERSION:
+        raise DecodeError("a history query is a map with v = 1")
+    lo, hi = d.get("from"), d.get("to")
+    if not (type(lo) is int and type(hi) is int) or lo < 1 or hi < lo:
+        raise DecodeError("from and to must be integers with 1 <= from <= to")
+    return lo, hi
+
+
+def decode(rel_key: str, payload: bytes):
+    return codec_for(rel_key).decode(payload)
+
+
+def to_json_compatible(obj: Any) -> Any:
+    """A wire dict made JSON-ready (bytes -> base64 strings), for ``lmsim echo`` and schema checks."""
+    import base64
+
+    if isinstance(obj, dict):
+        return {k: to_json_compatible(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_json_compatible(v) for v in obj]
+    if isinstance(obj, bytes):
+        return base64.b64encode(obj).decode("ascii")
+    return obj
+
