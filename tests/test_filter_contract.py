@@ -108,3 +108,32 @@ def test_docs_list_the_registered_kinds():
     for doc in (ROOT / "README.md", ROOT / "docs" / "filters.md"):
         rows = re.findall(r"^\| `([a-z_]+)` +\|", Path(doc).read_text(), flags=re.M)
         assert sorted(rows) == KINDS, doc
+
+
+# Commands the simulator clips to (0, 0): a stop. The vehicle stands still, without process noise
+# (lmsim_zenoh.core.motion.is_stop), and sim/meas carries the clipped command, so a filter sees (0.0, 0.0).
+STOPS = [(0.0, 0.0), (-0.05, 0.0), (-1.0, -0.0), (0.0, -0.0)]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_stop_is_not_predicted(kind, run):
+    """The stop rule: predict on a command that clips to (0, 0) leaves the estimate as it was, mean and
+    covariance (no motion, no added uncertainty, no new pose), however many stops come in a row."""
+    from lmsim_zenoh.core import motion
+
+    f = _make(kind, run)
+    for k in range(60):  # part of the run first: a pose covariance that is not zero, landmarks in the state
+        f.predict(float(run.cmds[k, 0]), float(run.cmds[k, 1]))
+        if f.needs_truth_pose:
+            f.set_true_pose(run.poses[k + 1])
+        f.update(*run.meas[k])
+    before = f.estimate()
+    assert np.array_equal(before.pose_cov, f.estimate().pose_cov)  # estimate() itself changes nothing
+    limits = motion.Constraints()
+    for raw in STOPS:
+        fwd, ang = limits.clip(*raw)
+        assert motion.is_stop(fwd, ang), raw
+        f.predict(fwd, ang)
+        after = f.estimate()
+        for field in ("pose", "pose_cov", "ids", "landmarks", "landmark_cov"):
+            assert np.array_equal(getattr(before, field), getattr(after, field)), (kind, raw, field)
