@@ -104,10 +104,12 @@ def test_malformed_readings_raise_and_leave_the_state(kind, run):
 
 
 def test_docs_list_the_registered_kinds():
-    """README's and docs/filters.md's filter tables name exactly the registered kinds."""
+    """README's and docs/filters.md's filter tables name exactly the built-in kinds (a plug-in's are its own)."""
+    from lmsim_zenoh.filters.registry import BUILTIN
+
     for doc in (ROOT / "README.md", ROOT / "docs" / "filters.md"):
         rows = re.findall(r"^\| `([a-z_]+)` +\|", Path(doc).read_text(), flags=re.M)
-        assert sorted(rows) == KINDS, doc
+        assert sorted(rows) == sorted(cls.name for cls in BUILTIN), doc
 
 
 # Commands the simulator clips to (0, 0): a stop. The vehicle stands still, without process noise

@@ -50,6 +50,7 @@ class Misnamed(Naive):
 
 ENTRY_POINTS = """[lmsim.nodes]
 hello = lmsim_plugin_demo.hello
+sim = lmsim_plugin_demo.hello
 
 [lmsim.filters]
 plugin_naive = lmsim_plugin_demo.kinds:PluginNaive
@@ -85,6 +86,10 @@ def test_a_plugin_command_is_listed_and_runs(plugin):
     assert r.returncode == 0 and "hello" in r.stdout and "greet from a plug-in" in r.stdout, r.stdout + r.stderr
     r = _lmsim(plugin, "hello", "--who", "tester")
     assert (r.returncode, r.stdout.strip()) == (0, "hello tester"), r.stderr
+    # A plug-in cannot take a built-in command's name: said once, and `lmsim sim` is still the simulator.
+    assert r.stderr.count("ignoring the lmsim.nodes entry point 'sim'") == 1, r.stderr
+    r = _lmsim(plugin, "sim", "--help")
+    assert r.returncode == 0 and "the simulator" in r.stdout, r.stdout
 
 
 def test_a_plugin_filter_kind_runs_in_a_demo_and_bad_entries_are_left_out(plugin, tmp_path):

@@ -20,6 +20,7 @@ import importlib
 import importlib.util
 import logging
 import sys
+from functools import cache
 from importlib.metadata import entry_points
 from pathlib import Path
 from types import ModuleType
@@ -57,7 +58,12 @@ def node_module(name: str) -> ModuleType:
 def commands() -> dict[str, str]:
     """command -> module that declares it, built-ins first in the order ``lmsim --help`` lists them."""
     builtin = {c: f"{NODES_PACKAGE}.{m}" for c, m in nodes_package().COMMANDS.items()}
-    out = dict(builtin)
+    return {**builtin, **_plugin_commands(frozenset(builtin))}
+
+
+@cache  # read once per process: the installed distributions do not change while it runs (and it warns once)
+def _plugin_commands(builtin: frozenset[str]) -> dict[str, str]:
+    out = {}
     for ep in entry_points(group=NODE_GROUP):
         if ep.name in builtin:
             log.warning("ignoring the %s entry point %r of %s: a built-in command has that name", NODE_GROUP,
