@@ -10,26 +10,49 @@ A field is declared with :func:`opt`::
 
 Supported field types: ``bool``, ``int``, ``float``, ``str`` (each optionally ``| None``),
 ``tuple[tuple[float, float], ...]`` (a repeatable pair, e.g. ``--goal X Y``) and ``tuple[str, ...]``
-(words: ``--keys A B`` or, positional, any number of them). ``run`` names the
-run-wide value the supervisor fills in when the launch file leaves the option unset (seed, steps,
-fast, scenario, goal, save). A dataclass may define ``check(self)`` raising ``ValueError`` with
-the reason: a bad value on the command line is then a usage error, in a launch file a config error.
-No Zenoh here.
+(words: ``--keys A B`` or, positional, any number of them). A ``bool`` is a switch both ways
+(``--fast`` / ``--no-fast``; a ``--no-x`` flag's other way is ``--x``). ``run`` names the run-wide value
+the supervisor fills in when the launch file leaves the option unset, one of :data:`RUN_VALUES`. A
+dataclass may define ``check(self)`` raising ``ValueError`` with the reason: a bad value on the command
+line is then a usage error, in a launch file a config error.
+
+Every value a declaration admits survives the round trips ``parse_argv(cls, to_argv(o)) == o`` and
+``from_table(cls, to_table(o)) == o``; so that it can, :func:`specs` rejects what could not come back (an
+optional option with a default other than None, a repeatable option with a default, a positional after
+one that may be left out). No Zenoh here.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
+import re
 import tomllib
 import types
 import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import MISSING, dataclass, field
+from decimal import Decimal
+from types import MappingProxyType
 from typing import Any
 
 PAIRS = tuple[tuple[float, float], ...]
 WORDS = tuple[str, ...]
+
+# The run-wide values a run fills in (``opt(run=NAME)``), when the launch file leaves the option unset; the
+# launch loader (lmsim_zenoh.launch.launchfile.run_values) gives exactly these. name -> where it comes from.
+RUN_VALUES: Mapping[str, str] = MappingProxyType({
+    "seed": "lmsim demo --seed",
+    "steps": "lmsim demo --steps (headless: 1000 by default)",
+    "fast": "true in a headless run",
+    "scenario": "the launch file's scenario, or lmsim demo --scenario",
+    "noise": "lmsim demo --noise",
+    "goal": "lmsim demo --goal",
+    "save": "lmsim demo --rrd",
+    "journal": "the sim's journal of this run",
+    "planner_journal": "a planner's journal of this run, next to the sim's (one per planner node)",
+})
 
 
 class UsageError(Exception):
@@ -43,7 +66,9 @@ class OptionError(ValueError):
 def opt(default: Any, help: str, *, choices: Iterable[Any] | None = None, metavar: str | None = None,  # noqa: A002
         run: str | None = None, positional: bool = False, flag: str | None = None, short: str | None = None) -> Any:
     """A declared option: its default, one line of help and how it appears on the command line
-    (``--field-name`` unless ``flag`` says otherwise; ``short`` adds e.g. ``-n``)."""
+    (``--field-name`` unless ``flag`` says otherwise; ``short`` adds e.g. ``-n``); ``run``: one of
+    :data:`RUN_VALUES` (TypeError otherwise: a misspelt one would silently never be filled in)."""
+    _check_run(run)
     meta = {"help": help, "choices": tuple(choices) if choices is not None else None, "metavar": metavar,
             "run": run, "positional": positional, "flag": flag, "short": short}
     return field(default=default, metadata=meta)
@@ -65,9 +90,10 @@ class Spec:
     flag: str
     short: str | None
 
-    @property
-    def dest(self) -> str:
-        return self.name
+
+def _check_run(run: str | None, where: str = "opt") -> None:
+    if run is not None and run not in RUN_VALUES:
+        raise TypeError(f"{where}: run={run!r} is not a run-wide value (run-wide values: {', '.join(RUN_VALUES)})")
 
 
 def comma_list(text: str) -> list[str]:
@@ -76,7 +102,10 @@ def comma_list(text: str) -> list[str]:
 
 
 def specs(cls: type) -> tuple[Spec, ...]:
-    """The option specs of a declared options dataclass, in field order."""
+    """The option specs of a declared options dataclass, in field order.
+
+    Raises TypeError for a declaration whose values could not all come back from the command line or a
+    launch-file table (see the module's doc)."""
     hints = typing.get_type_hints(cls)
     out = []
     for f in dataclasses.fields(cls):
@@ -86,7 +115,22 @@ def specs(cls: type) -> tuple[Spec, ...]:
         out.append(Spec(f.name, base, optional, default, m.get("help", ""), m.get("choices"), m.get("metavar"),
                         m.get("run"), bool(m.get("positional")), m.get("flag") or "--" + f.name.replace("_", "-"),
                         m.get("short")))
+        _check_spec(cls, out)
     return tuple(out)
+
+
+def _check_spec(cls: type, so_far: list[Spec]) -> None:
+    """The last of ``so_far`` can round-trip (see the module's doc), given those before it."""
+    s, where = so_far[-1], f"{cls.__name__}.{so_far[-1].name}"
+    _check_run(s.run, where)
+    if s.optional and s.default is not None:
+        raise TypeError(f"{where}: an optional (| None) option's default must be None (None: decided elsewhere)")
+    if s.type in (tuple, list) and s.default != ():
+        raise TypeError(f"{where}: a repeatable option's default must be () (none given)")
+    if s.type is bool and (s.positional or not s.flag.startswith("--")):
+        raise TypeError(f"{where}: a bool option is a --flag (a switch both ways)")
+    if s.positional and any(p.positional and (p.optional or p.type is list) for p in so_far[:-1]):
+        raise TypeError(f"{where}: no positional may follow one that may be left out")
 
 
 def _unwrap(tp: Any) -> tuple[type, bool]:
@@ -117,12 +161,7 @@ def add_to_parser(p: argparse.ArgumentParser | argparse._ArgumentGroup, cls: typ
             continue
         kw["dest"] = s.name
         if s.type is bool:
-            if s.optional:
-                kw["action"] = argparse.BooleanOptionalAction
-                kw["default"] = None
-            else:
-                kw["action"] = "store_true"
-                kw["default"] = s.default
+            kw.update(action=_Switch, default=s.default, negation=negation(s.flag))
         elif s.type is tuple:
             kw.update(nargs=2, type=float, action="append", default=None,
                       metavar=tuple((s.metavar or "A B").split()))
@@ -133,6 +172,26 @@ def add_to_parser(p: argparse.ArgumentParser | argparse._ArgumentGroup, cls: typ
             if s.choices is not None:
                 kw["choices"] = s.choices
         p.add_argument(*((s.short,) if s.short else ()), s.flag, **kw)
+
+
+def negation(flag: str) -> str:
+    """The flag that turns a bool option off: ``--no-fast`` for ``--fast``, ``--diagonal`` for ``--no-diagonal``."""
+    return "--" + flag[5:] if flag.startswith("--no-") else "--no-" + flag[2:]
+
+
+class _Switch(argparse.Action):
+    """A bool option both ways: its flags set True, its negation sets False (``--fast | --no-fast``)."""
+
+    def __init__(self, option_strings: list[str], dest: str, negation: str, default: Any = None,
+                 help: str | None = None) -> None:
+        super().__init__([*option_strings, negation], dest, nargs=0, default=default, help=help)
+        self.negation = negation
+
+    def __call__(self, parser: Any, namespace: argparse.Namespace, values: Any, option_string: str | None = None):
+        setattr(namespace, self.dest, option_string != self.negation)
+
+    def format_usage(self) -> str:
+        return " | ".join(self.option_strings)
 
 
 def _help(s: Spec) -> str:
@@ -231,28 +290,52 @@ def parse_argv(cls: type, argv: list[str], prog: str = "options") -> Any:
     return from_namespace(cls, p.parse_args(argv))
 
 
+def to_table(obj: Any) -> dict[str, Any]:
+    """The launch-file table that :func:`from_table` turns back into ``obj`` (options left at their default
+    are omitted)."""
+    return {s.name: getattr(obj, s.name) for s in specs(type(obj)) if getattr(obj, s.name) != s.default}
+
+
+_NEGATIVE = re.compile(r"^-\d+$|^-\d*\.\d+$")  # what argparse reads as a negative number, not as an option
+
+
+def _dashed(w: str) -> bool:
+    """Whether argparse would take the word ``w`` for an option rather than a value."""
+    return w.startswith("-") and not _NEGATIVE.match(w)
+
+
+def _word(v: Any) -> str:
+    """One value as the command-line word that reads back as it."""
+    if not isinstance(v, float):
+        return str(v)
+    w = repr(v)
+    if _dashed(w):  # -1e-05, -inf
+        w = format(Decimal(w), "f") if math.isfinite(v) else " " + w  # float() skips the space
+    return w
+
+
+def _flag_words(s: Spec, v: Any) -> list[str]:
+    """A flag with its value(s); a value that begins with '-' is joined to its flag (``--name=-x``)."""
+    if s.type is bool:
+        return [s.flag if v else negation(s.flag)]
+    if s.type is tuple:
+        return [w for a, b in v for w in (s.flag, _word(float(a)), _word(float(b)))]
+    if s.type is list:
+        return [f"{s.flag}={w}" for w in v] if any(map(_dashed, v)) else [s.flag, *v]
+    w = _word(v)
+    return [f"{s.flag}={w}"] if _dashed(w) else [s.flag, w]
+
+
 def to_argv(obj: Any) -> list[str]:
-    """The command-line arguments that parse back into ``obj`` (options left at their default are omitted)."""
-    out: list[str] = []
+    """The command-line arguments that parse back into ``obj`` (options left at their default are omitted):
+    the positional values first, in field order, then the flags; after the flags and ``--`` when a positional
+    value would read as an option."""
+    flags: list[str] = []
+    positionals: list[str] = []
     for s in specs(type(obj)):
         v = getattr(obj, s.name)
         if s.positional:
-            out.extend(v if s.type is list else [str(v)])
-            continue
-        if v == s.default:
-            continue
-        if s.type is bool:
-            out.append(s.flag if v else "--no-" + s.flag[2:])
-        elif s.type is tuple:
-            for a, b in v:
-                out += [s.flag, repr(float(a)), repr(float(b))]
-        elif s.type is list:
-            out += [s.flag, *v]
-        elif v is not None:
-            out += [s.flag, repr(v) if isinstance(v, float) else str(v)]
-    return out
-
-
-def explicit(obj: Any) -> set[str]:
-    """The names of the options of ``obj`` that differ from their declared default."""
-    return {s.name for s in specs(type(obj)) if getattr(obj, s.name) != s.default}
+            positionals += [] if v is None else list(v) if s.type is list else [_word(v)]
+        elif v != s.default:
+            flags += _flag_words(s, v)
+    return [*flags, "--", *positionals] if any(map(_dashed, positionals)) else [*positionals, *flags]
