@@ -14,11 +14,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import types
 import typing
 from dataclasses import dataclass, replace
 from typing import Any
 
-from lmsim_zenoh.core.config import NOISE_PROFILES, NoiseProfile
+from lmsim_zenoh.core.config import DEFAULT_NOISE, NOISE_PROFILES, SIGMA_MAX, NoiseProfile
 from lmsim_zenoh.core.options import OptionError, comma_list, opt
 from lmsim_zenoh.filters import FILTERS, Filter, make_filter, noise_covariances
 from lmsim_zenoh.runtime.filter_runner import FilterLogic
@@ -71,12 +72,13 @@ class FilterOptions:
             raise ValueError("--steps must be >= 1")
         for s in SIGMAS:
             v = getattr(self, s)
-            if v is not None and not 0 < v <= 1e3:
-                raise ValueError(f"--{s.replace('_', '-')} must be in (0, 1000], got {v}")
+            if v is not None and not 0 < v <= SIGMA_MAX:
+                raise ValueError(f"--{s.replace('_', '-')} must be in (0, {SIGMA_MAX:g}], got {v}")
 
     def noise_model(self, init: P.TruthInit) -> NoiseProfile:
-        """The filter's sigmas: a profile, else the sim's (sim/truth/init), else low; each --sigma-* overrides."""
-        base = NOISE_PROFILES[self.noise] if self.noise else (init.noise or NOISE_PROFILES["low"])
+        """The filter's sigmas: a profile, else the sim's (sim/truth/init), else the default profile (a
+        scenario's that names none); each --sigma-* overrides."""
+        base = NOISE_PROFILES[self.noise] if self.noise else (init.noise or NOISE_PROFILES[DEFAULT_NOISE])
         return replace(base, **{s: getattr(self, s) for s in SIGMAS if getattr(self, s) is not None})
 
     def kind_options(self, kind: str, init: P.TruthInit) -> dict[str, Any]:
@@ -89,26 +91,46 @@ class FilterOptions:
         return out
 
 
+NODE_OPTIONS = frozenset(f.name for f in dataclasses.fields(FilterOptions))
+
+
 def _kind_fields(kind: str) -> list[tuple[str, Any, dataclasses.Field]]:
     cls = FILTERS[kind].Options
     hints = typing.get_type_hints(cls)
     return [(f.name, hints[f.name], f) for f in dataclasses.fields(cls)]
 
 
+def _base(hint: Any) -> Any:
+    """``X`` of an option type ``X | None`` (else the type itself)."""
+    if typing.get_origin(hint) in (types.UnionType, typing.Union):
+        return next(a for a in typing.get_args(hint) if a is not type(None))
+    return hint
+
+
 @functools.lru_cache(maxsize=64)
 def _options_with(kinds: tuple[str, ...]) -> type:
-    """FilterOptions plus every option of ``kinds`` (each ``None`` by default: the kind's own default)."""
+    """FilterOptions plus every option of ``kinds`` (each ``None`` by default: the kind's own default).
+
+    Raises TypeError for a kind's option that would replace one of the node's (``noise``, ``steps``,
+    ``sigma_*``, a method), or one that two kinds declare with different types or choices."""
     owners: dict[str, list[str]] = {}
     decl: dict[str, tuple[Any, dataclasses.Field]] = {}
     for k in kinds:
         for name, hint, f in _kind_fields(k):
+            if hasattr(FilterOptions, name):
+                raise TypeError(f"filter kind {k!r} declares option {name!r}, which is the filter node's own "
+                                f"{'option' if name in NODE_OPTIONS else 'attribute'}: rename it")
+            if name in decl and (_base(decl[name][0]), decl[name][1].metadata.get("choices")) != (
+                    _base(hint), f.metadata.get("choices")):
+                raise TypeError(f"filter kinds {owners[name][0]!r} and {k!r} declare option {name!r} differently "
+                                "(type or choices): they share one --flag, so declare it alike or rename one")
             owners.setdefault(name, []).append(k)
             decl.setdefault(name, (hint, f))
     if not decl:
         return FilterOptions
     extra = []
     for name, (hint, f) in decl.items():
-        base = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
+        base = _base(hint)
         default = f.default if f.default is not dataclasses.MISSING else None
         extra.append((name, base | None, opt(None, f"{f.metadata.get('help', '')} ({', '.join(owners[name])}; "
                                                    f"default {default})", choices=f.metadata.get("choices"))))

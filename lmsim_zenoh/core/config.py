@@ -29,6 +29,8 @@ PROJECT_ROOT = _data_root()  # paths such as "configs/zenoh/driver.json5" resolv
 CONFIG_DIR = PROJECT_ROOT / "configs"
 SCHEMA_DIR = PROJECT_ROOT / "schemas"
 MAX_LANDMARKS = 100_000
+SIGMA_MAX = 1e3  # a noise standard deviation is in (0, SIGMA_MAX], in a scenario and in a filter's model
+DEFAULT_NOISE = "low"  # the noise profile of a scenario (and of a filter's model) that names none
 
 
 class ConfigError(ValueError):
@@ -45,11 +47,11 @@ class NoiseProfile:
     sigma_bearing: float = 0.01
 
     def check(self) -> None:
-        """Raise ValueError unless every sigma is a positive finite number (at most 1000)."""
+        """Raise ValueError unless every sigma is a positive finite number (at most SIGMA_MAX)."""
         for f in fields(self):
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and 0 < v <= 1e3):
-                raise ValueError(f"{f.name} must be in (0, 1000], got {v!r}")
+            if not (isinstance(v, (int, float)) and 0 < v <= SIGMA_MAX):
+                raise ValueError(f"{f.name} must be in (0, {SIGMA_MAX:g}], got {v!r}")
 
 
 NOISE_PROFILES: MappingProxyType[str, NoiseProfile] = MappingProxyType({
@@ -77,7 +79,7 @@ class SimConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
     constraints: Constraints = field(default_factory=Constraints)
     sensor: SensorLimits = field(default_factory=SensorLimits)
-    noise: NoiseProfile = field(default_factory=lambda: NOISE_PROFILES["low"])
+    noise: NoiseProfile = field(default_factory=lambda: NOISE_PROFILES[DEFAULT_NOISE])
     dt: float = 0.05
     init_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     hide_ids: bool = False
@@ -147,7 +149,7 @@ def load_sim_config(path: str | Path | None = None, noise: str | None = None, se
 
 
 def _noise_section(ndata: dict[str, Any], override: str | None) -> NoiseProfile:
-    profile = override or ndata.pop("profile", "low")
+    profile = override or ndata.pop("profile", DEFAULT_NOISE)
     if profile not in NOISE_PROFILES:
         raise ConfigError(f"unknown noise profile {profile!r} (choose from {', '.join(NOISE_PROFILES)})")
     if override:
