@@ -30,8 +30,9 @@ from pathlib import Path
 
 from lmsim_zenoh.core import options as O
 from lmsim_zenoh.core.config import NOISE_PROFILES
-from lmsim_zenoh.launch.headless import RunPlan, RunRequest, load_run_launch, plan_run, write_outputs
-from lmsim_zenoh.launch.supervisor import NodeSpec, Supervisor, compose, lmsim_argv
+from lmsim_zenoh.launch.headless import RunPlan, plan_run, write_outputs
+from lmsim_zenoh.launch.launchfile import NodeSpec, RunRequest, compose, load_run_launch
+from lmsim_zenoh.launch.supervisor import Supervisor, lmsim_argv
 from lmsim_zenoh.nodes.record import open_writer, subscribe_recording
 from lmsim_zenoh.runtime.bus import (
     DEFAULT_PORT,

@@ -18,7 +18,7 @@ from conftest import ROOT
 
 from lmsim_zenoh.core.config import ConfigError
 from lmsim_zenoh.core.options import WORDS, OptionError, from_table, opt, parse_argv, to_argv
-from lmsim_zenoh.launch.headless import RunRequest, apply_overrides, load_run_launch, parse_override
+from lmsim_zenoh.launch.launchfile import RunRequest, apply_overrides, load_run_launch, parse_override
 from lmsim_zenoh.sweeps.engines import RunResult
 from lmsim_zenoh.sweeps.results import RunStore, collect, write_markdown
 from lmsim_zenoh.sweeps.runner import run_batch, serial

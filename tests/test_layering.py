@@ -70,7 +70,8 @@ NODES = [f"lmsim_zenoh.nodes.{n}" for n in ("sim", "trajectory", "filter", "plan
 PURE_MODULES = [m for m in _modules() if m.split(".")[1:2] and m.split(".")[1] in PURE]
 
 
-@pytest.mark.parametrize("module", PURE_MODULES + ["lmsim_zenoh.runtime.node", "lmsim_zenoh.launch.headless",
+@pytest.mark.parametrize("module", PURE_MODULES + ["lmsim_zenoh.runtime.node", "lmsim_zenoh.launch.launchfile",
+                                                   "lmsim_zenoh.launch.headless",
                                                    "lmsim_zenoh.tools.scoring"] + NODES)
 def test_module_imports_neither_zenoh_nor_rerun(module):
     assert _imports(module) == set(), f"{module} pulls in {sorted(_imports(module))}"

@@ -16,8 +16,8 @@ from conftest import wait_for
 
 from lmsim_zenoh.core.config import ConfigError
 from lmsim_zenoh.core.metrics import read_tum
-from lmsim_zenoh.launch.launchfile import launch_options
-from lmsim_zenoh.launch.supervisor import NodeSpec, Supervisor, load_launch
+from lmsim_zenoh.launch.launchfile import NodeSpec, compose, launch_options, load_launch
+from lmsim_zenoh.launch.supervisor import Supervisor
 from lmsim_zenoh.wire import protocol as P
 
 
@@ -203,8 +203,6 @@ def test_wait_for_skips_nodes_left_out_or_failed_for_good():
 
 
 def test_a_composed_process_restarts_as_its_restarting_nodes_say():
-    from lmsim_zenoh.launch.supervisor import compose
-
     specs = [NodeSpec("sim", "sim", restart="on-failure", max_restarts=2, process="world"),
              NodeSpec("filters", "filter", restart="on-failure", max_restarts=5),
              NodeSpec("trajectory", "trajectory", wait_for=("sim", "filters"), process="world")]
@@ -236,8 +234,6 @@ def test_launch_file_cpus_are_checked(tmp_path):
 
 
 def test_a_composed_process_runs_on_its_nodes_cpus():
-    from lmsim_zenoh.launch.supervisor import compose
-
     loop, = compose([NodeSpec("sim", "sim", process="loop"), NodeSpec("f", "filter", process="loop", cpus=(1,))])
     assert loop.cpus == (1,)
 

@@ -1,6 +1,7 @@
-"""One run of a launch file, whatever wires its nodes: which nodes it starts with which options (the
-run-wide values filled in, ``--set`` overrides applied), the filters it waits for, and the files a
-headless run writes (truth.tum, <filter>.tum, summary.json, summary.png).
+"""One run of a launch file, whatever wires its nodes: the plan (which nodes it starts, by ``when``, with
+the options :mod:`lmsim_zenoh.launch.launchfile` gives them: ``--set`` overrides applied, the run-wide
+values filled in), the filters it waits for, and the files a headless run writes (truth.tum,
+<filter>.tum, summary.json, summary.png).
 
 ``lmsim demo`` runs a plan's nodes as processes on Zenoh; :func:`run_inproc` runs the very same node
 logics (each node's ``NodeDef.make``) by direct calls in one process (:class:`~lmsim_zenoh.runtime.node.LocalBus`),
@@ -14,12 +15,18 @@ import logging
 import threading
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 from lmsim_zenoh.core import options as O
-from lmsim_zenoh.core.config import ConfigError, load_sim_config, resolve_path
-from lmsim_zenoh.launch.launchfile import launch_options
-from lmsim_zenoh.launch.supervisor import LaunchSpec, NodeSpec, compose, load_launch
+from lmsim_zenoh.core.config import ConfigError, load_sim_config
+from lmsim_zenoh.launch.launchfile import (
+    LaunchSpec,
+    NodeSpec,
+    RunRequest,
+    compose,
+    load_run_launch,
+    node_options,
+    run_values,
+)
 from lmsim_zenoh.runtime.node import LocalBus, NodeDef
 from lmsim_zenoh.runtime.registry import definition
 from lmsim_zenoh.tools.scoring import Recorder
@@ -34,21 +41,6 @@ class RunError(Exception):
 
 
 @dataclass(frozen=True)
-class RunRequest:
-    """What a run is asked for: the launch file and the run-wide values ``lmsim demo`` takes."""
-
-    config: str = "ekf_demo.toml"
-    headless: bool = True
-    steps: int | None = None
-    seed: int | None = None
-    noise: str | None = None
-    scenario: str | None = None
-    goal: O.PAIRS = ()
-    rrd: str | None = None
-    overrides: O.WORDS = ()  # NODE.OPTION=VALUE, as the launch file would set them
-
-
-@dataclass(frozen=True)
 class RunPlan:
     launch: LaunchSpec
     steps: int | None
@@ -57,68 +49,6 @@ class RunPlan:
     out_dir: Path
     filters: tuple[str, ...] = field(default=())  # the filter/state/<name> keys the run waits for
     smoothed: tuple[str, ...] = field(default=())  # the filter/smoothed/<name> trajectories that follow the last step
-
-
-def parse_override(word: str) -> tuple[str, str, str]:
-    """``NODE.OPTION=VALUE`` -> (node name or command, option, raw value)."""
-    target, eq, raw = word.partition("=")
-    node, dot, option = target.partition(".")
-    if not (eq and dot and node and option):
-        raise O.OptionError(f"--set {word!r}: expected NODE.OPTION=VALUE (NODE: a node name or a command)")
-    return node, option.replace("-", "_"), raw
-
-
-def apply_overrides(launch: LaunchSpec, words: tuple[str, ...]) -> LaunchSpec:
-    """The launch with ``NODE.OPTION=VALUE`` overrides applied to every node of that name or command, as if
-    its launch file set them (so the run-wide values do not replace them). An override no node takes is an
-    error."""
-    sets = [parse_override(w) for w in words]
-    for node, option, _ in sets:
-        if not any(node in (n.name, n.command) for n in launch.nodes):
-            raise O.OptionError(f"--set {node}.{option}: {launch.path.name} has no node named or running {node!r} "
-                                f"(nodes: {', '.join(n.name for n in launch.nodes)})")
-    nodes = []
-    for n in launch.nodes:
-        table = {option: raw for node, option, raw in sets if node in (n.name, n.command)}
-        if table and n.exec:
-            raise O.OptionError(f"--set {n.name}.*: {n.name} is an exec node; its options are in its exec line")
-        if table:
-            try:
-                opts = launch_options(n.command, O.to_argv(n.options), table, words=True)
-            except ValueError as e:
-                raise O.OptionError(f"--set for node {n.name!r}: {e}") from None
-            n = replace(n, options=opts, set_options=n.set_options | frozenset(table))
-        nodes.append(n)
-    return replace(launch, nodes=tuple(nodes))
-
-
-def load_run_launch(req: RunRequest) -> LaunchSpec:
-    """The launch file of ``req`` with its scenario and overrides; a mistake is a ConfigError/OptionError."""
-    launch = load_launch(req.config, launch_options)
-    if req.scenario:
-        launch = replace(launch, scenario=str(resolve_path(req.scenario)))
-    if launch.scenario:
-        load_sim_config(launch.scenario)  # a mistake in the scenario is one line, before any node starts
-    if req.goal and not any(n.command == "planner" for n in launch.nodes):
-        raise O.UsageError(f"--goal needs a planner node; {launch.path.name} has none")
-    return apply_overrides(launch, req.overrides) if req.overrides else launch
-
-
-def run_values(req: RunRequest, launch: LaunchSpec, steps: int | None, journal: Path | None) -> dict[str, Any]:
-    """The run-wide values given to every node whose options declare them (``opt(run=...)``); a callable
-    value is one per node, of its name. ``journal`` is the sim's; each planner keeps its own next to it."""
-    return {"seed": req.seed, "steps": steps, "fast": True if req.headless else None, "scenario": launch.scenario,
-            "noise": req.noise, "goal": req.goal or None, "save": req.rrd,
-            "journal": str(journal) if journal is not None else None,
-            "planner_journal": (lambda name: str(journal.with_name(f"planner-{name}.journal")))
-            if journal is not None else None}
-
-
-def node_options(spec: NodeSpec, values: dict[str, Any]) -> Any:
-    """A node's options with the run-wide values filled in, except those its launch file sets."""
-    fill = {s.name: values[s.run] for s in O.specs(type(spec.options))
-            if s.run and values.get(s.run) is not None and s.name not in spec.set_options}
-    return replace(spec.options, **{k: v(spec.name) if callable(v) else v for k, v in fill.items()})
 
 
 def filter_names(spec: NodeSpec, key: str = P.FILTER_STATE) -> list[str]:

@@ -31,8 +31,7 @@ from typing import Any
 
 from lmsim_zenoh.core import options as O
 from lmsim_zenoh.core.config import CONFIG_DIR, NOISE_PROFILES, PROJECT_ROOT, ConfigError, resolve_path
-from lmsim_zenoh.launch.headless import RunRequest, apply_overrides
-from lmsim_zenoh.launch.supervisor import load_launch
+from lmsim_zenoh.launch.launchfile import RunRequest, apply_overrides, load_launch
 
 KEYS = ("description", "launch", "scenarios", "noise", "seeds", "steps", "goal", "summary_png", "set")
 MAX_RUNS = 100_000  # a sweep beyond this is a typo in a seed range
@@ -207,15 +206,11 @@ def load_sweep(path: str | Path) -> Sweep:
         raise ConfigError(f"{where}: description must be a string")
     overrides = _overrides(data, where)
 
-    from lmsim_zenoh.launch.launchfile import (
-        launch_options,  # the launch files' nodes are checked by their own declarations
-    )
-
     per_launch: list[tuple[str, O.PAIRS, O.WORDS, str]] = []
     taken: set[str] = set()
     for name in launches:
         lp = resolve_path(name, p.parent)
-        launch = load_launch(lp, launch_options)
+        launch = load_launch(lp)  # its nodes are checked by their own declarations
         here = {n.name for n in launch.nodes} | {n.command for n in launch.nodes}
         words = tuple(w for node, w in overrides if node in here)
         taken |= {node for node, _ in overrides if node in here}
