@@ -24,7 +24,8 @@ A launch file (TOML) lists nodes::
     filters = ["myfilter"]       # filter/state/<name> keys it publishes (the demo waits for them)
 
 A command node's options are checked when the file is loaded, by the node's own declaration (an
-unknown option or a wrong type is an error naming the file and the node). Nodes with the
+unknown option or a wrong type is an error naming the file and the node): its ``args`` are read exactly
+as ``lmsim <command>`` reads the same words, then its ``options`` table goes over them. Nodes with the
 same ``process`` run composed in one process (``lmsim compose``, see :func:`compose`); ``cpus`` pins the
 node's process (with every thread it starts) to those CPUs; the nodes of one ``process`` that give
 ``cpus`` must give the same.
@@ -90,17 +91,23 @@ class LaunchSpec:
 # --------------------------------------------------------------------------- a node's options
 
 def launch_options(command: str, args: list[str], table: dict[str, Any], words: bool = False) -> Any:
-    """A launch-file node's options: its ``args`` words, then its ``options`` table over them. With ``words``
-    the table's values are command-line words (``lmsim demo --set``), read in each option's type."""
+    """A launch-file node's options: its ``args`` words, read as ``lmsim <command>`` reads them (the same
+    ``options_type(words)``, the same parser: what the CLI rejects, a launch file rejects), then its
+    ``options`` table over them. With ``words`` the table's values are command-line words (``lmsim demo
+    --set``), read in each option's type.
+
+    The table may change what the options are (the filter's ``type``): the args' values with the table
+    over them then decide the options type, as one table would."""
     d = _node_def(command)
-    given = {**dict.fromkeys(a[2:].split("=")[0].replace("-", "_") for a in args if a.startswith("--")), **table}
-    if "type" not in table and "--type" in args:  # the filter's kinds decide its options
-        given["type"] = args[args.index("--type") + 1] if args.index("--type") + 1 < len(args) else ""
-    cls = d.options_type(given)
+    given = O.parse_argv(d.options_type(args), args, prog=command)
+    if not table:
+        return given
+    merged = {**O.to_table(given), **table}
+    cls = d.options_type(merged)
     if words:
         by_name = {s.name: s for s in O.specs(cls)}
-        table = {k: O.word_value(by_name.get(k), v) for k, v in table.items()}
-    return O.from_table(cls, table, base=O.parse_argv(cls, args, prog=command))
+        merged.update({k: O.word_value(by_name.get(k), v) for k, v in table.items()})
+    return O.from_table(cls, merged)
 
 
 def _node_def(command: str) -> NodeDef:
