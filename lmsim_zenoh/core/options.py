@@ -291,9 +291,10 @@ def parse_argv(cls: type, argv: list[str], prog: str = "options") -> Any:
 
 
 def to_table(obj: Any) -> dict[str, Any]:
-    """The launch-file table that :func:`from_table` turns back into ``obj`` (options left at their default
-    are omitted)."""
-    return {s.name: getattr(obj, s.name) for s in specs(type(obj)) if getattr(obj, s.name) != s.default}
+    """The launch-file table that :func:`from_table` turns back into ``obj``: options left at their default are
+    omitted, but for positional ones with a value (the command line requires them, as :func:`to_argv` gives)."""
+    return {s.name: v for s in specs(type(obj))
+            if (v := getattr(obj, s.name)) != s.default or (s.positional and v is not None)}
 
 
 _NEGATIVE = re.compile(r"^-\d+$|^-\d*\.\d+$")  # what argparse reads as a negative number, not as an option

@@ -99,10 +99,12 @@ def launch_options(command: str, args: list[str], table: dict[str, Any], words: 
     The table may change what the options are (the filter's ``type``): the args' values with the table
     over them then decide the options type, as one table would."""
     d = _node_def(command)
-    given = O.parse_argv(d.options_type(args), args, prog=command)
-    if not table:
-        return given
-    merged = {**O.to_table(given), **table}
+    merged = dict(table)
+    if args or not table:  # (with a table alone, its values are those of required positionals too: goal x y)
+        given = O.parse_argv(d.options_type(args), args, prog=command)
+        if not table:
+            return given
+        merged = {**O.to_table(given), **table}
     cls = d.options_type(merged)
     if words:
         by_name = {s.name: s for s in O.specs(cls)}
