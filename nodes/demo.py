@@ -136,17 +136,7 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
 def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
     launch, steps, out_dir = plan.launch, plan.steps, plan.out_dir
     specs = compose(list(plan.specs))  # the processes: a node alone, or the nodes of one `process = NAME`
-    # A --listen on every address (tcp/0.0.0.0:7447) or on loopback with a fixed port is where this
-    # machine's nodes connect: binding 127.0.0.1 on that port as well would fail ("Address already in use").
-    endpoint = _local_listen(bc.listen)
-    if endpoint:
-        listen, port = bc.listen, split_endpoint(endpoint)[2]
-    else:
-        # The default router port when it is free, so `lmsim goal`, `echo`, `nodes` and extra filters
-        # reach a running demo without flags; otherwise any free port (printed below).
-        port = DEFAULT_PORT if port_is_free(DEFAULT_PORT) else free_tcp_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
-        listen = (endpoint, *bc.listen)
+    endpoint, listen, port = _router_listen(bc)
     router_cfg = replace(bc, listen=listen, mode="router", node_name=bc.node_name or "demo")
     rec = Recorder(out_dir if o.headless else None, steps, plan.smoothed if o.headless else ())
     alive = AliveNodes()
@@ -163,34 +153,55 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
                  len(specs), " ".join(listen), f", {steps} steps" if steps else "",
                  "" if port == DEFAULT_PORT or listen == bc.listen else
                  f" ({DEFAULT_PORT} is busy: give other nodes --connect {endpoint})")
-        child_bus = ["--connect", endpoint, "--log-level", logging.getLevelName(log.getEffectiveLevel()).lower()]
-        if bc.namespace:
-            child_bus += ["--namespace", bc.namespace]
-        # Every child gets a Zenoh config: --node-zenoh-config (its credentials, TLS), else the router's own
-        # --zenoh-config, then as a client of the embedded router (a router file's mode and listen
-        # endpoints never apply to a node).
-        cfg_file = o.node_zenoh_config or bc.zenoh_config
-        node_cfg = str(Path(cfg_file).resolve()) if cfg_file else None
-        if node_cfg:
-            child_bus += ["--zenoh-config", node_cfg] + ([] if o.node_zenoh_config else ["--mode", "client"])
-
-        def argv_for(s: NodeSpec) -> list[str]:
-            if s.exec:
-                return list(s.exec)
-            if s.members:  # a composed process: one command line per node
-                return lmsim_argv("compose", *(shlex.join([m.command, *O.to_argv(m.options), "--node-name", m.name])
-                                               for m in s.members), *child_bus, "--node-name", s.name)
-            return lmsim_argv(s.command, *O.to_argv(s.options), *child_bus, "--node-name", s.name)
-
+        child_bus, node_cfg = _child_bus(o, bc, endpoint)
         env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace,
                **({"LMSIM_ZENOH_CONFIG": node_cfg} if node_cfg else {})}
-        sup = Supervisor(specs, argv_for, ready=alive.ready, env=env)
+        sup = Supervisor(specs, lambda s: _argv_for(s, child_bus), ready=alive.ready, env=env)
         rc = _supervise(sup, rec, o, steps, len(plan.filters))
         if o.headless and rc == 0:
             if mcap is not None:
                 _wait_recorded(mcap, rec, steps)
             _log_written(out_dir, write_outputs(rec, plan, sup.restarts()))
     return rc
+
+
+def _router_listen(bc: BusConfig) -> tuple[str, tuple[str, ...], int | None]:
+    """(where this machine's nodes connect, the embedded router's listen endpoints, its port)."""
+    # A --listen on every address (tcp/0.0.0.0:7447) or on loopback with a fixed port is where this
+    # machine's nodes connect: binding 127.0.0.1 on that port as well would fail ("Address already in use").
+    endpoint = _local_listen(bc.listen)
+    if endpoint:
+        return endpoint, bc.listen, split_endpoint(endpoint)[2]
+    # The default router port when it is free, so `lmsim goal`, `echo`, `nodes` and extra filters
+    # reach a running demo without flags; otherwise any free port (printed by _run).
+    port = DEFAULT_PORT if port_is_free(DEFAULT_PORT) else free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    return endpoint, (endpoint, *bc.listen), port
+
+
+def _child_bus(o: DemoOptions, bc: BusConfig, endpoint: str) -> tuple[list[str], str | None]:
+    """The Zenoh flags of every lmsim child, and the Zenoh config file they get (if any)."""
+    child_bus = ["--connect", endpoint, "--log-level", logging.getLevelName(log.getEffectiveLevel()).lower()]
+    if bc.namespace:
+        child_bus += ["--namespace", bc.namespace]
+    # Every child gets a Zenoh config: --node-zenoh-config (its credentials, TLS), else the router's own
+    # --zenoh-config, then as a client of the embedded router (a router file's mode and listen
+    # endpoints never apply to a node).
+    cfg_file = o.node_zenoh_config or bc.zenoh_config
+    node_cfg = str(Path(cfg_file).resolve()) if cfg_file else None
+    if node_cfg:
+        child_bus += ["--zenoh-config", node_cfg] + ([] if o.node_zenoh_config else ["--mode", "client"])
+    return child_bus, node_cfg
+
+
+def _argv_for(s: NodeSpec, child_bus: list[str]) -> list[str]:
+    """A process's command line: its exec, or `lmsim <command>` with its options (to_argv) and the Zenoh flags."""
+    if s.exec:
+        return list(s.exec)
+    if s.members:  # a composed process: one command line per node
+        return lmsim_argv("compose", *(shlex.join([m.command, *O.to_argv(m.options), "--node-name", m.name])
+                                       for m in s.members), *child_bus, "--node-name", s.name)
+    return lmsim_argv(s.command, *O.to_argv(s.options), *child_bus, "--node-name", s.name)
 
 
 def _wait_recorded(mcap: McapWriter, rec: Recorder, steps: int) -> None:
@@ -219,10 +230,8 @@ def _log_written(out_dir: Path, summary: dict) -> None:
 def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, steps: int | None, expected_filters: int) -> int:
     """Poll the supervisor until the run ends: headless when every step is in, live on Ctrl-C."""
     rc = 0
-    t0 = time.monotonic()
-    last_progress, last_top, last_line = t0, -1, 0.0
-    done_at: float | None = None  # when every state was in (then the smoothed trajectories may follow)
     tty = sys.stderr.isatty()
+    watch = _HeadlessWatch(rec, steps, expected_filters, o.stall_timeout, tty, last_progress=time.monotonic())
     told_done: set[str] = set()
     try:
         while True:
@@ -234,35 +243,55 @@ def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, steps: int | None
             top, fs = rec.progress()
             if not o.headless:
                 _say_tour_ended(sup, top, told_done)
-            if top != last_top:
-                last_top, last_progress = top, now
-            if o.headless:
-                if rec.complete(steps, expected_filters):
-                    if done_at is None:
-                        _progress_line(top, steps, fs, rec.rate(steps)[2], tty, final=True)
-                        done_at = now
-                    missing = rec.smoothed_missing()
-                    if not missing:
-                        return 0
-                    if now - done_at > SMOOTHED_WAIT_S:
-                        log.warning("no smoothed trajectory from %s within %.0f s of the last state: the summary "
-                                    "says missing", ", ".join(missing), SMOOTHED_WAIT_S)
-                        return 0
-                    time.sleep(0.02)
-                    continue
-                if now - last_progress > o.stall_timeout:
-                    log.error("no progress for %.0f s (truth at step %d, filters %s); giving up",
-                              o.stall_timeout, top, fs)
-                    return 1
-                if now - last_line >= (0.5 if tty else 2.0):
-                    _progress_line(top, steps, fs, rec.rate(steps)[2], tty)
-                    last_line = now
+            if top != watch.last_top:
+                watch.last_top, watch.last_progress = top, now
+            if o.headless and (end := watch.poll(now, top, fs)) is not None:
+                return end
             time.sleep(0.02)
     except (KeyboardInterrupt, Shutdown):
         log.info("stopping all nodes")
     finally:
         sup.stop()
     return rc
+
+
+@dataclass
+class _HeadlessWatch:
+    """A headless run's end as :func:`_supervise` watches for it: every step in (then the smoothed trajectories,
+    for up to SMOOTHED_WAIT_S), or no progress for ``stall_timeout``; and its progress line meanwhile."""
+
+    rec: Recorder
+    steps: int | None
+    expected_filters: int
+    stall_timeout: float
+    tty: bool
+    last_progress: float
+    last_top: int = -1
+    last_line: float = 0.0
+    done_at: float | None = None  # when every state was in (then the smoothed trajectories may follow)
+
+    def poll(self, now: float, top: int, fs: dict[str, int]) -> int | None:
+        """The run's exit status once it is over, else None."""
+        rec, steps = self.rec, self.steps
+        if rec.complete(steps, self.expected_filters):
+            if self.done_at is None:
+                _progress_line(top, steps, fs, rec.rate(steps)[2], self.tty, final=True)
+                self.done_at = now
+            missing = rec.smoothed_missing()
+            if not missing:
+                return 0
+            if now - self.done_at > SMOOTHED_WAIT_S:
+                log.warning("no smoothed trajectory from %s within %.0f s of the last state: the summary "
+                            "says missing", ", ".join(missing), SMOOTHED_WAIT_S)
+                return 0
+            return None
+        if now - self.last_progress > self.stall_timeout:
+            log.error("no progress for %.0f s (truth at step %d, filters %s); giving up", self.stall_timeout, top, fs)
+            return 1
+        if now - self.last_line >= (0.5 if self.tty else 2.0):
+            _progress_line(top, steps, fs, rec.rate(steps)[2], self.tty)
+            self.last_line = now
+        return None
 
 
 def _say_tour_ended(sup: Supervisor, top: int, told: set[str]) -> None:
