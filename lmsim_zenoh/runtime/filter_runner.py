@@ -20,12 +20,12 @@ from lmsim_zenoh.filters.base import Filter
 from lmsim_zenoh.runtime.node import LogicBase, Out
 from lmsim_zenoh.wire import protocol as P
 from lmsim_zenoh.wire.plausibility import meas_problem, pose_problem
+from lmsim_zenoh.wire.protocol import MAX_AHEAD  # a measurement this far ahead of the next step is held aside
 
 REORDER_WINDOW = 64  # measurements held while waiting for a missing step
 REORDER_WAIT_S = 1.0
 FETCH_TRIES = 3  # history queries for a missing step before it counts as lost
 OPEN_END = 2**62  # the "to" of a history query for whatever the history keeps from a step on
-MAX_AHEAD = 1024  # a measurement further ahead of the next step than this is held aside (forged or a jump)
 JUMP_MIN = 4  # consecutive far-ahead steps, while nothing else comes, that make a jump (the history did not
 # cover what was missed; under load it may deliver only its last few samples): one forged step never does
 

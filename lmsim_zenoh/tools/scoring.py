@@ -21,7 +21,6 @@ from lmsim_zenoh.runtime.node import Port
 from lmsim_zenoh.wire import protocol as P
 
 LATE_S = 1.0  # a filter's first state for a step this long after the step's truth counts as late
-MAX_STEP_JUMP = 1024  # a step further than this beyond the newest truth is not recorded (forged)
 PATH_POINTS = 20_000  # a filter's path keeps about this many poses (the plot's)
 ERROR_BUCKETS = 4096  # the error plot's resolution (the summary's means are exact over every step)
 TRUTH_EXACT = 4096  # newest true poses also kept in float64 (scoring); a filter catching up from further back
@@ -277,7 +276,7 @@ class Recorder:
     def _foreign(self, run: str | None, step: int) -> bool:
         """A payload of another run, or a step far beyond the newest truth (not to be recorded)."""
         other = run is not None and self.init is not None and self.init.run is not None and run != self.init.run
-        return other or step > self.truth.top() + MAX_STEP_JUMP
+        return other or step > self.truth.top() + P.MAX_AHEAD  # further beyond the newest truth: forged
 
     def _tum(self, name: str) -> TumStream | None:
         if self.out_dir is None or self.steps_max is None or self.init is None:

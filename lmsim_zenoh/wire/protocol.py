@@ -33,6 +33,8 @@ MIN_DT = 1e-6
 DEFAULT_HISTORY = 100_000  # steps of each per-step key a publisher keeps (on disk) for late joiners and recovery
 MEMORY_CACHE = 4096  # of which the newest are also in Zenoh's in-memory cache (sample-miss recovery)
 MAX_FETCH = 1000  # steps per history query
+MAX_AHEAD = 1024  # steps: a step about this far beyond the newest one a node knows is forged or a jump, held
+# aside by a filter (lmsim_zenoh.runtime.filter_runner) and not recorded by the scoring (lmsim_zenoh.tools.scoring)
 
 # Relative keys of the protocol.
 CMD = "sim/cmd"
