@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from lmsim_zenoh.core.geometry import WORLD_BOUND
 from lmsim_zenoh.core.motion import Constraints
 from lmsim_zenoh.core.options import PAIRS, opt
 from lmsim_zenoh.planning.goal_planner import MAX_QUEUED_GOALS, MODES, Planner, PlannerParams
@@ -111,7 +112,7 @@ class PlannerLogic(LogicBase):
         return []
 
     def _build(self, now: float) -> list[Out]:
-        bound = self.init.bound or 10.0
+        bound = self.init.bound or WORLD_BOUND
         if self.grid is None and self.o.plan_mode != "direct":
             self.ctx.log.info("no occupancy grid on sim/grid: planning on a blank %g m map", bound)
         params = self.params if self.grid is not None else replace(self.params, bound=bound)

@@ -13,7 +13,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from lmsim_zenoh.core.geometry import MAX_COORD
+from lmsim_zenoh.core.geometry import MAX_COORD, WORLD_BOUND
 from lmsim_zenoh.core.motion import Constraints
 from lmsim_zenoh.core.sensing import SensorLimits
 
@@ -62,7 +62,7 @@ NOISE_PROFILES: MappingProxyType[str, NoiseProfile] = MappingProxyType({
 class WorldConfig:
     kind: str = "random"  # random | grid | demo | csv
     num_landmarks: int = 20
-    bound: float = 10.0
+    bound: float = WORLD_BOUND
     min_sep: float = 0.05
     grid_step: float = 4.0
     csv: str | None = None

@@ -1,6 +1,6 @@
 """The map images we ship in ``configs/maps``, drawn with our own cv2 code.
 
-Every image covers the world [-bound, bound]^2 with bound = 10 m (row 0 at the top,
+Every image covers the default world [-bound, bound]^2, bound = ``WORLD_BOUND`` (row 0 at the top,
 largest y). Regenerate with ``python -m lmsim_zenoh.core.maps configs/maps``.
 
 * ``blank.png``: all white (no obstacles).
@@ -24,7 +24,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-BOUND = 10.0
+from lmsim_zenoh.core.geometry import WORLD_BOUND
+
+BOUND = WORLD_BOUND
 PX = 600  # image side in pixels
 WALL_PX = 6  # wall thickness (0.2 m)
 TRACK_WIDTH = 2.8  # road width in metres

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from lmsim_zenoh.core.geometry import WORLD_BOUND
 from lmsim_zenoh.core.motion import Constraints
 from lmsim_zenoh.planning.astar import astar
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
@@ -50,7 +51,7 @@ class PlannerParams:
     auto_min_dist: float = 3.0  # auto mode: minimum distance to a new random goal
     fan_half_angle: float = 1.57  # local mode: fan of directions, +- this around the heading
     fan_rays: int = 37
-    bound: float = 10.0  # world bound when there is no grid (direct mode)
+    bound: float = WORLD_BOUND  # world bound when there is no grid (direct mode)
 
 
 def off_map_reason(x: float, y: float, grid: OccupancyGrid | None, bound: float) -> str:

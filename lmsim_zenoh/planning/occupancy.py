@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from lmsim_zenoh.core.geometry import WORLD_BOUND
 from lmsim_zenoh.wire.protocol import Grid
 
 
@@ -61,7 +62,7 @@ class OccupancyGrid:
     image_png: bytes = b""  # colour display image (PNG bytes)
 
     @classmethod
-    def from_image(cls, src: str | Path | np.ndarray, bound: float = 10.0, size: int = 150,
+    def from_image(cls, src: str | Path | np.ndarray, bound: float = WORLD_BOUND, size: int = 150,
                    threshold: int = 200, balloon: int = 2) -> OccupancyGrid:
         """Threshold an image (path or array): cells with gray < ``threshold`` are occupied."""
         if size < 1 or bound <= 0:
@@ -72,7 +73,7 @@ class OccupancyGrid:
         return cls(raw, inflate(raw, balloon), float(bound), png.tobytes() if ok else b"")
 
     @classmethod
-    def blank(cls, bound: float = 10.0, size: int = 150) -> OccupancyGrid:
+    def blank(cls, bound: float = WORLD_BOUND, size: int = 150) -> OccupancyGrid:
         """An all-free grid."""
         raw = np.zeros((size, size), dtype=bool)
         ok, png = cv2.imencode(".png", np.full((size, size, 3), 255, np.uint8))

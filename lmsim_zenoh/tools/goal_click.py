@@ -19,13 +19,12 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from lmsim_zenoh.core.geometry import VIEW_SCALE_XY
+from lmsim_zenoh.core.geometry import VIEW_SCALE_XY, WORLD_BOUND
 from lmsim_zenoh.planning.goal_planner import off_map_reason
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.wire import protocol as P
 
 WORLD_ENTITY = "/world"
-DEFAULT_BOUND = 10.0  # the simulator's world bound when sim/truth/init does not say (as the planner assumes)
 
 
 @dataclass(frozen=True)
@@ -43,14 +42,14 @@ class MapArea:
     """Where a goal may lie: the occupancy grid's extent, else +-bound."""
 
     grid: OccupancyGrid | None = None
-    bound: float = DEFAULT_BOUND
+    bound: float = WORLD_BOUND
 
     @classmethod
     def from_messages(cls, init: P.TruthInit | None, grid: P.Grid | None) -> MapArea | None:
         """The area from the latched sim/truth/init and sim/grid; None before sim/truth/init arrived."""
         if init is None:
             return None
-        return cls(OccupancyGrid.from_msg(grid) if grid is not None else None, init.bound or DEFAULT_BOUND)
+        return cls(OccupancyGrid.from_msg(grid) if grid is not None else None, init.bound or WORLD_BOUND)
 
     def check(self, x: float, y: float) -> str:
         return off_map_reason(x, y, self.grid, self.bound)

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from lmsim_zenoh.core.geometry import WORLD_BOUND
 from lmsim_zenoh.tools.scoring import PATH_POINTS
 
 if TYPE_CHECKING:
@@ -114,7 +115,7 @@ def render_summary(rec: Recorder, size: int = 900, n_sigma: float = 2.0, title: 
             goals.append(rec.last_goal)
 
     # Extent: the world square, grown to what was drawn.
-    b = init.bound if init is not None and init.bound else 10.0
+    b = init.bound if init is not None and init.bound else WORLD_BOUND
     pts = [np.array([[-b, -b], [b, b]])]
     if grid is not None:
         pts.append(np.array([grid.origin, (grid.origin[0] + grid.cols * grid.resolution,

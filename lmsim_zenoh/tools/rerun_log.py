@@ -40,7 +40,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from lmsim_zenoh.core import metrics
-from lmsim_zenoh.core.geometry import VIEW_SCALE_XY
+from lmsim_zenoh.core.geometry import VIEW_SCALE_XY, WORLD_BOUND
 from lmsim_zenoh.tools.report import PALETTE, ellipse_strips, grid_rgb
 from lmsim_zenoh.wire import protocol as P
 
@@ -116,7 +116,7 @@ class SimViewer:
         self.truth_top: int | None = None
         self._truth_last_xy: np.ndarray | None = None
         self._pending_meas: P.Meas | None = None
-        self.bound: float = 10.0
+        self.bound: float = WORLD_BOUND
         self.landmarks: P.TruthLandmarks | None = None
         self.grid: P.Grid | None = None
         self.frames = 0
