@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, replace
 
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, zenoh_config
+from lmsim_zenoh.runtime.endpoints import endpoint_list
 from lmsim_zenoh.runtime.node import Tool
 
 log = logging.getLogger("lmsim.router")
@@ -28,24 +29,10 @@ def run(o: RouterOptions, bc: BusConfig) -> int:
     bc = replace(bc, mode=bc.mode or "router")
     with Bus(bc, "router", log) as bus:
         bus.announce()
-        listen = bc.listen or _endpoints(json.loads(zenoh_config(bc).get_json("listen/endpoints")))
+        listen = bc.listen or endpoint_list(json.loads(zenoh_config(bc).get_json("listen/endpoints")), "router")
         log.info("Zenoh router %s listening on %s", bus.session.info.zid(), ", ".join(listen))
         while True:  # until Ctrl-C / SIGTERM; timed, so a signal never waits for a wake-up
             time.sleep(0.5)
-
-
-def _endpoints(v: object) -> list[str]:
-    """Listen endpoints from a config value (a list, or a map per mode)."""
-    if isinstance(v, dict):
-        v = v.get("router", [])
-    return [e for e in v if isinstance(e, str)] if isinstance(v, list) else []
-
-
-def _endpoints(v: object) -> list[str]:
-    """Listen endpoints from a config value (a list, or a map per mode)."""
-    if isinstance(v, dict):
-        v = v.get("router", [])
-    return [e for e in v if isinstance(e, str)] if isinstance(v, list) else []
 
 
 TOOL = Tool("router", "run a Zenoh router so nodes on other machines can join", RouterOptions, run)

@@ -47,6 +47,7 @@ from typing import Any
 import zenoh
 
 from lmsim_zenoh.core.options import UsageError
+from lmsim_zenoh.runtime.endpoints import endpoint_list, split_endpoint, tcp_address
 from lmsim_zenoh.runtime.history import StepHistory
 from lmsim_zenoh.runtime.session import DEFAULT_CONNECT_TIMEOUT, SessionError, close_with_deadline, open_session
 from lmsim_zenoh.runtime.trace import Tracer, tracer
@@ -164,16 +165,6 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
     return conf
 
 
-def split_endpoint(ep: str) -> tuple[str, str, int | None]:
-    """``tcp/10.0.0.5:7447#iface=eth0`` -> ``("tcp", "10.0.0.5", 7447)``; ``[::1]`` -> ``"::1"``."""
-    proto, _, addr = ep.partition("/")
-    addr = re.split(r"[#?]", addr, maxsplit=1)[0]
-    host, sep, port = addr.rpartition(":")
-    if not sep or not port.isdigit():
-        return proto, addr.strip("[]"), None
-    return proto, host.strip("[]"), int(port)
-
-
 def is_local_endpoint(ep: str, listening: bool = False) -> bool:
     """True for an endpoint on this machine: loopback, ``localhost``, a local socket, or (connecting, not
     ``listening``) the wildcard address."""
@@ -205,13 +196,12 @@ def default_mode(connect: list[str], listen_given: bool) -> str:
 
 
 def _endpoints(conf: zenoh.Config, key: str) -> list[str]:
-    """The endpoints set at ``key`` (``connect`` or ``listen``), flattening mode-dependent values."""
+    """The endpoints set at ``key`` (``connect`` or ``listen``), every mode's of a mode-dependent value."""
     try:
         v = json.loads(conf.get_json(f"{key}/endpoints"))
     except Exception:
         return []
-    vals = v.values() if isinstance(v, dict) else [v]
-    return [e for x in vals for e in (x if isinstance(x, list) else [x] if isinstance(x, str) else [])]
+    return endpoint_list(v)
 
 
 def port_is_free(port: int) -> bool:
@@ -616,11 +606,11 @@ class ReachWatch:
 
 def _why_unreachable(ep: str) -> str | None:
     """Why a TCP connect to ``ep`` fails, or None when it succeeds."""
-    proto, host, port = split_endpoint(ep)
-    if proto not in ("tcp", "tls") or port is None:
+    address = tcp_address(ep)
+    if address is None:
         return "no answer"
     try:
-        with socket.create_connection((host, port), timeout=2.0):
+        with socket.create_connection(address, timeout=2.0):
             return None
     except OSError as e:
         return (e.strerror or str(e) or type(e).__name__).lower()

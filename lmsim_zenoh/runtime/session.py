@@ -38,6 +38,8 @@ from typing import Any, NoReturn
 
 import zenoh
 
+from lmsim_zenoh.runtime.endpoints import endpoint_list, tcp_address
+
 DEFAULT_CONNECT_TIMEOUT = 10.0
 STOP_DEADLINE_S = 1.5  # after a stop signal; lmsim demo asks for more (its children need up to 5 s)
 CLOSE_DEADLINE_S = 1.0
@@ -67,7 +69,7 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
     log = log or logging.getLogger("lmsim.session")
     _check_files(conf)
     mode = _get(conf, "mode") or "peer"
-    endpoints = _endpoints(_get(conf, "connect/endpoints"), mode)
+    endpoints = endpoint_list(_get(conf, "connect/endpoints"), mode)
     t0 = time.monotonic()
     deadline = t0 + connect_timeout
     wait = _WaitLog(log, endpoints, connect_timeout, t0)
@@ -242,41 +244,9 @@ def _get(conf: zenoh.Config, key: str) -> Any:
         return None
 
 
-def _endpoints(value: Any, mode: str) -> list[str]:
-    """The connect endpoints as strings (Zenoh also accepts a per-mode map and locator groups)."""
-    if isinstance(value, dict) and mode in value:
-        value = value[mode]
-    out: list[str] = []
-
-    def walk(v: Any) -> None:
-        if isinstance(v, str):
-            out.append(v)
-        elif isinstance(v, list):
-            for x in v:
-                walk(x)
-        elif isinstance(v, dict):
-            walk(v.get("locators", []))
-
-    walk(value)
-    return out
-
-
-def _host_port(ep: str) -> tuple[str, int] | None:
-    proto, _, addr = ep.partition("/")
-    if proto not in ("tcp", "tls", "ws"):
-        return None
-    addr = addr.split("#", 1)[0].split("?", 1)[0]
-    host, _, port = addr.rpartition(":")
-    host = host.strip("[]")
-    try:
-        return host, int(port)
-    except ValueError:
-        return None
-
-
 def _listens(ep: str) -> bool:
     """True when ``ep`` accepts a TCP connection (for tcp/, tls/ and ws/ endpoints)."""
-    hp = _host_port(ep)
+    hp = tcp_address(ep)
     if hp is None:
         return False
     try:
@@ -292,7 +262,7 @@ def _failure_msg(endpoints: list[str], timeout: float, conf: zenoh.Config) -> st
     if listening:
         return _refused_msg(listening[0], conf)
     eps = ", ".join(endpoints)
-    why = ("nothing accepts connections there" if any(_host_port(ep) for ep in endpoints)
+    why = ("nothing accepts connections there" if any(tcp_address(ep) for ep in endpoints)
            else "no link could be established")
     return f"cannot reach a Zenoh router at {eps}: {why} (gave up after {timeout:g} s; see --connect-timeout)"
 
