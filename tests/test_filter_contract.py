@@ -18,6 +18,7 @@ from filter_sim import run_filter, simulate
 
 from lmsim_zenoh.core.options import specs
 from lmsim_zenoh.filters import FILTERS, Filter, make_filter, noise_covariances
+from lmsim_zenoh.filters.registry import BUILTIN
 from lmsim_zenoh.nodes.filter import FilterOptions, options_for
 from lmsim_zenoh.wire import protocol as P
 
@@ -39,17 +40,51 @@ def _make(kind: str, run) -> Filter:
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_declared_options_are_the_constructor_keywords(kind):
+    """Every option is a keyword of the constructor whose default is the one in ``Options``: a built-in kind
+    declares none of them itself (their one default is in ``Options``); a plug-in that does must agree."""
     cls = FILTERS[kind]
     assert issubclass(cls, Filter) and cls.name == kind
     params = inspect.signature(cls.__init__).parameters
-    for s in specs(cls.Options):  # every option is a keyword of the constructor with the same default
-        assert s.name in params, s.name
-        assert params[s.name].default == s.default, s.name
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    for s in specs(cls.Options):
         assert s.help, f"{kind}.{s.name} has no help"
+        if cls in BUILTIN:
+            assert s.name not in params, f"{kind}.__init__ has a second default for {s.name}"
+        if s.name in params:
+            assert params[s.name].default == s.default, s.name
+        else:
+            assert takes_any, f"{kind}.__init__ does not take {s.name}"
+    if cls in BUILTIN:
+        assert make_filter(kind, np.zeros(3), V, W).options == cls.Options()  # every field its Options default
     # The filter node exposes exactly these options for this kind.
     node_opts = {f.name for f in dataclasses.fields(options_for(["--type", kind]))}
     base = {f.name for f in dataclasses.fields(FilterOptions)}
     assert node_opts - base == {s.name for s in specs(cls.Options)}
+
+
+@pytest.mark.parametrize("cls", BUILTIN, ids=lambda c: c.name)
+def test_a_builtin_takes_its_options_as_an_instance_or_as_keywords(cls):
+    """``cls(pose, V, W, options, **given)``: the instance's fields, replaced by the keywords given."""
+    other = {s.name: _another_value(s) for s in specs(cls.Options)}
+    assert cls(np.zeros(3), V, W, **other).options == cls.Options(**other)
+    assert cls(np.zeros(3), V, W, cls.Options(**other)).options == cls.Options(**other)
+    for s in specs(cls.Options):  # a keyword replaces that field of the instance, and only that one
+        given = cls(np.zeros(3), V, W, cls.Options(**other), **{s.name: s.default}).options
+        assert given == dataclasses.replace(cls.Options(**other), **{s.name: s.default}), s.name
+    with pytest.raises(TypeError, match="no option"):
+        cls(np.zeros(3), V, W, no_such_option=1)
+    wrong = next(c for c in BUILTIN if c.Options is not cls.Options)
+    with pytest.raises(TypeError):
+        cls(np.zeros(3), V, W, wrong.Options())
+
+
+def _another_value(s):
+    """A valid value of option ``s`` other than its default."""
+    if s.choices:
+        return next(c for c in s.choices if c != s.default)
+    if s.default is None:
+        return 50.0
+    return s.default * 2 if s.type is not bool else not s.default
 
 
 def test_an_option_shared_by_kinds_has_one_type():

@@ -16,8 +16,8 @@ get the step's true pose with :meth:`Filter.set_true_pose` before ``update``.
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
-from typing import ClassVar
+from dataclasses import dataclass, fields, replace
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -73,12 +73,17 @@ def as_readings(ids, ranges, bearings) -> tuple[np.ndarray, np.ndarray, np.ndarr
 class Filter(abc.ABC):
     """Base class of every estimator.
 
-    Subclasses set ``name`` (the filter kind, e.g. ``"ekf_slam"``), declare their constructor's
-    keyword options in a nested frozen dataclass ``Options`` (fields made with
-    :func:`lmsim_zenoh.core.options.opt`: the CLI flags and launch-file options of the kind come from
-    it), and implement :meth:`predict`, :meth:`update` and :meth:`estimate`. ``V`` is the 2x2
-    covariance of the command noise (fwd, ang), ``W`` the 2x2 covariance of a
-    reading's noise (range, bearing).
+    Subclasses set ``name`` (the filter kind, e.g. ``"ekf_slam"``), declare their options in a nested
+    frozen dataclass ``Options`` (fields made with :func:`lmsim_zenoh.core.options.opt`: the CLI flags and
+    launch-file options of the kind come from it), and implement :meth:`predict`, :meth:`update` and
+    :meth:`estimate`. ``V`` is the 2x2 covariance of the command noise (fwd, ang), ``W`` the 2x2
+    covariance of a reading's noise (range, bearing).
+
+    Options have their defaults in ``Options`` only: a filter is built with an ``Options`` instance, or
+    with some of its fields as keywords (``EkfSlam(pose, V, W, association="nearest")``), or both (the
+    keywords replace the instance's fields); the constructor takes them as ``options, **given`` and
+    passes both on to ``Filter.__init__``, which sets :attr:`options`. Only constructor arguments that
+    are not options (an initial covariance, a capacity) have their own defaults, keyword-only.
     """
 
     name: ClassVar[str] = ""
@@ -91,13 +96,27 @@ class Filter(abc.ABC):
     needs_truth_pose: ClassVar[bool] = False  # wants set_true_pose() before every update()
     smooths: ClassVar[bool] = False  # smoothed_trajectory() gives the poses of all steps given all the data
 
-    def __init__(self, init_pose, V, W) -> None:
+    def __init__(self, init_pose, V, W, options: Filter.Options | None = None, **given: Any) -> None:
         pose = np.array(init_pose, dtype=float).reshape(-1)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)):
             raise ValueError(f"init_pose must be 3 finite numbers (x, y, theta), got {init_pose!r}")
         self.init_pose = pose
         self.V = _as_cov(V, "V")
         self.W = _as_cov(W, "W")
+        self.options = self.options_from(options, **given)
+
+    @classmethod
+    def options_from(cls, options: Filter.Options | None = None, /, **given: Any) -> Filter.Options:
+        """The kind's options: ``options`` (default ``cls.Options()``: every field its default) with the fields
+        named in ``given`` replaced. TypeError for another kind's options or a name that is no field."""
+        if options is None:
+            options = cls.Options()
+        elif not isinstance(options, cls.Options):
+            raise TypeError(f"{cls.__name__} takes {cls.__name__}.Options, got {type(options).__name__}")
+        unknown = set(given) - {f.name for f in fields(cls.Options)}
+        if unknown:
+            raise TypeError(f"{cls.__name__} has no option(s) {', '.join(sorted(unknown))}")
+        return replace(options, **given) if given else options
 
     @abc.abstractmethod
     def predict(self, fwd: float, ang: float) -> None:

@@ -17,6 +17,7 @@ map is set, ``update`` does nothing (the filter dead-reckons).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -38,11 +39,10 @@ class EkfLoc(Filter):
         gate: float = opt(CHI2_2DOF_99, "hidden ids: chi-square gate of a match to a true landmark (2 DOF)")
         prefilter_margin: float = opt(2.0, "hidden ids: true landmarks within max(range) + this (m) are tested")
 
-    def __init__(self, init_pose, V, W, gate: float = CHI2_2DOF_99, prefilter_margin: float = 2.0,
-                 P0=None) -> None:
-        super().__init__(init_pose, V, W)
-        self.gate = float(gate)
-        self.prefilter_margin = float(prefilter_margin)
+    def __init__(self, init_pose, V, W, options: EkfLoc.Options | None = None, *, P0=None, **given: Any) -> None:
+        super().__init__(init_pose, V, W, options, **given)
+        self.gate = float(self.options.gate)
+        self.prefilter_margin = float(self.options.prefilter_margin)
         self.x = self.init_pose.copy()
         self.x[2] = wrap(self.x[2])
         self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)

@@ -22,6 +22,7 @@ the filter then publishes its own ids 0, 1, 2, ...
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -47,16 +48,16 @@ class EkfMap(Filter):
         candidate_ttl: int = opt(10, "hidden ids: steps a candidate survives unseen")
         prefilter_margin: float = opt(2.0, "hidden ids: landmarks within max(range) + this (m) are tested")
 
-    def __init__(self, init_pose, V, W, gate: float = CHI2_2DOF_99, new_gate: float | None = None,
-                 confirm: int = 3, candidate_ttl: int = 10, prefilter_margin: float = 2.0,
-                 capacity: int = 16) -> None:
-        super().__init__(init_pose, V, W)
+    def __init__(self, init_pose, V, W, options: EkfMap.Options | None = None, *, capacity: int = 16,
+                 **given: Any) -> None:
+        super().__init__(init_pose, V, W, options, **given)
+        o = self.options
         self.pose = self.init_pose.copy()
         self.pose[2] = wrap(self.pose[2])
-        self.gate = float(gate)
-        self.new_gate = float(new_gate) if new_gate is not None else 4.0 * self.gate
-        self.prefilter_margin = float(prefilter_margin)
-        self.candidates = CandidateTracker(self.gate, int(confirm), int(candidate_ttl))
+        self.gate = float(o.gate)
+        self.new_gate = float(o.new_gate) if o.new_gate is not None else 4.0 * self.gate
+        self.prefilter_margin = float(o.prefilter_margin)
+        self.candidates = CandidateTracker(self.gate, int(o.confirm), int(o.candidate_ttl))
         self._n = 0
         self._l = np.zeros((capacity, 2))
         self._P = np.zeros((capacity, 2, 2))

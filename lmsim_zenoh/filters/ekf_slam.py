@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -81,24 +82,22 @@ class EkfSlam(SlamAssociation, Filter):
                                "Mahalanobis units)")
         prefilter_margin: float = opt(2.0, "nearest: landmarks within max(range) + this (m) are tested")
 
-    def __init__(self, init_pose, V, W, association: str = "known", gate: float = CHI2_2DOF_99,
-                 new_gate: float | None = None, confirm: int = 3, candidate_ttl: int = 10,
-                 ambiguity: float = 6.0,
-                 prefilter_margin: float = 2.0, P0=None, capacity: int = 16,
-                 symmetrize_every: int = 100) -> None:
-        super().__init__(init_pose, V, W)
-        if association not in ("known", "nearest"):
-            raise ValueError(f"association must be 'known' or 'nearest', got {association!r}")
-        if gate <= 0 or confirm < 1 or candidate_ttl < 0 or capacity < 1:
+    def __init__(self, init_pose, V, W, options: EkfSlam.Options | None = None, *, P0=None, capacity: int = 16,
+                 symmetrize_every: int = 100, **given: Any) -> None:
+        super().__init__(init_pose, V, W, options, **given)
+        o = self.options
+        if o.association not in ("known", "nearest"):
+            raise ValueError(f"association must be 'known' or 'nearest', got {o.association!r}")
+        if o.gate <= 0 or o.confirm < 1 or o.candidate_ttl < 0 or capacity < 1:
             raise ValueError("gate must be > 0, confirm >= 1, candidate_ttl >= 0, capacity >= 1")
-        self.association = association
-        self.gate = float(gate)
-        self.new_gate = float(new_gate) if new_gate is not None else 4.0 * self.gate
-        self.prefilter_margin = float(prefilter_margin)
+        self.association = o.association
+        self.gate = float(o.gate)
+        self.new_gate = float(o.new_gate) if o.new_gate is not None else 4.0 * self.gate
+        self.prefilter_margin = float(o.prefilter_margin)
         self.symmetrize_every = int(symmetrize_every)
-        self.ambiguity = float(ambiguity)
-        self.confirm = int(confirm)
-        self.candidate_ttl = int(candidate_ttl)
+        self.ambiguity = float(o.ambiguity)
+        self.confirm = int(o.confirm)
+        self.candidate_ttl = int(o.candidate_ttl)
         self._n = 0
         self._cap = int(capacity)
         dim = 3 + 2 * self._cap

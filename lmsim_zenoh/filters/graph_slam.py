@@ -51,6 +51,7 @@ import importlib.util
 import sys
 from dataclasses import dataclass, field
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -122,26 +123,26 @@ class GraphSlam(Filter):
             "help": "pose covariance: the iSAM2 marginal every step, or propagated between marginal steps",
             "choices": ("every", "propagate")})
 
-    def __init__(self, init_pose, V, W, prior_sigmas: tuple[float, float, float] = (1e-6, 1e-6, 1e-6),
-                 odom_floor: float = 1e-4, relinearize_threshold: float = 0.05, relinearize_skip: int = 1,
-                 factorization: str = "auto", marginals_every: int = 10, pose_marginal: str = "every") -> None:
-        super().__init__(init_pose, V, W)
+    def __init__(self, init_pose, V, W, options: GraphSlam.Options | None = None, *,
+                 prior_sigmas: tuple[float, float, float] = (1e-6, 1e-6, 1e-6), **given: Any) -> None:
+        super().__init__(init_pose, V, W, options, **given)
+        o = self.options
         prior_sigmas = tuple(float(s) for s in prior_sigmas)
         if len(prior_sigmas) != 3 or min(prior_sigmas) <= 0:
             raise ValueError("prior_sigmas must be 3 positive std devs")
-        if odom_floor <= 0 or relinearize_threshold < 0 or relinearize_skip < 1 or marginals_every < 1:
+        if o.odom_floor <= 0 or o.relinearize_threshold < 0 or o.relinearize_skip < 1 or o.marginals_every < 1:
             raise ValueError("odom_floor > 0, relinearize_threshold >= 0, relinearize_skip >= 1, "
                              "marginals_every >= 1 required")
-        if factorization not in ("auto", "cholesky", "qr"):
-            raise ValueError(f"factorization must be auto, cholesky or qr, got {factorization!r}")
-        if pose_marginal not in ("every", "propagate"):
-            raise ValueError(f"pose_marginal must be 'every' or 'propagate', got {pose_marginal!r}")
-        self.odom_floor = float(odom_floor)
-        self.marginals_every = int(marginals_every)
-        self.pose_marginal = pose_marginal
-        self._qr = factorization == "qr"
-        self._auto = factorization == "auto"
-        self._relin = (float(relinearize_threshold), int(relinearize_skip))
+        if o.factorization not in ("auto", "cholesky", "qr"):
+            raise ValueError(f"factorization must be auto, cholesky or qr, got {o.factorization!r}")
+        if o.pose_marginal not in ("every", "propagate"):
+            raise ValueError(f"pose_marginal must be 'every' or 'propagate', got {o.pose_marginal!r}")
+        self.odom_floor = float(o.odom_floor)
+        self.marginals_every = int(o.marginals_every)
+        self.pose_marginal = o.pose_marginal
+        self._qr = o.factorization == "qr"
+        self._auto = o.factorization == "auto"
+        self._relin = (float(o.relinearize_threshold), int(o.relinearize_skip))
         self.isam = self._new_isam()
         # W is (range, bearing); BearingRangeFactor2D measures (bearing, range).
         self._meas_noise = gtsam.noiseModel.Gaussian.Covariance(self.W[::-1, ::-1].copy())

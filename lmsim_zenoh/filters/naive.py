@@ -9,6 +9,7 @@ are estimated. This is the baseline every comparison shows.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -26,8 +27,8 @@ class Naive(Filter):
     class Options:
         """No options."""
 
-    def __init__(self, init_pose, V, W, P0=None) -> None:
-        super().__init__(init_pose, V, W)
+    def __init__(self, init_pose, V, W, options: Naive.Options | None = None, *, P0=None, **given: Any) -> None:
+        super().__init__(init_pose, V, W, options, **given)
         self.x = self.init_pose.copy()
         self.x[2] = wrap(self.x[2])
         self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)

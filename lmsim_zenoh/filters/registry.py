@@ -64,7 +64,8 @@ def filter_class(kind: str) -> type[Filter]:
 
 
 def make_filter(kind: str, init_pose, V, W, **options) -> Filter:
-    """Build the filter ``kind`` with ``options`` (fields of ``kind.Options``) passed to its constructor."""
+    """Build the filter ``kind`` with ``options`` (fields of ``kind.Options``; the others keep the defaults
+    ``kind.Options`` gives them) passed to its constructor as keywords."""
     cls = filter_class(kind)
     unknown = set(options) - {f.name for f in fields(cls.Options)}
     if unknown:

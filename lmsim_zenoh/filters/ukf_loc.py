@@ -24,6 +24,7 @@ is set, ``update`` does nothing (the filter dead-reckons).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -62,15 +63,15 @@ class UkfLoc(Filter):
         prefilter_margin: float = field(default=2.0, metadata={
             "help": "hidden ids: only true landmarks within max range + this (m) are candidates"})
 
-    def __init__(self, init_pose, V, W, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
-                 iterations: int = 1, gate: float = CHI2_2DOF_99, prefilter_margin: float = 2.0, P0=None) -> None:
-        super().__init__(init_pose, V, W)
-        if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0 or gate <= 0 or iterations < 1:
+    def __init__(self, init_pose, V, W, options: UkfLoc.Options | None = None, *, P0=None, **given: Any) -> None:
+        super().__init__(init_pose, V, W, options, **given)
+        o = self.options
+        if o.alpha <= 0 or o.alpha * o.alpha * (3 + o.kappa) <= 0 or o.gate <= 0 or o.iterations < 1:
             raise ValueError("alpha must be > 0, alpha^2 (3 + kappa) > 0, gate > 0 and iterations >= 1")
-        self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
-        self.iterations = int(iterations)
-        self.gate = float(gate)
-        self.prefilter_margin = float(prefilter_margin)
+        self.alpha, self.beta, self.kappa = float(o.alpha), float(o.beta), float(o.kappa)
+        self.iterations = int(o.iterations)
+        self.gate = float(o.gate)
+        self.prefilter_margin = float(o.prefilter_margin)
         self.x = self.init_pose.copy()
         self.x[2] = wrap(self.x[2])
         self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)

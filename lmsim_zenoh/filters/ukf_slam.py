@@ -62,6 +62,7 @@ filter's own ids 0, 1, 2, ... in order of confirmation (``id_source`` "filter").
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -136,31 +137,27 @@ class UkfSlam(SlamAssociation, Filter):
         prefilter_margin: float = field(default=2.0, metadata={
             "help": "nearest: only landmarks within max range + this (m) are candidates"})
 
-    def __init__(self, init_pose, V, W, association: str = "known", alpha: float = 1.0, beta: float = 2.0,
-                 kappa: float = 0.0, iterations: int = 1, observability: str = "constrained",
-                 gate: float = CHI2_2DOF_99,
-                 new_gate: float | None = None, confirm: int = 3, candidate_ttl: int = 10,
-                 ambiguity: float = 6.0, prefilter_margin: float = 2.0,
-                 P0=None) -> None:
-        super().__init__(init_pose, V, W)
-        if association not in ("known", "nearest"):
-            raise ValueError(f"association must be 'known' or 'nearest', got {association!r}")
-        if gate <= 0 or confirm < 1 or candidate_ttl < 0:
+    def __init__(self, init_pose, V, W, options: UkfSlam.Options | None = None, *, P0=None, **given: Any) -> None:
+        super().__init__(init_pose, V, W, options, **given)
+        o = self.options
+        if o.association not in ("known", "nearest"):
+            raise ValueError(f"association must be 'known' or 'nearest', got {o.association!r}")
+        if o.gate <= 0 or o.confirm < 1 or o.candidate_ttl < 0:
             raise ValueError("gate must be > 0, confirm >= 1, candidate_ttl >= 0")
-        if alpha <= 0 or alpha * alpha * (3 + kappa) <= 0 or iterations < 1:
+        if o.alpha <= 0 or o.alpha * o.alpha * (3 + o.kappa) <= 0 or o.iterations < 1:
             raise ValueError("alpha must be > 0, alpha^2 (3 + kappa) > 0 and iterations >= 1")
-        if observability not in ("constrained", "standard"):
-            raise ValueError(f"observability must be 'constrained' or 'standard', got {observability!r}")
-        self.association = association
-        self.constrained = observability == "constrained"
-        self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
-        self.iterations = int(iterations)
-        self.gate = float(gate)
-        self.new_gate = float(new_gate) if new_gate is not None else 4.0 * self.gate
-        self.confirm = int(confirm)
-        self.candidate_ttl = int(candidate_ttl)
-        self.ambiguity = float(ambiguity)
-        self.prefilter_margin = float(prefilter_margin)
+        if o.observability not in ("constrained", "standard"):
+            raise ValueError(f"observability must be 'constrained' or 'standard', got {o.observability!r}")
+        self.association = o.association
+        self.constrained = o.observability == "constrained"
+        self.alpha, self.beta, self.kappa = float(o.alpha), float(o.beta), float(o.kappa)
+        self.iterations = int(o.iterations)
+        self.gate = float(o.gate)
+        self.new_gate = float(o.new_gate) if o.new_gate is not None else 4.0 * self.gate
+        self.confirm = int(o.confirm)
+        self.candidate_ttl = int(o.candidate_ttl)
+        self.ambiguity = float(o.ambiguity)
+        self.prefilter_margin = float(o.prefilter_margin)
         self.x = self.init_pose.copy()
         self.x[2] = wrap(self.x[2])
         self.P = np.zeros((3, 3))
