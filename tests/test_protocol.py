@@ -60,6 +60,20 @@ def test_one_schema_per_key():
         jsonschema.Draft202012Validator.check_schema(json.loads(p.read_text()))
 
 
+@pytest.mark.parametrize("spec", P.KEYS.values(), ids=lambda s: s.key)
+def test_schema_states_what_the_keys_table_states(spec):
+    """Each KEYS entry has its schema file, and the schema's x- properties say what the entry says: its key
+    (``/<name>`` after a per-filter one) and whether it is latched. A schema has no x- property the table
+    does not state (one would be a second source of a fact, or an unchecked one)."""
+    path = SCHEMAS / spec.schema
+    assert path.is_file(), f"{spec.key}: no schema file {spec.schema}"
+    schema = json.loads(path.read_text())
+    assert schema["x-key"] == (f"{spec.key}/<name>" if spec.key in P.PER_FILTER else spec.key)
+    assert schema["x-latched"] is spec.latched
+    assert P.is_latched(spec.key) is spec.latched and (spec.key in P.LATCHED) is spec.latched
+    assert {k for k in schema if k.startswith("x-")} == {"x-key", "x-latched"}
+
+
 @pytest.mark.parametrize("key,msg", samples(), ids=lambda x: x if isinstance(x, str) else "")
 def test_round_trip_and_schema(key, msg):
     payload = P.encode(msg)
