@@ -175,7 +175,7 @@ class ViewerLogic(LogicBase):
         self.next_frame = now + 1.0 / self.o.fps
         v = self.viewer
         v.report_decode_errors(self.ctx.decode_errors())
-        self.last_batch = v.drain()
+        v.drain()
         if now - self.t_report >= 10.0:
             if v.skipped > self.last_skipped:
                 self.ctx.log.info("skipped %d frame(s) in the last %.0f s to keep up (%s)",

@@ -146,13 +146,6 @@ def _all_finite(x: list) -> bool:
     return all(math.isfinite(v) for v in x)
 
 
-def _finite_array(x: Any, what: str) -> np.ndarray:
-    a = np.array(x, dtype=float)
-    if not np.isfinite(a).all():
-        raise DecodeError(f"{what!r} contains a non-finite value")
-    return a
-
-
 def _floats(x: Any, what: str, n: int | None = None) -> np.ndarray:
     """A flat list of finite numbers (optionally of length n)."""
     _array(x, what)
