@@ -99,8 +99,20 @@ def _nice_step(span: float, target: int = 8) -> float:
     return next(m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= raw)
 
 
-def render_summary(rec: Recorder, size: int = 900, n_sigma: float = 2.0, title: str = "") -> np.ndarray:
-    """The summary image (BGR, size x size)."""
+@dataclass(frozen=True)
+class _Drawn:
+    """What the summary draws, copied from the recorder under its lock."""
+
+    n_truth: int  # true poses recorded (the drawn path may be thinned)
+    truth: np.ndarray  # (n, 3)
+    tracks: dict[str, tuple[np.ndarray, P.FilterState | None, float | None]]  # name -> (path, last state, ATE)
+    landmarks: P.TruthLandmarks | None
+    grid: P.Grid | None
+    init: P.TruthInit | None
+    goals: list[tuple[float, float]]
+
+
+def _snapshot(rec: Recorder) -> _Drawn:
     with rec._lock:  # the recorder may still be fed while a run goes on
         # At most MAX_DRAWN poses a path (a long run's path is drawn from every k-th step: sub-pixel chords),
         # so drawing a 100,000-step run costs little memory beside the recorder's own arrays.
@@ -113,48 +125,59 @@ def render_summary(rec: Recorder, size: int = 900, n_sigma: float = 2.0, title: 
         goals = [g for _, g in rec.reached_at if g is not None]
         if rec.last_goal is not None and rec.last_goal not in goals:
             goals.append(rec.last_goal)
+    return _Drawn(n_truth, truth, tracks, landmarks, grid, init, goals)
 
-    # Extent: the world square, grown to what was drawn.
-    b = init.bound if init is not None and init.bound else WORLD_BOUND
+
+def _extent_points(d: _Drawn) -> list[np.ndarray]:
+    """The world square, the grid's corners (when there is a grid), then every drawn path and landmark."""
+    b = d.init.bound if d.init is not None and d.init.bound else WORLD_BOUND
     pts = [np.array([[-b, -b], [b, b]])]
-    if grid is not None:
-        pts.append(np.array([grid.origin, (grid.origin[0] + grid.cols * grid.resolution,
-                                           grid.origin[1] + grid.rows * grid.resolution)]))
-    if len(truth):
-        pts.append(truth[:, :2])
-    if landmarks is not None and len(landmarks.xy):
-        pts.append(landmarks.xy)
-    for poses, _, _ in tracks.values():
+    if d.grid is not None:
+        g = d.grid
+        pts.append(np.array([g.origin, (g.origin[0] + g.cols * g.resolution, g.origin[1] + g.rows * g.resolution)]))
+    if len(d.truth):
+        pts.append(d.truth[:, :2])
+    if d.landmarks is not None and len(d.landmarks.xy):
+        pts.append(d.landmarks.xy)
+    for poses, _, _ in d.tracks.values():
         if len(poses):
             pts.append(poses[:, :2])
+    return pts
+
+
+_LEFT, _TOP, _RIGHT, _BOTTOM = 64, 48, 24, 52  # the plot's margins, pixels
+
+
+def _square_frame(pts: list[np.ndarray], size: int) -> tuple[_Frame, float, int]:
+    """(frame, span in metres, plot side in pixels) of the square that holds every point."""
     allp = np.vstack(pts)
     lo, hi = allp.min(axis=0), allp.max(axis=0)
     span = float(max(hi - lo)) * 1.04 + 1e-6
     mid = (lo + hi) / 2
     x0, y1 = mid[0] - span / 2, mid[1] + span / 2
-    left, top, right, bottom = 64, 48, 24, 52
-    plot = size - max(left + right, top + bottom)
-    fr = _Frame(x0, y1, plot / span, left, top)
-    img = np.full((size, size, 3), 255, np.uint8)
-    cv2.rectangle(img, (left, top), (left + plot, top + plot), (250, 250, 250), -1)
+    plot = size - max(_LEFT + _RIGHT, _TOP + _BOTTOM)
+    return _Frame(x0, y1, plot / span, _LEFT, _TOP), span, plot
 
-    if grid is not None:
-        _draw_grid(img, fr, grid, plot)
-    _draw_axes(img, fr, span, plot)
 
+_Legend = list[tuple[str, tuple[int, int, int], str]]
+
+
+def _draw_true_landmarks(img: np.ndarray, fr: _Frame,
+                         landmarks: P.TruthLandmarks | None) -> tuple[str, tuple[int, int, int], str] | None:
+    """The true landmarks, labelled by id; their legend item (None without any)."""
+    if landmarks is None or not len(landmarks.ids):
+        return None
     aa = cv2.LINE_AA
-    legend: list[tuple[str, tuple[int, int, int], str]] = []
-    if len(truth) > 1:
-        cv2.polylines(img, [fr.pts(truth[:, :2])], False, _bgr(TRUTH_RGB), 2, aa)
-    if len(truth):
-        legend.append((f"truth ({n_truth} steps)", _bgr(TRUTH_RGB), "line"))
-    true_item = None
-    if landmarks is not None and len(landmarks.ids):  # beneath the estimates, which are drawn next
-        for i, p in zip(landmarks.ids, fr.pts(landmarks.xy).reshape(-1, 2), strict=True):
-            x, y = int(p[0]), int(p[1])
-            cv2.drawMarker(img, (x, y), (0, 0, 0), cv2.MARKER_TILTED_CROSS, 12, 2, aa)
-            cv2.putText(img, str(int(i)), (x + 6, y - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, aa)
-        true_item = (f"true landmarks ({len(landmarks.ids)})", (0, 0, 0), "cross")
+    for i, p in zip(landmarks.ids, fr.pts(landmarks.xy).reshape(-1, 2), strict=True):
+        x, y = int(p[0]), int(p[1])
+        cv2.drawMarker(img, (x, y), (0, 0, 0), cv2.MARKER_TILTED_CROSS, 12, 2, aa)
+        cv2.putText(img, str(int(i)), (x + 6, y - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, aa)
+    return (f"true landmarks ({len(landmarks.ids)})", (0, 0, 0), "cross")
+
+
+def _draw_tracks(img: np.ndarray, fr: _Frame, tracks: dict, n_sigma: float, legend: _Legend) -> None:
+    """Each filter's path and last landmark estimates with their ellipses, in its palette colour."""
+    aa = cv2.LINE_AA
     for k, (name, (poses, last, ate)) in enumerate(tracks.items()):
         col = _bgr(PALETTE[k % len(PALETTE)])
         if len(poses) > 1:
@@ -169,27 +192,59 @@ def render_summary(rec: Recorder, size: int = 900, n_sigma: float = 2.0, title: 
                 cv2.circle(img, tuple(int(v) for v in p), 4, col, -1, aa)
             label += f", {len(last.ids)} landmarks"
         legend.append((label, col, "line"))
+
+
+def _draw_path_ends(img: np.ndarray, fr: _Frame, truth: np.ndarray) -> None:
+    if not len(truth):
+        return
+    aa = cv2.LINE_AA
+    s0 = fr.pts(truth[:1, :2]).reshape(2)
+    cv2.circle(img, (int(s0[0]), int(s0[1])), 6, _bgr(TRUTH_RGB), 2, aa)  # start: ring
+    s1 = fr.pts(truth[-1:, :2]).reshape(2)
+    cv2.circle(img, (int(s1[0]), int(s1[1])), 5, _bgr(TRUTH_RGB), -1, aa)  # end: dot
+
+
+def _draw_goals(img: np.ndarray, fr: _Frame, goals: list, legend: _Legend) -> None:
+    for p in fr.pts(np.array(goals)).reshape(-1, 2):
+        cv2.drawMarker(img, (int(p[0]), int(p[1])), GOAL_BGR, cv2.MARKER_STAR, 18, 2, cv2.LINE_AA)
+    legend.append((f"planner goal{'s' if len(goals) > 1 else ''} ({len(goals)})", GOAL_BGR, "star"))
+
+
+def render_summary(rec: Recorder, size: int = 900, n_sigma: float = 2.0, title: str = "") -> np.ndarray:
+    """The summary image (BGR, size x size)."""
+    d = _snapshot(rec)
+    truth, tracks, grid = d.truth, d.tracks, d.grid
+    pts = _extent_points(d)  # extent: the world square, grown to what was drawn
+    fr, span, plot = _square_frame(pts, size)
+    img = np.full((size, size, 3), 255, np.uint8)
+    cv2.rectangle(img, (_LEFT, _TOP), (_LEFT + plot, _TOP + plot), (250, 250, 250), -1)
+
+    if grid is not None:
+        _draw_grid(img, fr, grid, plot)
+    _draw_axes(img, fr, span, plot)
+
+    legend: _Legend = []
+    if len(truth) > 1:
+        cv2.polylines(img, [fr.pts(truth[:, :2])], False, _bgr(TRUTH_RGB), 2, cv2.LINE_AA)
+    if len(truth):
+        legend.append((f"truth ({d.n_truth} steps)", _bgr(TRUTH_RGB), "line"))
+    true_item = _draw_true_landmarks(img, fr, d.landmarks)  # beneath the estimates, which are drawn next
+    _draw_tracks(img, fr, tracks, n_sigma, legend)
     if true_item is not None:
         legend.append(true_item)
     if any(last is not None and len(last.ids) for _, last, _ in tracks.values()):
         legend.append((f"estimated landmarks, {n_sigma:g}-sigma ellipses", (90, 90, 90), "ellipse"))
-    if len(truth):
-        s0 = fr.pts(truth[:1, :2]).reshape(2)
-        cv2.circle(img, (int(s0[0]), int(s0[1])), 6, _bgr(TRUTH_RGB), 2, aa)  # start: ring
-        s1 = fr.pts(truth[-1:, :2]).reshape(2)
-        cv2.circle(img, (int(s1[0]), int(s1[1])), 5, _bgr(TRUTH_RGB), -1, aa)  # end: dot
-    if goals:
-        for p in fr.pts(np.array(goals)).reshape(-1, 2):
-            cv2.drawMarker(img, (int(p[0]), int(p[1])), GOAL_BGR, cv2.MARKER_STAR, 18, 2, aa)
-        legend.append((f"planner goal{'s' if len(goals) > 1 else ''} ({len(goals)})", GOAL_BGR, "star"))
-        pts.append(np.array(goals))
+    _draw_path_ends(img, fr, truth)
+    if d.goals:
+        _draw_goals(img, fr, d.goals, legend)
+        pts.append(np.array(d.goals))
     if grid is not None:
         legend.append((f"occupancy grid {grid.rows}x{grid.cols}", (60, 60, 60), "box"))
     skip = 2 if grid is not None else 1  # the world square and the grid's corners are not drawn marks
     drawn = np.vstack([fr.px(a) for a in pts[skip:]]) if len(pts) > skip else np.zeros((0, 2))
     _draw_legend(img, legend, fr, plot, drawn)
     if title:
-        cv2.putText(img, title, (left, 32), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, aa)
+        cv2.putText(img, title, (_LEFT, 32), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
     return img
 
 
@@ -306,6 +361,26 @@ def _plot_series(img: np.ndarray, rows: tuple[int, int], series: dict, col: int,
     ymax = float(np.percentile(vals, 99.5)) * 1.1 or 1.0  # a few outliers must not flatten the rest
     if ref is not None:
         ymax = max(ymax, ref * 1.5)
+    _series_ticks(img, (left, top, w, h), ymax, smax)
+    if ref is not None:
+        y = int(bottom - ref / ymax * h)
+        for x in range(left, left + w, 12):
+            cv2.line(img, (x, y), (min(x + 6, left + w), y), (120, 120, 120), 1, aa)
+    for k, (name, s) in enumerate(series.items()):
+        if s is None:
+            continue
+        color = _bgr(PALETTE[k % len(PALETTE)])
+        px = _series_pixels(s, col, (left, top, w, h), ymax, smax)
+        if len(px) > 1:
+            cv2.polylines(img, [px.reshape(-1, 1, 2)], False, color, 1, aa)
+        cv2.putText(img, name, (left + w - 140, top + 18 + 18 * k), font, 0.45, color, 1, aa)
+
+
+def _series_ticks(img: np.ndarray, box: tuple[int, int, int, int], ymax: float, smax: int) -> None:
+    """Grid lines and values of the y axis (0..ymax) and the step axis (0..smax) of a plot box (left, top, w, h)."""
+    aa, font = cv2.LINE_AA, cv2.FONT_HERSHEY_SIMPLEX
+    left, top, w, h = box
+    bottom = top + h
     ystep = _nice_step(ymax, 4)
     for yv in np.arange(0.0, ymax + 1e-9, ystep):
         y = int(bottom - yv / ymax * h)
@@ -320,26 +395,23 @@ def _plot_series(img: np.ndarray, rows: tuple[int, int], series: dict, col: int,
         (tw, _), _ = cv2.getTextSize(t, font, 0.42, 1)
         cv2.putText(img, t, (x - tw // 2, bottom + 16), font, 0.42, (60, 60, 60), 1, aa)
     cv2.putText(img, "step", (left + w - 30, bottom + 30), font, 0.45, (60, 60, 60), 1, aa)
-    if ref is not None:
-        y = int(bottom - ref / ymax * h)
-        for x in range(left, left + w, 12):
-            cv2.line(img, (x, y), (min(x + 6, left + w), y), (120, 120, 120), 1, aa)
-    for k, (name, s) in enumerate(series.items()):
-        if s is None:
-            continue
-        st, v = s
-        ok = np.isfinite(v[:, col])
-        xs = left + st[ok] / smax * w
-        ys = bottom - np.clip(v[ok, col], 0.0, ymax) / ymax * h
-        color = _bgr(PALETTE[k % len(PALETTE)])
-        px = np.round(np.column_stack([xs, ys])).astype(np.int32)
-        if len(px) > 2 * w:  # many steps per pixel column: draw each column's extent, what the eye sees anyway
-            cols, start = np.unique(px[:, 0], return_index=True)
-            lo, hi = np.minimum.reduceat(px[:, 1], start), np.maximum.reduceat(px[:, 1], start)
-            px = np.column_stack([np.repeat(cols, 2), np.column_stack([lo, hi]).ravel()]).astype(np.int32)
-        if len(px) > 1:
-            cv2.polylines(img, [px.reshape(-1, 1, 2)], False, color, 1, aa)
-        cv2.putText(img, name, (left + w - 140, top + 18 + 18 * k), font, 0.45, color, 1, aa)
+
+
+def _series_pixels(s: tuple[np.ndarray, np.ndarray], col: int, box: tuple[int, int, int, int], ymax: float,
+                   smax: int) -> np.ndarray:
+    """The pixels (n, 2) of column ``col`` of one series (steps, rows) in a plot box (left, top, w, h)."""
+    left, top, w, h = box
+    bottom = top + h
+    st, v = s
+    ok = np.isfinite(v[:, col])
+    xs = left + st[ok] / smax * w
+    ys = bottom - np.clip(v[ok, col], 0.0, ymax) / ymax * h
+    px = np.round(np.column_stack([xs, ys])).astype(np.int32)
+    if len(px) > 2 * w:  # many steps per pixel column: draw each column's extent, what the eye sees anyway
+        cols, start = np.unique(px[:, 0], return_index=True)
+        lo, hi = np.minimum.reduceat(px[:, 1], start), np.maximum.reduceat(px[:, 1], start)
+        px = np.column_stack([np.repeat(cols, 2), np.column_stack([lo, hi]).ravel()]).astype(np.int32)
+    return px
 
 
 def summary_title(rec: Recorder, config: str | None = None, scenario: str | None = None,
