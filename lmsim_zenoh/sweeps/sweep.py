@@ -21,6 +21,7 @@ on. No Zenoh and no Dask here.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import re
@@ -178,6 +179,35 @@ def load_sweep(path: str | Path) -> Sweep:
     """Read and check a sweep file and plan its runs (a mistake is a ConfigError naming the file)."""
     p = resolve_path(path)
     where = str(p)
+    data = _read(p, where)
+    launches = _list(data, "launch", where, str, [])
+    scenarios: list[str | None] = [s or None for s in _list(data, "scenarios", where, str, [""])]
+    noises = _noises(data, where)
+    steps = _list(data, "steps", where, int, [1000])
+    if any(s < 1 for s in steps):
+        raise ConfigError(f"{where}: steps must be >= 1")
+    seeds = parse_seeds(data["seeds"], where)
+    goal = _goal(data, where)
+    png = _typed(data, "summary_png", False, bool, "true or false", where)
+    description = _typed(data, "description", "", str, "a string", where)
+    per_launch = _per_launch(launches, _overrides(data, where), goal, p.parent, where)
+    scen = [portable(resolve_path(s, p.parent)) if s and _exists(s, p.parent) else s for s in scenarios]
+    n = len(per_launch) * len(scen) * len(noises) * len(steps) * len(seeds)
+    if n > MAX_RUNS:
+        raise ConfigError(f"{where}: {n} runs; at most {MAX_RUNS}")
+    runs, ids = [], set()
+    for (launch, g, words, own), sc, noise, st, seed in itertools.product(per_launch, scen, noises, steps, seeds):
+        name = label(sc) if sc else own
+        rid = _unique(_run_id(launch, name, noise, st, seed), ids)
+        runs.append(RunSpec(rid, launch, sc, noise, seed, st, g, words, png, name))
+    dims = {"launch": [label(x) for x, *_ in per_launch],
+            "scenario": list(dict.fromkeys(label(s) if s else own for s in scen for *_, own in per_launch)),
+            "noise": noises, "steps": steps, "seeds": seeds}
+    return Sweep(p, description, tuple(runs), dims)
+
+
+def _read(p: Path, where: str) -> dict[str, Any]:
+    """The sweep file's table, with only known keys and the required ones."""
     try:
         data = tomllib.loads(p.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
@@ -187,26 +217,28 @@ def load_sweep(path: str | Path) -> Sweep:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)} (keys: {', '.join(KEYS)})")
     if "launch" not in data or "seeds" not in data:
         raise ConfigError(f"{where}: a sweep needs launch and seeds")
-    launches = _list(data, "launch", where, str, [])
-    scenarios: list[str | None] = list(_list(data, "scenarios", where, str, [""]))
-    scenarios = [s or None for s in scenarios]
+    return data
+
+
+def _noises(data: dict, where: str) -> list[str | None]:
     noises: list[str | None] = [n or None for n in _list(data, "noise", where, str, [""])]
     for n in noises:
         if n is not None and n not in NOISE_PROFILES:
             raise ConfigError(f"{where}: noise {n!r} is not one of {', '.join(NOISE_PROFILES)}")
-    steps = _list(data, "steps", where, int, [1000])
-    if any(s < 1 for s in steps):
-        raise ConfigError(f"{where}: steps must be >= 1")
-    seeds = parse_seeds(data["seeds"], where)
-    goal = _goal(data, where)
-    png = data.get("summary_png", False)
-    if not isinstance(png, bool):
-        raise ConfigError(f"{where}: summary_png must be true or false")
-    description = data.get("description", "")
-    if not isinstance(description, str):
-        raise ConfigError(f"{where}: description must be a string")
-    overrides = _overrides(data, where)
+    return noises
 
+
+def _typed(data: dict, key: str, default: Any, kind: type, what: str, where: str) -> Any:
+    v = data.get(key, default)
+    if not isinstance(v, kind):
+        raise ConfigError(f"{where}: {key} must be {what}")
+    return v
+
+
+def _per_launch(launches: list[str], overrides: list[tuple[str, str]], goal: O.PAIRS, base: Path,
+                where: str) -> list[tuple[str, O.PAIRS, O.WORDS, str]]:
+    """Per launch file: (how a worker finds it, its goal, its --set words, its own scenario's name). Every
+    ``[set]`` node must be in one of them, and its options valid there."""
     from lmsim_zenoh.launch.launchfile import (
         launch_options,  # the launch files' nodes are checked by their own declarations
     )
@@ -214,7 +246,7 @@ def load_sweep(path: str | Path) -> Sweep:
     per_launch: list[tuple[str, O.PAIRS, O.WORDS, str]] = []
     taken: set[str] = set()
     for name in launches:
-        lp = resolve_path(name, p.parent)
+        lp = resolve_path(name, base)
         launch = load_launch(lp, launch_options)
         here = {n.name for n in launch.nodes} | {n.command for n in launch.nodes}
         words = tuple(w for node, w in overrides if node in here)
@@ -229,23 +261,7 @@ def load_sweep(path: str | Path) -> Sweep:
         if node not in taken:
             raise ConfigError(f"{where}: set.{node}: no launch file of this sweep has a node named or running "
                               f"{node!r}")
-    scen = [portable(resolve_path(s, p.parent)) if s and _exists(s, p.parent) else s for s in scenarios]
-    n = len(per_launch) * len(scen) * len(noises) * len(steps) * len(seeds)
-    if n > MAX_RUNS:
-        raise ConfigError(f"{where}: {n} runs; at most {MAX_RUNS}")
-    runs, ids = [], set()
-    for launch, g, words, own in per_launch:
-        for sc in scen:
-            for noise in noises:
-                for st in steps:
-                    for seed in seeds:
-                        name = label(sc) if sc else own
-                        rid = _unique(_run_id(launch, name, noise, st, seed), ids)
-                        runs.append(RunSpec(rid, launch, sc, noise, seed, st, g, words, png, name))
-    dims = {"launch": [label(x) for x, *_ in per_launch],
-            "scenario": list(dict.fromkeys(label(s) if s else own for s in scen for *_, own in per_launch)),
-            "noise": noises, "steps": steps, "seeds": seeds}
-    return Sweep(p, description, tuple(runs), dims)
+    return per_launch
 
 
 def _exists(name: str, base: Path) -> bool:
