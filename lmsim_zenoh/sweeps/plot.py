@@ -39,6 +39,29 @@ def _jitter(n: int, width: float) -> np.ndarray:
     return (np.arange(n) / (n - 1) - 0.5) * width
 
 
+def _log_range(pos: list[float], metric: str) -> tuple[float, float]:
+    """The panel's y range: the positive values (and NEES's 3) with a margin, at least one decade."""
+    lo, hi = min(pos), max(pos)
+    if metric == "mean_nees":
+        lo, hi = min(lo, 3.0), max(hi, 3.0)
+    lo, hi = lo / 1.25, hi * 1.25
+    if hi / lo < 10:  # at least one decade, centred on the data
+        mid = math.sqrt(lo * hi)
+        lo, hi = mid / math.sqrt(10), mid * math.sqrt(10)
+    return lo, hi
+
+
+class _LogAxis:
+    """Values lo..hi on a log scale to the pixel rows of a plot of height ``ph`` whose top is ``py0``."""
+
+    def __init__(self, lo: float, hi: float, py0: int, ph: int) -> None:
+        self.lo, self.hi, self.py0, self.ph = lo, hi, py0, ph
+        self.llo, self.lhi = math.log10(lo), math.log10(hi)
+
+    def y(self, v: float) -> int:
+        return int(round(self.py0 + self.ph - (math.log10(v) - self.llo) / (self.lhi - self.llo) * self.ph))
+
+
 def _panel(img: np.ndarray, x0: int, y0: int, title: str, metric: str, ylabel: str,
            by_filter: dict[str, list[Row]], colors: dict[str, tuple[int, int, int]]) -> None:
     pw, ph = PANEL_W - LEFT - RIGHT, PANEL_H - TOP - BOTTOM
@@ -52,60 +75,58 @@ def _panel(img: np.ndarray, x0: int, y0: int, title: str, metric: str, ylabel: s
         cv2.putText(img, "no values", (px0 + pw // 2 - 40, py0 + ph // 2), FONT, 0.5, INK, 1, AA)
         cv2.rectangle(img, (px0, py0), (px0 + pw, py0 + ph), INK, 1)
         return
-    lo, hi = min(pos), max(pos)
-    if metric == "mean_nees":
-        lo, hi = min(lo, 3.0), max(hi, 3.0)
-    lo, hi = lo / 1.25, hi * 1.25
-    if hi / lo < 10:  # at least one decade, centred on the data
-        mid = math.sqrt(lo * hi)
-        lo, hi = mid / math.sqrt(10), mid * math.sqrt(10)
-    llo, lhi = math.log10(lo), math.log10(hi)
-
-    def ypx(v: float) -> int:
-        return int(round(py0 + ph - (math.log10(v) - llo) / (lhi - llo) * ph))
-
-    for t in _log_ticks(lo, hi):
-        y = ypx(t)
+    axis = _LogAxis(*_log_range(pos, metric), py0, ph)
+    for t in _log_ticks(axis.lo, axis.hi):
+        y = axis.y(t)
         cv2.line(img, (px0, y), (px0 + pw, y), GRID, 1)
         cv2.line(img, (px0 - 5, y), (px0, y), INK, 1)
         s = f"{t:g}"
         (tw, th), _ = cv2.getTextSize(s, FONT, 0.42, 1)
         cv2.putText(img, s, (px0 - 8 - tw, y + th // 2), FONT, 0.42, INK, 1, AA)
     if metric == "mean_nees":
-        y = ypx(3.0)
+        y = axis.y(3.0)
         for xs in range(px0, px0 + pw, 12):
             cv2.line(img, (xs, y), (min(xs + 6, px0 + pw), y), (0, 140, 0), 1, AA)
     names = list(data)
     col_w = pw / max(len(names), 1)
     for k, name in enumerate(names):
         cx = int(px0 + col_w * (k + 0.5))
-        col = colors[name]
         vs = np.sort(np.array([v for v in data[name] if v > 0]))
-        label = name if cv2.getTextSize(name, FONT, 0.42, 1)[0][0] < col_w - 4 else name[: max(3, int(col_w / 8))]
-        (tw, _), _ = cv2.getTextSize(label, FONT, 0.42, 1)
-        cv2.putText(img, label, (cx - tw // 2, py0 + ph + 18), FONT, 0.42, (0, 0, 0), 1, AA)
-        n_all = len(by_filter[name])
-        note = f"n={len(vs)}" if len(vs) == n_all else f"n={len(vs)}/{n_all}"
-        if not len(vs):
-            zeros = sum(1 for v in data[name] if v == 0)
-            note = "all 0" if zeros and zeros == len(data[name]) else "none"
-        (tw, _), _ = cv2.getTextSize(note, FONT, 0.38, 1)
-        cv2.putText(img, note, (cx - tw // 2, py0 + ph + 36), FONT, 0.38, INK, 1, AA)
-        if not len(vs):
-            continue
-        q1, med, q3 = np.percentile(vs, [25, 50, 75])
-        half = int(min(col_w * 0.3, 40))
-        cv2.line(img, (cx, ypx(vs[0])), (cx, ypx(vs[-1])), col, 1, AA)
-        for v in (vs[0], vs[-1]):
-            cv2.line(img, (cx - half // 2, ypx(v)), (cx + half // 2, ypx(v)), col, 1, AA)
-        overlay = img.copy()
-        cv2.rectangle(overlay, (cx - half, ypx(q3)), (cx + half, ypx(q1)), col, -1)
-        cv2.addWeighted(overlay, 0.25, img, 0.75, 0, dst=img)
-        cv2.rectangle(img, (cx - half, ypx(q3)), (cx + half, ypx(q1)), col, 1, AA)
-        cv2.line(img, (cx - half, ypx(med)), (cx + half, ypx(med)), col, 3, AA)
-        for dx, v in zip(_jitter(len(vs), half * 1.4), vs, strict=True):
-            cv2.circle(img, (int(cx + dx), ypx(v)), 3, (30, 30, 30), -1, AA)
+        _column_labels(img, cx, col_w, py0 + ph, name, data[name], vs, len(by_filter[name]))
+        if len(vs):
+            _box(img, cx, col_w, vs, colors[name], axis)
     cv2.rectangle(img, (px0, py0), (px0 + pw, py0 + ph), INK, 1)
+
+
+def _column_labels(img: np.ndarray, cx: int, col_w: float, bottom: int, name: str, all_values: list[float],
+                   vs: np.ndarray, n_all: int) -> None:
+    """A filter's name under its column, and how many of its runs are drawn (or why none is)."""
+    label = name if cv2.getTextSize(name, FONT, 0.42, 1)[0][0] < col_w - 4 else name[: max(3, int(col_w / 8))]
+    (tw, _), _ = cv2.getTextSize(label, FONT, 0.42, 1)
+    cv2.putText(img, label, (cx - tw // 2, bottom + 18), FONT, 0.42, (0, 0, 0), 1, AA)
+    note = f"n={len(vs)}" if len(vs) == n_all else f"n={len(vs)}/{n_all}"
+    if not len(vs):
+        zeros = sum(1 for v in all_values if v == 0)
+        note = "all 0" if zeros and zeros == len(all_values) else "none"
+    (tw, _), _ = cv2.getTextSize(note, FONT, 0.38, 1)
+    cv2.putText(img, note, (cx - tw // 2, bottom + 36), FONT, 0.38, INK, 1, AA)
+
+
+def _box(img: np.ndarray, cx: int, col_w: float, vs: np.ndarray, col: tuple[int, int, int], axis: _LogAxis) -> None:
+    """Whiskers to the extremes, the quartile box, the median bar and a dot per run of sorted values ``vs``."""
+    ypx = axis.y
+    q1, med, q3 = np.percentile(vs, [25, 50, 75])
+    half = int(min(col_w * 0.3, 40))
+    cv2.line(img, (cx, ypx(vs[0])), (cx, ypx(vs[-1])), col, 1, AA)
+    for v in (vs[0], vs[-1]):
+        cv2.line(img, (cx - half // 2, ypx(v)), (cx + half // 2, ypx(v)), col, 1, AA)
+    overlay = img.copy()
+    cv2.rectangle(overlay, (cx - half, ypx(q3)), (cx + half, ypx(q1)), col, -1)
+    cv2.addWeighted(overlay, 0.25, img, 0.75, 0, dst=img)
+    cv2.rectangle(img, (cx - half, ypx(q3)), (cx + half, ypx(q1)), col, 1, AA)
+    cv2.line(img, (cx - half, ypx(med)), (cx + half, ypx(med)), col, 3, AA)
+    for dx, v in zip(_jitter(len(vs), half * 1.4), vs, strict=True):
+        cv2.circle(img, (int(cx + dx), ypx(v)), 3, (30, 30, 30), -1, AA)
 
 
 def render_results(rows: list[Row], title: str = "") -> np.ndarray:
