@@ -40,44 +40,55 @@ def dask_executor(workers: int | None = None, scheduler: str | None = None):
         raise UsageError(f"--scheduler {scheduler!r}: expected an address like tcp://HOST:8786")
 
     def run(specs: list[RunSpec], engine: str) -> Iterator[RunResult]:
-        try:
-            from distributed import Client, LocalCluster, as_completed
-        except ImportError as e:  # a runtime dependency, but say what is missing rather than a traceback
-            raise ClusterError(f"Dask distributed is not installed ({e}): pip install 'dask[distributed]'") from None
-        logging.getLogger("distributed").setLevel(logging.ERROR)
-        cluster = None
-        try:
-            if scheduler is not None:
-                client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
-            else:
-                cluster = LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1, processes=True,
-                                       dashboard_address=None, silence_logs=logging.ERROR)
-                client = Client(cluster)
-        except (OSError, TimeoutError) as e:
-            if cluster is not None:
-                cluster.close()
-            raise ClusterError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: {e}") from None
+        client, cluster = _connect(workers, scheduler)
         try:
             n = len(client.scheduler_info().get("workers", {}))
             log.info("Dask cluster %s: %d worker(s); %d run(s) to make", scheduler or "(local)", n, len(specs))
-            token = uuid.uuid4().hex[:8]
-            futures = {}
-            for s in specs:
-                fut = client.submit(execute, s, engine, key=f"lmsim-{s.run_id}-{token}", pure=False)
-                futures[fut.key] = (fut, s)
-            pending = as_completed([f for f, _ in futures.values()])
-            for fut in pending:
-                spec = futures.pop(fut.key)[1]
-                try:
-                    res = fut.result()
-                except Exception as e:  # noqa: BLE001 - the task itself never raises; a lost worker does
-                    res = RunResult(spec.run_id, "failed", error=f"task lost: {type(e).__name__}: {e}", engine=engine)
-                fut.release()  # the cluster may forget the run's files now: the client has them
-                del fut
-                yield res
+            yield from _results(client, specs, engine)
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
 
     return run
+
+
+def _connect(workers: int | None, scheduler: str | None):
+    """(client, cluster): a client of ``scheduler``'s cluster (cluster None), else of a new local cluster."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as e:  # a runtime dependency, but say what is missing rather than a traceback
+        raise ClusterError(f"Dask distributed is not installed ({e}): pip install 'dask[distributed]'") from None
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    cluster = None
+    try:
+        if scheduler is not None:
+            return Client(scheduler, timeout=CONNECT_TIMEOUT_S), None
+        cluster = LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR)
+        return Client(cluster), cluster
+    except (OSError, TimeoutError) as e:
+        if cluster is not None:
+            cluster.close()
+        raise ClusterError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: {e}") from None
+
+
+def _results(client, specs: list[RunSpec], engine: str) -> Iterator[RunResult]:
+    """Submit every run as a task and yield the results as they complete (a lost task as a failed run)."""
+    from distributed import as_completed
+
+    token = uuid.uuid4().hex[:8]
+    futures = {}
+    for s in specs:
+        fut = client.submit(execute, s, engine, key=f"lmsim-{s.run_id}-{token}", pure=False)
+        futures[fut.key] = (fut, s)
+    pending = as_completed([f for f, _ in futures.values()])
+    for fut in pending:
+        spec = futures.pop(fut.key)[1]
+        try:
+            res = fut.result()
+        except Exception as e:  # noqa: BLE001 - the task itself never raises; a lost worker does
+            res = RunResult(spec.run_id, "failed", error=f"task lost: {type(e).__name__}: {e}", engine=engine)
+        fut.release()  # the cluster may forget the run's files now: the client has them
+        del fut
+        yield res
