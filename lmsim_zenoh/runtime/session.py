@@ -71,65 +71,84 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
     mode = _get(conf, "mode") or "peer"
     endpoints = endpoint_list(_get(conf, "connect/endpoints"), mode)
     t0 = time.monotonic()
-    deadline = t0 + connect_timeout
     wait = _WaitLog(log, endpoints, connect_timeout, t0)
     if mode == "router" or not endpoints:
         session = _open_once(conf, None)
         log.debug("Zenoh session open (%s)", mode)
         return session
-    if mode == "client":
-        # One quick attempt at a time: we retry, log and give up ourselves.
+    attempt = _Attempt(conf, endpoints, connect_timeout, t0, wait)
+    session = attempt.client() if mode == "client" else attempt.peer(log)
+    wait.done(mode)
+    return session
+
+
+class _Attempt:
+    """Opening a session that connects to ``endpoints`` until ``t0 + timeout``, as a client or as a peer."""
+
+    def __init__(self, conf: zenoh.Config, endpoints: list[str], timeout: float, t0: float, wait: _WaitLog) -> None:
+        self.conf, self.endpoints, self.timeout, self.t0, self.wait = conf, endpoints, timeout, t0, wait
+        self.deadline = t0 + timeout
+
+    def failed(self) -> SessionError:
+        return SessionError(_failure_msg(self.endpoints, self.timeout, self.conf))
+
+    def client(self) -> zenoh.Session:
+        """One quick attempt at a time: we retry, log and give up ourselves."""
+        conf = self.conf
         conf.insert_json5("connect/timeout_ms", "0")
         conf.insert_json5("connect/exit_on_failure", "true")
         refused = 0
         while True:
             try:
-                session = _open_once(conf, max(deadline, t0 + 0.5))  # --connect-timeout 0: one try
-                wait.done(mode)
-                return session
+                return _open_once(conf, max(self.deadline, self.t0 + 0.5))  # --connect-timeout 0: one try
             except _OpenTimeout:
-                raise SessionError(_failure_msg(endpoints, connect_timeout, conf)) from None
+                raise self.failed() from None
             except Exception as e:
                 if not _is_connect_error(e):
                     raise
-            listening = [ep for ep in endpoints if _listens(ep)]
+            listening = [ep for ep in self.endpoints if _listens(ep)]
             refused = refused + 1 if listening else 0
             if refused >= 2:  # up, reachable, and it said no twice: retrying will not help
                 raise SessionError(_refused_msg(listening[0], conf))
             if refused == 1:
                 continue  # the router may have come up between our attempt and the probe
-            if time.monotonic() >= deadline:
-                raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
-            wait.tick("nothing listens there")
-            _sleep_until(min(deadline, time.monotonic() + RETRY_EVERY_S))
-    # peer: Zenoh opens it without any link and keeps trying in the background, at most
-    # connect/retry/period_max_ms apart: an endpoint that listened all that time and still has
-    # no link with us refused us.
-    retry_max = (_get(conf, "connect/retry/period_max_ms") or 4000) / 1000.0
-    try:
-        session = _open_once(conf, max(deadline, time.monotonic() + 5.0))
-    except _OpenTimeout:
-        raise SessionError(_failure_msg(endpoints, connect_timeout, conf)) from None
-    try:
+            if time.monotonic() >= self.deadline:
+                raise self.failed()
+            self.wait.tick("nothing listens there")
+            _sleep_until(min(self.deadline, time.monotonic() + RETRY_EVERY_S))
+
+    def peer(self, log: logging.Logger) -> zenoh.Session:
+        """Zenoh opens a peer without any link and keeps trying in the background: wait for its first link."""
+        try:
+            session = _open_once(self.conf, max(self.deadline, time.monotonic() + 5.0))
+        except _OpenTimeout:
+            raise self.failed() from None
+        try:
+            self._until_linked(session)
+        except BaseException:
+            close_with_deadline(session.close, log)
+            raise
+        return session
+
+    def _until_linked(self, session: zenoh.Session) -> None:
+        # Zenoh retries at most connect/retry/period_max_ms apart: an endpoint that listened all that time and
+        # still has no link with us refused us.
+        retry_max = (_get(self.conf, "connect/retry/period_max_ms") or 4000) / 1000.0
         listening_since: float | None = None
         next_probe = 0.0
         while not _linked(session):
             now = time.monotonic()
             if now >= next_probe:
-                listening = [ep for ep in endpoints if _listens(ep)]
+                listening = [ep for ep in self.endpoints if _listens(ep)]
                 listening_since = (listening_since or now) if listening else None
                 next_probe = now + 1.0
                 if listening_since is not None and now - listening_since > retry_max + 1.0:
-                    raise SessionError(_refused_msg(listening[0], conf))
-            if now >= deadline:
-                raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
-            wait.tick("it accepts connections, not our session yet" if listening_since else "nothing listens there")
-            _sleep_until(min(deadline, time.monotonic() + 0.1))
-    except BaseException:
-        close_with_deadline(session.close, log)
-        raise
-    wait.done(mode)
-    return session
+                    raise SessionError(_refused_msg(listening[0], self.conf))
+            if now >= self.deadline:
+                raise self.failed()
+            self.wait.tick("it accepts connections, not our session yet" if listening_since
+                           else "nothing listens there")
+            _sleep_until(min(self.deadline, time.monotonic() + 0.1))
 
 
 class _OpenTimeout(Exception):
@@ -153,39 +172,51 @@ def _check_files(conf: zenoh.Config) -> None:
 
 def _open_once(conf: zenoh.Config, deadline: float | None) -> zenoh.Session:
     """``zenoh.open(conf)`` on a helper thread; the caller waits interruptibly until ``deadline``."""
-    lock = threading.Lock()
-    done = threading.Event()
-    box: dict[str, Any] = {}
+    opening = _Opening(conf)
+    try:
+        while not opening.done.wait(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic()))):
+            if deadline is not None and time.monotonic() >= deadline:
+                raise _OpenTimeout()
+    except BaseException:
+        opening.abandon()
+        raise
+    if opening.error is not None:
+        raise opening.error
+    return opening.session
 
-    def opener() -> None:
+
+class _Opening:
+    """``zenoh.open(conf)`` running on its own thread; a session that opens after its waiter left is closed."""
+
+    def __init__(self, conf: zenoh.Config) -> None:
+        self._lock = threading.Lock()
+        self._abandoned = False
+        self.done = threading.Event()
+        self.session: zenoh.Session | None = None
+        self.error: BaseException | None = None
+        threading.Thread(target=self._open, args=(conf,), name="zenoh-open", daemon=True).start()
+
+    def _open(self, conf: zenoh.Config) -> None:
         try:
             s, err = zenoh.open(conf), None
         except BaseException as e:  # noqa: BLE001 - handed to the waiting thread
             s, err = None, e
-        with lock:
-            if box.get("abandoned"):
+        with self._lock:
+            if self._abandoned:
                 if s is not None:
                     _quiet_close(s)
                 return
-            box["session"], box["error"] = s, err
-            done.set()
+            self.session, self.error = s, err
+            self.done.set()
 
-    threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
-    try:
-        while not done.wait(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic()))):
-            if deadline is not None and time.monotonic() >= deadline:
-                raise _OpenTimeout()
-    except BaseException:
-        with lock:
-            if done.is_set():
-                if box["session"] is not None:
-                    _quiet_close(box["session"])
+    def abandon(self) -> None:
+        """The waiter leaves: close the session if it opened, else have the thread close it when it does."""
+        with self._lock:
+            if self.done.is_set():
+                if self.session is not None:
+                    _quiet_close(self.session)
             else:
-                box["abandoned"] = True
-        raise
-    if box["error"] is not None:
-        raise box["error"]
-    return box["session"]
+                self._abandoned = True
 
 
 def _quiet_close(s: zenoh.Session) -> None:
