@@ -125,44 +125,57 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
     def user_set(key: str) -> bool:
         return bc.zenoh_config is not None and conf.get_json(key) != default.get_json(key)
 
-    # peer, or client when the way out is another machine (see default_mode).
-    mode = bc.mode or ("" if user_set("mode") else default_mode(
-        list(bc.connect) or _endpoints(conf, "connect") or [DEFAULT_ROUTER],
-        bool(bc.listen) or user_set("listen/endpoints")))
-    if mode:
-        conf.insert_json5("mode", json.dumps(mode))
-    effective_mode = mode or json.loads(conf.get_json("mode"))
+    mode = _set_mode(bc, conf, user_set)
     if not user_set("scouting/multicast/enabled"):
         conf.insert_json5("scouting/multicast/enabled", "false")  # off unless the user's file turns it on
-    connect = list(bc.connect)
-    if not connect and not user_set("connect/endpoints") and effective_mode != "router":
-        connect = [DEFAULT_ROUTER]
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
-    listen = list(bc.listen)
-    if not listen and not user_set("listen/endpoints"):
-        listen = [DEFAULT_ROUTER] if effective_mode == "router" else (
-            ["tcp/127.0.0.1:0"] if effective_mode == "peer" else [])
-    if listen or (effective_mode == "client" and user_set("listen/endpoints")):
-        # A client listens only where the command line says (a router's file given to a node must not
-        # make it bind the router's port).
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-    remote = [e for e in _endpoints(conf, "connect") if not is_local_endpoint(e)]
-    if effective_mode == "peer" and remote and all(is_local_endpoint(e, listening=True)
-                                                    for e in _endpoints(conf, "listen")):
-        log.warning("peer mode, connecting to %s on another machine but listening on loopback only: nothing from "
-                    "peers there will arrive (Zenoh routers do not relay between peers); use --mode client or "
-                    "--listen tcp/<this machine's address>:0", " ".join(remote))
+    _set_endpoints(bc, conf, user_set, mode)
+    _warn_if_peers_are_out_of_reach(conf, mode)
     if not user_set("transport/link/tx/queue/congestion_control/block/wait_before_close"):
         conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
                           str(int(BLOCKED_LINK_S * 1e6)))
     if not user_set("connect/retry"):
         # Reconnect within a second of a router's return (Zenoh's default backs off to 4 s).
         conf.insert_json5("connect/retry", json.dumps(RECONNECT))
-    if effective_mode == "client" and not user_set("connect/timeout_ms"):
+    if mode == "client" and not user_set("connect/timeout_ms"):
         # A client waits for its router (the router may start later): Bus retries bounded attempts.
         conf.insert_json5("connect/timeout_ms", "2000")
     return conf
+
+
+def _set_mode(bc: BusConfig, conf: zenoh.Config, user_set: Callable[[str], bool]) -> str:
+    """The session's mode: the command line's, else the file's, else peer, or client when the way out is
+    another machine (see default_mode)."""
+    mode = bc.mode or ("" if user_set("mode") else default_mode(
+        list(bc.connect) or _endpoints(conf, "connect") or [DEFAULT_ROUTER],
+        bool(bc.listen) or user_set("listen/endpoints")))
+    if mode:
+        conf.insert_json5("mode", json.dumps(mode))
+    return mode or json.loads(conf.get_json("mode"))
+
+
+def _set_endpoints(bc: BusConfig, conf: zenoh.Config, user_set: Callable[[str], bool], mode: str) -> None:
+    """The command line's endpoints, else the file's, else ours (connect to the default router; a router
+    listens there, a peer on a loopback port)."""
+    connect = list(bc.connect)
+    if not connect and not user_set("connect/endpoints") and mode != "router":
+        connect = [DEFAULT_ROUTER]
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    listen = list(bc.listen)
+    if not listen and not user_set("listen/endpoints"):
+        listen = [DEFAULT_ROUTER] if mode == "router" else (["tcp/127.0.0.1:0"] if mode == "peer" else [])
+    if listen or (mode == "client" and user_set("listen/endpoints")):
+        # A client listens only where the command line says (a router's file given to a node must not
+        # make it bind the router's port).
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+
+
+def _warn_if_peers_are_out_of_reach(conf: zenoh.Config, mode: str) -> None:
+    remote = [e for e in _endpoints(conf, "connect") if not is_local_endpoint(e)]
+    if mode == "peer" and remote and all(is_local_endpoint(e, listening=True) for e in _endpoints(conf, "listen")):
+        log.warning("peer mode, connecting to %s on another machine but listening on loopback only: nothing from "
+                    "peers there will arrive (Zenoh routers do not relay between peers); use --mode client or "
+                    "--listen tcp/<this machine's address>:0", " ".join(remote))
 
 
 def is_local_endpoint(ep: str, listening: bool = False) -> bool:
