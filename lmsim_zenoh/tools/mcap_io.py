@@ -292,24 +292,9 @@ def iter_records(path: str | Path, reading: Reading | None = None) -> Iterator[t
     except OSError as e:
         raise RecordingError(f"{path}: {e.strerror or e}") from None
     with fh:
-        head = fh.read(len(MAGIC))
-        if head != MAGIC:
-            if MAGIC.startswith(head):  # created but nothing written yet (a recorder starting, or killed then)
-                reading.truncated = True
-                reading.error = f"the file ends after {len(head)} bytes, inside the MCAP magic"
-                return
-            raise RecordingError(f"{path}: not an MCAP file")
-        fh.seek(0)
-        records = StreamReader(fh, record_size_limit=1 << 30).records
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                return
-            except Exception as e:  # the end of a file whose writer was killed: a record cut short
-                reading.truncated = True
-                reading.error = f"{type(e).__name__}: {e}"[:200]
-                return
+        if not _starts_as_mcap(fh, path, reading):
+            return
+        for rec in _whole_records(StreamReader(fh, record_size_limit=1 << 30).records, reading):
             if isinstance(rec, Schema):
                 reading.schemas[rec.id] = rec
             elif isinstance(rec, Channel):
@@ -319,6 +304,35 @@ def iter_records(path: str | Path, reading: Reading | None = None) -> Iterator[t
                 if ch is None:
                     raise RecordingError(f"{path}: message on unknown channel {rec.channel_id}")
                 yield reading.schemas.get(ch.schema_id), ch, rec
+
+
+def _starts_as_mcap(fh: IO[bytes], path: str | Path, reading: Reading) -> bool:
+    """True (at the file's start again) for an MCAP file; False for one cut inside its magic (``reading`` says
+    so); RecordingError for anything else."""
+    head = fh.read(len(MAGIC))
+    if head != MAGIC:
+        if MAGIC.startswith(head):  # created but nothing written yet (a recorder starting, or killed then)
+            reading.truncated = True
+            reading.error = f"the file ends after {len(head)} bytes, inside the MCAP magic"
+            return False
+        raise RecordingError(f"{path}: not an MCAP file")
+    fh.seek(0)
+    return True
+
+
+def _whole_records(records: Iterator[Any], reading: Reading) -> Iterator[Any]:
+    """The records up to the first one cut short (the end of a file whose writer was killed: ``reading``
+    says why it stopped there)."""
+    while True:
+        try:
+            rec = next(records)
+        except StopIteration:
+            return
+        except Exception as e:  # the end of a file whose writer was killed: a record cut short
+            reading.truncated = True
+            reading.error = f"{type(e).__name__}: {e}"[:200]
+            return
+        yield rec
 
 
 def read_messages(path: str | Path, reading: Reading | None = None) -> Iterator[Recorded]:
