@@ -309,25 +309,30 @@ class Recorder:
         tr = self.filters.get(msg.filter)
         if tr is None:
             tr = self.filters[msg.filter] = self._track(msg.filter)
-        if msg.step > 0 and msg.step not in tr.seen:  # the first state for this step
-            if msg.step in self.truth_time and now - self._t0 - float(self.truth_time[msg.step][0]) >= LATE_S:
-                tr.late += 1
-            if msg.lost:
-                tr.lost_steps += 1
-                tr.lost_from = msg.step if tr.lost_from is None else min(tr.lost_from, msg.step)
-            tr.seen[msg.step] = ()
-            if msg.step % tr.path_every == 0:
-                tr.path[msg.step // tr.path_every] = msg.pose
-            if tr.poses is not None:
-                tr.poses[msg.step] = msg.pose
-            if tr.tum is not None:
-                tr.tum.add(msg.step, msg.pose)
-            if msg.step in self.truth:
-                self._score(tr, msg.step, msg.pose, msg.pose_cov)
-            else:
-                tr.waiting[msg.step] = (msg.pose, msg.pose_cov)
+        if msg.step > 0 and msg.step not in tr.seen:
+            self._first_state(tr, msg, now)
         if tr.last is None or msg.step >= tr.last.step:
             tr.last = msg
+
+    def _first_state(self, tr: _Track, msg: P.FilterState, now: float) -> None:
+        """A filter's first state for a step: counted (late, lost), kept (path, poses, TUM) and scored, now or
+        when the step's truth comes."""
+        if msg.step in self.truth_time and now - self._t0 - float(self.truth_time[msg.step][0]) >= LATE_S:
+            tr.late += 1
+        if msg.lost:
+            tr.lost_steps += 1
+            tr.lost_from = msg.step if tr.lost_from is None else min(tr.lost_from, msg.step)
+        tr.seen[msg.step] = ()
+        if msg.step % tr.path_every == 0:
+            tr.path[msg.step // tr.path_every] = msg.pose
+        if tr.poses is not None:
+            tr.poses[msg.step] = msg.pose
+        if tr.tum is not None:
+            tr.tum.add(msg.step, msg.pose)
+        if msg.step in self.truth:
+            self._score(tr, msg.step, msg.pose, msg.pose_cov)
+        else:
+            tr.waiting[msg.step] = (msg.pose, msg.pose_cov)
 
     def _track(self, name: str) -> _Track:
         tum = self._tum(name)
