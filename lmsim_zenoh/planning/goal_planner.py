@@ -235,22 +235,8 @@ class Planner:
             self.status = f"goal reached ({self.goals_reached} so far)"
             changed = True
         if self.goal is None:
-            if not self.queue and self.mode == "auto":
-                nxt = self._random_goal(pose)
-                if nxt is not None:
-                    self.queue.append(nxt)
-            while self.queue and self.goal is None:
-                goal = self.queue.popleft()
-                if self.mode == "direct":
-                    self.pursuit.set_goal(*goal)
-                    self.goal = goal
-                    self.status = f"heading straight for ({goal[0]:.2f}, {goal[1]:.2f})"
-                elif self._plan_to(pose, goal):
-                    self.goal = goal
-                changed = True
+            changed = self._next_goal(pose) or changed
             if self.goal is None:
-                if not self.status.startswith("goal") and self.mode != "auto":
-                    self.status = "idle: waiting for a goal"
                 return 0.0, 0.0, changed
         elif self.mode != "direct" and self._off_path(pose):
             if not self._plan_to(pose, self.goal):
@@ -260,6 +246,28 @@ class Planner:
             changed = True
         fwd, ang = self.pursuit.command(pose)
         return fwd, ang, changed
+
+    def _next_goal(self, pose) -> bool:
+        """Pursue the first queued goal that can be reached (auto mode: queue a random one first); True when a
+        goal was taken from the queue. Left without a goal, its status says idle unless it says why ("goal reached",
+        "goal ... unreachable")."""
+        if not self.queue and self.mode == "auto":
+            nxt = self._random_goal(pose)
+            if nxt is not None:
+                self.queue.append(nxt)
+        changed = False
+        while self.queue and self.goal is None:
+            goal = self.queue.popleft()
+            if self.mode == "direct":
+                self.pursuit.set_goal(*goal)
+                self.goal = goal
+                self.status = f"heading straight for ({goal[0]:.2f}, {goal[1]:.2f})"
+            elif self._plan_to(pose, goal):
+                self.goal = goal
+            changed = True
+        if self.goal is None and not self.status.startswith("goal") and self.mode != "auto":
+            self.status = "idle: waiting for a goal"
+        return changed
 
     def _off_path(self, pose) -> bool:
         p = self.pursuit.path
