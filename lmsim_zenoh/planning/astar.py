@@ -93,31 +93,8 @@ def astar(occupied: np.ndarray, start: Cell, goal: Cell, diagonal: bool = True) 
     occ, s, t = _validate(occupied, start, goal)
     if s == t:
         return [s]
-    rows, cols = occ.shape
-    width = cols + 2
-    free = np.zeros((rows + 2, width), dtype=bool)  # a 1-cell occupied border
-    free[1:-1, 1:-1] = ~occ
-    free = free.ravel()
+    width, free, ok, off2, code = _label_graph(occ, diagonal)
     n = free.size
-    moves = [(dr, dc, _Q) for dr, dc in _ORTHO] + ([(dr, dc, _P) for dr, dc in _DIAG] if diagonal else [])
-
-    def shifted(off: int) -> np.ndarray:  # out[i] = free[i + off], False off the array
-        out = np.zeros_like(free)
-        if off >= 0:
-            out[:n - off] = free[off:]
-        else:
-            out[-off:] = free[:off]
-        return out
-
-    # ok[i, k]: move k from flat cell i lands on a free cell without cutting a corner.
-    ok = np.empty((n, len(moves)), dtype=bool)
-    for k, (dr, dc, _) in enumerate(moves):
-        ok[:, k] = shifted(dr * width + dc)
-        if dr and dc:
-            ok[:, k] &= shifted(dr * width) & shifted(dc)
-    ok = np.repeat(ok, 2, axis=0)  # one row per label
-    off2 = np.array([2 * (dr * width + dc) for dr, dc, _ in moves], dtype=np.int64)
-    code = np.array([(w << _KB) | k for k, (_, _, w) in enumerate(moves)], dtype=np.int64)
     layer = _Q << _KB  # the cheapest move: every open label below min + layer is final
     mask = ~_LOW
     dist = np.repeat(np.where(free, np.int64(_INF), np.int64(-1)), 2)
@@ -144,13 +121,8 @@ def astar(occupied: np.ndarray, start: Cell, goal: Cell, diagonal: bool = True) 
                 nf = int(np.count_nonzero(cells & 1))
                 stop |= nf == 0 or nf == cells.size
         if stop or len(pending) == _FLUSH:
-            if pending:
-                done = np.concatenate(pending)
-                pending = []
-                sums = dist[done] + dist[done ^ 1]
-                k = int(sums.argmin())
-                if int(sums[k]) < best:
-                    best, meet = int(sums[k]), int(done[k])
+            best, meet = _meet(dist, pending, best, meet)
+            pending = []
             if stop:
                 break
         it += 1
@@ -181,6 +153,51 @@ def astar(occupied: np.ndarray, start: Cell, goal: Cell, diagonal: bool = True) 
     return [(i // width - 1, i % width - 1) for i in fwd + bwd]
 
 
+def _label_graph(occ: np.ndarray, diagonal: bool) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The search's fixed tables: (width of the bordered grid, free flat cells, ok, off2, code).
+
+    ``ok[l, k]``: move k from the cell of label l lands on a free cell without cutting a corner;
+    ``off2[k]``: the label offset of move k; ``code[k]``: its cost shifted left by _KB bits, plus k."""
+    rows, cols = occ.shape
+    width = cols + 2
+    free = np.zeros((rows + 2, width), dtype=bool)  # a 1-cell occupied border
+    free[1:-1, 1:-1] = ~occ
+    free = free.ravel()
+    n = free.size
+    moves = [(dr, dc, _Q) for dr, dc in _ORTHO] + ([(dr, dc, _P) for dr, dc in _DIAG] if diagonal else [])
+
+    def shifted(off: int) -> np.ndarray:  # out[i] = free[i + off], False off the array
+        out = np.zeros_like(free)
+        if off >= 0:
+            out[:n - off] = free[off:]
+        else:
+            out[-off:] = free[:off]
+        return out
+
+    ok = np.empty((n, len(moves)), dtype=bool)
+    for k, (dr, dc, _) in enumerate(moves):
+        ok[:, k] = shifted(dr * width + dc)
+        if dr and dc:
+            ok[:, k] &= shifted(dr * width) & shifted(dc)
+    ok = np.repeat(ok, 2, axis=0)  # one row per label
+    off2 = np.array([2 * (dr * width + dc) for dr, dc, _ in moves], dtype=np.int64)
+    code = np.array([(w << _KB) | k for k, (_, _, w) in enumerate(moves)], dtype=np.int64)
+    return width, free, ok, off2, code
+
+
+def _meet(dist: np.ndarray, pending: list[np.ndarray], best: int, meet: int) -> tuple[int, int]:
+    """(best, meet) after checking the expanded labels ``pending`` for a shorter meeting of the two searches
+    (a label's distance plus its partner's); unchanged when none is shorter. Called every _FLUSH batches."""
+    if not pending:
+        return best, meet
+    done = np.concatenate(pending)
+    sums = dist[done] + dist[done ^ 1]
+    k = int(sums.argmin())
+    if int(sums[k]) < best:
+        return int(sums[k]), int(done[k])
+    return best, meet
+
+
 def _chain(dist: np.ndarray, label: int, off2: np.ndarray) -> list[int]:
     """Flat cells from ``label`` back to its search's source, following the stored move codes."""
     out = [label >> 1]
@@ -199,13 +216,7 @@ def astar_reference(
     occ, s, t = _validate(occupied, start, goal)
     rows, cols = occ.shape
     moves = _moves(diagonal)
-
-    def h(r: int, c: int) -> float:
-        dr, dc = abs(r - t[0]), abs(c - t[1])
-        if diagonal:
-            return (SQRT2 - 1.0) * min(dr, dc) + max(dr, dc)
-        return float(dr + dc)
-
+    h = _octile(t) if diagonal else _manhattan(t)
     g = {s: 0.0}
     parent: dict[Cell, Cell] = {}
     heap = [(h(*s), 0.0, s)]
@@ -215,10 +226,7 @@ def astar_reference(
         if cur in closed:
             continue
         if cur == t:
-            path = [cur]
-            while path[-1] in parent:
-                path.append(parent[path[-1]])
-            return path[::-1]
+            return _unwind(parent, cur)
         closed.add(cur)
         r, c = cur
         for dr, dc, w in moves:
@@ -233,3 +241,27 @@ def astar_reference(
                 parent[(nr, nc)] = cur
                 heapq.heappush(heap, (ng + h(nr, nc), ng, (nr, nc)))
     return None
+
+
+def _octile(t: Cell):
+    """The octile distance to ``t``: the length of an 8-connected path there on a free grid (a lower bound)."""
+    def h(r: int, c: int) -> float:
+        dr, dc = abs(r - t[0]), abs(c - t[1])
+        return (SQRT2 - 1.0) * min(dr, dc) + max(dr, dc)
+    return h
+
+
+def _manhattan(t: Cell):
+    """The Manhattan distance to ``t``: the length of a 4-connected path there on a free grid (a lower bound)."""
+    def h(r: int, c: int) -> float:
+        dr, dc = abs(r - t[0]), abs(c - t[1])
+        return float(dr + dc)
+    return h
+
+
+def _unwind(parent: dict[Cell, Cell], cur: Cell) -> list[Cell]:
+    """The path from the search's start to ``cur``, following ``parent``."""
+    path = [cur]
+    while path[-1] in parent:
+        path.append(parent[path[-1]])
+    return path[::-1]
