@@ -43,54 +43,69 @@ def _latched_keys(pattern: str) -> list[str]:
     return [k for k in P.LATCHED if pat.intersects(zenoh.KeyExpr(k))]
 
 
-def run(args: EchoOptions, bc: BusConfig) -> int:
-    done = threading.Event()
-    count = [0]
-    lock = threading.Lock()
-    closed = [False]  # stdout's reader went away (`lmsim echo KEY | head -n 2`)
+def _json_line(args: EchoOptions, key: str, payload: bytes) -> str | None:
+    """The JSON line of a payload; None for a malformed one without --raw (said on stderr)."""
+    head = {"key": key, "msgpack": payload.hex()} if args.raw else {"key": key}
+    try:
+        if args.no_validate:
+            d = msgpack.unpackb(payload, raw=False)
+        else:
+            d = P.decode(key, payload).to_wire()
+    except Exception as e:
+        if not args.raw:
+            print(f"{key}: malformed payload: {e}", file=sys.stderr, flush=True)
+            return None
+        d = {"error": f"malformed payload: {e}"}
+    if args.no_bytes and isinstance(d, dict):
+        d = {k: (f"<{len(v)} bytes>" if isinstance(v, bytes) else v) for k, v in d.items()}
+    body = P.to_json_compatible(d if isinstance(d, dict) else {"value": d})
+    return json.dumps({**head, **body}, default=str, separators=(",", ":"))
 
-    def on_payload(key: str, payload: bytes) -> None:
-        head = {"key": key, "msgpack": payload.hex()} if args.raw else {"key": key}
-        try:
-            if args.no_validate:
-                d = msgpack.unpackb(payload, raw=False)
-            else:
-                d = P.decode(key, payload).to_wire()
-        except Exception as e:
-            if not args.raw:
-                print(f"{key}: malformed payload: {e}", file=sys.stderr, flush=True)
-                return
-            d = {"error": f"malformed payload: {e}"}
-        if args.no_bytes and isinstance(d, dict):
-            d = {k: (f"<{len(v)} bytes>" if isinstance(v, bytes) else v) for k, v in d.items()}
-        body = P.to_json_compatible(d if isinstance(d, dict) else {"value": d})
-        line = json.dumps({**head, **body}, default=str, separators=(",", ":"))
-        with lock:
-            if done.is_set():
+
+class _Printer:
+    """Prints payloads as JSON lines (from any callback thread) until ``count`` are printed (0: never) or
+    stdout's reader went away (``closed``: `lmsim echo KEY | head -n 2`); then ``done`` is set."""
+
+    def __init__(self, args: EchoOptions) -> None:
+        self.args = args
+        self.done = threading.Event()
+        self.count = 0
+        self.closed = False
+        self._lock = threading.Lock()
+
+    def __call__(self, key: str, payload: bytes) -> None:
+        line = _json_line(self.args, key, payload)
+        if line is None:
+            return
+        with self._lock:
+            if self.done.is_set():
                 return
             try:
                 print(line, flush=True)
             except BrokenPipeError:
-                closed[0] = True
-                done.set()
+                self.closed = True
+                self.done.set()
                 return
-            count[0] += 1
-            if args.count and count[0] >= args.count:
-                done.set()
+            self.count += 1
+            if self.args.count and self.count >= self.args.count:
+                self.done.set()
 
+
+def run(args: EchoOptions, bc: BusConfig) -> int:
     try:
         zenoh.KeyExpr(args.key)
     except Exception:
         raise UsageError(f"bad key expression {args.key!r}") from None
+    on_payload = _Printer(args)
     with Bus(bc, "echo", log) as bus:
         latched = _latched_keys(args.key)
         for k in latched:
             bus.subscribe_raw_latched(k, on_payload)
         bus.subscribe_raw(args.key, lambda k, p: None if k in latched else on_payload(k, p),
                           history="last" if P.history_of(args.key) == "last" else "")
-        while not done.wait(0.5):  # timed: signals are handled whichever thread they hit
+        while not on_payload.done.wait(0.5):  # timed: signals are handled whichever thread they hit
             pass
-    if closed[0]:  # a closed pipe is a normal end: no traceback at the final flush, status 0
+    if on_payload.closed:  # a closed pipe is a normal end: no traceback at the final flush, status 0
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
