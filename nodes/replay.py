@@ -68,6 +68,34 @@ def _matcher(patterns: tuple[str, ...]):
 
 
 def run(o: ReplayOptions, bc: BusConfig) -> int:
+    pl, match = _plan(o)
+    stop = threading.Event()
+    with Bus(bc, "replay", log) as bus:
+        pubs: dict[str, Publisher] = {}
+        for k in pl.keys.values():
+            pubs[k.key] = bus.publisher(k.key, latched=k.latched, history="" if k.latched else k.history,
+                                        cache=max(k.count, P.DEFAULT_HISTORY) if k.history == "full" else None)
+        bus.announce()
+        _await_subscribers([pubs[k.key] for k in pl.keys.values() if not k.latched and not k.history], stop)
+        steps = f"steps {pl.steps[0]}-{pl.steps[1]}" if pl.steps else "no steps"
+        log.info("replaying %s: %s, %s%s", o.input, ", ".join(f"{k} {i.count}" for k, i in sorted(pl.keys.items())),
+                 steps, f" (skipping {pl.skipped} payloads before step {o.start})" if pl.skipped else "")
+        for r in pl.first_latched:
+            pubs[r.key].put_raw(r.payload)
+        t0 = time.monotonic()
+        n = _play(o, match, pubs, stop, len(pl.first_latched))
+        dt = time.monotonic() - t0
+        per_s = f", {(pl.steps[1] - pl.steps[0] + 1) / dt:.0f} steps/s" if pl.steps and dt > 0 else ""
+        log.info("replayed %d payloads in %.2f s%s; serving the history for %s s", n, dt, per_s, o.linger)
+        end = time.monotonic() + o.linger
+        while time.monotonic() < end:  # timed waits: a signal is handled whichever thread it hits
+            stop.wait(min(0.5, end - time.monotonic()))
+    return 0
+
+
+def _plan(o: ReplayOptions):
+    """(the recording's plan: its keys, steps and first latched payloads; the --keys matcher); UsageError
+    when there is nothing to replay."""
     if not Path(o.input).is_file():
         raise UsageError(f"no such file: {o.input}")
     match = _matcher(o.keys)
@@ -79,43 +107,34 @@ def run(o: ReplayOptions, bc: BusConfig) -> int:
         log.warning("%s ends early (%s): replaying what it holds", o.input, pl.reading.error)
     if not pl.keys:
         raise UsageError(f"{o.input}: no recorded payloads" + (f" on {' '.join(o.keys)}" if o.keys else ""))
-    stop = threading.Event()
-    with Bus(bc, "replay", log) as bus:
-        pubs: dict[str, Publisher] = {}
-        for k in pl.keys.values():
-            pubs[k.key] = bus.publisher(k.key, latched=k.latched, history="" if k.latched else k.history,
-                                        cache=max(k.count, P.DEFAULT_HISTORY) if k.history == "full" else None)
-        bus.announce()
-        plain = [pubs[k.key] for k in pl.keys.values() if not k.latched and not k.history]
-        if plain:
-            end = time.monotonic() + MATCH_WAIT_S
-            while time.monotonic() < end and not any(p.matched() for p in plain):
-                stop.wait(0.01)
-        steps = f"steps {pl.steps[0]}-{pl.steps[1]}" if pl.steps else "no steps"
-        log.info("replaying %s: %s, %s%s", o.input, ", ".join(f"{k} {i.count}" for k, i in sorted(pl.keys.items())),
-                 steps, f" (skipping {pl.skipped} payloads before step {o.start})" if pl.skipped else "")
-        for r in pl.first_latched:
-            pubs[r.key].put_raw(r.payload)
-        n, t0, last_report = len(pl.first_latched), time.monotonic(), time.monotonic()
-        pacer = Pacer(math.inf if o.fast else o.rate)
-        for r in replay_stream(o.input, match, o.start):
-            now = time.monotonic()
-            due = pacer.due(now, r.publish_time)
-            if due > now and stop.wait(due - now):
-                break
-            pub = pubs[r.key]
-            pub.put_raw(r.payload, payload_step(r.payload) if pub.history is not None else None)
-            n += 1
-            if now - last_report >= REPORT_S:
-                log.info("replayed %d payloads", n)
-                last_report = now
-        dt = time.monotonic() - t0
-        per_s = f", {(pl.steps[1] - pl.steps[0] + 1) / dt:.0f} steps/s" if pl.steps and dt > 0 else ""
-        log.info("replayed %d payloads in %.2f s%s; serving the history for %s s", n, dt, per_s, o.linger)
-        end = time.monotonic() + o.linger
-        while time.monotonic() < end:  # timed waits: a signal is handled whichever thread it hits
-            stop.wait(min(0.5, end - time.monotonic()))
-    return 0
+    return pl, match
+
+
+def _await_subscribers(plain: list[Publisher], stop: threading.Event) -> None:
+    """Up to MATCH_WAIT_S for a subscriber of one of the keys without history (its first payloads would be lost)."""
+    if plain:
+        end = time.monotonic() + MATCH_WAIT_S
+        while time.monotonic() < end and not any(p.matched() for p in plain):
+            stop.wait(0.01)
+
+
+def _play(o: ReplayOptions, match, pubs: dict[str, Publisher], stop: threading.Event, n: int) -> int:
+    """Publish the recorded payloads, paced by their sim time (``--rate``, ``--fast``); ``n`` were published
+    before: returns how many are now."""
+    last_report = time.monotonic()
+    pacer = Pacer(math.inf if o.fast else o.rate)
+    for r in replay_stream(o.input, match, o.start):
+        now = time.monotonic()
+        due = pacer.due(now, r.publish_time)
+        if due > now and stop.wait(due - now):
+            break
+        pub = pubs[r.key]
+        pub.put_raw(r.payload, payload_step(r.payload) if pub.history is not None else None)
+        n += 1
+        if now - last_report >= REPORT_S:
+            log.info("replayed %d payloads", n)
+            last_report = now
+    return n
 
 
 TOOL = Tool("replay", "publish an MCAP recording's payloads again (latched keys latched)", ReplayOptions, run)
