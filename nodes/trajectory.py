@@ -108,21 +108,29 @@ class TrajectoryLogic(LogicBase):
         elif key == P.MEAS and self.init is None:
             self._ahead(msg)  # the history of a sim that ran on, before its init: kept by run
         elif key == P.MEAS and msg.run == self.init.run:
-            if self.last_meas < msg.step <= self.sent:
-                # Only measurements of steps this tour commanded move the window (see _ahead for the others).
-                self.last_meas, self.t_progress = msg.step, now
-                for s in [s for s in self.unanswered if s <= msg.step]:
-                    del self.unanswered[s]
-            elif msg.step > self.sent:
-                self._ahead(msg)
+            self._measured(msg, now)
         elif key.startswith(P.FILTER_STATE + "/") and self.init is not None and msg.run in (None, self.init.run) \
                 and msg.filter in self.follow:
-            if msg.step <= self.sent:
-                self._follow(msg.filter, msg.step, now)
-            else:  # no filter is past the commands sent: believed, it would end the pacing for good
-                self.ctx.warn("state-ahead", f"{key} at step {msg.step}, past the {self.sent} commands this tour "
-                              "sent (forged, or a run this tour has not caught up with): not paced by it")
+            self._followed_state(key, msg, now)
         return self._pump(now)
+
+    def _measured(self, msg: P.Meas, now: float) -> None:
+        """A measurement of this run: of a step this tour commanded, it moves the window (see _ahead for the
+        others)."""
+        if self.last_meas < msg.step <= self.sent:
+            self.last_meas, self.t_progress = msg.step, now
+            for s in [s for s in self.unanswered if s <= msg.step]:
+                del self.unanswered[s]
+        elif msg.step > self.sent:
+            self._ahead(msg)
+
+    def _followed_state(self, key: str, msg: P.FilterState, now: float) -> None:
+        """A state of a --follow filter of this run paces the tour, unless it is past the commands sent."""
+        if msg.step <= self.sent:
+            self._follow(msg.filter, msg.step, now)
+        else:  # no filter is past the commands sent: believed, it would end the pacing for good
+            self.ctx.warn("state-ahead", f"{key} at step {msg.step}, past the {self.sent} commands this tour "
+                          "sent (forged, or a run this tour has not caught up with): not paced by it")
 
     def _ahead(self, msg: P.Meas) -> None:
         """A measurement of a step this tour has not sent: the sim ran on while this tour was restarted (or it
