@@ -1,7 +1,8 @@
 """UKF-SLAM, UKF localization and graph SLAM against the EKFs on the demo's runs (issue 11's acceptance).
 
 Each run is the headless demo without the bus (tests/filter_sim.simulate_tour): the default scenario
-(20 random landmarks, bound 10), the noise profile, and the nearest-neighbour Tour seeded with the seed.
+(scenarios/default.toml: random landmarks within its bound), the noise profile, and the nearest-neighbour
+Tour seeded with the seed.
 Every filter is fed the same run alone (one BLAS thread) and timed (filter calls only, not the simulator);
 graph_slam's smoothed trajectory (smoothed_trajectory() at the end) is scored as its own row.
 
@@ -31,6 +32,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 from filter_sim import simulate_tour  # noqa: E402
 
 from lmsim_zenoh.core import metrics  # noqa: E402
+from lmsim_zenoh.core.config import load_sim_config  # noqa: E402
 from lmsim_zenoh.filters import EkfLoc, EkfMap, EkfSlam, Naive  # noqa: E402
 from lmsim_zenoh.filters.graph_slam import GraphSlam  # noqa: E402
 from lmsim_zenoh.filters.ukf_loc import UkfLoc  # noqa: E402
@@ -40,6 +42,7 @@ FILTERS = {"ekf_slam": EkfSlam, "ukf_slam": UkfSlam, "ekf_loc": EkfLoc, "ukf_loc
            "naive": Naive, "ekf_map": EkfMap}
 ROWS = ("ekf_slam", "ukf_slam", "ekf_loc", "ukf_loc", "graph_slam", "graph_slam_smoothed", "naive", "ekf_map")
 KEYS = ("ate_rmse", "mean_nees", "landmark_rmse")
+SCENARIO = "scenarios/default.toml"  # the runs' world (the default scenario)
 
 
 def seeds(spec: str) -> list[int]:
@@ -103,7 +106,7 @@ def main() -> int:
     smooth_s: dict[str, list[float]] = {p: [] for p in profiles}
     for p in profiles:
         for s in S:
-            run = simulate_tour(seed=s, steps=a.steps, noise=p)
+            run = simulate_tour(seed=s, steps=a.steps, noise=p, scenario=SCENARIO)
             for kind in FILTERS:
                 m, sps, sm, ts = run_one(kind, run)
                 res[p][kind].append(m)
@@ -114,9 +117,10 @@ def main() -> int:
             print(f"{p} seed {s}: " + " | ".join(f"{k} ate {fmt(res[p][k][-1]['ate_rmse'], 3)} "
                                                    f"nees {fmt(res[p][k][-1]['mean_nees'], 2)}" for k in ROWS),
                   flush=True)
-    print(f"\nseeds {a.seeds}, {a.steps} steps, default scenario (20 random landmarks, bound 10), Tour trajectory; "
-          "filter calls only, one BLAS thread")
-    print("\nsteps/s (median over seeds; each filter alone, 20 landmarks)")
+    w = load_sim_config(SCENARIO).world
+    print(f"\nseeds {a.seeds}, {a.steps} steps, default scenario ({w.num_landmarks} random landmarks, bound "
+          f"{w.bound:g} m), Tour trajectory; filter calls only, one BLAS thread")
+    print(f"\nsteps/s (median over seeds; each filter alone, {w.num_landmarks} landmarks)")
     print(f"{'filter':<14}" + "".join(f"{p:>10}" for p in profiles))
     for k in FILTERS:
         print(f"{k:<14}" + "".join(f"{np.median(speed[p][k]):>10.0f}" for p in profiles))
