@@ -21,7 +21,6 @@ from lmsim_zenoh.runtime.node import Port
 from lmsim_zenoh.wire import protocol as P
 
 LATE_S = 1.0  # a filter's first state for a step this long after the step's truth counts as late
-MAX_STEP_JUMP = 1024  # a step further than this beyond the newest truth is not recorded (forged)
 PATH_POINTS = 20_000  # a filter's path keeps about this many poses (the plot's)
 ERROR_BUCKETS = 4096  # the error plot's resolution (the summary's means are exact over every step)
 TRUTH_EXACT = 4096  # newest true poses also kept in float64 (scoring); a filter catching up from further back
@@ -277,7 +276,7 @@ class Recorder:
     def _foreign(self, run: str | None, step: int) -> bool:
         """A payload of another run, or a step far beyond the newest truth (not to be recorded)."""
         other = run is not None and self.init is not None and self.init.run is not None and run != self.init.run
-        return other or step > self.truth.top() + MAX_STEP_JUMP
+        return other or step > self.truth.top() + P.MAX_AHEAD  # further beyond the newest truth: forged
 
     def _tum(self, name: str) -> TumStream | None:
         if self.out_dir is None or self.steps_max is None or self.init is None:
@@ -310,25 +309,30 @@ class Recorder:
         tr = self.filters.get(msg.filter)
         if tr is None:
             tr = self.filters[msg.filter] = self._track(msg.filter)
-        if msg.step > 0 and msg.step not in tr.seen:  # the first state for this step
-            if msg.step in self.truth_time and now - self._t0 - float(self.truth_time[msg.step][0]) >= LATE_S:
-                tr.late += 1
-            if msg.lost:
-                tr.lost_steps += 1
-                tr.lost_from = msg.step if tr.lost_from is None else min(tr.lost_from, msg.step)
-            tr.seen[msg.step] = ()
-            if msg.step % tr.path_every == 0:
-                tr.path[msg.step // tr.path_every] = msg.pose
-            if tr.poses is not None:
-                tr.poses[msg.step] = msg.pose
-            if tr.tum is not None:
-                tr.tum.add(msg.step, msg.pose)
-            if msg.step in self.truth:
-                self._score(tr, msg.step, msg.pose, msg.pose_cov)
-            else:
-                tr.waiting[msg.step] = (msg.pose, msg.pose_cov)
+        if msg.step > 0 and msg.step not in tr.seen:
+            self._first_state(tr, msg, now)
         if tr.last is None or msg.step >= tr.last.step:
             tr.last = msg
+
+    def _first_state(self, tr: _Track, msg: P.FilterState, now: float) -> None:
+        """A filter's first state for a step: counted (late, lost), kept (path, poses, TUM) and scored, now or
+        when the step's truth comes."""
+        if msg.step in self.truth_time and now - self._t0 - float(self.truth_time[msg.step][0]) >= LATE_S:
+            tr.late += 1
+        if msg.lost:
+            tr.lost_steps += 1
+            tr.lost_from = msg.step if tr.lost_from is None else min(tr.lost_from, msg.step)
+        tr.seen[msg.step] = ()
+        if msg.step % tr.path_every == 0:
+            tr.path[msg.step // tr.path_every] = msg.pose
+        if tr.poses is not None:
+            tr.poses[msg.step] = msg.pose
+        if tr.tum is not None:
+            tr.tum.add(msg.step, msg.pose)
+        if msg.step in self.truth:
+            self._score(tr, msg.step, msg.pose, msg.pose_cov)
+        else:
+            tr.waiting[msg.step] = (msg.pose, msg.pose_cov)
 
     def _track(self, name: str) -> _Track:
         tum = self._tum(name)
