@@ -48,6 +48,7 @@ import zenoh
 
 from lmsim_zenoh.core.options import UsageError
 from lmsim_zenoh.runtime.history import StepHistory
+from lmsim_zenoh.runtime.node import RateLimitedLog
 from lmsim_zenoh.runtime.session import DEFAULT_CONNECT_TIMEOUT, SessionError, close_with_deadline, open_session
 from lmsim_zenoh.runtime.trace import Tracer, tracer
 from lmsim_zenoh.wire import protocol
@@ -229,27 +230,6 @@ def free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-class RateLimitedLog:
-    """Logs one line per key at most every ``period`` seconds, with the count suppressed meanwhile."""
-
-    def __init__(self, logger: logging.Logger, period: float = 5.0) -> None:
-        self._log = logger
-        self._period = period
-        self._last: dict[str, float] = {}
-        self._suppressed: Counter[str] = Counter()
-        self._lock = threading.Lock()
-
-    def warning(self, key: str, msg: str) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if now - self._last.get(key, -1e9) < self._period:
-                self._suppressed[key] += 1
-                return
-            self._last[key] = now
-            n = self._suppressed.pop(key, 0)
-        self._log.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
 
 
 class Publisher:

@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import deque
+import threading
+import time
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -162,15 +164,37 @@ def _match(p: list[str], k: list[str]) -> bool:
     return (p[0] == "*" or p[0] == k[0]) and _match(p[1:], k[1:])
 
 
+class RateLimitedLog:
+    """Logs one line per key at most every ``period`` seconds, with the count suppressed meanwhile."""
+
+    def __init__(self, logger: logging.Logger, period: float = 5.0) -> None:
+        self._log = logger
+        self._period = period
+        self._last: dict[str, float] = {}
+        self._suppressed: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def warning(self, key: str, msg: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(key, -1e9) < self._period:
+                self._suppressed[key] += 1
+                return
+            self._last[key] = now
+            n = self._suppressed.pop(key, 0)
+        self._log.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
+
+
 class _LocalContext:
     def __init__(self, name: str, log: logging.Logger) -> None:
         self.name, self.log = name, log
+        self._warnings = RateLimitedLog(log)
 
     def matched(self, key: str) -> bool:
         return True
 
     def warn(self, topic: str, msg: str) -> None:
-        self.log.debug("%s", msg)
+        self._warnings.warning(topic, msg)
 
     def decode_errors(self) -> dict[str, int]:
         return {}  # nothing is decoded in-process
