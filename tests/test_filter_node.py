@@ -162,7 +162,7 @@ def test_a_mapping_filter_gets_the_true_pose_of_every_step_of_a_backlog():
 
 
 def test_samples_reported_missed_make_the_filter_ask_the_history_at_once():
-    """Zenoh reports samples lost on the link (missed/<key>): the filter asks the history for what follows
+    """Zenoh reports samples lost on the link (on_missed): the filter asks the history for what follows
     its next step, without waiting for a later sample to show the gap (none may come: the sim may be done)."""
     from conftest import LogicCtx
 
@@ -174,7 +174,7 @@ def test_samples_reported_missed_make_the_filter_ask_the_history_at_once():
     for k in (1, 2, 3):
         f.handle(P.MEAS, _meas(k), 0.0)
     assert f.processed == 3
-    out = f.handle(f"{P.MISSED}/{P.MEAS}", 40, 0.1)
+    out = f.on_missed(P.MEAS, 40, 0.1)
     fetches = [m for k, m in out if k == P.FETCH and m.key == P.MEAS]
     assert len(fetches) == 1 and fetches[0].lo == 4 and fetches[0].hi >= 4
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, Publisher
-from lmsim_zenoh.runtime.node import NodeDef, Out, Port, matches
+from lmsim_zenoh.runtime.node import LogicHooks, NodeDef, Out, Port, matches
 from lmsim_zenoh.wire import protocol as P
 
 TICK_MAX_S = 0.2  # the main thread looks at the logic at least this often
@@ -57,6 +57,7 @@ class _Unit:
     name: str
     logic: Any
     inputs: tuple[Port, ...]
+    hooks: LogicHooks
     pubs: dict[str, Publisher] = field(default_factory=dict)
     rings: list[Any] = field(default_factory=list)
 
@@ -77,8 +78,11 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
     delivered twice. The process stops when every node has finished, or one failed (exit status != 0).
     """
     log = logging.getLogger(f"lmsim.{members[0][0].command}")
-    units = [_Unit(nd, opts, name or nd.name(opts) or nd.command, nd.make(opts), tuple(nd.inputs(opts)))
-             for nd, opts, name in members]
+    units = []
+    for nd, opts, name in members:
+        logic = nd.make(opts)
+        units.append(_Unit(nd, opts, name or nd.name(opts) or nd.command, logic, tuple(nd.inputs(opts)),
+                           LogicHooks(logic)))
     composed = len(units) > 1
     lock = threading.Lock()
     local_q: deque[tuple[str, Any, Publisher]] = deque()  # outputs for co-located nodes, then the bus
@@ -124,14 +128,14 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
 
         def call(u: _Unit, key: str, msg: Any) -> None:
             """Hand one input to a logic (the lock is held) and publish what it returns."""
-            if u.logic.finished:
+            if u.hooks.finished:
                 return
             if tr is None:
-                publish(u, u.logic.handle(key, msg, time.monotonic()))
+                publish(u, u.hooks.handle(key, msg, time.monotonic()))
                 return
             step = getattr(msg, "step", None)
             tr.mark("locked", key, step)
-            outs = list(u.logic.handle(key, msg, time.monotonic()) or ())
+            outs = list(u.hooks.handle(key, msg, time.monotonic()) or ())
             tr.mark("handled", key, step)
             publish(u, outs)
 
@@ -169,7 +173,15 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
                 if chain_open.is_set():
                     deliver_local()
 
-        fetcher = threading.Thread(target=_fetcher, args=(bus, fetches, on_message, log), daemon=True,
+        def on_history(u: _Unit, hook: str, key: str, arg: Any) -> None:
+            """``on_missed`` or ``on_fetched`` of a logic."""
+            with lock:
+                if not u.hooks.finished:
+                    publish(u, getattr(u.hooks, hook)(key, arg, time.monotonic()))
+                if chain_open.is_set():
+                    deliver_local()
+
+        fetcher = threading.Thread(target=_fetcher, args=(bus, fetches, on_message, on_history, log), daemon=True,
                                    name="lmsim-fetch")
         fetcher.start()
 
@@ -182,7 +194,7 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
             with lock:
                 for u in units:
                     ulog = logging.getLogger(f"lmsim.{u.nd.command}")
-                    publish(u, u.logic.start(_BusContext(bus, u.pubs, ulog, lambda k: bool(local_targets(k))),
+                    publish(u, u.hooks.start(_BusContext(bus, u.pubs, ulog, lambda k: bool(local_targets(k))),
                                              time.monotonic()))
         except BaseException:
             restore()
@@ -197,7 +209,7 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
                         bus.watch_nodes(functools.partial(on_message, u))
                     elif not p.observe:
                         bus.subscribe(p.key, functools.partial(on_message, u), latched=p.latched,
-                                      history=p.history, on_miss=functools.partial(_on_miss, on_message, u),
+                                      history=p.history, on_miss=functools.partial(on_history, u, "on_missed"),
                                       remote_only=composed and published_here(p.key))
             bus.announce([u.name for u in units] if composed else None)
             with lock:
@@ -211,25 +223,19 @@ def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> 
             with lock:
                 for u in units:
                     u.logic.finished = True
-                    close = getattr(u.logic, "close", None)
-                    if close is not None:
-                        close()
+                    u.hooks.close()
             for u in units:
-                parts = [f"{u.name}: " * composed + u.logic.status()] if u.logic.status() else []
+                parts = [f"{u.name}: " * composed + u.hooks.status()] if u.hooks.status() else []
                 if u is units[-1]:
                     parts.append(bus.error_summary())
                 log.info("%s", ", ".join(parts))
-    return next((int(u.logic.exit_code) for u in units if u.logic.exit_code), 0)
+    return next((u.hooks.exit_code for u in units if u.hooks.exit_code), 0)
 
 
-def _on_miss(on_message, u: _Unit, key: str, n: int) -> None:
-    on_message(u, f"{P.MISSED}/{key}", n)
-
-
-def _fetcher(bus: Bus, fetches: queue.SimpleQueue, on_message, log: logging.Logger) -> None:
+def _fetcher(bus: Bus, fetches: queue.SimpleQueue, on_message, on_history, log: logging.Logger) -> None:
     """Answers the logic's :class:`~lmsim_zenoh.wire.protocol.Fetch` requests from the publishers'
     histories: each message is handed to the logic as an input of its key (one at a time, so live
-    inputs interleave), then ``FETCHED/<key>`` says how many came."""
+    inputs interleave), then its ``on_fetched`` says how many came."""
     while (item := fetches.get()) is not None:
         u, f = item
         try:
@@ -239,7 +245,7 @@ def _fetcher(bus: Bus, fetches: queue.SimpleQueue, on_message, log: logging.Logg
             msgs = []
         for m in msgs:
             on_message(u, f.key, m)
-        on_message(u, f"{P.FETCHED}/{f.key}", P.Fetched(f.lo, f.hi, len(msgs)))
+        on_history(u, "on_fetched", f.key, P.Fetched(f.lo, f.hi, len(msgs)))
 
 
 def _drain_rings(units: list[_Unit], take: Callable[[_Unit, str, Any], Any]) -> int:
@@ -255,23 +261,23 @@ def _drain_rings(units: list[_Unit], take: Callable[[_Unit, str, Any], Any]) -> 
 
 def _linger(units: list[_Unit], lock) -> None:
     """On stop, keep taking observed inputs (the last steps of a run) until they go quiet for
-    ``logic.linger_quiet_s`` or ``logic.linger_s`` has passed."""
+    ``linger_quiet_s`` or ``linger_s`` has passed."""
     units = [u for u in units if u.rings]
     if not units:
         return
-    end = time.monotonic() + max(getattr(u.logic, "linger_s", 0.0) for u in units)
-    quiet_s = max(getattr(u.logic, "linger_quiet_s", 0.0) for u in units)
+    end = time.monotonic() + max(u.hooks.linger_s for u in units)
+    quiet_s = max(u.hooks.linger_quiet_s for u in units)
     last = time.monotonic()
 
     def handle(u: _Unit, key: str, msg: Any) -> None:  # stopping: what the logic answers is not published
-        u.logic.handle(key, msg, time.monotonic())
+        u.hooks.handle(key, msg, time.monotonic())
 
     while True:
         got = 0
         with lock:
             for u in units:
                 got += _drain_rings([u], handle)
-                u.logic.tick(time.monotonic())
+                u.hooks.tick(time.monotonic())
         now = time.monotonic()
         last = now if got else last
         if now >= end or now - last >= quiet_s:
@@ -292,7 +298,7 @@ def _stop_on_signals(stop: threading.Event):
 
 
 def _done(units: list[_Unit]) -> bool:
-    return all(u.logic.finished for u in units) or any(u.logic.finished and u.logic.exit_code for u in units)
+    return all(u.hooks.finished for u in units) or any(u.hooks.finished and u.hooks.exit_code for u in units)
 
 
 def _main_loop(units: list[_Unit], lock, publish, deliver_local, on_message, bus: Bus, log: logging.Logger,
@@ -303,7 +309,7 @@ def _main_loop(units: list[_Unit], lock, publish, deliver_local, on_message, bus
         with lock:
             if _done(units):
                 return
-            deadline = min(u.logic.deadline() for u in units if not u.logic.finished)
+            deadline = min(u.hooks.deadline() for u in units if not u.hooks.finished)
         now = time.monotonic()
         wait = min(TICK_MAX_S, max(0.0, deadline - now) if math.isfinite(deadline) else TICK_MAX_S)
         if rings:
@@ -316,12 +322,12 @@ def _main_loop(units: list[_Unit], lock, publish, deliver_local, on_message, bus
                 return
             now = time.monotonic()
             for u in units:
-                if not u.logic.finished:
-                    publish(u, u.logic.tick(now))
+                if not u.hooks.finished:
+                    publish(u, u.hooks.tick(now))
             deliver_local()
             if now - t_report >= REPORT_S:
                 for i, u in enumerate(units):
-                    status = u.logic.status()
+                    status = u.hooks.status()
                     if status and status != last_status[i]:
                         log.info("%s%s, %s", f"{u.name}: " if len(units) > 1 else "", status, bus.error_summary())
                     last_status[i] = status

@@ -274,25 +274,26 @@ class FilterLogic(LogicBase):
                 self.ctx.warn("other-run-init", f"ignoring sim/truth/init of run {msg.run}: this filter follows run "
                               f"{self.runner.run} (restart it to follow the new run)")
             return []
-        if key.startswith(P.FETCHED + "/"):
-            if self.runner is not None:
-                self.runner.on_fetched(key[len(P.FETCHED) + 1:], msg, now)
-                return self._drain(now)
-            return []
-        if key.startswith(P.MISSED + "/"):
-            # Zenoh lost samples its cache no longer holds (a link closed under back-pressure or a cut): ask
-            # the on-disk history for what follows the next step now, as no later sample may come to show
-            # the gap (the sim may be done already).
-            self.ctx.warn("missed", f"{msg} sample(s) of {key[len(P.MISSED) + 1:]} missed on the link: asking "
-                          "the history")
-            if self.runner is None:
-                return []
-            self.runner.more_history = True
-            return self._drain(now)
         if self.runner is None:
             self.early.append((key, msg))
             return []
         self._feed(key, msg)
+        return self._drain(now)
+
+    def on_fetched(self, key: str, fetched: P.Fetched, now: float) -> list[Out]:
+        if self.runner is None:
+            return []
+        self.runner.on_fetched(key, fetched, now)
+        return self._drain(now)
+
+    def on_missed(self, key: str, n: int, now: float) -> list[Out]:
+        # Zenoh lost samples its cache no longer holds (a link closed under back-pressure or a cut): ask the
+        # on-disk history for what follows the next step now, as no later sample may come to show the gap (the
+        # sim may be done already).
+        self.ctx.warn("missed", f"{n} sample(s) of {key} missed on the link: asking the history")
+        if self.runner is None:
+            return []
+        self.runner.more_history = True
         return self._drain(now)
 
     def tick(self, now: float) -> list[Out]:

@@ -6,14 +6,24 @@ keys and a step logic that knows nothing of Zenoh. Everything else is derived fr
 * the subscriptions and publishers the bus adapter (:mod:`lmsim_zenoh.runtime.adapter`) declares;
 * the in-process wiring (:class:`LocalBus`), which drives the same logic by direct calls.
 
-A logic object has three entry points, all called from one thread at a time with the current
-monotonic time; each returns the messages to publish as ``(relative key, message)`` pairs::
+The logic contract: :class:`Logic` lists every part the runtimes use, :class:`LogicBase` has a default for
+each. Every hook is called from one thread at a time with the current monotonic time; those that return
+outputs return the messages to publish as ``(relative key, message)`` pairs::
 
-    start(ctx, now)            once, before the inputs are subscribed (ring buffers excepted)
-    handle(key, msg, now)      one decoded input message
-    tick(now)                  periodically (timeouts, real-time pacing); ``deadline()`` says when next
+    start(ctx, now)                 once, before the inputs are subscribed (ring buffers excepted)
+    handle(key, msg, now)           one decoded input message
+    tick(now)                       periodically (timeouts, real-time pacing); ``deadline()`` says when next
+    on_missed(key, n, now)          n samples of input ``key`` were lost on the link and no cache had them
+    on_fetched(key, fetched, now)   a history query answered (its messages came before, as inputs of ``key``)
+    status()                        the periodic progress line
+    close()                         once, when the node stops (flush files)
 
-``finished`` (and ``exit_code``) end the node; ``status()`` is its periodic progress line.
+``finished`` (and ``exit_code``) end the node; ``linger_s``/``linger_quiet_s``: on stop, keep taking observed
+inputs that long (until they go quiet that long). A logic asks for steps of a per-step key from its publisher's
+history with the output ``(protocol.FETCH, protocol.Fetch(key, lo, hi))``: the steps come back as inputs of
+``key``, then :meth:`Logic.on_fetched` (in-process nothing is ever lost: the answer is empty at once). A logic
+need not subclass :class:`LogicBase`: the runtimes read every part through :func:`part`, which falls back on
+the base class's default.
 """
 
 from __future__ import annotations
@@ -75,25 +85,38 @@ class Context(Protocol):
 
 
 class Logic(Protocol):
+    """Every part of a logic that the runtimes use (see the module docstring); :class:`LogicBase` has the
+    defaults, which a logic that does not subclass it gets through :func:`part`."""
+
     finished: bool
     exit_code: int
+    linger_s: float
+    linger_quiet_s: float
 
-    def start(self, ctx: Context, now: float) -> Iterable[Out]: ...
-    def handle(self, key: str, msg: Any, now: float) -> Iterable[Out]: ...
-    def tick(self, now: float) -> Iterable[Out]: ...
+    def start(self, ctx: Context, now: float) -> Iterable[Out] | None: ...
+    def handle(self, key: str, msg: Any, now: float) -> Iterable[Out] | None: ...
+    def tick(self, now: float) -> Iterable[Out] | None: ...
     def deadline(self) -> float: ...
     def status(self) -> str: ...
+    def close(self) -> None: ...
+    def on_missed(self, key: str, n: int, now: float) -> Iterable[Out] | None: ...
+    def on_fetched(self, key: str, fetched: P.Fetched, now: float) -> Iterable[Out] | None: ...
 
 
 class LogicBase:
-    """Defaults for the optional parts of :class:`Logic`."""
+    """Defaults for every part of :class:`Logic`: a logic overrides what it needs."""
 
     finished = False
     exit_code = 0
+    linger_s = 0.0  # on stop, keep taking observed inputs for up to this long ...
+    linger_quiet_s = 0.0  # ... until none came for this long
     ctx: Context
 
     def start(self, ctx: Context, now: float) -> Iterable[Out]:
         self.ctx = ctx
+        return ()
+
+    def handle(self, key: str, msg: Any, now: float) -> Iterable[Out]:
         return ()
 
     def tick(self, now: float) -> Iterable[Out]:
@@ -108,11 +131,87 @@ class LogicBase:
     def close(self) -> None:
         """Called once when the node stops (flush files, final drawing)."""
 
+    def on_missed(self, key: str, n: int, now: float) -> Iterable[Out]:
+        """``n`` samples of input ``key`` were lost on the link and no cache still had them (a link closed
+        under back-pressure, a cut): what follows them may be asked of the history (a ``Fetch`` output)."""
+        return ()
+
+    def on_fetched(self, key: str, fetched: P.Fetched, now: float) -> Iterable[Out]:
+        """The answer to this logic's ``(FETCH, Fetch(key, lo, hi))``: ``fetched.count`` of the steps came, as
+        inputs of ``key`` handed over before this call."""
+        return ()
+
     def fail(self, msg: str) -> tuple[Out, ...]:
         """End the node with exit status 1 and one error line."""
         self.ctx.log.error("%s", msg)
         self.finished, self.exit_code = True, 1
         return ()
+
+
+HOOKS = ("start", "handle", "tick", "deadline", "status", "close", "on_missed", "on_fetched")
+ATTRIBUTES = ("finished", "exit_code", "linger_s", "linger_quiet_s")
+_ABSENT = object()
+
+
+def part(logic: Any, name: str) -> Any:
+    """``logic.<name>`` for a hook or attribute of :class:`Logic`, or :class:`LogicBase`'s default when the logic
+    does not have it (one that does not subclass LogicBase): the one place the runtimes fill in a missing part."""
+    if name not in HOOKS and name not in ATTRIBUTES:
+        raise AttributeError(f"{name!r} is not part of the logic contract")
+    v = getattr(logic, name, _ABSENT)
+    if v is not _ABSENT:
+        return v
+    default = getattr(LogicBase, name)
+    return default.__get__(logic) if name in HOOKS else default
+
+
+class LogicHooks:
+    """A logic's hooks bound once (the runtimes call them for every message), defaults filled in by :func:`part`;
+    ``finished``, ``exit_code``, ``linger_s`` and ``linger_quiet_s`` are read from the logic at each use."""
+
+    __slots__ = ("logic", *HOOKS)
+
+    def __init__(self, logic: Any) -> None:
+        self.logic = logic
+        for name in HOOKS:
+            setattr(self, name, part(logic, name))
+
+    @property
+    def finished(self) -> bool:
+        return bool(part(self.logic, "finished"))
+
+    @property
+    def exit_code(self) -> int:
+        return int(part(self.logic, "exit_code") or 0)
+
+    @property
+    def linger_s(self) -> float:
+        return float(part(self.logic, "linger_s"))
+
+    @property
+    def linger_quiet_s(self) -> float:
+        return float(part(self.logic, "linger_quiet_s"))
+
+
+class RateLimitedLog:
+    """Logs one line per key at most every ``period`` seconds, with the count suppressed meanwhile."""
+
+    def __init__(self, logger: logging.Logger, period: float = 5.0) -> None:
+        self._log = logger
+        self._period = period
+        self._last: dict[str, float] = {}
+        self._suppressed: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def warning(self, key: str, msg: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(key, -1e9) < self._period:
+                self._suppressed[key] += 1
+                return
+            self._last[key] = now
+            n = self._suppressed.pop(key, 0)
+        self._log.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
 
 
 @dataclass(frozen=True)
@@ -164,27 +263,6 @@ def _match(p: list[str], k: list[str]) -> bool:
     return (p[0] == "*" or p[0] == k[0]) and _match(p[1:], k[1:])
 
 
-class RateLimitedLog:
-    """Logs one line per key at most every ``period`` seconds, with the count suppressed meanwhile."""
-
-    def __init__(self, logger: logging.Logger, period: float = 5.0) -> None:
-        self._log = logger
-        self._period = period
-        self._last: dict[str, float] = {}
-        self._suppressed: Counter[str] = Counter()
-        self._lock = threading.Lock()
-
-    def warning(self, key: str, msg: str) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if now - self._last.get(key, -1e9) < self._period:
-                self._suppressed[key] += 1
-                return
-            self._last[key] = now
-            n = self._suppressed.pop(key, 0)
-        self._log.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
-
-
 class _LocalContext:
     def __init__(self, name: str, log: logging.Logger) -> None:
         self.name, self.log = name, log
@@ -200,6 +278,23 @@ class _LocalContext:
         return {}  # nothing is decoded in-process
 
 
+class _LocalNode:
+    """One logic on a :class:`LocalBus`: its hooks, inputs and context."""
+
+    __slots__ = ("logic", "hooks", "ports", "ctx")
+
+    def __init__(self, logic: Any, ports: tuple[Port, ...], ctx: _LocalContext) -> None:
+        self.logic, self.hooks, self.ports, self.ctx = logic, LogicHooks(logic), ports, ctx
+
+    @property
+    def finished(self) -> bool:
+        return self.hooks.finished
+
+    @property
+    def exit_code(self) -> int:
+        return self.hooks.exit_code
+
+
 class LocalBus:
     """Several node logics wired by direct calls in one process, no Zenoh and no serialisation.
 
@@ -211,13 +306,14 @@ class LocalBus:
     """
 
     def __init__(self, clock: Callable[[], float] | None = None, idle_s: float = 0.01) -> None:
-        self._nodes: list[tuple[Any, tuple[Port, ...], _LocalContext]] = []
-        self._queue: deque[tuple[str, Any, Any]] = deque()  # key, message, the one logic it is for (or None)
+        self._nodes: list[_LocalNode] = []
+        # key, message, and the one node it is for (the answer to its Fetch) or None (a publication)
+        self._queue: deque[tuple[str, Any, _LocalNode | None]] = deque()
         self._latched: dict[str, Any] = {}
         self._t = 0.0
         self._clock = clock
         self._idle_s = idle_s
-        self._routes: dict[str, tuple[list[Any], bool]] = {}  # key -> (logics it goes to, latched)
+        self._routes: dict[str, tuple[list[_LocalNode], bool]] = {}  # key -> (nodes it goes to, latched)
         self.published: dict[str, int] = {}
         self.taps: list[Callable[[str, Any], None]] = []  # see every message (recorders)
 
@@ -228,24 +324,27 @@ class LocalBus:
         return self._t
 
     def add(self, logic: Any, inputs: Iterable[Port], name: str = "node") -> Any:
-        ports = tuple(inputs)
-        ctx = _LocalContext(name, logging.getLogger(f"lmsim.{name}"))
-        self._nodes.append((logic, ports, ctx))
+        nd = _LocalNode(logic, tuple(inputs), _LocalContext(name, logging.getLogger(f"lmsim.{name}")))
+        self._nodes.append(nd)
         self._routes.clear()
-        self._emit(logic.start(ctx, self.now()), logic)
+        self._emit(nd.hooks.start(nd.ctx, self.now()), nd)
         for key, msg in list(self._latched.items()):
-            if any(matches(p.key, key) for p in ports):
-                self._emit(logic.handle(key, msg, self.now()), logic)
+            if any(matches(p.key, key) for p in nd.ports):
+                self._call(nd, "handle", key, key, msg, self.now())
         return logic
 
     def add_node(self, nd: NodeDef, opts: Any) -> Any:
         return self.add(nd.make(opts), nd.inputs(opts), nd.command)
 
-    def _emit(self, outs: Iterable[Out] | None, source: Any) -> None:
+    def _call(self, nd: _LocalNode, hook: str, key: str, *args: Any) -> None:
+        """Call hook ``hook`` of ``nd`` (about input ``key``) and queue its outputs."""
+        self._emit(getattr(nd.hooks, hook)(*args), nd)
+
+    def _emit(self, outs: Iterable[Out] | None, source: _LocalNode) -> None:
         for key, msg in outs or ():
             if key == P.FETCH:
                 # Nothing is ever lost in-process, so there is no history to ask: say it holds nothing.
-                self._queue.append((f"{P.FETCHED}/{msg.key}", P.Fetched(msg.lo, msg.hi, 0), source))
+                self._queue.append((msg.key, P.Fetched(msg.lo, msg.hi, 0), source))
             else:
                 self._queue.append((key, msg, None))
 
@@ -260,44 +359,42 @@ class LocalBus:
                 idle = 0
                 self._deliver(*self._queue.popleft())
                 continue
-            if all(lg.finished for lg, _, _ in self._nodes):
+            if all(nd.finished for nd in self._nodes):
                 return
-            for lg, _, _ in self._nodes:
-                if not lg.finished:
-                    self._emit(lg.tick(self.now()), lg)
+            for nd in self._nodes:
+                if not nd.finished:
+                    self._call(nd, "tick", "", self.now())
             if not self._queue:
                 idle += 1
                 self._t += self._idle_s
 
-    def _route(self, key: str) -> tuple[list[Any], bool]:
-        """The logics whose inputs match ``key`` (in the order they were added), worked out once per key."""
+    def _route(self, key: str) -> tuple[list[_LocalNode], bool]:
+        """The nodes whose inputs match ``key`` (in the order they were added), worked out once per key."""
         r = self._routes.get(key)
         if r is None:
-            r = self._routes[key] = ([lg for lg, ports, _ in self._nodes if any(matches(p.key, key) for p in ports)],
+            r = self._routes[key] = ([nd for nd in self._nodes if any(matches(p.key, key) for p in nd.ports)],
                                      P.is_latched(key))
         return r
 
-    def _deliver(self, key: str, msg: Any, target: Any = None) -> None:
-        if target is not None:  # an answer to one logic (not a publication)
+    def _deliver(self, key: str, msg: Any, target: _LocalNode | None = None) -> None:
+        if target is not None:  # the answer to a node's Fetch (not a publication)
             if not target.finished:
-                self._emit(target.handle(key, msg, self.now()), target)
+                self._call(target, "on_fetched", key, key, msg, self.now())
             return
         self.published[key] = self.published.get(key, 0) + 1
-        logics, latched = self._route(key)
+        nodes, latched = self._route(key)
         if latched:
             self._latched[key] = msg
         for tap in self.taps:
             tap(key, msg)
-        for lg in logics:
-            if not lg.finished:
-                self._emit(lg.handle(key, msg, self.now()), lg)
+        for nd in nodes:
+            if not nd.finished:
+                self._call(nd, "handle", key, key, msg, self.now())
 
     def failed(self) -> list[tuple[str, int]]:
         """The logics that ended with a non-zero exit status, as (name, status)."""
-        return [(ctx.name, int(lg.exit_code)) for lg, _, ctx in self._nodes if lg.finished and lg.exit_code]
+        return [(nd.ctx.name, nd.exit_code) for nd in self._nodes if nd.finished and nd.exit_code]
 
     def close(self) -> None:
-        for lg, _, _ in self._nodes:
-            close = getattr(lg, "close", None)
-            if close is not None:
-                close()
+        for nd in self._nodes:
+            nd.hooks.close()
