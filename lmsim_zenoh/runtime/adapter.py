@@ -1,12 +1,15 @@
-"""The one bus adapter: runs a declared node (:class:`~lmsim_zenoh.runtime.node.NodeDef`) on Zenoh.
+"""The one bus adapter: runs declared nodes (:class:`~lmsim_zenoh.runtime.node.NodeDef`) on Zenoh.
 
-From the declaration it declares a publisher per output key (latched keys with the history cache)
-and a subscription per input: callbacks for ordinary inputs, a ring buffer read by the main
-thread for observed ones (``Port.observe``), the liveliness watch for ``lmsim/nodes/**``. The
-logic is called under one lock, so it sees one message at a time; an input is answered on its
-subscriber thread, with no hand-off to another thread on the critical path. The main thread
-ticks the logic at its deadline, reports progress every 10 s and leaves when the logic finishes
-(or on Ctrl-C / SIGTERM).
+:class:`NodeRuntime` is one process of nodes (one, or several composed) on one bus. From the declarations
+it declares a publisher per output key (latched keys with the history cache) and a subscription per input:
+callbacks for ordinary inputs, a ring buffer read by the main thread for observed ones (``Port.observe``),
+the liveliness watch for ``lmsim/nodes/**``. The logics are called under one lock, so each sees one message
+at a time; an input is answered on its subscriber thread, with no hand-off to another thread on the critical
+path. The main thread ticks the logics at their deadlines, reports progress every ``report_s`` (10 s) and
+leaves when they finish (or on Ctrl-C / SIGTERM). :func:`run_node` and :func:`run_nodes` open the Zenoh bus
+and run a :class:`NodeRuntime` on it; the runtime takes any object with the bus's methods (the tests' fake
+bus).
+
 """
 
 from __future__ import annotations
@@ -27,14 +30,16 @@ from lmsim_zenoh.runtime.bus import Bus, BusConfig, Publisher
 from lmsim_zenoh.runtime.node import LogicHooks, NodeDef, Out, Port, matches
 from lmsim_zenoh.wire import protocol as P
 
-TICK_MAX_S = 0.2  # the main thread looks at the logic at least this often
+TICK_MAX_S = 0.2  # the logics are ticked at least this often
 OBSERVE_PERIOD_S = 0.02  # how often observed inputs are drained
 OBSERVE_EVERY = 16  # ... and every this many outputs of a chain of co-located nodes that holds the lock
-REPORT_S = 10.0
+REPORT_S = 10.0  # the progress report
+
+Member = tuple[NodeDef, Any, str | None]  # definition, options, name (None: the node's default)
 
 
 class _BusContext:
-    def __init__(self, bus: Bus, pubs: dict[str, Publisher], log: logging.Logger,
+    def __init__(self, bus: Any, pubs: dict[str, Publisher], log: logging.Logger,
                  local: Callable[[str], bool] = lambda key: False) -> None:
         self.bus, self.pubs, self.log, self._local = bus, pubs, log, local
 
@@ -50,7 +55,7 @@ class _BusContext:
 
 @dataclass
 class _Unit:
-    """One node of the process: its logic, its declared ports and its publishers."""
+    """One node of the process: its logic (and its hooks), its declared ports and its publishers."""
 
     nd: NodeDef
     opts: Any
@@ -58,8 +63,24 @@ class _Unit:
     logic: Any
     inputs: tuple[Port, ...]
     hooks: LogicHooks
+    log: logging.Logger
     pubs: dict[str, Publisher] = field(default_factory=dict)
     rings: list[Any] = field(default_factory=list)
+    stopped: bool = False  # the process is stopping: no more inputs
+
+    @classmethod
+    def make(cls, nd: NodeDef, opts: Any, name: str | None) -> _Unit:
+        logic = nd.make(opts)
+        return cls(nd, opts, name or nd.name(opts) or nd.command, logic, tuple(nd.inputs(opts)), LogicHooks(logic),
+                   logging.getLogger(f"lmsim.{nd.command}"))
+
+    @property
+    def finished(self) -> bool:
+        return self.stopped or self.hooks.finished
+
+    @property
+    def exit_code(self) -> int:
+        return self.hooks.exit_code
 
 
 def run_node(nd: NodeDef, opts: Any, bc: BusConfig) -> int:
@@ -67,185 +88,300 @@ def run_node(nd: NodeDef, opts: Any, bc: BusConfig) -> int:
     return run_nodes([(nd, opts, None)], bc)
 
 
-def run_nodes(members: list[tuple[NodeDef, Any, str | None]], bc: BusConfig) -> int:
+def run_nodes(members: list[Member], bc: BusConfig) -> int:
     """Run several nodes in this process (a composed process, as a ROS 2 component container) on one
-    Zenoh session, each ``(definition, options, name or None)``; returns the first failing exit status.
+    Zenoh session, each ``(definition, options, name or None)``; returns the first failing exit status
+    (see :class:`NodeRuntime`)."""
+    rt = NodeRuntime(members)
+    with Bus(bc, rt.name, rt.log) as bus:
+        return rt.run(bus)
+
+
+class NodeRuntime:
+    """The nodes of one process on one bus.
 
     Every output is published on the bus as a node alone would. A co-located node whose input matches
     it gets it by a direct call instead (no serialisation, no network), in publication order from one
     FIFO under the process's lock: the delivery order of :class:`~lmsim_zenoh.runtime.node.LocalBus`. Its bus
     subscription of such a key takes only samples of other processes (``remote_only``), so nothing is
     delivered twice. The process stops when every node has finished, or one failed (exit status != 0).
+
+    The logics are made (``NodeDef.make``) here; :meth:`run` takes the bus: :class:`~lmsim_zenoh.runtime.bus.Bus`
+    or anything with its ``publisher``, ``subscribe``, ``subscribe_ring``, ``watch_nodes``, ``announce``,
+    ``fetch``, ``warn``, ``error_summary``, ``stats`` and ``trace``. ``report_s``, ``tick_max_s``,
+    ``observe_period_s`` and ``observe_every``: see the module docstring; ``signals``: whether SIGINT, SIGTERM
+    and SIGHUP stop it (on the main thread only).
     """
-    log = logging.getLogger(f"lmsim.{members[0][0].command}")
-    units = []
-    for nd, opts, name in members:
-        logic = nd.make(opts)
-        units.append(_Unit(nd, opts, name or nd.name(opts) or nd.command, logic, tuple(nd.inputs(opts)),
-                           LogicHooks(logic)))
-    composed = len(units) > 1
-    lock = threading.Lock()
-    local_q: deque[tuple[str, Any, Publisher]] = deque()  # outputs for co-located nodes, then the bus
-    targets: dict[str, list[_Unit]] = {}  # key -> the co-located units whose inputs match it
 
-    def local_targets(key: str) -> list[_Unit]:
-        t = targets.get(key)
-        if t is None:
-            t = targets[key] = [u for u in units if any(matches(p.key, key) for p in u.inputs)] if composed else []
-        return t
-
-    out_keys = {p.key for nd, opts, _ in members for p in nd.outputs(opts)} if composed else set()
-
-    def published_here(pattern: str) -> bool:
-        """Whether a co-located node publishes a key ``pattern`` matches (then the bus delivers only remote
-        samples of it)."""
-        return any(matches(pattern, k) or matches(k, pattern) for k in out_keys)
-
-    bus_name = units[0].name if not composed else "+".join(u.name for u in units)
-    with Bus(bc, bus_name, log) as bus:
-        tr = bus.trace
-        shared: dict[str, Publisher] = {}
-        for u in units:
-            for p in u.nd.outputs(u.opts):
-                if p.key not in shared:
-                    shared[p.key] = bus.publisher(p.key, latched=p.latched, history=p.history, cache=p.cache)
-                u.pubs[p.key] = shared[p.key]
-
-        fetches: queue.SimpleQueue[tuple[_Unit, P.Fetch] | None] = queue.SimpleQueue()
-
-        def publish(u: _Unit, outs: Iterable[Out] | None) -> None:
-            for key, msg in outs or ():
-                if key == P.FETCH:
-                    fetches.put((u, msg))  # answered by the fetcher thread, not under the lock
-                elif composed and local_targets(key):
-                    # The co-located nodes first (the critical path: the planner's answer goes out before
-                    # the state is even encoded), then the bus, in order per key.
-                    if tr is not None:
-                        tr.mark("local", key, getattr(msg, "step", None))
-                    local_q.append((key, msg, u.pubs[key]))
-                else:
-                    u.pubs[key].put(msg)  # a KeyError here is a node publishing a key it did not declare
-
-        def call(u: _Unit, key: str, msg: Any) -> None:
-            """Hand one input to a logic (the lock is held) and publish what it returns."""
-            if u.hooks.finished:
-                return
-            if tr is None:
-                publish(u, u.hooks.handle(key, msg, time.monotonic()))
-                return
-            step = getattr(msg, "step", None)
-            tr.mark("locked", key, step)
-            outs = list(u.hooks.handle(key, msg, time.monotonic()) or ())
-            tr.mark("handled", key, step)
-            publish(u, outs)
-
-        observers = [u for u in units if any(p.observe for p in u.inputs)] if composed else []
-
-        stop = threading.Event()
-
-        def deliver_local() -> None:
-            # Each output goes on the bus right after its co-located nodes took it, not once the queue is
-            # empty: nodes that feed each other (the sim and its tour) would otherwise run the whole tour
-            # before anything left the process. Such a chain holds the lock for as long as it goes on (a
-            # --fast closed loop in one process: the whole run), so the observed inputs (a fast tour's view
-            # of the filters' progress, the planner's goals) are read within it, and a stop ends it.
-            n = 0
-            while local_q:
-                key, msg, pub = local_q.popleft()
-                for t in local_targets(key):
-                    call(t, key, msg)
-                pub.put(msg)
-                n += 1
-                if n % OBSERVE_EVERY == 0:
-                    _drain_rings(observers, call)
-                    if stop.is_set():
-                        return
-
+    def __init__(self, members: list[Member], *, report_s: float = REPORT_S, tick_max_s: float = TICK_MAX_S,
+                 observe_period_s: float = OBSERVE_PERIOD_S, observe_every: int = OBSERVE_EVERY,
+                 signals: bool = True) -> None:
+        self.log = logging.getLogger(f"lmsim.{members[0][0].command}")
+        self.units = [_Unit.make(nd, opts, name) for nd, opts, name in members]
+        self.composed = len(self.units) > 1
+        self.name = "+".join(u.name for u in self.units) if self.composed else self.units[0].name
+        self.report_s, self.tick_max_s, self.observe_period_s = report_s, tick_max_s, observe_period_s
+        self.observe_every, self.signals = observe_every, signals
+        self.lock = threading.Lock()
+        self.stop = threading.Event()  # set by a stop signal, or by anyone who wants the process to end
+        self.bus: Any = None
+        self._trace: Any = None
+        self._local_q: deque[tuple[str, Any, Publisher, _Unit]] = deque()  # for co-located nodes, then the bus
+        self._targets: dict[str, list[_Unit]] = {}  # key -> the co-located units whose inputs match it
+        self._out_keys = {p.key for u in self.units for p in u.nd.outputs(u.opts)} if self.composed else set()
+        self._observers = [u for u in self.units if any(p.observe for p in u.inputs)] if self.composed else []
+        self._fetches: queue.SimpleQueue[tuple[_Unit, P.Fetch] | None] = queue.SimpleQueue()
         # Until the main thread has begun delivering start()'s outputs, an input only queues what it yields: the
-        # chain of direct calls must not begin on a Zenoh callback thread (a liveliness callback comes as soon
-        # as the watch is declared), which it would hold for as long as it runs, and with it the delivery of
-        # what the chain's own observed rings wait for (a fast tour's view of the filters).
-        chain_open = threading.Event()
+        # chain of direct calls must not begin on a Zenoh callback thread (a liveliness callback comes as soon as
+        # the watch is declared), which it would hold for as long as it runs, and with it the delivery of what the
+        # chain's own observed rings wait for (a fast tour's view of the filters).
+        self._chain_open = threading.Event()
+        self._t_report = time.monotonic()
+        self._last_status = [""] * len(self.units)
 
-        def on_message(u: _Unit, key: str, msg: Any) -> None:
-            with lock:
-                call(u, key, msg)
-                if chain_open.is_set():
-                    deliver_local()
-
-        def on_history(u: _Unit, hook: str, key: str, arg: Any) -> None:
-            """``on_missed`` or ``on_fetched`` of a logic."""
-            with lock:
-                if not u.hooks.finished:
-                    publish(u, getattr(u.hooks, hook)(key, arg, time.monotonic()))
-                if chain_open.is_set():
-                    deliver_local()
-
-        fetcher = threading.Thread(target=_fetcher, args=(bus, fetches, on_message, on_history, log), daemon=True,
-                                   name="lmsim-fetch")
-        fetcher.start()
-
+    # -- the run
+    def run(self, bus: Any) -> int:
+        """Run the nodes on ``bus`` until they finish, one fails or a stop; returns the exit status."""
+        self.bus, self._trace = bus, bus.trace
+        self._declare_publishers()
+        threading.Thread(target=self._fetcher, daemon=True, name="lmsim-fetch").start()
         # Ring buffers first: they queue samples by themselves while start() does slow set-up.
-        for u in units:
+        for u in self.units:
             u.rings = [bus.subscribe_ring(p.key, p.keep, p.newest) for p in u.inputs
                        if p.observe and not p.key.startswith(P.NODES)]
-        restore = _stop_on_signals(stop)  # before the chain below, which a stop must be able to end
-        try:
-            with lock:
-                for u in units:
-                    ulog = logging.getLogger(f"lmsim.{u.nd.command}")
-                    publish(u, u.hooks.start(_BusContext(bus, u.pubs, ulog, lambda k: bool(local_targets(k))),
-                                             time.monotonic()))
+        restore = _stop_on_signals(self.stop) if self.signals else (lambda: None)  # before the chain, which a
+        try:  # stop must be able to end
+            self._start()
         except BaseException:
             restore()
+            self._fetches.put(None)
             raise
         try:
             # Subscribed and announced before the co-located nodes take what start() gave them: from there a
             # chain of direct calls may run a whole --fast closed loop, and until it ends nothing declared
             # after it would exist (no goal could reach the planner, `lmsim nodes` would not list it).
-            for u in units:
-                for p in u.inputs:
-                    if p.key.startswith(P.NODES):
-                        bus.watch_nodes(functools.partial(on_message, u))
-                    elif not p.observe:
-                        bus.subscribe(p.key, functools.partial(on_message, u), latched=p.latched,
-                                      history=p.history, on_miss=functools.partial(on_history, u, "on_missed"),
-                                      remote_only=composed and published_here(p.key))
-            bus.announce([u.name for u in units] if composed else None)
-            with lock:
-                chain_open.set()
-                deliver_local()  # latched keys of a co-located node (the sim's world) reach the others here
-            _main_loop(units, lock, publish, deliver_local, on_message, bus, log, stop)
+            self._subscribe()
+            bus.announce([u.name for u in self.units] if self.composed else None)
+            with self.lock:
+                self._chain_open.set()
+                self._deliver_local()  # latched keys of a co-located node (the sim's world) reach the others here
+            self._main_loop()
         finally:
             restore()
-            fetches.put(None)
-            _linger(units, lock)
-            with lock:
+            self._fetches.put(None)
+            self._linger()
+            self._close()
+        return self.exit_code()
+
+    def exit_code(self) -> int:
+        """The first failing node's exit status, else 0."""
+        return next((u.exit_code for u in self.units if u.exit_code), 0)
+
+    def _declare_publishers(self) -> None:
+        shared: dict[str, Publisher] = {}
+        for u in self.units:
+            for p in u.nd.outputs(u.opts):
+                if p.key not in shared:
+                    shared[p.key] = self.bus.publisher(p.key, latched=p.latched, history=p.history, cache=p.cache)
+                u.pubs[p.key] = shared[p.key]
+
+    def _start(self) -> None:
+        with self.lock:
+            for u in self.units:
+                self._publish(u, u.hooks.start(_BusContext(self.bus, u.pubs, u.log, self._is_local), time.monotonic()))
+
+    def _subscribe(self) -> None:
+        for u in self.units:
+            for p in u.inputs:
+                if p.key.startswith(P.NODES):
+                    self.bus.watch_nodes(functools.partial(self._on_message, u))
+                elif not p.observe:
+                    self.bus.subscribe(p.key, functools.partial(self._on_message, u), latched=p.latched,
+                                       history=p.history, on_miss=functools.partial(self._on_missed, u),
+                                       remote_only=self.composed and self._published_here(p.key))
+
+    def _main_loop(self) -> None:
+        rings = any(u.rings for u in self.units)
+        while not self.stop.is_set():
+            with self.lock:
+                if self._done():
+                    return
+                deadline = self._next_deadline()
+            wait = min(self.tick_max_s, max(0.0, deadline - time.monotonic()) if math.isfinite(deadline)
+                       else self.tick_max_s)
+            if rings:
+                wait = min(wait, self.observe_period_s)
+            if wait > 0 and self.stop.wait(wait):
+                return
+            _drain_rings(self.units, self._on_message)
+            with self.lock:
+                if self._done():
+                    return
+                now = time.monotonic()
+                self._tick(now)
+                self._deliver_local()
+                self._report(now)
+
+    def _linger(self) -> None:
+        """On stop, keep taking observed inputs (the last steps of a run) until they go quiet for
+        ``linger_quiet_s`` or ``linger_s`` has passed (the longest of the logics')."""
+        units = [u for u in self.units if u.rings]
+        if not units:
+            return
+        end = time.monotonic() + max(u.hooks.linger_s for u in units)
+        quiet_s = max(u.hooks.linger_quiet_s for u in units)
+        last = time.monotonic()
+        while True:
+            got = 0
+            with self.lock:
                 for u in units:
-                    u.logic.finished = True
-                    u.hooks.close()
-            for u in units:
-                parts = [f"{u.name}: " * composed + u.hooks.status()] if u.hooks.status() else []
-                if u is units[-1]:
-                    parts.append(bus.error_summary())
-                log.info("%s", ", ".join(parts))
-    return next((u.hooks.exit_code for u in units if u.hooks.exit_code), 0)
+                    got += _drain_rings([u], self._take_stopping)
+                    self._invoke(u, "tick", "", time.monotonic(), publish=False)
+            now = time.monotonic()
+            last = now if got else last
+            if now >= end or now - last >= quiet_s:
+                return
+            time.sleep(self.observe_period_s)
 
+    def _take_stopping(self, u: _Unit, key: str, msg: Any) -> None:
+        """An observed input while stopping: what the logic answers is not published."""
+        self._invoke(u, "handle", key, key, msg, time.monotonic(), publish=False)
 
-def _fetcher(bus: Bus, fetches: queue.SimpleQueue, on_message, on_history, log: logging.Logger) -> None:
-    """Answers the logic's :class:`~lmsim_zenoh.wire.protocol.Fetch` requests from the publishers'
-    histories: each message is handed to the logic as an input of its key (one at a time, so live
-    inputs interleave), then its ``on_fetched`` says how many came."""
-    while (item := fetches.get()) is not None:
-        u, f = item
-        try:
-            msgs = bus.fetch(f)
-        except Exception as e:  # the session is closing, or no route: the logic sees an empty answer
-            log.debug("history query for %s %d..%d failed: %s", f.key, f.lo, f.hi, e)
-            msgs = []
-        for m in msgs:
-            on_message(u, f.key, m)
-        on_history(u, "on_fetched", f.key, P.Fetched(f.lo, f.hi, len(msgs)))
+    def _close(self) -> None:
+        with self.lock:
+            for u in self.units:
+                u.stopped = True
+                u.hooks.close()
+        for u in self.units:
+            status = u.hooks.status()
+            parts = [f"{u.name}: " * self.composed + status] if status else []
+            if u is self.units[-1]:
+                parts.append(self.bus.error_summary())
+            self.log.info("%s", ", ".join(parts))
+
+    def _done(self) -> bool:
+        return all(u.finished for u in self.units) or any(u.finished and u.exit_code for u in self.units)
+
+    # -- calling the logics (the lock is held)
+    def _call(self, u: _Unit, key: str, msg: Any) -> None:
+        """Hand one input to a logic and publish what it returns."""
+        if u.finished:
+            return
+        tr = self._trace
+        if tr is None:
+            self._publish(u, u.hooks.handle(key, msg, time.monotonic()))
+            return
+        step = getattr(msg, "step", None)
+        tr.mark("locked", key, step)
+        outs = list(u.hooks.handle(key, msg, time.monotonic()) or ())
+        tr.mark("handled", key, step)
+        self._publish(u, outs)
+
+    def _invoke(self, u: _Unit, hook: str, key: str, *args: Any, publish: bool = True) -> None:
+        """Call ``hook`` of ``u`` (about input ``key``) with ``args`` and publish its outputs."""
+        outs = getattr(u.hooks, hook)(*args)
+        if publish:
+            self._publish(u, outs)
+
+    def _publish(self, u: _Unit, outs: Iterable[Out] | None) -> None:
+        tr = self._trace
+        for key, msg in outs or ():
+            if key == P.FETCH:
+                self._fetches.put((u, msg))  # answered by the fetcher thread, not under the lock
+            elif self.composed and self._local_targets(key):
+                # The co-located nodes first (the critical path: the planner's answer goes out before the state is
+                # even encoded), then the bus, in order per key.
+                if tr is not None:
+                    tr.mark("local", key, getattr(msg, "step", None))
+                self._local_q.append((key, msg, u.pubs[key], u))
+            else:
+                u.pubs[key].put(msg)  # a KeyError here is a node publishing a key it did not declare
+
+    def _deliver_local(self) -> None:
+        """Deliver the queued outputs to the co-located nodes, each put on the bus right after they took it.
+
+        Not once the queue is empty: nodes that feed each other (the sim and its tour) would otherwise run the
+        whole tour before anything left the process. Such a chain holds the lock for as long as it goes on (a
+        --fast closed loop in one process: the whole run), so the observed inputs (a fast tour's view of the
+        filters' progress, the planner's goals) are read within it, and a stop ends it."""
+        q, n = self._local_q, 0
+        while q:
+            key, msg, pub, _ = q.popleft()
+            for t in self._local_targets(key):
+                self._call(t, key, msg)
+            pub.put(msg)
+            n += 1
+            if n % self.observe_every == 0:
+                _drain_rings(self._observers, self._call)
+                if self.stop.is_set():
+                    return
+
+    def _next_deadline(self) -> float:
+        return min((u.hooks.deadline() for u in self.units if not u.finished), default=math.inf)
+
+    def _tick(self, now: float) -> None:
+        for u in self.units:
+            if not u.finished:
+                self._invoke(u, "tick", "", now)
+
+    def _report(self, now: float) -> None:
+        """Each node's progress line every ``report_s`` (when it changed)."""
+        if now - self._t_report < self.report_s:
+            return
+        for i, u in enumerate(self.units):
+            status = u.hooks.status()
+            if status and status != self._last_status[i]:
+                self.log.info("%s%s, %s", f"{u.name}: " if self.composed else "", status, self.bus.error_summary())
+            self._last_status[i] = status
+        self._t_report = now
+
+    # -- the co-located nodes
+    def _local_targets(self, key: str) -> list[_Unit]:
+        t = self._targets.get(key)
+        if t is None:
+            t = self._targets[key] = [u for u in self.units if any(matches(p.key, key) for p in u.inputs)] \
+                if self.composed else []
+        return t
+
+    def _is_local(self, key: str) -> bool:
+        return bool(self._local_targets(key))
+
+    def _published_here(self, pattern: str) -> bool:
+        """Whether a co-located node publishes a key ``pattern`` matches (then the bus delivers only remote
+        samples of it)."""
+        return any(matches(pattern, k) or matches(k, pattern) for k in self._out_keys)
+
+    # -- what comes from other threads (Zenoh callbacks, the fetcher)
+    def _on_message(self, u: _Unit, key: str, msg: Any) -> None:
+        with self.lock:
+            self._call(u, key, msg)
+            if self._chain_open.is_set():
+                self._deliver_local()
+
+    def _on_missed(self, u: _Unit, key: str, n: int) -> None:
+        self._on_history(u, "on_missed", key, n)
+
+    def _on_history(self, u: _Unit, hook: str, key: str, arg: Any) -> None:
+        with self.lock:
+            if not u.finished:
+                self._invoke(u, hook, key, key, arg, time.monotonic())
+            if self._chain_open.is_set():
+                self._deliver_local()
+
+    def _fetcher(self) -> None:
+        """Answers the logics' :class:`~lmsim_zenoh.wire.protocol.Fetch` requests from the publishers'
+        histories: each message is handed to the logic as an input of its key (one at a time, so live
+        inputs interleave), then ``on_fetched`` says how many came."""
+        while (item := self._fetches.get()) is not None:
+            u, f = item
+            try:
+                msgs = self.bus.fetch(f)
+            except Exception as e:  # the session is closing, or no route: the logic sees an empty answer
+                self.log.debug("history query for %s %d..%d failed: %s", f.key, f.lo, f.hi, e)
+                msgs = []
+            for m in msgs:
+                self._on_message(u, f.key, m)
+            self._on_history(u, "on_fetched", f.key, P.Fetched(f.lo, f.hi, len(msgs)))
 
 
 def _drain_rings(units: list[_Unit], take: Callable[[_Unit, str, Any], Any]) -> int:
@@ -259,32 +395,6 @@ def _drain_rings(units: list[_Unit], take: Callable[[_Unit, str, Any], Any]) -> 
     return n
 
 
-def _linger(units: list[_Unit], lock) -> None:
-    """On stop, keep taking observed inputs (the last steps of a run) until they go quiet for
-    ``linger_quiet_s`` or ``linger_s`` has passed."""
-    units = [u for u in units if u.rings]
-    if not units:
-        return
-    end = time.monotonic() + max(u.hooks.linger_s for u in units)
-    quiet_s = max(u.hooks.linger_quiet_s for u in units)
-    last = time.monotonic()
-
-    def handle(u: _Unit, key: str, msg: Any) -> None:  # stopping: what the logic answers is not published
-        u.hooks.handle(key, msg, time.monotonic())
-
-    while True:
-        got = 0
-        with lock:
-            for u in units:
-                got += _drain_rings([u], handle)
-                u.hooks.tick(time.monotonic())
-        now = time.monotonic()
-        last = now if got else last
-        if now >= end or now - last >= quiet_s:
-            return
-        time.sleep(OBSERVE_PERIOD_S)
-
-
 def _stop_on_signals(stop: threading.Event):
     """SIGINT, SIGTERM and SIGHUP set ``stop`` (the main loop waits on it) instead of raising somewhere in
     the middle of a step or of a library call. (A clean stop that hangs, e.g. a publisher blocked on a
@@ -295,40 +405,3 @@ def _stop_on_signals(stop: threading.Event):
     sigs = [s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None]
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in sigs}
     return lambda: [signal.signal(s, h) for s, h in old.items()]
-
-
-def _done(units: list[_Unit]) -> bool:
-    return all(u.hooks.finished for u in units) or any(u.hooks.finished and u.hooks.exit_code for u in units)
-
-
-def _main_loop(units: list[_Unit], lock, publish, deliver_local, on_message, bus: Bus, log: logging.Logger,
-               stop: threading.Event) -> None:
-    t_report, last_status = time.monotonic(), [""] * len(units)
-    rings = any(u.rings for u in units)
-    while not stop.is_set():
-        with lock:
-            if _done(units):
-                return
-            deadline = min(u.hooks.deadline() for u in units if not u.hooks.finished)
-        now = time.monotonic()
-        wait = min(TICK_MAX_S, max(0.0, deadline - now) if math.isfinite(deadline) else TICK_MAX_S)
-        if rings:
-            wait = min(wait, OBSERVE_PERIOD_S)
-        if wait > 0 and stop.wait(wait):
-            return
-        _drain_rings(units, on_message)
-        with lock:
-            if _done(units):
-                return
-            now = time.monotonic()
-            for u in units:
-                if not u.hooks.finished:
-                    publish(u, u.hooks.tick(now))
-            deliver_local()
-            if now - t_report >= REPORT_S:
-                for i, u in enumerate(units):
-                    status = u.hooks.status()
-                    if status and status != last_status[i]:
-                        log.info("%s%s, %s", f"{u.name}: " if len(units) > 1 else "", status, bus.error_summary())
-                    last_status[i] = status
-                t_report = now
