@@ -1,5 +1,6 @@
 """The node runtime (lmsim_zenoh.runtime.adapter.NodeRuntime) on a fake bus, no Zenoh: the order of a chain of
-direct calls (as LocalBus), the history events as methods, and logics that do not subclass LogicBase."""
+direct calls (as LocalBus), the one exception policy (also LocalBus's), the history events as methods, and
+logics that do not subclass LogicBase."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from typing import Any
 import pytest
 from conftest import wait_for
 
+from lmsim_zenoh.core.options import UsageError
 from lmsim_zenoh.runtime.adapter import NodeRuntime
 from lmsim_zenoh.runtime.node import LocalBus, LogicBase, NodeDef, Port, part
 from lmsim_zenoh.wire import protocol as P
@@ -177,6 +179,34 @@ def test_a_composed_chain_delivers_in_publication_order_as_localbus():
     assert seen == bus.puts
 
 
+def test_an_exception_in_a_chain_ends_the_node_with_exit_1_logged_with_node_and_key(caplog):
+    caplog.set_level(logging.INFO, logger="lmsim")
+    ping, pong, members = ping_pong(500, fail_at=5)
+    bus = FakeBus()
+    rt = NodeRuntime(members, signals=False)
+    assert rt.run(bus) == 1
+    assert rt.errors == {"pong": 1}
+    assert bus.puts == expected(4) + [(PING, M(5))]  # nothing after the failure, what came before went out
+    err = [r for r in caplog.records if r.levelno == logging.ERROR]
+    assert len(err) == 1 and "node pong: handle(t/ping) raised" in err[0].getMessage()
+    assert err[0].exc_info is not None and "pong cannot take ping 5" in str(err[0].exc_info[1])
+    assert ping.closed == pong.closed == 1  # both closed
+    assert "logic exceptions: pong=1" in caplog.records[-1].getMessage()
+
+
+class Sink(LogicBase):
+    """Takes ``t/in``; raises on a message of step < 0."""
+
+    def __init__(self) -> None:
+        self.got: list[int] = []
+
+    def handle(self, key, msg, now):
+        if msg.step < 0:
+            raise RuntimeError("negative step")
+        self.got.append(msg.step)
+        return []
+
+
 def run_in_thread(rt: NodeRuntime, bus: FakeBus):
     out: dict[str, Any] = {}
 
@@ -190,6 +220,88 @@ def run_in_thread(rt: NodeRuntime, bus: FakeBus):
     t.start()
     assert bus.subscribed.wait(10), "the runtime did not subscribe"
     return t, out
+
+
+def test_an_exception_on_a_callback_thread_ends_the_process_with_exit_1(caplog):
+    """An input on another thread (a Zenoh callback) whose logic raises: no longer swallowed, the node stops."""
+    sink = Sink()
+    bus = FakeBus()
+    rt = NodeRuntime([(node("sink", sink, (Port(IN),)), None, None)], signals=False)
+    t, out = run_in_thread(rt, bus)
+    bus.subs[IN].handler(IN, M(1))
+    bus.subs[IN].handler(IN, M(-1))  # raises in the logic, caught by the runtime
+    bus.subs[IN].handler(IN, M(2))  # the node has stopped: not taken
+    t.join(10)
+    assert not t.is_alive() and out == {"rc": 1}
+    assert sink.got == [1] and rt.errors == {"sink": 1}
+    assert any("node sink: handle(t/in) raised" in r.getMessage() and r.exc_info for r in caplog.records)
+
+
+def test_a_failure_outside_the_logics_reported_by_the_bus_ends_the_process():
+    bus = FakeBus()
+    rt = NodeRuntime([(node("sink", Sink(), (Port(IN),)), None, None)], signals=False)
+    t, out = run_in_thread(rt, bus)
+    bus.on_handler_error(IN)  # what Bus does after logging an exception out of a handler
+    t.join(10)
+    assert not t.is_alive() and out == {"rc": 1}
+
+
+class Raises(LogicBase):
+    def __init__(self, hook: str, exc: type[Exception] = ValueError) -> None:
+        self.hook, self.exc, self.closed = hook, exc, 0
+
+    def _maybe(self, hook: str) -> None:
+        if hook == self.hook:
+            raise self.exc(f"{hook} failed")
+
+    def start(self, ctx, now):
+        super().start(ctx, now)
+        self._maybe("start")
+        return []
+
+    def tick(self, now):
+        self._maybe("tick")
+        return []
+
+    def deadline(self):
+        self._maybe("deadline")
+        return math.inf
+
+    def status(self):
+        self._maybe("status")
+        return "ok"
+
+    def close(self):
+        self.closed += 1
+        self._maybe("close")
+
+
+@pytest.mark.parametrize("hook", ["start", "tick", "deadline", "status"])
+def test_every_hook_follows_the_one_policy(hook, caplog):
+    lg = Raises(hook)
+    rt = NodeRuntime([(node("x", lg), None, None)], report_s=0.0, tick_max_s=0.01, signals=False)
+    bus = FakeBus()
+    t, out = run_in_thread(rt, bus)
+    t.join(10)
+    assert not t.is_alive() and out == {"rc": 1}, out
+    assert rt.errors == {"x": 1} and lg.closed == 1
+    assert any(f"node x: {hook}() raised" in r.getMessage() and r.exc_info for r in caplog.records)
+
+
+def test_an_exception_in_close_is_counted_and_fails_the_process(caplog):
+    lg = Raises("close")
+    lg.finished = True
+    rt = NodeRuntime([(node("x", lg), None, None)], signals=False)
+    assert rt.run(FakeBus()) == 1 and rt.errors == {"x": 1}
+    assert any("node x: close() raised" in r.getMessage() for r in caplog.records)
+
+
+def test_a_user_mistake_in_start_goes_up_to_the_command():
+    with pytest.raises(UsageError):
+        NodeRuntime([(node("x", Raises("start", UsageError)), None, None)], signals=False).run(FakeBus())
+    bus = LocalBus()
+    with pytest.raises(UsageError):
+        bus.add(Raises("start", UsageError), (), "x")
 
 
 class Historian(LogicBase):
@@ -267,12 +379,27 @@ def test_a_logic_without_logicbase_gets_the_defaults():
     bus.subs[P.MEAS].on_miss(P.MEAS, 3)  # no on_missed either
     bus.subs[P.MEAS].handler(P.MEAS, M(2))
     t.join(10)
-    assert out == {"rc": 0} and lg.got == [1, 2]
+    assert out == {"rc": 0} and lg.got == [1, 2] and rt.errors == {}
     local = LocalBus()
     local.add(Bare(), (Port(P.MEAS),), "bare")
     local.run(max_ticks=10)
-    assert local.failed() == []
+    assert local.failed() == [] and local.errors == {}
     local.close()
+
+
+def test_localbus_ends_a_node_that_raises_and_runs_on(caplog):
+    bus, seen = LocalBus(), []
+    bus.taps.append(lambda k, m: seen.append((k, m)))
+    ping, pong, _ = ping_pong(100, fail_at=5)
+    bus.add(ping, (Port(PONG),), "ping")
+    bus.add(pong, (Port(PING),), "pong")
+    bus.run(max_ticks=10)  # does not raise
+    assert bus.failed() == [("pong", 1)] and bus.errors == {"pong": 1}
+    assert seen == expected(4) + [(PING, M(5))]
+    err = [r for r in caplog.records if r.levelno == logging.ERROR]
+    assert len(err) == 1 and "node pong: handle(t/ping) raised" in err[0].getMessage() and err[0].exc_info
+    bus.close()
+    assert ping.closed == pong.closed == 1
 
 
 class Warner(LogicBase):

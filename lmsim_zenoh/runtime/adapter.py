@@ -10,6 +10,15 @@ leaves when they finish (or on Ctrl-C / SIGTERM). :func:`run_node` and :func:`ru
 and run a :class:`NodeRuntime` on it; the runtime takes any object with the bus's methods (the tests' fake
 bus).
 
+Exceptions: one policy for every hook of every logic (``start``, ``handle``, ``tick``, ``deadline``,
+``status``, ``close``, ``on_missed``, ``on_fetched``) and for publishing what it returned, on whichever
+thread it runs (a Zenoh callback, the history fetcher, the main thread): the exception is logged at error
+level with the node's name, the hook and the key, with its traceback, counted (``NodeRuntime.errors``, and
+in the process's last line), and ends that node with exit status 1; the process then stops as when a node
+fails. :class:`~lmsim_zenoh.runtime.node.LocalBus` does the same in-process. Exceptions: a user mistake
+(``USER_ERRORS``) raised by ``start()`` goes up to the command (one line, exit status 2); a malformed
+payload is no logic's exception: the bus counts and drops it before any logic sees it. An exception out of
+a bus handler outside any logic (see ``Bus.on_handler_error``) also ends the process with exit status 1.
 """
 
 from __future__ import annotations
@@ -21,13 +30,13 @@ import queue
 import signal
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, Publisher
-from lmsim_zenoh.runtime.node import LogicHooks, NodeDef, Out, Port, matches
+from lmsim_zenoh.runtime.node import USER_ERRORS, LogicHooks, NodeDef, Out, Port, logic_failed, matches
 from lmsim_zenoh.wire import protocol as P
 
 TICK_MAX_S = 0.2  # the logics are ticked at least this often
@@ -66,6 +75,7 @@ class _Unit:
     log: logging.Logger
     pubs: dict[str, Publisher] = field(default_factory=dict)
     rings: list[Any] = field(default_factory=list)
+    failed: bool = False  # one of its hooks raised
     stopped: bool = False  # the process is stopping: no more inputs
 
     @classmethod
@@ -76,11 +86,11 @@ class _Unit:
 
     @property
     def finished(self) -> bool:
-        return self.stopped or self.hooks.finished
+        return self.failed or self.stopped or self.hooks.finished
 
     @property
     def exit_code(self) -> int:
-        return self.hooks.exit_code
+        return 1 if self.failed else self.hooks.exit_code
 
 
 def run_node(nd: NodeDef, opts: Any, bc: BusConfig) -> int:
@@ -124,6 +134,8 @@ class NodeRuntime:
         self.observe_every, self.signals = observe_every, signals
         self.lock = threading.Lock()
         self.stop = threading.Event()  # set by a stop signal, or by anyone who wants the process to end
+        self.errors: Counter[str] = Counter()  # exceptions raised by the logics' hooks, per node name
+        self.bus_failed = False  # an exception out of a bus handler, outside any logic
         self.bus: Any = None
         self._trace: Any = None
         self._local_q: deque[tuple[str, Any, Publisher, _Unit]] = deque()  # for co-located nodes, then the bus
@@ -143,6 +155,7 @@ class NodeRuntime:
     def run(self, bus: Any) -> int:
         """Run the nodes on ``bus`` until they finish, one fails or a stop; returns the exit status."""
         self.bus, self._trace = bus, bus.trace
+        bus.on_handler_error = self._bus_handler_failed
         self._declare_publishers()
         threading.Thread(target=self._fetcher, daemon=True, name="lmsim-fetch").start()
         # Ring buffers first: they queue samples by themselves while start() does slow set-up.
@@ -174,8 +187,8 @@ class NodeRuntime:
         return self.exit_code()
 
     def exit_code(self) -> int:
-        """The first failing node's exit status, else 0."""
-        return next((u.exit_code for u in self.units if u.exit_code), 0)
+        """The first failing node's exit status (1 for a failure outside the logics), else 0."""
+        return next((u.exit_code for u in self.units if u.exit_code), 1 if self.bus_failed else 0)
 
     def _declare_publishers(self) -> None:
         shared: dict[str, Publisher] = {}
@@ -188,7 +201,13 @@ class NodeRuntime:
     def _start(self) -> None:
         with self.lock:
             for u in self.units:
-                self._publish(u, u.hooks.start(_BusContext(self.bus, u.pubs, u.log, self._is_local), time.monotonic()))
+                ctx = _BusContext(self.bus, u.pubs, u.log, self._is_local)
+                try:
+                    self._publish(u, u.hooks.start(ctx, time.monotonic()))
+                except USER_ERRORS:
+                    raise  # a user mistake: the command reports it as one line
+                except Exception:
+                    self._failed(u, "start", "")
 
     def _subscribe(self) -> None:
         for u in self.units:
@@ -225,7 +244,7 @@ class NodeRuntime:
     def _linger(self) -> None:
         """On stop, keep taking observed inputs (the last steps of a run) until they go quiet for
         ``linger_quiet_s`` or ``linger_s`` has passed (the longest of the logics')."""
-        units = [u for u in self.units if u.rings]
+        units = [u for u in self.units if u.rings and not u.failed]
         if not units:
             return
         end = time.monotonic() + max(u.hooks.linger_s for u in units)
@@ -251,16 +270,25 @@ class NodeRuntime:
         with self.lock:
             for u in self.units:
                 u.stopped = True
-                u.hooks.close()
+                try:  # a failed node too: it may have files to flush
+                    u.hooks.close()
+                except Exception:
+                    self._failed(u, "close", "")
         for u in self.units:
-            status = u.hooks.status()
+            status = self._ask(u, "status", "")
             parts = [f"{u.name}: " * self.composed + status] if status else []
             if u is self.units[-1]:
                 parts.append(self.bus.error_summary())
+                if self.errors:
+                    parts.append("logic exceptions: " + ", ".join(f"{n}={k}" for n, k in sorted(self.errors.items())))
             self.log.info("%s", ", ".join(parts))
 
     def _done(self) -> bool:
-        return all(u.finished for u in self.units) or any(u.finished and u.exit_code for u in self.units)
+        return self.bus_failed or all(u.finished for u in self.units) or \
+            any(u.finished and u.exit_code for u in self.units)
+
+    def _failing(self) -> bool:
+        return self.bus_failed or any(u.finished and u.exit_code for u in self.units)
 
     # -- calling the logics (the lock is held)
     def _call(self, u: _Unit, key: str, msg: Any) -> None:
@@ -268,20 +296,47 @@ class NodeRuntime:
         if u.finished:
             return
         tr = self._trace
-        if tr is None:
-            self._publish(u, u.hooks.handle(key, msg, time.monotonic()))
-            return
-        step = getattr(msg, "step", None)
-        tr.mark("locked", key, step)
-        outs = list(u.hooks.handle(key, msg, time.monotonic()) or ())
-        tr.mark("handled", key, step)
-        self._publish(u, outs)
+        try:
+            if tr is None:
+                self._publish(u, u.hooks.handle(key, msg, time.monotonic()))
+                return
+            step = getattr(msg, "step", None)
+            tr.mark("locked", key, step)
+            outs = list(u.hooks.handle(key, msg, time.monotonic()) or ())
+            tr.mark("handled", key, step)
+            self._publish(u, outs)
+        except Exception:
+            self._failed(u, "handle", key)
 
     def _invoke(self, u: _Unit, hook: str, key: str, *args: Any, publish: bool = True) -> None:
         """Call ``hook`` of ``u`` (about input ``key``) with ``args`` and publish its outputs."""
-        outs = getattr(u.hooks, hook)(*args)
-        if publish:
-            self._publish(u, outs)
+        if u.failed:
+            return
+        try:
+            outs = getattr(u.hooks, hook)(*args)
+            if publish:
+                self._publish(u, outs)
+        except Exception:
+            self._failed(u, hook, key)
+
+    def _ask(self, u: _Unit, hook: str, default: Any) -> Any:
+        """What ``hook()`` of ``u`` returns (``deadline``, ``status``); ``default`` once it failed."""
+        if u.failed:
+            return default
+        try:
+            return getattr(u.hooks, hook)()
+        except Exception:
+            self._failed(u, hook, "")
+            return default
+
+    def _failed(self, u: _Unit, hook: str, key: str) -> None:
+        """The exception policy (see the module docstring); called in the ``except`` block."""
+        logic_failed(u.log, u.name, hook, key)
+        self.errors[u.name] += 1
+        u.failed = True
+
+    def _bus_handler_failed(self, key: str) -> None:
+        self.bus_failed = True  # the bus logged it (with its traceback) and counted it
 
     def _publish(self, u: _Unit, outs: Iterable[Out] | None) -> None:
         tr = self._trace
@@ -303,21 +358,24 @@ class NodeRuntime:
         Not once the queue is empty: nodes that feed each other (the sim and its tour) would otherwise run the
         whole tour before anything left the process. Such a chain holds the lock for as long as it goes on (a
         --fast closed loop in one process: the whole run), so the observed inputs (a fast tour's view of the
-        filters' progress, the planner's goals) are read within it, and a stop ends it."""
+        filters' progress, the planner's goals) are read within it, and a stop or a failed node ends it."""
         q, n = self._local_q, 0
         while q:
-            key, msg, pub, _ = q.popleft()
+            key, msg, pub, src = q.popleft()
             for t in self._local_targets(key):
                 self._call(t, key, msg)
-            pub.put(msg)
+            try:
+                pub.put(msg)
+            except Exception:
+                self._failed(src, "publish", key)
             n += 1
             if n % self.observe_every == 0:
                 _drain_rings(self._observers, self._call)
-                if self.stop.is_set():
+                if self.stop.is_set() or self._failing():
                     return
 
     def _next_deadline(self) -> float:
-        return min((u.hooks.deadline() for u in self.units if not u.finished), default=math.inf)
+        return min((self._ask(u, "deadline", math.inf) for u in self.units if not u.finished), default=math.inf)
 
     def _tick(self, now: float) -> None:
         for u in self.units:
@@ -329,7 +387,7 @@ class NodeRuntime:
         if now - self._t_report < self.report_s:
             return
         for i, u in enumerate(self.units):
-            status = u.hooks.status()
+            status = self._ask(u, "status", "")
             if status and status != self._last_status[i]:
                 self.log.info("%s%s, %s", f"{u.name}: " if self.composed else "", status, self.bus.error_summary())
             self._last_status[i] = status

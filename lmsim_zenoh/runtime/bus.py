@@ -287,6 +287,7 @@ Handler = Callable[[str, Any], None]
 class BusStats:
     received: Counter = field(default_factory=Counter)
     decode_errors: Counter = field(default_factory=Counter)
+    handler_errors: Counter = field(default_factory=Counter)  # exceptions out of a subscriber's handler, per key
 
 
 class Bus:
@@ -309,6 +310,8 @@ class Bus:
         self._zid = ""  # this session's id: a composed process drops its own samples coming back from history
         self._watch: ReachWatch | None = None
         self.trace = tracer(self.name)  # LMSIM_TRACE: per-message timings (None: off)
+        # Told of an exception out of a subscriber's handler (the adapter: the process fails); see _handler_failed.
+        self.on_handler_error: Callable[[str], None] | None = None
 
     # -- lifecycle
     def __enter__(self) -> Bus:
@@ -465,8 +468,8 @@ class Bus:
                 tr.mark("decoded", k, step)
             try:
                 handler(k, msg)
-            except Exception:  # a handler bug must not kill the Zenoh thread silently
-                self.log.exception("handler for %s failed", k)
+            except Exception:
+                self._handler_failed(k)
 
         origin = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
         if latched:
@@ -474,10 +477,24 @@ class Bus:
         elif history:
             sub = _history_subscriber(self.session, key, on_sample, last_only=history == "last", **origin)
             if on_miss is not None:
-                sub.sample_miss_listener(lambda miss: on_miss(rel, int(miss.nb)))
+                def missed(miss: Any) -> None:
+                    try:
+                        on_miss(rel, int(miss.nb))
+                    except Exception:
+                        self._handler_failed(rel)
+                sub.sample_miss_listener(missed)
         else:
             sub = self.session.declare_subscriber(key, on_sample, **origin)
         self._decls.append(sub)
+
+    def _handler_failed(self, key: str) -> None:
+        """An exception out of a handler (called in its ``except`` block): it must neither kill the Zenoh thread nor
+        pass unseen, so it is logged with its traceback, counted, and ``on_handler_error`` is told (the adapter
+        catches its logics' exceptions itself; for anything else it ends the process with exit status 1)."""
+        self.stats.handler_errors[key] += 1
+        self.log.error("handler for %s failed", key, exc_info=True)
+        if self.on_handler_error is not None:
+            self.on_handler_error(key)
 
     def subscribe_ring(self, rel: str, capacity: int = 20_000, newest: bool = False) -> Mailbox:
         """Samples on ``rel`` held in a Zenoh ring buffer of the newest ``capacity``, read with
@@ -505,8 +522,8 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 handler(self.rel(str(sample.key_expr)), sample.payload.to_bytes())
-            except Exception:  # a handler bug must not kill the Zenoh thread silently
-                self.log.exception("handler for %s failed", sample.key_expr)
+            except Exception:
+                self._handler_failed(self.rel(str(sample.key_expr)))
         key = self.key(rel)
         sub = _history_subscriber(self.session, key, on_sample, last_only=history == "last") if history else \
             self.session.declare_subscriber(key, on_sample)
@@ -521,7 +538,11 @@ class Bus:
     def watch_nodes(self, on_change: Callable[[str, bool], None]) -> None:
         """``on_change(node_key, alive)`` for every node joining (True) or leaving (False)."""
         def cb(sample: zenoh.Sample) -> None:
-            on_change(self.rel(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
+            key = self.rel(str(sample.key_expr))
+            try:
+                on_change(key, sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self._handler_failed(key)
         self._decls.append(self.session.liveliness().declare_subscriber(
             self.key(f"{protocol.NODES}/**"), cb, history=True))
 

@@ -24,6 +24,12 @@ history with the output ``(protocol.FETCH, protocol.Fetch(key, lo, hi))``: the s
 ``key``, then :meth:`Logic.on_fetched` (in-process nothing is ever lost: the answer is empty at once). A logic
 need not subclass :class:`LogicBase`: the runtimes read every part through :func:`part`, which falls back on
 the base class's default.
+
+One exception policy (the adapter and :class:`LocalBus` alike): an exception raised by a hook (or while
+publishing what it returned) is logged at error level with the node's name, the hook and the key, and a
+traceback (:func:`logic_failed`), counted, and ends that node with exit status 1, as :meth:`LogicBase.fail`
+does. A user mistake (:data:`USER_ERRORS`) raised by ``start()`` is the exception: it goes up to the command,
+which reports it as one line (exit status 2).
 """
 
 from __future__ import annotations
@@ -37,6 +43,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from lmsim_zenoh.core.config import ConfigError
+from lmsim_zenoh.core.options import OptionError, UsageError
 from lmsim_zenoh.wire import protocol as P
 
 Out = tuple[str, Any]
@@ -193,6 +201,17 @@ class LogicHooks:
         return float(part(self.logic, "linger_quiet_s"))
 
 
+# A user mistake (a bad option, a missing file, a port in use) raised by a logic's start(): the command reports it
+# as one line with exit status 2 (lmsim_zenoh.cli), not as a failed node.
+USER_ERRORS: tuple[type[BaseException], ...] = (UsageError, ConfigError, OptionError, FileNotFoundError)
+
+
+def logic_failed(log: logging.Logger, node: str, hook: str, key: str = "") -> None:
+    """The one exception policy of the runtimes, called in the ``except`` block of a hook that raised: one error
+    line with the node, the hook, the key and the traceback. The caller counts it and ends the node (exit 1)."""
+    log.error("node %s: %s(%s) raised; the node stops (exit status 1)", node, hook, key, exc_info=True)
+
+
 class RateLimitedLog:
     """Logs one line per key at most every ``period`` seconds, with the count suppressed meanwhile."""
 
@@ -279,20 +298,20 @@ class _LocalContext:
 
 
 class _LocalNode:
-    """One logic on a :class:`LocalBus`: its hooks, inputs and context."""
+    """One logic on a :class:`LocalBus`: its hooks, inputs and context, and whether one of its hooks raised."""
 
-    __slots__ = ("logic", "hooks", "ports", "ctx")
+    __slots__ = ("logic", "hooks", "ports", "ctx", "failed")
 
     def __init__(self, logic: Any, ports: tuple[Port, ...], ctx: _LocalContext) -> None:
-        self.logic, self.hooks, self.ports, self.ctx = logic, LogicHooks(logic), ports, ctx
+        self.logic, self.hooks, self.ports, self.ctx, self.failed = logic, LogicHooks(logic), ports, ctx, False
 
     @property
     def finished(self) -> bool:
-        return self.hooks.finished
+        return self.failed or self.hooks.finished
 
     @property
     def exit_code(self) -> int:
-        return self.hooks.exit_code
+        return 1 if self.failed else self.hooks.exit_code
 
 
 class LocalBus:
@@ -303,6 +322,9 @@ class LocalBus:
     time the logics see: by default a counter, so runs are deterministic, that moves 1 us per call
     and ``idle_s`` per round of ticks in which nothing was published (what a logic waits for by the
     clock, e.g. the planner's kick-off without a grid, comes after a bounded number of rounds).
+
+    A hook that raises ends its node with exit status 1 (see the module docstring): :meth:`run` goes on
+    with the others, :meth:`failed` lists it and ``errors`` counts the exceptions per node.
     """
 
     def __init__(self, clock: Callable[[], float] | None = None, idle_s: float = 0.01) -> None:
@@ -316,6 +338,7 @@ class LocalBus:
         self._routes: dict[str, tuple[list[_LocalNode], bool]] = {}  # key -> (nodes it goes to, latched)
         self.published: dict[str, int] = {}
         self.taps: list[Callable[[str, Any], None]] = []  # see every message (recorders)
+        self.errors: Counter[str] = Counter()  # exceptions raised by the logics' hooks, per node name
 
     def now(self) -> float:
         if self._clock is not None:
@@ -327,7 +350,12 @@ class LocalBus:
         nd = _LocalNode(logic, tuple(inputs), _LocalContext(name, logging.getLogger(f"lmsim.{name}")))
         self._nodes.append(nd)
         self._routes.clear()
-        self._emit(nd.hooks.start(nd.ctx, self.now()), nd)
+        try:
+            self._emit(nd.hooks.start(nd.ctx, self.now()), nd)
+        except USER_ERRORS:
+            raise  # a user mistake: reported by the command as one line
+        except Exception:
+            self._failed(nd, "start", "")
         for key, msg in list(self._latched.items()):
             if any(matches(p.key, key) for p in nd.ports):
                 self._call(nd, "handle", key, key, msg, self.now())
@@ -337,8 +365,18 @@ class LocalBus:
         return self.add(nd.make(opts), nd.inputs(opts), nd.command)
 
     def _call(self, nd: _LocalNode, hook: str, key: str, *args: Any) -> None:
-        """Call hook ``hook`` of ``nd`` (about input ``key``) and queue its outputs."""
-        self._emit(getattr(nd.hooks, hook)(*args), nd)
+        """Call hook ``hook`` of ``nd`` (about input ``key``) and queue its outputs; an exception ends the node."""
+        if nd.failed:
+            return
+        try:
+            self._emit(getattr(nd.hooks, hook)(*args), nd)
+        except Exception:
+            self._failed(nd, hook, key)
+
+    def _failed(self, nd: _LocalNode, hook: str, key: str) -> None:
+        logic_failed(nd.ctx.log, nd.ctx.name, hook, key)
+        self.errors[nd.ctx.name] += 1
+        nd.failed = True
 
     def _emit(self, outs: Iterable[Out] | None, source: _LocalNode) -> None:
         for key, msg in outs or ():
@@ -392,9 +430,13 @@ class LocalBus:
                 self._call(nd, "handle", key, key, msg, self.now())
 
     def failed(self) -> list[tuple[str, int]]:
-        """The logics that ended with a non-zero exit status, as (name, status)."""
+        """The logics that ended with a non-zero exit status (a hook that raised: 1), as (name, status)."""
         return [(nd.ctx.name, nd.exit_code) for nd in self._nodes if nd.finished and nd.exit_code]
 
     def close(self) -> None:
+        """Close every logic (each once; one that raises is logged and counted as any hook)."""
         for nd in self._nodes:
-            nd.hooks.close()
+            try:
+                nd.hooks.close()
+            except Exception:
+                self._failed(nd, "close", "")
