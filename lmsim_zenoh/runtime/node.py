@@ -158,19 +158,20 @@ class LogicBase:
 
 HOOKS = ("start", "handle", "tick", "deadline", "status", "close", "on_missed", "on_fetched")
 ATTRIBUTES = ("finished", "exit_code", "linger_s", "linger_quiet_s")
+_DEFAULTS = {name: getattr(LogicBase, name) for name in HOOKS + ATTRIBUTES}
 _ABSENT = object()
 
 
 def part(logic: Any, name: str) -> Any:
     """``logic.<name>`` for a hook or attribute of :class:`Logic`, or :class:`LogicBase`'s default when the logic
     does not have it (one that does not subclass LogicBase): the one place the runtimes fill in a missing part."""
-    if name not in HOOKS and name not in ATTRIBUTES:
+    default = _DEFAULTS.get(name, _ABSENT)
+    if default is _ABSENT:
         raise AttributeError(f"{name!r} is not part of the logic contract")
     v = getattr(logic, name, _ABSENT)
     if v is not _ABSENT:
         return v
-    default = getattr(LogicBase, name)
-    return default.__get__(logic) if name in HOOKS else default
+    return default.__get__(logic) if callable(default) else default
 
 
 class LogicHooks:
