@@ -1,6 +1,6 @@
 """The node runtime (lmsim_zenoh.runtime.adapter.NodeRuntime) on a fake bus, no Zenoh: the order of a chain of
-direct calls (as LocalBus), the one exception policy (also LocalBus's), the history events as methods, and
-logics that do not subclass LogicBase."""
+direct calls (as LocalBus), the ticks, deadlines and progress lines that run within a long chain, the one
+exception policy (also LocalBus's), the history events as methods, and logics that do not subclass LogicBase."""
 
 from __future__ import annotations
 
@@ -177,6 +177,29 @@ def test_a_composed_chain_delivers_in_publication_order_as_localbus():
     local.add(lq, (Port(PING),), "pong")
     local.run()
     assert seen == bus.puts
+
+
+def test_a_long_chain_ticks_and_reports_while_it_runs(caplog):
+    """The whole run is one chain of direct calls (as a --fast closed loop in one process): the logics are ticked
+    and the progress line printed within it, and the order of the messages is the same as without."""
+    caplog.set_level(logging.INFO, logger="lmsim")
+    n = 2000
+    ping, _, members = ping_pong(n)
+    bus = FakeBus()
+    assert NodeRuntime(members, report_s=0.0, tick_max_s=0.0, signals=False).run(bus) == 0
+    assert bus.puts == expected(n)
+    assert ping.ticks and min(ping.ticks) < n // 2, "no tick within the chain"
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("ping: ping at ")]
+    steps = [int(ln.split()[3].rstrip(",")) for ln in lines]
+    assert steps and min(steps) < n // 2, lines[:3]
+
+
+def test_a_due_deadline_ticks_within_a_chain():
+    ping, _, members = ping_pong(1000, always_due=True)
+    bus = FakeBus()
+    assert NodeRuntime(members, signals=False).run(bus) == 0  # default tick_max_s and report_s
+    assert bus.puts == expected(1000)
+    assert ping.ticks and min(ping.ticks) < 500
 
 
 def test_an_exception_in_a_chain_ends_the_node_with_exit_1_logged_with_node_and_key(caplog):

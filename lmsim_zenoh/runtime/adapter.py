@@ -6,9 +6,12 @@ callbacks for ordinary inputs, a ring buffer read by the main thread for observe
 the liveliness watch for ``lmsim/nodes/**``. The logics are called under one lock, so each sees one message
 at a time; an input is answered on its subscriber thread, with no hand-off to another thread on the critical
 path. The main thread ticks the logics at their deadlines, reports progress every ``report_s`` (10 s) and
-leaves when they finish (or on Ctrl-C / SIGTERM). :func:`run_node` and :func:`run_nodes` open the Zenoh bus
-and run a :class:`NodeRuntime` on it; the runtime takes any object with the bus's methods (the tests' fake
-bus).
+leaves when they finish (or on Ctrl-C / SIGTERM). A chain of direct calls between co-located nodes (a
+``--fast`` closed loop in one process) holds the lock for as long as it runs, so it does that work itself
+between deliveries: every ``observe_every`` messages it reads the observed rings, ticks the logics when one's
+deadline or ``tick_max_s`` has passed, and prints the progress report when it is due. The order in which
+messages are delivered does not depend on it. :func:`run_node` and :func:`run_nodes` open the Zenoh bus and
+run a :class:`NodeRuntime` on it; the runtime takes any object with the bus's methods (the tests' fake bus).
 
 Exceptions: one policy for every hook of every logic (``start``, ``handle``, ``tick``, ``deadline``,
 ``status``, ``close``, ``on_missed``, ``on_fetched``) and for publishing what it returned, on whichever
@@ -148,13 +151,14 @@ class NodeRuntime:
         # the watch is declared), which it would hold for as long as it runs, and with it the delivery of what the
         # chain's own observed rings wait for (a fast tour's view of the filters).
         self._chain_open = threading.Event()
-        self._t_report = time.monotonic()
+        self._t_tick = self._t_report = time.monotonic()  # the last ticks and progress report (from run())
         self._last_status = [""] * len(self.units)
 
     # -- the run
     def run(self, bus: Any) -> int:
         """Run the nodes on ``bus`` until they finish, one fails or a stop; returns the exit status."""
         self.bus, self._trace = bus, bus.trace
+        self._t_tick = self._t_report = time.monotonic()
         bus.on_handler_error = self._bus_handler_failed
         self._declare_publishers()
         threading.Thread(target=self._fetcher, daemon=True, name="lmsim-fetch").start()
@@ -357,8 +361,8 @@ class NodeRuntime:
 
         Not once the queue is empty: nodes that feed each other (the sim and its tour) would otherwise run the
         whole tour before anything left the process. Such a chain holds the lock for as long as it goes on (a
-        --fast closed loop in one process: the whole run), so the observed inputs (a fast tour's view of the
-        filters' progress, the planner's goals) are read within it, and a stop or a failed node ends it."""
+        --fast closed loop in one process: the whole run), so every ``observe_every`` messages it does what the
+        main loop cannot meanwhile (:meth:`_between_deliveries`); a stop or a failed node ends it."""
         q, n = self._local_q, 0
         while q:
             key, msg, pub, src = q.popleft()
@@ -369,15 +373,26 @@ class NodeRuntime:
             except Exception:
                 self._failed(src, "publish", key)
             n += 1
-            if n % self.observe_every == 0:
-                _drain_rings(self._observers, self._call)
-                if self.stop.is_set() or self._failing():
-                    return
+            if n % self.observe_every == 0 and self._between_deliveries():
+                return
+
+    def _between_deliveries(self) -> bool:
+        """Within a chain: the observed inputs (a fast tour's view of the filters' progress, the planner's goals),
+        the ticks that are due and the progress report. True when the chain must end."""
+        _drain_rings(self._observers, self._call)
+        if self.stop.is_set() or self._failing():
+            return True
+        now = time.monotonic()
+        if now - self._t_tick >= self.tick_max_s or self._next_deadline() <= now:
+            self._tick(now)
+        self._report(now)
+        return False
 
     def _next_deadline(self) -> float:
         return min((self._ask(u, "deadline", math.inf) for u in self.units if not u.finished), default=math.inf)
 
     def _tick(self, now: float) -> None:
+        self._t_tick = now
         for u in self.units:
             if not u.finished:
                 self._invoke(u, "tick", "", now)
