@@ -69,65 +69,81 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
     mode = _get(conf, "mode") or "peer"
     endpoints = _endpoints(_get(conf, "connect/endpoints"), mode)
     t0 = time.monotonic()
-    deadline = t0 + connect_timeout
     wait = _WaitLog(log, endpoints, connect_timeout, t0)
     if mode == "router" or not endpoints:
         session = _open_once(conf, None)
         log.debug("Zenoh session open (%s)", mode)
         return session
     if mode == "client":
-        # One quick attempt at a time: we retry, log and give up ourselves.
-        conf.insert_json5("connect/timeout_ms", "0")
-        conf.insert_json5("connect/exit_on_failure", "true")
-        refused = 0
-        while True:
-            try:
-                session = _open_once(conf, max(deadline, t0 + 0.5))  # --connect-timeout 0: one try
-                wait.done(mode)
-                return session
-            except _OpenTimeout:
-                raise SessionError(_failure_msg(endpoints, connect_timeout, conf)) from None
-            except Exception as e:
-                if not _is_connect_error(e):
-                    raise
-            listening = [ep for ep in endpoints if _listens(ep)]
-            refused = refused + 1 if listening else 0
-            if refused >= 2:  # up, reachable, and it said no twice: retrying will not help
-                raise SessionError(_refused_msg(listening[0], conf))
-            if refused == 1:
-                continue  # the router may have come up between our attempt and the probe
-            if time.monotonic() >= deadline:
-                raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
-            wait.tick("nothing listens there")
-            _sleep_until(min(deadline, time.monotonic() + RETRY_EVERY_S))
-    # peer: Zenoh opens it without any link and keeps trying in the background, at most
-    # connect/retry/period_max_ms apart: an endpoint that listened all that time and still has
-    # no link with us refused us.
-    retry_max = (_get(conf, "connect/retry/period_max_ms") or 4000) / 1000.0
+        session = _open_client(conf, endpoints, connect_timeout, t0, wait)
+    else:
+        session = _open_peer(conf, endpoints, connect_timeout, t0, wait, log)
+    wait.done(mode)
+    return session
+
+
+def _open_client(conf: zenoh.Config, endpoints: list[str], connect_timeout: float, t0: float,
+                 wait: _WaitLog) -> zenoh.Session:
+    """A client: one quick attempt at a time; we retry, log and give up ourselves."""
+    deadline = t0 + connect_timeout
+    conf.insert_json5("connect/timeout_ms", "0")
+    conf.insert_json5("connect/exit_on_failure", "true")
+    refused = 0
+    while True:
+        try:
+            return _open_once(conf, max(deadline, t0 + 0.5))  # --connect-timeout 0: one try
+        except _OpenTimeout:
+            raise SessionError(_failure_msg(endpoints, connect_timeout, conf)) from None
+        except Exception as e:
+            if not _is_connect_error(e):
+                raise
+        listening = [ep for ep in endpoints if _listens(ep)]
+        refused = refused + 1 if listening else 0
+        if refused >= 2:  # up, reachable, and it said no twice: retrying will not help
+            raise SessionError(_refused_msg(listening[0], conf))
+        if refused == 1:
+            continue  # the router may have come up between our attempt and the probe
+        if time.monotonic() >= deadline:
+            raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
+        wait.tick("nothing listens there")
+        _sleep_until(min(deadline, time.monotonic() + RETRY_EVERY_S))
+
+
+def _open_peer(conf: zenoh.Config, endpoints: list[str], connect_timeout: float, t0: float, wait: _WaitLog,
+               log: logging.Logger) -> zenoh.Session:
+    """A peer: Zenoh opens it without any link and keeps trying in the background, at most
+    connect/retry/period_max_ms apart: an endpoint that listened all that time and still has no link with us
+    refused us."""
+    deadline = t0 + connect_timeout
     try:
         session = _open_once(conf, max(deadline, time.monotonic() + 5.0))
     except _OpenTimeout:
         raise SessionError(_failure_msg(endpoints, connect_timeout, conf)) from None
     try:
-        listening_since: float | None = None
-        next_probe = 0.0
-        while not _linked(session):
-            now = time.monotonic()
-            if now >= next_probe:
-                listening = [ep for ep in endpoints if _listens(ep)]
-                listening_since = (listening_since or now) if listening else None
-                next_probe = now + 1.0
-                if listening_since is not None and now - listening_since > retry_max + 1.0:
-                    raise SessionError(_refused_msg(listening[0], conf))
-            if now >= deadline:
-                raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
-            wait.tick("it accepts connections, not our session yet" if listening_since else "nothing listens there")
-            _sleep_until(min(deadline, time.monotonic() + 0.1))
+        _wait_for_link(session, conf, endpoints, connect_timeout, deadline, wait)
     except BaseException:
         close_with_deadline(session.close, log)
         raise
-    wait.done(mode)
     return session
+
+
+def _wait_for_link(session: zenoh.Session, conf: zenoh.Config, endpoints: list[str], connect_timeout: float,
+                   deadline: float, wait: _WaitLog) -> None:
+    retry_max = (_get(conf, "connect/retry/period_max_ms") or 4000) / 1000.0
+    listening_since: float | None = None
+    next_probe = 0.0
+    while not _linked(session):
+        now = time.monotonic()
+        if now >= next_probe:
+            listening = [ep for ep in endpoints if _listens(ep)]
+            listening_since = (listening_since or now) if listening else None
+            next_probe = now + 1.0
+            if listening_since is not None and now - listening_since > retry_max + 1.0:
+                raise SessionError(_refused_msg(listening[0], conf))
+        if now >= deadline:
+            raise SessionError(_failure_msg(endpoints, connect_timeout, conf))
+        wait.tick("it accepts connections, not our session yet" if listening_since else "nothing listens there")
+        _sleep_until(min(deadline, time.monotonic() + 0.1))
 
 
 class _OpenTimeout(Exception):
@@ -170,20 +186,29 @@ def _open_once(conf: zenoh.Config, deadline: float | None) -> zenoh.Session:
 
     threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
     try:
-        while not done.wait(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic()))):
-            if deadline is not None and time.monotonic() >= deadline:
-                raise _OpenTimeout()
+        _wait_opened(done, deadline)
     except BaseException:
         with lock:
-            if done.is_set():
-                if box["session"] is not None:
-                    _quiet_close(box["session"])
-            else:
-                box["abandoned"] = True
+            _abandon(done, box)
         raise
     if box["error"] is not None:
         raise box["error"]
     return box["session"]
+
+
+def _wait_opened(done: threading.Event, deadline: float | None) -> None:
+    """Wait in short, signal-interruptible steps for ``done``; :class:`_OpenTimeout` at ``deadline``."""
+    while not done.wait(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic()))):
+        if deadline is not None and time.monotonic() >= deadline:
+            raise _OpenTimeout()
+
+
+def _abandon(done: threading.Event, box: dict[str, Any]) -> None:
+    """We stopped waiting (the lock is held): close what opened, or tell the opener to close what will."""
+    if not done.is_set():
+        box["abandoned"] = True
+    elif box["session"] is not None:
+        _quiet_close(box["session"])
 
 
 def _quiet_close(s: zenoh.Session) -> None:
