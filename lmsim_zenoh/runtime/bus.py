@@ -134,35 +134,43 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
     effective_mode = mode or json.loads(conf.get_json("mode"))
     if not user_set("scouting/multicast/enabled"):
         conf.insert_json5("scouting/multicast/enabled", "false")  # off unless the user's file turns it on
+    _set_endpoints(conf, bc, effective_mode, user_set)
+    _set_transport(conf, effective_mode, user_set)
+    return conf
+
+
+def _set_endpoints(conf: zenoh.Config, bc: BusConfig, mode: str, user_set: Callable[[str], bool]) -> None:
+    """The command line's endpoints, else ours where the file has none; warns of a peer that cannot work."""
     connect = list(bc.connect)
-    if not connect and not user_set("connect/endpoints") and effective_mode != "router":
+    if not connect and not user_set("connect/endpoints") and mode != "router":
         connect = [DEFAULT_ROUTER]
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     listen = list(bc.listen)
     if not listen and not user_set("listen/endpoints"):
-        listen = [DEFAULT_ROUTER] if effective_mode == "router" else (
-            ["tcp/127.0.0.1:0"] if effective_mode == "peer" else [])
-    if listen or (effective_mode == "client" and user_set("listen/endpoints")):
+        listen = [DEFAULT_ROUTER] if mode == "router" else (["tcp/127.0.0.1:0"] if mode == "peer" else [])
+    if listen or (mode == "client" and user_set("listen/endpoints")):
         # A client listens only where the command line says (a router's file given to a node must not
         # make it bind the router's port).
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     remote = [e for e in _endpoints(conf, "connect") if not is_local_endpoint(e)]
-    if effective_mode == "peer" and remote and all(is_local_endpoint(e, listening=True)
-                                                    for e in _endpoints(conf, "listen")):
+    if mode == "peer" and remote and all(is_local_endpoint(e, listening=True) for e in _endpoints(conf, "listen")):
         log.warning("peer mode, connecting to %s on another machine but listening on loopback only: nothing from "
                     "peers there will arrive (Zenoh routers do not relay between peers); use --mode client or "
                     "--listen tcp/<this machine's address>:0", " ".join(remote))
+
+
+def _set_transport(conf: zenoh.Config, mode: str, user_set: Callable[[str], bool]) -> None:
+    """Our link and reconnection defaults, where the user's file left Zenoh's."""
     if not user_set("transport/link/tx/queue/congestion_control/block/wait_before_close"):
         conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
                           str(int(BLOCKED_LINK_S * 1e6)))
     if not user_set("connect/retry"):
         # Reconnect within a second of a router's return (Zenoh's default backs off to 4 s).
         conf.insert_json5("connect/retry", json.dumps(RECONNECT))
-    if effective_mode == "client" and not user_set("connect/timeout_ms"):
+    if mode == "client" and not user_set("connect/timeout_ms"):
         # A client waits for its router (the router may start later): Bus retries bounded attempts.
         conf.insert_json5("connect/timeout_ms", "2000")
-    return conf
 
 
 def split_endpoint(ep: str) -> tuple[str, str, int | None]:
@@ -477,15 +485,18 @@ class Bus:
         elif history:
             sub = _history_subscriber(self.session, key, on_sample, last_only=history == "last", **origin)
             if on_miss is not None:
-                def missed(miss: Any) -> None:
-                    try:
-                        on_miss(rel, int(miss.nb))
-                    except Exception:
-                        self._handler_failed(rel)
-                sub.sample_miss_listener(missed)
+                sub.sample_miss_listener(self._miss_listener(rel, on_miss))
         else:
             sub = self.session.declare_subscriber(key, on_sample, **origin)
         self._decls.append(sub)
+
+    def _miss_listener(self, rel: str, on_miss: Callable[[str, int], None]) -> Callable[[Any], None]:
+        def missed(miss: Any) -> None:
+            try:
+                on_miss(rel, int(miss.nb))
+            except Exception:
+                self._handler_failed(rel)
+        return missed
 
     def _handler_failed(self, key: str) -> None:
         """An exception out of a handler (called in its ``except`` block): it must neither kill the Zenoh thread nor
