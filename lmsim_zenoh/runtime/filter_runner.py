@@ -187,45 +187,15 @@ class FilterRunner:
     def ready(self, now: float, log_gap) -> list[P.Meas]:
         """The measurements that can be processed now, in step order."""
         out = []
-        if self.t_started is None:
-            self.t_started = now
-        idle = not (self.pending or self.ahead or self.fetching)
-        if idle and self.t_last_step is None and self.unfetchable is None and now - self.t_started >= REORDER_WAIT_S:
-            # Nothing came since the start: the run may be over and the history all there is (Zenoh's cache
-            # hands a late subscriber its newest samples only, and under load perhaps none).
-            self.more_history = True
+        self._note_start(now)
         while self.pending or self.ahead or self.more_history:
-            for k in [k for k in self.ahead if k < self.next_step + MAX_AHEAD]:  # within the window now
-                m = self.ahead.pop(k)
-                if k >= self.next_step:
-                    self.pending[k] = m
+            self._take_window()
             m = self.pending.get(self.next_step)
             if m is None:
-                if self._ask_history(now):
-                    break
-                if not self.pending and not self._jump(now):
-                    self.more_history = False
-                    break
-                first = min(self.pending)
-                log_gap(f"step gap: expected step {self.next_step}, next received is {first} "
-                        f"({first - self.next_step} step(s) missing, not in the history either); continuing "
-                        f"from {first}, the estimate is marked lost")
-                self.gaps += 1
-                self.missed += first - self.next_step
-                self.next_step = first
-                self.more_history = True  # what follows may be in the history, not in the window
-                if self.lost_at is None:
-                    self.lost_at = first
-                continue
-            if self.need_pose and m.step not in self.truth_poses:
-                # Mapping filters wait for the true pose of this step; the history has it if it was lost.
-                self.pose_wait_since = self.pose_wait_since or now
-                if now - self.pose_wait_since >= REORDER_WAIT_S:
-                    self.pose_wait_since = now
-                    self._fetch(P.TRUTH_POSE, self.next_step, self.next_step + P.MAX_FETCH - 1)
+                if self._skip_gap(now, log_gap):
+                    continue
                 break
-            self.pose_wait_since = None
-            if self.need_map and self.truth_landmarks is None:
+            if self._waiting_for_truth(m, now):
                 break
             out.append(self.pending.pop(self.next_step))
             self.next_step += 1
@@ -233,6 +203,54 @@ class FilterRunner:
             self.t_last_step = now
             self.ahead.clear()  # the stream goes on within the window: what was held aside was no jump
         return out
+
+    def _note_start(self, now: float) -> None:
+        if self.t_started is None:
+            self.t_started = now
+        idle = not (self.pending or self.ahead or self.fetching)
+        if idle and self.t_last_step is None and self.unfetchable is None and now - self.t_started >= REORDER_WAIT_S:
+            # Nothing came since the start: the run may be over and the history all there is (Zenoh's cache
+            # hands a late subscriber its newest samples only, and under load perhaps none).
+            self.more_history = True
+
+    def _take_window(self) -> None:
+        """The measurements held aside that are within the window now."""
+        for k in [k for k in self.ahead if k < self.next_step + MAX_AHEAD]:
+            m = self.ahead.pop(k)
+            if k >= self.next_step:
+                self.pending[k] = m
+
+    def _skip_gap(self, now: float, log_gap) -> bool:
+        """The next step is missing: True when the gap is skipped (then go on), False to wait (the history was
+        asked, or nothing is there to go on with)."""
+        if self._ask_history(now):
+            return False
+        if not self.pending and not self._jump(now):
+            self.more_history = False
+            return False
+        first = min(self.pending)
+        log_gap(f"step gap: expected step {self.next_step}, next received is {first} "
+                f"({first - self.next_step} step(s) missing, not in the history either); continuing "
+                f"from {first}, the estimate is marked lost")
+        self.gaps += 1
+        self.missed += first - self.next_step
+        self.next_step = first
+        self.more_history = True  # what follows may be in the history, not in the window
+        if self.lost_at is None:
+            self.lost_at = first
+        return True
+
+    def _waiting_for_truth(self, m: P.Meas, now: float) -> bool:
+        """Whether step ``m`` waits for the true pose or map its mapping filters need."""
+        if self.need_pose and m.step not in self.truth_poses:
+            # Mapping filters wait for the true pose of this step; the history has it if it was lost.
+            self.pose_wait_since = self.pose_wait_since or now
+            if now - self.pose_wait_since >= REORDER_WAIT_S:
+                self.pose_wait_since = now
+                self._fetch(P.TRUTH_POSE, self.next_step, self.next_step + P.MAX_FETCH - 1)
+            return True
+        self.pose_wait_since = None
+        return self.need_map and self.truth_landmarks is None
 
     def process(self, m: P.Meas) -> None:
         pose = self.truth_poses.pop(m.step, None)
