@@ -47,11 +47,8 @@ PLAN_GOAL = "plan/goal"
 PLAN_GOAL_ACK = "plan/goal_ack"
 PLAN_PATH = "plan/path"
 NODES = "lmsim/nodes"  # liveliness tokens: lmsim/nodes/<name>/<host>/<pid>
-MISSED = "lmsim/missed"  # not on the wire: the adapter reports samples of <key> that history could not recover
-# as a logic input "lmsim/missed/<key>" whose message is their number
 HISTORY = "history"  # queryable history/<key> of a publisher with full history: replies are the key's payloads
 FETCH = "lmsim/fetch"  # not on the wire: a logic output asking for steps of a key from its history (Fetch)
-FETCHED = "lmsim/fetched"  # not on the wire: the logic input after a Fetch's replies ("lmsim/fetched/<key>")
 
 
 class DecodeError(ValueError):
@@ -758,7 +755,7 @@ class Fetch:
     the replies are the kept payloads of those steps (the first ``MAX_FETCH`` kept ones), each as
     published on ``key``: a query from a step the history no longer keeps gets its first kept steps.
     A logic returns ``(FETCH, Fetch(...))``; the replies come back to it as ordinary inputs of
-    ``key``, then ``(FETCHED/<key>, Fetched(...))``.
+    ``key``, then its ``on_fetched(key, Fetched(...), now)``.
     """
 
     key: str
