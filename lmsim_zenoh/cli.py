@@ -14,9 +14,9 @@ import sys
 
 import lmsim_zenoh.runtime.blas_threads  # noqa: F401  (first of the package's imports: before anything imports numpy)
 from lmsim_zenoh import __version__
-from lmsim_zenoh.core.config import ConfigError
 from lmsim_zenoh.core.options import OptionError, add_to_parser, from_namespace
-from lmsim_zenoh.runtime.bus import Shutdown, UsageError, add_bus_args, bus_config_from_args, install_signal_handlers
+from lmsim_zenoh.runtime.bus import Shutdown, add_bus_args, bus_config_from_args, install_signal_handlers
+from lmsim_zenoh.runtime.node import USER_ERRORS
 from lmsim_zenoh.runtime.session import STOP_DEADLINE_S, SessionError, StopDeadline, exit_process, install_stop_deadline
 
 
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None, stop: StopDeadline | None = None) -> int
 
             return int(run_node(d, opts, bc) or 0)
         return int(d.run(opts, bc) or 0)
-    except (UsageError, ConfigError, OptionError, FileNotFoundError) as e:
+    except USER_ERRORS as e:  # a user mistake: one line, exit status 2
         print(f"lmsim {args.command}: error: {e}", file=sys.stderr)
         return 2
     except SessionError as e:  # no router, or it refused us
