@@ -18,10 +18,10 @@ Exceptions: one policy for every hook of every logic (``start``, ``handle``, ``t
 thread it runs (a Zenoh callback, the history fetcher, the main thread): the exception is logged at error
 level with the node's name, the hook and the key, with its traceback, counted (``NodeRuntime.errors``, and
 in the process's last line), and ends that node with exit status 1; the process then stops as when a node
-fails. :class:`~lmsim_zenoh.runtime.node.LocalBus` does the same in-process. Exceptions: a user mistake
-(``USER_ERRORS``) raised by ``start()`` goes up to the command (one line, exit status 2); a malformed
-payload is no logic's exception: the bus counts and drops it before any logic sees it. An exception out of
-a bus handler outside any logic (see ``Bus.on_handler_error``) also ends the process with exit status 1.
+fails. :class:`~lmsim_zenoh.runtime.node.LocalBus` does the same in-process. Not logic failures: a user
+mistake (``USER_ERRORS``) raised by ``start()`` goes up to the command (one line, exit status 2), and a
+malformed payload is counted and dropped by the bus before any logic sees it. An exception out of a bus
+handler outside any logic (see ``Bus.on_handler_error``) also ends the process with exit status 1.
 """
 
 from __future__ import annotations
