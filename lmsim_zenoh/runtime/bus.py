@@ -49,6 +49,7 @@ import zenoh
 from lmsim_zenoh.core.options import UsageError
 from lmsim_zenoh.runtime.endpoints import endpoint_list, split_endpoint, tcp_address
 from lmsim_zenoh.runtime.history import StepHistory
+from lmsim_zenoh.runtime.node import RateLimitedLog
 from lmsim_zenoh.runtime.session import DEFAULT_CONNECT_TIMEOUT, SessionError, close_with_deadline, open_session
 from lmsim_zenoh.runtime.trace import Tracer, tracer
 from lmsim_zenoh.wire import protocol
@@ -234,27 +235,6 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
-class RateLimitedLog:
-    """Logs one line per key at most every ``period`` seconds, with the count suppressed meanwhile."""
-
-    def __init__(self, logger: logging.Logger, period: float = 5.0) -> None:
-        self._log = logger
-        self._period = period
-        self._last: dict[str, float] = {}
-        self._suppressed: Counter[str] = Counter()
-        self._lock = threading.Lock()
-
-    def warning(self, key: str, msg: str) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if now - self._last.get(key, -1e9) < self._period:
-                self._suppressed[key] += 1
-                return
-            self._last[key] = now
-            n = self._suppressed.pop(key, 0)
-        self._log.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
-
-
 class Publisher:
     """Encodes protocol messages and puts them on one key."""
 
@@ -310,6 +290,7 @@ Handler = Callable[[str, Any], None]
 class BusStats:
     received: Counter = field(default_factory=Counter)
     decode_errors: Counter = field(default_factory=Counter)
+    handler_errors: Counter = field(default_factory=Counter)  # exceptions out of a subscriber's handler, per key
 
 
 class Bus:
@@ -332,6 +313,8 @@ class Bus:
         self._zid = ""  # this session's id: a composed process drops its own samples coming back from history
         self._watch: ReachWatch | None = None
         self.trace = tracer(self.name)  # LMSIM_TRACE: per-message timings (None: off)
+        # Told of an exception out of a subscriber's handler (the adapter: the process fails); see _handler_failed.
+        self.on_handler_error: Callable[[str], None] | None = None
 
     # -- lifecycle
     def __enter__(self) -> Bus:
@@ -488,8 +471,8 @@ class Bus:
                 tr.mark("decoded", k, step)
             try:
                 handler(k, msg)
-            except Exception:  # a handler bug must not kill the Zenoh thread silently
-                self.log.exception("handler for %s failed", k)
+            except Exception:
+                self._handler_failed(k)
 
         origin = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
         if latched:
@@ -497,10 +480,27 @@ class Bus:
         elif history:
             sub = _history_subscriber(self.session, key, on_sample, last_only=history == "last", **origin)
             if on_miss is not None:
-                sub.sample_miss_listener(lambda miss: on_miss(rel, int(miss.nb)))
+                sub.sample_miss_listener(self._miss_listener(rel, on_miss))
         else:
             sub = self.session.declare_subscriber(key, on_sample, **origin)
         self._decls.append(sub)
+
+    def _miss_listener(self, rel: str, on_miss: Callable[[str, int], None]) -> Callable[[Any], None]:
+        def missed(miss: Any) -> None:
+            try:
+                on_miss(rel, int(miss.nb))
+            except Exception:
+                self._handler_failed(rel)
+        return missed
+
+    def _handler_failed(self, key: str) -> None:
+        """An exception out of a handler (called in its ``except`` block): it must neither kill the Zenoh thread nor
+        pass unseen, so it is logged with its traceback, counted, and ``on_handler_error`` is told (the adapter
+        catches its logics' exceptions itself; for anything else it ends the process with exit status 1)."""
+        self.stats.handler_errors[key] += 1
+        self.log.error("handler for %s failed", key, exc_info=True)
+        if self.on_handler_error is not None:
+            self.on_handler_error(key)
 
     def subscribe_ring(self, rel: str, capacity: int = 20_000, newest: bool = False) -> Mailbox:
         """Samples on ``rel`` held in a Zenoh ring buffer of the newest ``capacity``, read with
@@ -528,8 +528,8 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 handler(self.rel(str(sample.key_expr)), sample.payload.to_bytes())
-            except Exception:  # a handler bug must not kill the Zenoh thread silently
-                self.log.exception("handler for %s failed", sample.key_expr)
+            except Exception:
+                self._handler_failed(self.rel(str(sample.key_expr)))
         key = self.key(rel)
         sub = _history_subscriber(self.session, key, on_sample, last_only=history == "last") if history else \
             self.session.declare_subscriber(key, on_sample)
@@ -544,7 +544,11 @@ class Bus:
     def watch_nodes(self, on_change: Callable[[str, bool], None]) -> None:
         """``on_change(node_key, alive)`` for every node joining (True) or leaving (False)."""
         def cb(sample: zenoh.Sample) -> None:
-            on_change(self.rel(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
+            key = self.rel(str(sample.key_expr))
+            try:
+                on_change(key, sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self._handler_failed(key)
         self._decls.append(self.session.liveliness().declare_subscriber(
             self.key(f"{protocol.NODES}/**"), cb, history=True))
 
