@@ -221,6 +221,43 @@ def _fl(a) -> list:
     return np.asarray(a, dtype=float).tolist()
 
 
+MAX_NAME = 64  # characters of a node, filter or namespace chunk name (a file name is <name>_smoothed.tum)
+NAME_CHARS = "letters, digits, '_', '-' and '.'"
+_NAME_SET = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
+
+
+def valid_name(name: str) -> bool:
+    """The one name rule, for a node, filter or namespace chunk name: 1-``MAX_NAME`` of NAME_CHARS, not only
+    dots. So a name is one key chunk with no wildcard or special character, and never a path: no '/', no
+    '..', nothing a terminal or a file system reads as anything but the name itself."""
+    return (isinstance(name, str) and 0 < len(name) <= MAX_NAME and set(name) <= _NAME_SET
+            and name.strip(".") != "")
+
+
+def _name(d: dict, k: str) -> str:
+    x = _req(d, k)
+    if not valid_name(x):  # the reason never quotes the value: it is logged
+        raise DecodeError(f"{k!r} must be 1-{MAX_NAME} of {NAME_CHARS}, not only dots")
+    return x
+
+
+MAX_PRINTED = 200  # characters of an untrusted key, name or reason in a log line
+
+
+def printable(text: object, limit: int | None = MAX_PRINTED) -> str:
+    """Untrusted text (a key, a name, a reason from the wire) as it may appear in a log line: every character
+    that is not printable (newline, carriage return, tab, ESC and so every ANSI/OSC sequence, the C1 controls,
+    Unicode format characters such as bidi overrides, line and paragraph separators) is written as its escape
+    (``\\n``, ``\\x1b``, ``\\u202e``), and a text longer than ``limit`` characters is cut, saying how much was."""
+    s = text if isinstance(text, str) else str(text)
+    cut = ""
+    if limit is not None and len(s) > limit:
+        s, cut = s[:limit], f"...(+{len(s) - limit} chars)"
+    if not s.isprintable():
+        s = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in s)
+    return s + cut
+
+
 # --------------------------------------------------------------------------- messages
 
 @dataclass(frozen=True)
@@ -454,7 +491,7 @@ class FilterState:
         lost = d.get("lost", False)
         if not isinstance(lost, bool):
             raise DecodeError("'lost' must be a boolean")
-        return cls(_int(d, "step"), _num(d, "t"), _str(d, "filter"), _pose(_req(d, "pose"), bounded=True),
+        return cls(_int(d, "step"), _num(d, "t"), _name(d, "filter"), _pose(_req(d, "pose"), bounded=True),
                    _floats(_req(d, "pose_cov"), "pose_cov", 9).reshape(3, 3), ids, lms,
                    lcov.reshape(-1, 2, 2), src, lost, _run(d))
 
@@ -497,7 +534,7 @@ class FilterSmoothed:
         lost = d.get("lost", False)
         if not isinstance(lost, bool):
             raise DecodeError("'lost' must be a boolean")
-        return cls(step, _num(d, "t"), _str(d, "filter"), first, poses, lost, _run(d))
+        return cls(step, _num(d, "t"), _name(d, "filter"), first, poses, lost, _run(d))
 
 
 @dataclass(frozen=True)
@@ -733,12 +770,6 @@ def codec_for(rel_key: str) -> Codec:
     return CODECS[key_spec(rel_key).key]
 
 
-NAME_CHARS = "letters, digits, '_', '-' and '.'"
-
-
-def valid_name(name: str) -> bool:
-    """A node, filter or namespace chunk name: one key chunk with no wildcard or special character."""
-    return bool(name) and all(c.isalnum() and c.isascii() or c in "_-." for c in name)
 
 
 def encode(msg) -> bytes:
@@ -791,7 +822,14 @@ def decode_history_query(payload: bytes | None) -> tuple[int, int]:
 
 
 def decode(rel_key: str, payload: bytes):
-    return codec_for(rel_key).decode(payload)
+    """The message of a payload on relative key ``rel_key``; DecodeError if malformed. A per-filter key's
+    last chunk must be the payload's ``filter`` (which the decoder checked by the name rule): a state put on
+    filter/state/naive that names another filter is forged, not a state of either."""
+    spec = key_spec(rel_key)
+    msg = CODECS[spec.key].decode(payload)
+    if spec.key in PER_FILTER and rel_key[len(spec.key) + 1:] != msg.filter:
+        raise DecodeError(f"'filter' is not the key's last chunk (a {spec.key}/<name> payload names its own key)")
+    return msg
 
 
 def to_json_compatible(obj: Any) -> Any:
