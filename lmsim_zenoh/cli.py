@@ -18,6 +18,24 @@ from lmsim_zenoh.core.config import ConfigError
 from lmsim_zenoh.core.options import OptionError, add_to_parser, from_namespace
 from lmsim_zenoh.runtime.bus import Shutdown, UsageError, add_bus_args, bus_config_from_args, install_signal_handlers
 from lmsim_zenoh.runtime.session import STOP_DEADLINE_S, SessionError, StopDeadline, exit_process, install_stop_deadline
+from lmsim_zenoh.wire.protocol import printable
+
+
+class OneLineRecords(logging.Filter):
+    """Every log record is one line of printable text, whoever formatted a key or a name off the wire into it:
+    a newline, an ESC (ANSI colours, OSC titles) or any other control character in a message is written as its
+    escape (:func:`~lmsim_zenoh.wire.protocol.printable`), so a forged key cannot start a line of its own or
+    drive the terminal. (The sites that log an untrusted key also bound its length with ``printable``.) A
+    traceback, added by the formatter after the message, keeps its lines."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        if not msg.isprintable():
+            record.msg, record.args = printable(msg, limit=None), None
+        return True
+
+
+ONE_LINE = OneLineRecords()
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,6 +78,8 @@ def main(argv: list[str] | None = None, stop: StopDeadline | None = None) -> int
         return 2
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s.%(msecs)03d %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    for h in logging.getLogger().handlers:
+        h.addFilter(ONE_LINE)
     install_signal_handlers()
     if stop is not None:
         stop.seconds = getattr(args.definition, "stop_deadline", None) or STOP_DEADLINE_S
