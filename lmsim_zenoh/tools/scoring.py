@@ -1,14 +1,23 @@
 """Collects truth and filter states during a run and turns them into TUM files and a summary.
 
 Fed with decoded protocol messages (from any thread); no Zenoh import.
+
+A filter's name comes off the wire, so it is a name, never a path: the recorder takes the states only of the
+filters the run expects (``filters``: the run plan's; without a plan, up to MAX_FILTERS valid names), never
+of a name an output of the run has (RESERVED, ``<name>_smoothed``), and every file it writes is checked to
+resolve directly inside its output directory (:func:`output_path`). The states of any other name are counted
+by reason (``ignored_states`` in the summary) and dropped, with one warning per name up to NAMED_IGNORED.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
+import os
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +34,28 @@ PATH_POINTS = 20_000  # a filter's path keeps about this many poses (the plot's)
 ERROR_BUCKETS = 4096  # the error plot's resolution (the summary's means are exact over every step)
 TRUTH_EXACT = 4096  # newest true poses also kept in float64 (scoring); a filter catching up from further back
 # is scored against the float32 copy (errors differ from float64 ones in the 7th digit)
+RESERVED = ("truth", "summary")  # names of a run's own outputs, never a filter's (nor any "<name>_smoothed")
+NAMED_IGNORED = 10  # ignored filter names warned of one by one; then one warning for all further names
+MAX_FILTERS = 64  # filters a recorder without the run plan's list records (then the others are ignored)
+
+log = logging.getLogger("lmsim.recorder")
+
+
+def reserved_name(name: str) -> bool:
+    """Whether a filter of this name would write over another output of the run: truth.tum, summary.*, or
+    another filter's <name>_smoothed.tum (compared case-blind: some file systems are)."""
+    n = name.casefold()
+    return n in RESERVED or n.endswith("_smoothed")
+
+
+def output_path(out_dir: str | Path, filename: str) -> Path:
+    """``out_dir/filename`` resolved; ValueError unless it lies directly inside the resolved ``out_dir`` (a
+    name with a path in it, or a symbolic link out of the directory)."""
+    root = Path(out_dir).resolve()
+    p = (root / filename).resolve()
+    if p.parent != root or p.name != filename:
+        raise ValueError(f"output {P.printable(filename)!r} resolves outside {root}: not written")
+    return p
 
 
 _INTS = (int, np.integer)
@@ -163,7 +194,9 @@ class TumStream:
     for the ones before it; a repeated step is skipped), up to ``max_step``."""
 
     def __init__(self, path: Path, dt: float, max_step: int) -> None:
-        self._fh = open(path, "w")  # noqa: SIM115 - closed by close()
+        # O_NOFOLLOW: the path was resolved inside the output directory; a link put there since is not followed
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o666)
+        self._fh = os.fdopen(fd, "w")
         self._dt, self._max = dt, max_step
         self._next = 1
         self._early: dict[int, np.ndarray] = {}
@@ -202,12 +235,23 @@ class Recorder:
                                 Port(f"{P.FILTER_SMOOTHED}/*", live=True), Port(P.PLAN_PATH))
 
     def __init__(self, out_dir: str | Path | None = None, steps: int | None = None,
-                 expect_smoothed: tuple[str, ...] = ()) -> None:
+                 expect_smoothed: tuple[str, ...] = (), filters: tuple[str, ...] | None = None) -> None:
         """With ``out_dir`` (and the run's ``steps``), TUM files are written there as the run goes.
 
         ``expect_smoothed``: filters that should send ``filter/smoothed/<name>`` at the end of the run; the
-        summary says ``"smoothed": "missing"`` for one that did not."""
+        summary says ``"smoothed": "missing"`` for one that did not. ``filters``: the filters the run has
+        (the run plan's): the states and smoothed trajectories of any other name are ignored and counted;
+        None: any name the rules allow, up to MAX_FILTERS."""
+        expected = (*(filters or ()), *expect_smoothed)
+        bad = [n for n in expected if not P.valid_name(n) or reserved_name(n)]
+        if bad:
+            raise ValueError(f"filter name(s) {', '.join(map(repr, bad))} cannot be recorded: a name is 1-"
+                             f"{P.MAX_NAME} of {P.NAME_CHARS}, and none of {', '.join(RESERVED)} or <x>_smoothed")
         self._lock = threading.Lock()
+        self.expected: frozenset[str] | None = frozenset(expected) if filters is not None else None
+        self.ignored: Counter[str] = Counter()  # states and smoothed trajectories not recorded, by reason
+        self._ignored_names: list[str] = []  # the first NAMED_IGNORED names ignored (each warned of once)
+        self._ignored_more = False  # further names were ignored too (one warning for them all)
         self.expect_smoothed = tuple(expect_smoothed)
         self.smoothed: dict[str, P.FilterSmoothed] = {}
         self.out_dir = Path(out_dir) if out_dir is not None else None
@@ -239,13 +283,64 @@ class Recorder:
 
     def on_message(self, key: str, msg: Any) -> None:
         now = time.monotonic()
-        handler = self._handlers.get(P.key_spec(key).key)
+        spec = P.key_spec(key).key
+        handler = self._handlers.get(spec)
         with self._lock:
             if self._written:  # the files are finished: what still arrives (the nodes are stopping) is not kept
+                return
+            if spec in P.PER_FILTER and not self._admit(msg.filter, key, spec):
                 return
             if handler is not None:
                 handler(msg, now)
             self.last_time = now
+
+    def _admit(self, name: str, key: str, spec: str) -> bool:
+        """Whether the states (or smoothed trajectory) of filter ``name`` on ``key`` are recorded; if not,
+        counted by reason and, the first time for each of the first NAMED_IGNORED names, warned of."""
+        known = self.filters if spec == P.FILTER_STATE else self.smoothed
+        if name in known and key[len(spec) + 1:] == name:  # (the usual case: a filter already recorded)
+            return True
+        if key[len(spec) + 1:] != name:  # decoded from the bus this cannot be (protocol.decode)
+            reason = "key_mismatch"
+        elif not P.valid_name(name):
+            reason = "invalid_name"
+        elif reserved_name(name):
+            reason = "reserved_name"
+        elif self.expected is not None and name not in self.expected:
+            reason = "unexpected_filter"
+        elif self.expected is None and len(known) >= MAX_FILTERS:
+            reason = "too_many_filters"
+        elif self.out_dir is not None and not self._inside(name):
+            reason = "outside_out"
+        else:
+            return True
+        self.ignored[reason] += 1
+        shown = P.printable(name, P.MAX_NAME)
+        if shown in self._ignored_names:
+            return False
+        if len(self._ignored_names) < NAMED_IGNORED:
+            self._ignored_names.append(shown)
+            log.warning("ignoring filter %r on %s (%s): not recorded; summary.json counts it in ignored_states",
+                        shown, P.printable(key), reason.replace("_", " "))
+        elif not self._ignored_more:
+            self._ignored_more = True
+            log.warning("ignoring further filter names too, not named one by one (%d named so far); summary.json "
+                        "counts them in ignored_states", NAMED_IGNORED)
+        return False
+
+    def _inside(self, name: str) -> bool:
+        try:
+            for f in (f"{name}.tum", f"{name}_smoothed.tum"):
+                output_path(self.out_dir, f)
+        except ValueError:
+            return False
+        return True
+
+    def note_ignored(self, reason: str, n: int) -> None:
+        """Count ``n`` payloads dropped before they reached the recorder (the bus's malformed filter states)."""
+        if n:
+            with self._lock:
+                self.ignored[reason] += n
 
     def _handler_table(self) -> dict[str, Any]:
         return {P.TRUTH_POSE: self._on_truth, P.FILTER_STATE: self._on_state, P.PLAN_PATH: self._on_path,
@@ -282,7 +377,7 @@ class Recorder:
         if self.out_dir is None or self.steps_max is None or self.init is None:
             return None
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        return TumStream(self.out_dir / f"{name}.tum", self.init.dt, self.steps_max)
+        return TumStream(output_path(self.out_dir, f"{name}.tum"), self.init.dt, self.steps_max)
 
     def _on_truth(self, msg: P.TruthPose, now: float) -> None:
         if self._foreign(msg.run, msg.step):
@@ -473,6 +568,10 @@ class Recorder:
                 out["reached_goal_dists"] = [
                     round(float(np.hypot(*(self.truth[s][:2] - np.asarray(g)))), 4)
                     for s, g in self.reached_at if g is not None and s in self.truth]
+        with self._lock:
+            out["ignored_states"] = dict(sorted(self.ignored.items()))  # by reason; {} for a clean run
+            if self._ignored_names:
+                out["ignored_filters"] = list(self._ignored_names) + (["..."] if self._ignored_more else [])
         if extra:
             out.update(extra)
         return out
@@ -494,15 +593,15 @@ class Recorder:
                 ts = self.truth.steps()
                 ts = ts[(ts >= 1) & (ts <= steps)]
                 rows = np.array([self.truth_at(s) for s in ts.tolist()]).reshape(-1, 3)  # float64 while recent
-                metrics.write_tum(d / "truth.tum", ts * dt, rows)
+                metrics.write_tum(output_path(d, "truth.tum"), ts * dt, rows)
             for name, tr in self.filters.items():
                 if (not streamed or tr.tum is None) and tr.poses is not None:  # the same text as a stream
                     st = tr.poses.steps()
                     st = st[(st >= 1) & (st <= steps)]
-                    metrics.write_tum(d / f"{name}.tum", st * dt, tr.poses.rows(st))
+                    metrics.write_tum(output_path(d, f"{name}.tum"), st * dt, tr.poses.rows(st))
             for name, msg in self.smoothed.items():
                 st, poses = self._smoothed_steps(msg, steps)
-                metrics.write_tum(d / f"{name}_smoothed.tum", st * dt, poses)
+                metrics.write_tum(output_path(d, f"{name}_smoothed.tum"), st * dt, poses)
         summary = self.summary(steps, seed, extra)
-        (d / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        output_path(d, "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         return summary
