@@ -100,14 +100,20 @@ def _local_listen(listen: tuple[str, ...]) -> str | None:
 
 
 class AliveNodes:
-    """The node names with a liveliness token (what ``wait_for`` waits for); fed by the liveliness watch."""
+    """The node names with a liveliness token (what ``wait_for`` waits for); fed by the liveliness watch.
 
-    def __init__(self) -> None:
+    ``names``: the nodes of the run; tokens of any other name (anyone on the bus can declare one) are not
+    kept, so the set stays as small as the launch file."""
+
+    def __init__(self, names: frozenset[str] | None = None) -> None:
+        self._watch = names
         self._names: set[str] = set()
         self._lock = threading.Lock()
 
     def on_node(self, key: str, is_alive: bool) -> None:
         name = key.split(P.NODES + "/", 1)[-1].split("/")[0]
+        if self._watch is not None and name not in self._watch:
+            return
         with self._lock:
             (self._names.add if is_alive else self._names.discard)(name)
 
@@ -138,8 +144,10 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
     specs = compose(list(plan.specs))  # the processes: a node alone, or the nodes of one `process = NAME`
     endpoint, listen, port = _router_listen(bc)
     router_cfg = replace(bc, listen=listen, mode="router", node_name=bc.node_name or "demo")
-    rec = Recorder(out_dir if o.headless else None, steps, plan.smoothed if o.headless else ())
-    alive = AliveNodes()
+    # Headless, the recorder takes the states of the run's own filters only: a name off the wire is never a file.
+    rec = Recorder(out_dir if o.headless else None, steps, plan.smoothed if o.headless else (),
+                   filters=plan.filters if o.headless else None)
+    alive = AliveNodes(frozenset(n for s in plan.specs for n in (s.name, *s.wait_for, *(m.name for m in s.members))))
     # The recording closes after the session: it finishes the file once no callback can write any more.
     with open_writer(o.mcap, bc, metadata={"config": launch.path.name}) if o.mcap else nullcontext() as mcap, \
             Bus(router_cfg, "demo", log) as bus:
@@ -161,6 +169,9 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
         if o.headless and rc == 0:
             if mcap is not None:
                 _wait_recorded(mcap, rec, steps)
+            # The filter states the bus dropped as malformed (a forged name among them) count as ignored too.
+            rec.note_ignored("malformed", sum(n for k, n in bus.stats.decode_errors.items()
+                                              if k.startswith(tuple(f"{x}/" for x in P.PER_FILTER))))
             _log_written(out_dir, write_outputs(rec, plan, sup.restarts()))
     return rc
 

@@ -29,7 +29,7 @@ from lmsim_zenoh.launch.launchfile import (
 )
 from lmsim_zenoh.runtime.node import LocalBus, NodeDef
 from lmsim_zenoh.runtime.registry import definition
-from lmsim_zenoh.tools.scoring import Recorder
+from lmsim_zenoh.tools.scoring import RESERVED, Recorder, output_path, reserved_name
 from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("lmsim.headless")
@@ -82,8 +82,23 @@ def plan_run(req: RunRequest, out_dir: Path, journal: Path | None = None, launch
     seed = req.seed
     if seed is None and launch.scenario:
         seed = load_sim_config(launch.scenario).seed
-    return RunPlan(launch, steps, seed, specs, out_dir, tuple(f for s in specs for f in filter_names(s)),
+    filters = tuple(f for s in specs for f in filter_names(s))
+    _check_filter_names(launch, filters)
+    return RunPlan(launch, steps, seed, specs, out_dir, filters,
                    tuple(f for s in specs for f in smoothed_names(s)) if req.headless else ())
+
+
+def _check_filter_names(launch: LaunchSpec, filters: tuple[str, ...]) -> None:
+    """Every filter of the run has a name that the recorder can write as <name>.tum in the output directory,
+    and no two have the same one."""
+    for f in filters:
+        if not P.valid_name(f) or reserved_name(f):
+            raise ConfigError(f"{launch.path.name}: filter name {f!r} cannot be recorded: a filter name is 1-"
+                              f"{P.MAX_NAME} of {P.NAME_CHARS}, and none of {', '.join(RESERVED)} or <name>_smoothed "
+                              "(the run's own outputs)")
+    twice = sorted({f for f in filters if filters.count(f) > 1})
+    if twice:
+        raise ConfigError(f"{launch.path.name}: two filters named {', '.join(twice)}: each writes <name>.tum")
 
 
 def write_outputs(rec: Recorder, plan: RunPlan, restarts: dict[str, int], png: bool = True) -> dict:
@@ -94,7 +109,7 @@ def write_outputs(rec: Recorder, plan: RunPlan, restarts: dict[str, int], png: b
                         extra={"config": plan.launch.path.name,
                                "nodes": {n: {"restarts": k} for n, k in restarts.items()}})
     if png:
-        write_summary_png(rec, plan.out_dir / "summary.png",
+        write_summary_png(rec, output_path(plan.out_dir, "summary.png"),
                           title=summary_title(rec, plan.launch.path.name, plan.launch.scenario, plan.seed))
     return summary
 
@@ -123,7 +138,7 @@ def run_inproc(plan: RunPlan, png: bool = True) -> dict:
         raise O.UsageError(f"exec node(s) {', '.join(exec_nodes)} run only as processes: use the bus engine")
     plan.out_dir.mkdir(parents=True, exist_ok=True)
     bus = LocalBus()
-    rec = Recorder(plan.out_dir, plan.steps, plan.smoothed)
+    rec = Recorder(plan.out_dir, plan.steps, plan.smoothed, filters=plan.filters)
     bus.taps.append(rec.on_message)
     errors = _Errors()
     logging.getLogger("lmsim").addHandler(errors)

@@ -28,7 +28,7 @@ from lmsim_zenoh.sweeps.sweep import RunSpec, Sweep, label
 RUN_COLUMNS = ["run_id", "launch", "scenario", "noise", "seed", "steps", "filter"]
 TAIL_COLUMNS = ["wall_s", "engine", "host", "status", "error"]
 # summary.json keys that are not metrics of the run (they are columns already, or bookkeeping)
-NOT_METRICS = {"filters", "nodes", "config", "seed", "steps", "wall_s"}
+NOT_METRICS = {"filters", "nodes", "config", "seed", "steps", "wall_s", "ignored_states", "ignored_filters"}
 REPORT_METRICS = ("ate_rmse", "mean_nees", "mean_pos_err", "landmark_rmse")
 
 
