@@ -53,7 +53,7 @@ def _json_line(args: EchoOptions, key: str, payload: bytes) -> str | None:
             d = P.decode(key, payload).to_wire()
     except Exception as e:
         if not args.raw:
-            print(f"{key}: malformed payload: {e}", file=sys.stderr, flush=True)
+            print(f"{P.printable(key)}: malformed payload: {P.printable(e, None)}", file=sys.stderr, flush=True)
             return None
         d = {"error": f"malformed payload: {e}"}
     if args.no_bytes and isinstance(d, dict):

@@ -88,13 +88,14 @@ class GoalLogic(LogicBase):
         self.answers.append(msg)
         g = p.goal
         at = f"({g.x:.2f}, {g.y:.2f})"
+        reason = P.printable(msg.reason, P.MAX_REASON)  # any answerer's text, off the wire
         if msg.accepted:
-            self.ctx.log.info("the planner took goal %s: %s", at, msg.reason)
+            self.ctx.log.info("the planner took goal %s: %s", at, reason)
             self.finished = self.finished or self.once
             return []
         # lmsim's planner names the goal in its reason; one of your own may not
-        why = f"the planner rejected the goal: {msg.reason}" if at in msg.reason else \
-            f"the planner rejected goal {at}: {msg.reason}"
+        why = f"the planner rejected the goal: {reason}" if at in reason else \
+            f"the planner rejected goal {at}: {reason}"
         if self.once:
             return list(self.fail(why))
         self.ctx.log.warning("%s", why)

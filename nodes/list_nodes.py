@@ -31,9 +31,9 @@ def run(o: NodesOptions, bc: BusConfig) -> int:
     for k in keys:
         head, _, tail = k.partition(P.NODES + "/")
         parts = tail.split("/")
-        if len(parts) >= 3:
+        if len(parts) >= 3:  # anyone on the bus can declare a token: its chunks are printed escaped and bounded
             ns = head.rstrip("/") or "-"
-            rows.append((ns, "/".join(parts[:-2]), parts[-2], parts[-1]))
+            rows.append(tuple(P.printable(x) for x in (ns, "/".join(parts[:-2]), parts[-2], parts[-1])))
     if not rows:
         print("no nodes found")
         return 1

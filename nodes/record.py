@@ -24,7 +24,7 @@ import zenoh
 from lmsim_zenoh.core.options import WORDS, opt
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
 from lmsim_zenoh.runtime.node import Tool
-from lmsim_zenoh.tools.mcap_io import CHUNK_SIZE, COMPRESSION, FLUSH_S, McapWriter
+from lmsim_zenoh.tools.mcap_io import CHUNK_SIZE, COMPRESSION, FLUSH_S, McapWriter, key_counts
 from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("lmsim.record")
@@ -98,7 +98,11 @@ def subscribe_recording(bus: Bus, writer: McapWriter, patterns: tuple[str, ...],
     writer's thread decodes them (a malformed one is counted, logged and dropped) and writes them."""
     def on_reject(k: str, why: str) -> None:
         bus.stats.decode_errors[k] += 1
-        bus.warn(k, f"dropped malformed payload on {k}: {why}")
+        try:  # rate-limited per protocol key, so forged keys by the thousand are not as many topics
+            topic = P.key_spec(k).key
+        except KeyError:
+            topic = "other"
+        bus.warn(topic, f"dropped malformed payload on {P.printable(k)}: {P.printable(why)}")
 
     writer.on_reject = on_reject
     for s in subscriptions(patterns, live):
@@ -162,7 +166,7 @@ def run(o: RecordOptions, bc: BusConfig) -> int:
 def _status(w: McapWriter) -> str:
     if not w.counts:
         return "nothing recorded yet"
-    return f"{sum(w.counts.values())} messages: " + ", ".join(f"{k} {n}" for k, n in sorted(w.counts.items()))
+    return f"{sum(w.counts.values())} messages: {key_counts(w.counts)}"
 
 
 TOOL = Tool("record", "record keys to an MCAP file (JSON per the schemas + the msgpack bytes)", RecordOptions, run)

@@ -24,7 +24,7 @@ import zenoh
 from lmsim_zenoh.core.options import WORDS, opt
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, Publisher, UsageError
 from lmsim_zenoh.runtime.node import Tool
-from lmsim_zenoh.tools.mcap_io import RecordingError
+from lmsim_zenoh.tools.mcap_io import RecordingError, key_counts
 from lmsim_zenoh.tools.playback import Pacer, payload_step, plan, replay_stream
 from lmsim_zenoh.wire import protocol as P
 
@@ -78,8 +78,8 @@ def run(o: ReplayOptions, bc: BusConfig) -> int:
         bus.announce()
         _await_subscribers([pubs[k.key] for k in pl.keys.values() if not k.latched and not k.history], stop)
         steps = f"steps {pl.steps[0]}-{pl.steps[1]}" if pl.steps else "no steps"
-        log.info("replaying %s: %s, %s%s", o.input, ", ".join(f"{k} {i.count}" for k, i in sorted(pl.keys.items())),
-                 steps, f" (skipping {pl.skipped} payloads before step {o.start})" if pl.skipped else "")
+        log.info("replaying %s: %s, %s%s", o.input, key_counts({k: i.count for k, i in pl.keys.items()}), steps,
+                 f" (skipping {pl.skipped} payloads before step {o.start})" if pl.skipped else "")
         for r in pl.first_latched:
             pubs[r.key].put_raw(r.payload)
         t0 = time.monotonic()

@@ -165,7 +165,7 @@ class ViewerLogic(LogicBase):
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
         if key.startswith(P.NODES + "/"):
-            node = key.split(P.NODES + "/", 1)[-1]
+            node = P.printable(key.split(P.NODES + "/", 1)[-1])  # anyone can declare a token: any text
             self.viewer.event(f"node {'joined' if msg else 'left'}: {node}", "INFO" if msg else "WARN")
         else:
             self.viewer.push(key, msg)

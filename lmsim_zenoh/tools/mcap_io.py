@@ -25,7 +25,7 @@ import struct
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -55,6 +55,17 @@ log = logging.getLogger("lmsim.mcap")
 
 class RecordingError(Exception):
     """A file that is not a readable MCAP recording; ``str(e)`` says why."""
+
+
+LISTED_KEYS = 20  # keys a status line names at most (the others are counted)
+
+
+def key_counts(counts: Mapping[str, int], limit: int = LISTED_KEYS) -> str:
+    """``key n, key n, ...`` for a log line: the keys were on the bus (or in a recording of it), so each is
+    printed escaped and bounded, and at most ``limit`` of them."""
+    items = sorted(counts.items())
+    more = f", and {len(items) - limit} more keys" if len(items) > limit else ""
+    return ", ".join(f"{P.printable(k)} {n}" for k, n in items[:limit]) + more
 
 
 def schema_text(rel_key: str) -> bytes:
@@ -214,7 +225,7 @@ class McapWriter:
                 if self.on_reject is not None:
                     self.on_reject(key, str(e))
             except Exception:  # a full disk must not kill the thread silently
-                log.exception("recording %s failed", key)
+                log.exception("recording %s failed", P.printable(key))
             # Hand the GIL over after each payload: a Zenoh callback waiting for it (the router's, in
             # lmsim demo) gets it within one write instead of the interpreter's 5 ms switch interval.
             time.sleep(0)

@@ -57,6 +57,8 @@ TRUTH_KEEP = 20_000  # truth poses kept for matching filter states to the truth 
 TIMELINES = ("step", "sim_time")
 WORLD_VIEW = "World (truth and estimates)"  # the 2D view; its origin is the root (see VIEW_SCALE_XY)
 METRICS = ("position", "heading", "nees", "landmarks")
+MAX_TRACKS = 32  # filters drawn at most (each has its entities, colour and blueprint entry): the states of
+# further names (anyone on the bus can put filter/state/<name>) are counted in ``untracked``, not drawn
 
 
 def _heading_vectors(poses: np.ndarray, length: float = ARROW_LEN) -> np.ndarray:
@@ -125,6 +127,7 @@ class SimViewer:
         self._rate_t: float | None = None
         self._rate_step = 0
         self._decode_seen: dict[str, int] = {}
+        self.untracked = 0  # states of filters beyond MAX_TRACKS, not drawn
         self._time: tuple[int, float] = (0, 0.0)  # latest (step, sim_time) for events and stats
         self._misc_handlers = self._misc_handler_table()
 
@@ -132,6 +135,8 @@ class SimViewer:
     def push(self, key: str, msg: Any) -> None:
         """Queue a decoded message (cheap: called on Zenoh threads)."""
         if key.startswith(P.FILTER_STATE + "/"):
+            if key[len(P.FILTER_STATE) + 1:] != msg.filter:  # (the bus's decoder drops such a state already)
+                return
             q: deque = self._state_q
         elif key == P.TRUTH_POSE:
             q = self._truth_q
@@ -185,7 +190,7 @@ class SimViewer:
         for k, n in counts.items():
             prev = self._decode_seen.get(k, 0)
             if n > prev:
-                self.event(f"dropped {n - prev} malformed payload(s) on {k} ({n} so far)", "WARN")
+                self.event(f"dropped {n - prev} malformed payload(s) on {P.printable(k)} ({n} so far)", "WARN")
                 self._decode_seen[k] = n
 
     def drain(self) -> DrainStats:
@@ -208,6 +213,12 @@ class SimViewer:
             by_filter.setdefault(s.filter, []).append(s)
         for name, batch in by_filter.items():
             st.states += len(batch)
+            if name not in self.tracks and len(self.tracks) >= MAX_TRACKS:
+                if not self.untracked:
+                    self.event(f"more than {MAX_TRACKS} filters: the states of {name!r} and any further filter "
+                               "are not drawn", "WARN")
+                self.untracked += len(batch)
+                continue
             self._guard(self._on_states, name, batch, st)
         for tr in self.tracks.values():
             if tr.pending:
