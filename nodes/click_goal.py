@@ -120,7 +120,7 @@ class ClickGoalLogic(GoalLogic):
         self._last = key
         self.clicks.append(click)
         if click.goal is None:
-            self.ctx.log.warning("click on %s ignored: %s", click.entity, click.reason)
+            self.ctx.log.warning("click on %s ignored: %s", P.printable(click.entity), click.reason)
             return
         self.send(P.PlanGoal(*click.goal, id=len([c for c in self.clicks if c.goal is not None])), now)
 

@@ -20,6 +20,7 @@ from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
 from lmsim_zenoh.runtime.node import Tool
 from lmsim_zenoh.tools.rates import RateWindow
+from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("lmsim.hz")
 
@@ -74,7 +75,7 @@ def run(o: HzOptions, bc: BusConfig) -> int:
                     for key in sorted(windows):
                         w = windows[key]
                         s = w.summary() if w.fresh() else None
-                        lines.append(f"{key}: " + (s.line() if s else "no new messages"))
+                        lines.append(f"{P.printable(key)}: " + (s.line() if s else "no new messages"))
                 print("\n".join(lines) if lines else f"{o.key}: no messages yet", flush=True)
                 reports += 1
         except BrokenPipeError:  # `lmsim hz KEY | head`: a normal end
