@@ -449,3 +449,37 @@ def test_the_viewer_draws_at_most_max_tracks_filters_and_only_states_on_their_ow
     assert len(v.tracks) == MAX_TRACKS and v.untracked == 20 and "other" not in v.tracks
     by = saved(rec, path)
     assert not any("f040" in e for e in by) and any("f000" in e for e in by)
+
+
+# --------------------------------------------------------------------------- the tools that print keys
+
+def test_nodes_and_echo_print_a_forged_key_escaped(procs, router, zsession):
+    """A liveliness token and a key with a newline and escapes: ``lmsim nodes`` lists it on one escaped line,
+    ``lmsim echo`` says its payload is malformed on one escaped line."""
+    import subprocess
+    import sys
+
+    token = zsession.liveliness().declare_token(f"{P.NODES}/{EVIL}/host/1")
+    try:
+        r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "nodes", "--connect", router], capture_output=True,
+                           text=True, timeout=30)
+    finally:
+        token.undeclare()
+    assert r.returncode == 0, r.stderr
+    assert "\x1b" not in r.stdout + r.stderr and "\x07" not in r.stdout
+    forged = [ln for ln in r.stdout.splitlines() if "forged-line" in ln]
+    assert len(forged) == 1 and forged[0].startswith("evil\\n\\x1b[31mERROR"), r.stdout
+
+    echo = procs.start("echo", f"{P.FILTER_STATE}/*", "--connect", router, name="echo")
+    key = f"{P.FILTER_STATE}/{EVIL}"
+
+    def said() -> bool:  # put until echo, once subscribed, has said it
+        zsession.put(key, state_payload("../../escape", None))
+        return "malformed payload" in procs.log(echo)
+
+    wait_for(said, 20, "echo to report the malformed payload")
+    procs.stop(echo)
+    log = procs.log(echo)
+    assert "\x1b" not in log and "\x07" not in log
+    bad = [ln for ln in log.splitlines() if "malformed payload" in ln]
+    assert bad and all(ln.startswith("filter/state/evil\\n\\x1b[31mERROR lmsim.demo: forged-line") for ln in bad), bad
