@@ -97,7 +97,7 @@ def subscribe_recording(bus: Bus, writer: McapWriter, patterns: tuple[str, ...],
     """Record ``patterns`` from ``bus`` into ``writer``: the callbacks only queue the payloads; the
     writer's thread decodes them (a malformed one is counted, logged and dropped) and writes them."""
     def on_reject(k: str, why: str) -> None:
-        bus.stats.decode_errors[k] += 1
+        bus.stats.decode_errors[bus.counted_key(k)] += 1
         try:  # rate-limited per protocol key, so forged keys by the thousand are not as many topics
             topic = P.key_spec(k).key
         except KeyError:

@@ -3,6 +3,7 @@ running, the final estimates equal a clean run's bit for bit, and a step's cost 
 
 from __future__ import annotations
 
+import logging
 import re
 import time
 
@@ -165,3 +166,25 @@ def test_a_newest_only_ring_decodes_the_newest_valid_sample_of_each_key(router):
     last = {k: s for d in seen for k, s in d}
     assert last == {"filter/state/a": 5, "filter/state/b": 3, "filter/state/end": 1}
     assert reader.stats.decode_errors["filter/state/a"] == 1
+
+
+def test_a_flood_of_distinct_forged_keys_keeps_the_counts_and_the_log_bounded(caplog):
+    """Each distinct key is counted one by one up to MAX_COUNTED_KEYS; a flood past that shares its family's
+    count (and its rate-limited warning), so neither the stats nor the log grow with the attacker's keys."""
+    from types import SimpleNamespace
+
+    from lmsim_zenoh.runtime.bus import MAX_COUNTED_KEYS, Bus, BusStats
+    from lmsim_zenoh.runtime.node import RateLimitedLog
+
+    log = logging.getLogger("test.flood")
+    bus = SimpleNamespace(stats=BusStats(), _errlog=RateLimitedLog(log), log=log)
+    decode = Bus.decode.__get__(bus)
+    bus.counted_key = Bus.counted_key.__get__(bus)
+    with caplog.at_level(logging.WARNING, logger="test.flood"):
+        for i in range(3000):
+            assert decode(f"filter/state/forged{i}", b"\xc1") is None
+            assert decode(f"junk/key{i}", b"\xc1") is None
+    assert len(bus.stats.received) <= MAX_COUNTED_KEYS + 2 and len(bus.stats.decode_errors) <= MAX_COUNTED_KEYS + 2
+    assert sum(bus.stats.decode_errors.values()) == 6000
+    assert bus.stats.decode_errors["filter/state/*"] > 2900 and bus.stats.decode_errors["(other keys)"] > 2900
+    assert len(caplog.records) <= MAX_COUNTED_KEYS + 2

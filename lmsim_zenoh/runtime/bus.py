@@ -284,6 +284,7 @@ class Publisher:
 
 
 Handler = Callable[[str, Any], None]
+MAX_COUNTED_KEYS = 64  # distinct keys a bus counts one by one (a run has ~20)
 
 
 @dataclass
@@ -514,13 +515,23 @@ class Bus:
 
     def decode(self, key: str, payload: bytes) -> Any | None:
         """Decode a payload of relative key ``key``; a malformed one is counted, logged and None."""
-        self.stats.received[key] += 1
+        counted = self.counted_key(key)
+        self.stats.received[counted] += 1
         try:
             return protocol.decode(key, payload)
         except (protocol.DecodeError, KeyError) as e:
-            self.stats.decode_errors[key] += 1
-            self._errlog.warning(key, f"dropped malformed payload on {key}: {e}")
+            self.stats.decode_errors[counted] += 1
+            self._errlog.warning(counted, f"dropped malformed payload on {protocol.printable(key)}: {e}")
             return None
+
+    def counted_key(self, key: str) -> str:
+        """The key a sample is counted and its warnings rate-limited under: itself while fewer than
+        ``MAX_COUNTED_KEYS`` keys are counted; past that (a flood of distinct forged keys) its family
+        (``filter/state/*``) or ``(other keys)``, so neither the counts nor the log grow with the flood."""
+        if key in self.stats.received or len(self.stats.received) < MAX_COUNTED_KEYS:
+            return key
+        family = next((k for k in protocol.PER_FILTER if key.startswith(k + "/")), None)
+        return f"{family}/*" if family else "(other keys)"
 
     def subscribe_raw(self, rel: str, handler: Callable[[str, bytes], None], *, history: str = "") -> None:
         """Raw payloads (for ``lmsim echo``, which reports decode errors itself, and the MCAP recorder);
