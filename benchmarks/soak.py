@@ -52,7 +52,7 @@ def main() -> int:
     step = [0]
 
     def pump() -> None:
-        log = open(out / "demo.log", "w")  # noqa: SIM115 - closed with the process
+        log = open(out / "demo.log", "w")
         for line in demo.stderr:
             log.write(line)
             m = re.search(r"started (\S+) \(pid (\d+)\)", line)

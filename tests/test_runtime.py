@@ -236,7 +236,7 @@ def run_in_thread(rt: NodeRuntime, bus: FakeBus):
     def target() -> None:
         try:
             out["rc"] = rt.run(bus)
-        except BaseException as e:  # noqa: BLE001
+        except BaseException as e:
             out["exc"] = e
 
     t = threading.Thread(target=target, daemon=True)

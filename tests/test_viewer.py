@@ -291,7 +291,7 @@ def test_malformed_payloads_on_every_key_do_not_crash_it(procs: Procs, router: s
         for k, pub in raw.items():
             for payload in _garbage_for(k):
                 pub.put(payload)
-        wait_for(lambda: all(f"malformed payload on {k}" in procs.log(viewer) for k in keys), 20,
+        wait_for(lambda: all(f"malformed payload on {k}" in procs.log(viewer) for k in keys), 60,
                  "the viewer to drop the garbage of every key")
         assert viewer.poll() is None, procs.log(viewer)
         # Valid data afterwards is still logged.

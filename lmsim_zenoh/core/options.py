@@ -63,7 +63,7 @@ class OptionError(ValueError):
     """An option has an unknown name, a wrong type or a bad value; ``str(e)`` says which."""
 
 
-def opt(default: Any, help: str, *, choices: Iterable[Any] | None = None, metavar: str | None = None,  # noqa: A002
+def opt(default: Any, help: str, *, choices: Iterable[Any] | None = None, metavar: str | None = None,
         run: str | None = None, positional: bool = False, flag: str | None = None, short: str | None = None) -> Any:
     """A declared option: its default, one line of help and how it appears on the command line
     (``--field-name`` unless ``flag`` says otherwise; ``short`` adds e.g. ``-n``); ``run``: one of

@@ -56,7 +56,7 @@ class Journal:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             with open(self.path, "w") as fh:
                 fh.write(json.dumps({"journal": VERSION, "run": run, "config": digest}) + "\n")
-        self._fh: IO[str] = open(self.path, "a")  # noqa: SIM115 - kept open for the run, closed in close()
+        self._fh: IO[str] = open(self.path, "a")
 
     def _read(self, digest: str) -> None:
         lines = complete_lines(self.path)
@@ -141,7 +141,7 @@ class PlannerJournal:
             with open(self.path, "w") as fh:
                 fh.write(json.dumps({"planner_journal": PLANNER_VERSION, "run": run, "options": self.digest}) + "\n")
         self.run = run
-        self._fh = open(self.path, "a")  # noqa: SIM115 - kept open for the run, closed in close()
+        self._fh = open(self.path, "a")
         return replay
 
     def _write(self, line: str) -> None:

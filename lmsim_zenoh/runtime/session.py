@@ -199,7 +199,7 @@ class _Opening:
     def _open(self, conf: zenoh.Config) -> None:
         try:
             s, err = zenoh.open(conf), None
-        except BaseException as e:  # noqa: BLE001 - handed to the waiting thread
+        except BaseException as e:
             s, err = None, e
         with self._lock:
             if self._abandoned:
@@ -412,7 +412,7 @@ def exit_process(code: int) -> NoReturn:
             t.join()
     try:
         atexit._run_exitfuncs()
-    except BaseException:  # noqa: BLE001 - the process is ending either way
+    except BaseException:
         pass
     for stream in (sys.stdout, sys.stderr):
         try:

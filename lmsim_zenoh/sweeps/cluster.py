@@ -87,7 +87,7 @@ def _results(client, specs: list[RunSpec], engine: str) -> Iterator[RunResult]:
         spec = futures.pop(fut.key)[1]
         try:
             res = fut.result()
-        except Exception as e:  # noqa: BLE001 - the task itself never raises; a lost worker does
+        except Exception as e:
             res = RunResult(spec.run_id, "failed", error=f"task lost: {type(e).__name__}: {e}", engine=engine)
         fut.release()  # the cluster may forget the run's files now: the client has them
         del fut

@@ -68,7 +68,7 @@ def execute(spec: RunSpec, engine: str = "inproc") -> RunResult:
             if "summary.json" not in res.files:
                 raise RuntimeError("the run wrote no summary.json")
         # Any failure of one run is that run's result: the batch reports it and goes on.
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             res.status, res.error, res.files = "failed", _one_line(e), {}
     res.wall_s = round(time.perf_counter() - t0, 4)
     return res

@@ -122,7 +122,7 @@ class McapWriter:
                  compression: str = "zstd", keep_msgpack: bool = True, flush_s: float | None = FLUSH_S,
                  metadata: dict[str, str] | None = None) -> None:
         self.path = Path(path)
-        self._fh: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed by close()
+        self._fh: IO[bytes] = open(self.path, "wb")
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=COMPRESSION[compression])
         self._w.start(profile="", library=f"lmsim-zenoh {__version__}")
         self._w.add_metadata("lmsim", {"namespace": namespace, "version": __version__,
@@ -299,7 +299,7 @@ def iter_records(path: str | Path, reading: Reading | None = None) -> Iterator[t
     early (no summary, a chunk cut short) up to its last whole chunk instead of failing."""
     reading = reading if reading is not None else Reading()
     try:
-        fh = open(path, "rb")  # noqa: SIM115 - closed below
+        fh = open(path, "rb")
     except OSError as e:
         raise RecordingError(f"{path}: {e.strerror or e}") from None
     with fh:

@@ -208,18 +208,7 @@ class SimViewer:
             st.truth = len(truth)
             self._guard(self._on_truth, truth)
         self._guard(self._on_meas, meas, st)
-        by_filter: dict[str, list[P.FilterState]] = {}
-        for s in states:
-            by_filter.setdefault(s.filter, []).append(s)
-        for name, batch in by_filter.items():
-            st.states += len(batch)
-            if name not in self.tracks and len(self.tracks) >= MAX_TRACKS:
-                if not self.untracked:
-                    self.event(f"more than {MAX_TRACKS} filters: the states of {name!r} and any further filter "
-                               "are not drawn", "WARN")
-                self.untracked += len(batch)
-                continue
-            self._guard(self._on_states, name, batch, st)
+        self._draw_states(states, st)
         for tr in self.tracks.values():
             if tr.pending:
                 self._guard(self._match_errors, tr)
@@ -233,6 +222,21 @@ class SimViewer:
         self.frames += st.frames
         self._flush_events()
         return st
+
+    def _draw_states(self, states: list[P.FilterState], st: DrainStats) -> None:
+        """The batch's filter states, per filter; past MAX_TRACKS filters, further ones are counted, not drawn."""
+        by_filter: dict[str, list[P.FilterState]] = {}
+        for s in states:
+            by_filter.setdefault(s.filter, []).append(s)
+        for name, batch in by_filter.items():
+            st.states += len(batch)
+            if name not in self.tracks and len(self.tracks) >= MAX_TRACKS:
+                if not self.untracked:
+                    self.event(f"more than {MAX_TRACKS} filters: the states of {name!r} and any further filter "
+                               "are not drawn", "WARN")
+                self.untracked += len(batch)
+                continue
+            self._guard(self._on_states, name, batch, st)
 
     # ------------------------------------------------------------------ handlers
     def _guard(self, fn: Callable[..., None], *a: Any) -> None:

@@ -300,19 +300,8 @@ class Recorder:
         known = self.filters if spec == P.FILTER_STATE else self.smoothed
         if name in known and key[len(spec) + 1:] == name:  # (the usual case: a filter already recorded)
             return True
-        if key[len(spec) + 1:] != name:  # decoded from the bus this cannot be (protocol.decode)
-            reason = "key_mismatch"
-        elif not P.valid_name(name):
-            reason = "invalid_name"
-        elif reserved_name(name):
-            reason = "reserved_name"
-        elif self.expected is not None and name not in self.expected:
-            reason = "unexpected_filter"
-        elif self.expected is None and len(known) >= MAX_FILTERS:
-            reason = "too_many_filters"
-        elif self.out_dir is not None and not self._inside(name):
-            reason = "outside_out"
-        else:
+        reason = self._refusal(name, key, spec, known)
+        if reason is None:
             return True
         self.ignored[reason] += 1
         shown = P.printable(name, P.MAX_NAME)
@@ -327,6 +316,22 @@ class Recorder:
             log.warning("ignoring further filter names too, not named one by one (%d named so far); summary.json "
                         "counts them in ignored_states", NAMED_IGNORED)
         return False
+
+    def _refusal(self, name: str, key: str, spec: str, known: dict) -> str | None:
+        """Why the states of ``name`` on ``key`` are not recorded (a reason of ``ignored_states``), or None."""
+        if key[len(spec) + 1:] != name:  # decoded from the bus this cannot be (protocol.decode)
+            return "key_mismatch"
+        if not P.valid_name(name):
+            return "invalid_name"
+        if reserved_name(name):
+            return "reserved_name"
+        if self.expected is not None and name not in self.expected:
+            return "unexpected_filter"
+        if self.expected is None and len(known) >= MAX_FILTERS:
+            return "too_many_filters"
+        if self.out_dir is not None and not self._inside(name):
+            return "outside_out"
+        return None
 
     def _inside(self, name: str) -> bool:
         try:
