@@ -74,6 +74,20 @@ class FilterOptions:
             v = getattr(self, s)
             if v is not None and not 0 < v <= SIGMA_MAX:
                 raise ValueError(f"--{s.replace('_', '-')} must be in (0, {SIGMA_MAX:g}], got {v}")
+        self._check_kind_options(kinds)
+
+    def _check_kind_options(self, kinds: list[str]) -> None:
+        """Each kind built once with the options given, so that a bad value is a usage error now (one line,
+        exit 2) rather than an exception when sim/truth/init arrives. The noise here is only a stand-in: the
+        run's comes with sim/truth/init."""
+        V, W = noise_covariances(NOISE_PROFILES[DEFAULT_NOISE])
+        for k in kinds:
+            given = {f.name: getattr(self, f.name) for f in dataclasses.fields(FILTERS[k].Options)
+                     if getattr(self, f.name, None) is not None}
+            try:
+                FILTERS[k]((0.0, 0.0, 0.0), V, W, **given)
+            except (ValueError, TypeError) as e:
+                raise ValueError(f"{k}: {e}") from None
 
     def noise_model(self, init: P.TruthInit) -> NoiseProfile:
         """The filter's sigmas: a profile, else the sim's (sim/truth/init), else the default profile (a

@@ -10,6 +10,7 @@ from lmsim_zenoh.core.config import DEFAULT_NOISE, NOISE_PROFILES, SIGMA_MAX, No
 from lmsim_zenoh.core.options import OptionError, from_table, opt
 from lmsim_zenoh.filters import FILTERS
 from lmsim_zenoh.filters.naive import Naive
+from lmsim_zenoh.launch.launchfile import launch_options
 from lmsim_zenoh.nodes import filter as filter_node
 from lmsim_zenoh.wire import protocol as P
 
@@ -68,3 +69,21 @@ def test_the_sigma_range_and_default_profile_are_the_configs():
     with pytest.raises(ValueError, match=r"sigma_fwd must be in \(0, 1000\]"):
         NoiseProfile(sigma_fwd=SIGMA_MAX * 1.5).check()
     assert cls().noise_model(P.TruthInit([0, 0, 0], 0.05)) == NOISE_PROFILES[DEFAULT_NOISE]
+
+
+@pytest.mark.parametrize("words,line", [
+    (["--type", "ukf_slam", "--alpha", "-1"], "ukf_slam: alpha must be > 0"),
+    (["--type", "ekf_slam,naive", "--gate", "-2"], "ekf_slam: gate must be > 0"),
+    (["--type", "graph_slam", "--relinearize-skip", "0"], "graph_slam: odom_floor > 0"),
+])
+def test_a_bad_kind_option_is_one_line_and_exit_2_before_the_node_starts(words, line):
+    """Each kind is built once from the options given, at the command line: not first when sim/truth/init comes
+    (where it was an exception that stopped the node with exit 1)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "filter", *words], capture_output=True, text=True,
+                       timeout=60, stdin=subprocess.DEVNULL)
+    assert r.returncode == 2 and line in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    with pytest.raises(OptionError, match=line.split(":")[0]):
+        launch_options("filter", words, {})
