@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import logging
+import os
 import sys
 
 import lmsim_zenoh.runtime.blas_threads  # noqa: F401  (first of the package's imports: before anything imports numpy)
@@ -121,4 +122,9 @@ def entry() -> None:
     (interpreter teardown with Zenoh objects alive can hang; see :mod:`lmsim_zenoh.runtime.session`)."""
     limit_malloc_arenas()
     stop = install_stop_deadline()
-    exit_process(main(stop=stop))
+    try:
+        code = main(stop=stop)
+    except BrokenPipeError:  # the reader of our output left (`lmsim configs | head -1`): no traceback
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the final flush must not raise again
+        code = 1  # as Python's own recipe: the output was cut short
+    exit_process(code)

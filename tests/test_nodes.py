@@ -223,3 +223,11 @@ def test_zenoh_config_file_and_sigint(procs, router, tmp_path):
     os.killpg(sim.pid, signal.SIGINT)  # Ctrl-C: the session closes and the node exits 0
     assert sim.wait(10) == 0
     wait_for(lambda: "cfgsim" not in run("nodes", "--connect", router).stdout, 20, "the sim to leave")
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback(tmp_path):
+    """``lmsim configs | head -1``: the pipe closes under the command; it stops without a traceback. (``true``
+    reads nothing and is gone long before the command writes its first line.)"""
+    r = subprocess.run(f"{sys.executable} -m lmsim_zenoh configs | true", shell=True, capture_output=True,
+                       text=True, timeout=60, cwd=tmp_path)
+    assert r.stderr == "", r.stderr
