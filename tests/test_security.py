@@ -100,12 +100,15 @@ def test_no_or_wrong_credentials_refused_with_one_line_and_exit_1(procs, zdir):
 def test_unreachable_router_exits_1_within_connect_timeout_and_a_late_router_is_awaited(procs, zdir):
     dead = f"tcp/127.0.0.1:{free_port()}"
     for mode in ("client", "peer"):
+        # The process's own start-up (interpreter, imports) measured now, on this machine as loaded as it is:
+        # the connect timeout is what the command adds to it.
+        startup = min(lmsim("echo", "--help", cwd=zdir)[2] for _ in range(2))
         rc, err, dt = lmsim("echo", "sim/truth/pose", "--mode", mode, "--connect", dead, "--connect-timeout", "4",
                             cwd=zdir)
-        print(f"unreachable ({mode}): exit {rc} after {dt:.2f} s (--connect-timeout 4)")
+        print(f"unreachable ({mode}): exit {rc} after {dt:.2f} s (--connect-timeout 4, start-up {startup:.2f} s)")
         assert rc == 1 and "cannot reach a Zenoh router at " + dead in err, err
         assert "still waiting for " + dead in err and len(error_lines(err)) == 1, err
-        assert 4.0 <= dt < 4.0 + 2.0
+        assert 4.0 <= dt < 4.0 + 1.5 + 2 * startup
     # A client started before its router waits for it, then works.
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
