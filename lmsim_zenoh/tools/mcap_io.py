@@ -18,6 +18,7 @@ a payload without one). Chunks are small and flushed every ``flush_s``, so a rec
 from __future__ import annotations
 
 import base64
+import io
 import json
 import logging
 import queue
@@ -31,9 +32,11 @@ from pathlib import Path
 from typing import IO, Any
 
 import msgpack
-from mcap.exceptions import McapError
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile, McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -52,9 +55,25 @@ QUEUE_MAX = 100_000  # payloads submitted but not yet written; a full queue hold
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 log = logging.getLogger("lmsim.mcap")
 
+# What a reader takes from a recording, which is untrusted input (docs/recording.md): a chunk's stated and
+# actual uncompressed size, a message's size and a file's channel count are capped, so a small file cannot
+# make the reader allocate gigabytes or keep tens of thousands of channels.
+MAX_CHUNK_BYTES = 64 << 20  # uncompressed bytes of one chunk (the writer's are 256 KiB)
+MAX_MESSAGE_BYTES = 16 << 20  # bytes of one message (a payload of this package is at most a few MB)
+MAX_RECORD_BYTES = MAX_CHUNK_BYTES + (1 << 20)  # bytes of one record as stored (a compressed chunk)
+MAX_CHANNELS = 1024  # channels of one file (two per key: 512 keys; the recorder keeps fewer)
+
 
 class RecordingError(Exception):
     """A file that is not a readable MCAP recording; ``str(e)`` says why."""
+
+
+class Unreadable(Exception):
+    """A record past which the file is not read (too large, too many channels, malformed); ``str(e)`` says why."""
+
+
+def _mib(n: int) -> str:
+    return f"{n / (1 << 20):,.0f} MiB" if n >= 1 << 20 else f"{n:,} bytes"
 
 
 LISTED_KEYS = 20  # keys a status line names at most (the others are counted)
@@ -296,7 +315,8 @@ class Reading:
 
 def iter_records(path: str | Path, reading: Reading | None = None) -> Iterator[tuple[Schema | None, Channel, Message]]:
     """Every message of the file in file order, with its channel and schema; reads a file that ends
-    early (no summary, a chunk cut short) up to its last whole chunk instead of failing."""
+    early (no summary, a chunk cut short) or holds a record past the caps (``MAX_*``) up to that record
+    instead of failing (``reading`` says why it stopped)."""
     reading = reading if reading is not None else Reading()
     try:
         fh = open(path, "rb")
@@ -305,16 +325,74 @@ def iter_records(path: str | Path, reading: Reading | None = None) -> Iterator[t
     with fh:
         if not _starts_as_mcap(fh, path, reading):
             return
-        for rec in _whole_records(StreamReader(fh, record_size_limit=1 << 30).records, reading):
+        stream = StreamReader(fh, emit_chunks=True, record_size_limit=MAX_RECORD_BYTES).records
+        yield from _whole_records(_messages(stream, reading), reading)
+
+
+def _messages(records: Iterator[Any], reading: Reading) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    """The messages of ``records`` (chunks broken up within the caps); Unreadable past a record they exceed."""
+    n = 0
+    for outer in records:
+        for rec in _chunk_records(outer) if isinstance(outer, Chunk) else (outer,):
             if isinstance(rec, Schema):
                 reading.schemas[rec.id] = rec
             elif isinstance(rec, Channel):
+                if rec.id not in reading.channels and len(reading.channels) >= MAX_CHANNELS:
+                    raise Unreadable(f"more than {MAX_CHANNELS} channels")
                 reading.channels[rec.id] = rec
             elif isinstance(rec, Message):
+                n += 1
                 ch = reading.channels.get(rec.channel_id)
                 if ch is None:
-                    raise RecordingError(f"{path}: message on unknown channel {rec.channel_id}")
+                    raise Unreadable(f"message {n} is on channel {rec.channel_id}, which the file never declared")
+                if len(rec.data) > MAX_MESSAGE_BYTES:
+                    raise Unreadable(f"message {n} has {_mib(len(rec.data))}, over the limit of "
+                                     f"{_mib(MAX_MESSAGE_BYTES)}")
                 yield reading.schemas.get(ch.schema_id), ch, rec
+
+
+def _chunk_records(chunk: Chunk) -> list[Any]:
+    """The records of a chunk, decompressed to at most its stated size, itself at most MAX_CHUNK_BYTES."""
+    size = chunk.uncompressed_size
+    if size > MAX_CHUNK_BYTES:
+        raise Unreadable(f"a chunk states {_mib(size)} uncompressed, over the limit of {_mib(MAX_CHUNK_BYTES)}")
+    if chunk.compression == "zstd":
+        import zstandard
+
+        reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(chunk.data), read_across_frames=True)
+        parts, got = [], 0
+        while got <= size and (part := reader.read(size + 1 - got)):
+            parts.append(part)
+            got += len(part)
+        data = b"".join(parts)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=size + 1)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise Unreadable(f"a chunk has unknown compression {P.printable(chunk.compression)!r}")
+    if len(data) != size:
+        raise Unreadable(f"a chunk inflates to {'more' if len(data) > size else 'less'} than its stated "
+                         f"{_mib(size)}")
+    stream = ReadDataStream(io.BytesIO(data))
+    out: list[Any] = []
+    while stream.count < size:  # as mcap's breakup_chunk, on the bounded bytes
+        opcode, length = stream.read1(), stream.read8()
+        if length > size - stream.count:
+            raise Unreadable("a record inside a chunk is longer than the chunk")
+        read = _IN_CHUNK.get(opcode)
+        if read is None:
+            stream.read(length)
+        else:
+            out.append(read(stream, length))
+    return out
+
+
+_IN_CHUNK: dict[int, Callable[[ReadDataStream, int], Any]] = {
+    Opcode.CHANNEL: lambda s, n: Channel.read(s), Opcode.SCHEMA: lambda s, n: Schema.read(s),
+    Opcode.MESSAGE: lambda s, n: Message.read(s, n)}
 
 
 def _starts_as_mcap(fh: IO[bytes], path: str | Path, reading: Reading) -> bool:
@@ -339,23 +417,32 @@ def _whole_records(records: Iterator[Any], reading: Reading) -> Iterator[Any]:
             rec = next(records)
         except StopIteration:
             return
-        except Exception as e:  # the end of a file whose writer was killed: a record cut short
+        except Unreadable as e:
             reading.truncated = True
-            reading.error = f"{type(e).__name__}: {e}"[:200]
+            reading.error = str(e)
+            return
+        except (EOFError, struct.error, EndOfFile):  # the end of a file whose writer was killed
+            reading.truncated = True
+            reading.error = "the file ends inside a record (cut short)"
+            return
+        except Exception as e:  # junk: a record that is not what its opcode says
+            reading.truncated = True
+            reading.error = P.printable(f"a malformed record ({type(e).__name__}: {e})")
             return
         yield rec
 
 
 def read_messages(path: str | Path, reading: Reading | None = None) -> Iterator[Recorded]:
     """The recorded payloads as they were on the wire, in file order: the ``msgpack/KEY`` channels, or,
-    for a key recorded without them, its JSON re-encoded (:func:`from_json`)."""
+    for a key recorded without them, its JSON re-encoded (:func:`from_json`). A protocol key is latched
+    and has the history the protocol says, whatever its channel claims. A JSON message that is not JSON
+    ends the reading there (``reading`` says so); a schema that is not JSON counts as none."""
     reading = reading if reading is not None else Reading()
     schemas: dict[int, dict] = {}
     has_raw: dict[str, bool] = {}  # key -> a msgpack channel holds its bytes (registered with the JSON one)
     for schema, ch, m in iter_records(path, reading):
         key = _key_of(ch)
-        latched = ch.metadata.get("latched", str(P.is_latched(key)).lower()) == "true"
-        history = ch.metadata.get("history", P.history_of(key))
+        latched, history = _qos(key, ch)
         if ch.message_encoding == MSGPACK:
             yield Recorded(key, m.data, m.log_time, m.publish_time, latched, history)
             continue
@@ -363,9 +450,34 @@ def read_messages(path: str | Path, reading: Reading | None = None) -> Iterator[
             has_raw[key] = any(c.message_encoding == MSGPACK and _key_of(c) == key for c in reading.channels.values())
         if ch.message_encoding == JSON and not has_raw[key]:
             if schema is not None and schema.id not in schemas:
-                schemas[schema.id] = json.loads(schema.data) if schema.encoding == SCHEMA_ENCODING else {}
-            yield Recorded(key, from_json(m.data, schemas.get(schema.id) if schema else None), m.log_time,
-                           m.publish_time, latched, history)
+                schemas[schema.id] = _schema_json(schema)
+            try:
+                payload = from_json(m.data, schemas.get(schema.id) if schema else None)
+            except (ValueError, TypeError, AttributeError, OverflowError, msgpack.PackException):
+                reading.truncated = True
+                reading.error = f"a JSON message on {P.printable(key)} is not valid JSON"
+                return
+            yield Recorded(key, payload, m.log_time, m.publish_time, latched, history)
+
+
+def _qos(key: str, ch: Channel) -> tuple[bool, str]:
+    """(latched, history) of a recorded key: the protocol's for its keys, else the channel's if it is one."""
+    try:
+        spec = P.key_spec(key)
+    except KeyError:
+        history = ch.metadata.get("history", "")
+        return ch.metadata.get("latched") == "true", history if history in ("", "full", "last") else ""
+    return spec.latched, spec.history
+
+
+def _schema_json(schema: Schema) -> dict:
+    if schema.encoding != SCHEMA_ENCODING:
+        return {}
+    try:
+        d = json.loads(schema.data)
+    except ValueError:
+        return {}
+    return d if isinstance(d, dict) and isinstance(d.get("properties", {}), dict) else {}
 
 
 def _key_of(ch: Channel) -> str:
