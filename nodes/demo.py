@@ -173,6 +173,8 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
             rec.note_ignored("malformed", sum(n for k, n in bus.stats.decode_errors.items()
                                               if k.startswith(tuple(f"{x}/" for x in P.PER_FILTER))))
             _log_written(out_dir, write_outputs(rec, plan, sup.restarts()))
+    if mcap is not None and mcap.left_out:
+        log.warning("%s: %s", o.mcap, mcap.left_out_status())
     return rc
 
 

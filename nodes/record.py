@@ -164,9 +164,10 @@ def run(o: RecordOptions, bc: BusConfig) -> int:
 
 
 def _status(w: McapWriter) -> str:
+    left = f"; {w.left_out_status()}" if w.left_out else ""
     if not w.counts:
-        return "nothing recorded yet"
-    return f"{sum(w.counts.values())} messages: {key_counts(w.counts)}"
+        return "nothing recorded yet" + left
+    return f"{sum(w.counts.values())} messages: {key_counts(w.counts)}{left}"
 
 
 TOOL = Tool("record", "record keys to an MCAP file (JSON per the schemas + the msgpack bytes)", RecordOptions, run)

@@ -232,3 +232,39 @@ def test_the_reader_caps_without_zenoh(tmp_path):
     assert sum(1 for _ in M.read_messages(path, reading)) == 10 + M.MAX_CHANNELS - 1  # sim/meas has one
     assert reading.truncated and reading.error == f"more than {M.MAX_CHANNELS} channels"
     assert len(reading.channels) == M.MAX_CHANNELS
+
+
+def test_the_writer_records_a_bounded_number_of_keys(tmp_path, caplog):
+    """10^5 distinct foreign keys: the protocol's keys are always recorded, at most MAX_OTHER_KEYS filter
+    keys and as many foreign ones; one warning, then a count; the file stays readable and small."""
+    w = M.McapWriter(tmp_path / "flood.mcap", flush_s=None)
+    with caplog.at_level("WARNING", "lmsim.mcap"):
+        for i in range(100_000):
+            w.write(f"forged/k{i}", b"\x80")
+        for i in range(M.MAX_OTHER_KEYS + 5):  # the filters have a budget of their own
+            assert w.write(f"filter/state/f{i}", b"\x80", msg=object()) == (i < M.MAX_OTHER_KEYS)
+        assert w.write("sim/meas", meas(1), msg=object())  # a protocol key, after the flood
+        w.close()
+    assert len([r for r in caplog.records if "leaving out" in r.getMessage()]) == 1
+    assert w.left_out.total() == 100_000 - M.MAX_OTHER_KEYS + 5
+    assert w.left_out_status().startswith(f"left out {100_000 - M.MAX_OTHER_KEYS + 5} payloads on more than")
+    s = M.summarize(tmp_path / "flood.mcap")
+    assert len(s.channels) <= 2 * M.MAX_OTHER_KEYS + M.MAX_OTHER_KEYS + 2
+    assert any(topic == "msgpack/sim/meas" for topic, *_ in s.channels)
+
+
+def test_lmsim_record_says_what_it_left_out(procs, router, zsession, tmp_path):
+    """A flood of distinct keys on a running lmsim record: one warning, then the count in its last line."""
+    out = tmp_path / "rec.mcap"
+    rec = procs.start("record", str(out), "--connect", router, "--live")
+    wait_for(lambda: "recording **" in procs.log(rec), 20, "the recorder")
+    n = M.MAX_OTHER_KEYS + 500
+    for i in range(n):
+        zsession.put(f"forged/k{i}", b"\x80")
+    wait_for(lambda: "leaving out" in procs.log(rec), 20, "the recorder's warning")
+    wait_for(lambda: len({r.key for r in M.read_messages(out)}) == M.MAX_OTHER_KEYS, 20, "the keys recorded")
+    assert procs.stop(rec) == 0
+    log = procs.log(rec)
+    assert log.count("leaving out") == 1 and "Traceback" not in log, log
+    last = [ln for ln in log.splitlines() if "wrote" in ln][-1]
+    assert f"left out 500 payloads on 500 keys past the bound of {M.MAX_OTHER_KEYS}" in last, last

@@ -62,6 +62,7 @@ MAX_CHUNK_BYTES = 64 << 20  # uncompressed bytes of one chunk (the writer's are 
 MAX_MESSAGE_BYTES = 16 << 20  # bytes of one message (a payload of this package is at most a few MB)
 MAX_RECORD_BYTES = MAX_CHUNK_BYTES + (1 << 20)  # bytes of one record as stored (a compressed chunk)
 MAX_CHANNELS = 1024  # channels of one file (two per key: 512 keys; the recorder keeps fewer)
+MAX_OTHER_KEYS = 100  # filter keys, and foreign keys, a recorder records besides the protocol's fixed ones
 
 
 class RecordingError(Exception):
@@ -155,6 +156,10 @@ class McapWriter:
         self._sim_ns = 0
         self.counts: Counter[str] = Counter()
         self.top_step: dict[str, int] = {}
+        self.max_other_keys = MAX_OTHER_KEYS
+        self.left_out: Counter[str] = Counter()  # payloads not recorded because the key bound was reached
+        self._others: Counter[str] = Counter()
+        self._admitted: set[str] = set()
         self.closed = False
         self.on_reject: Callable[[str, str], None] | None = None
         self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=QUEUE_MAX)
@@ -190,8 +195,33 @@ class McapWriter:
         return ch
 
     # -- writing
+    def _admit(self, rel_key: str) -> bool:
+        """Whether the key is recorded: the protocol's fixed keys always; a filter's key (``filter/state/<name>``)
+        while fewer than ``max_other_keys`` are, and so a foreign key, each kind on its own budget, so a flood
+        of foreign keys never crowds out a filter. Warns once, for the first key left out; then counts."""
+        if rel_key in P.KEYS:
+            return True
+        with self._lock:
+            if rel_key in self._admitted:
+                return True
+            kind = "filter" if any(rel_key.startswith(k + "/") and P.valid_name(rel_key[len(k) + 1:])
+                                   for k in P.PER_FILTER) else "other"
+            if self._others[kind] < self.max_other_keys:
+                self._others[kind] += 1
+                self._admitted.add(rel_key)
+                return True
+            if not self.left_out:
+                log.warning("%s: recording at most %d %s keys: leaving out %s and every further new one "
+                            "(counted)", self.path, self.max_other_keys, "filter" if kind == "filter" else
+                            "foreign", P.printable(rel_key))
+            self.left_out[rel_key if len(self.left_out) < MAX_CHANNELS else "..."] += 1
+            return False
+
     def write(self, rel_key: str, payload: bytes, msg: Any = None, recv_ns: int | None = None) -> bool:
-        """Record one payload (``msg``: its decoded message when the caller has it). False once closed."""
+        """Record one payload (``msg``: its decoded message when the caller has it). False once closed,
+        or when the key is left out (:meth:`_admit`)."""
+        if not self._admit(rel_key):
+            return False
         try:
             P.key_spec(rel_key)
             known = True
@@ -218,6 +248,13 @@ class McapWriter:
             if isinstance(step, int):
                 self.top_step[rel_key] = max(self.top_step.get(rel_key, -1), step)
         return True
+
+    def left_out_status(self) -> str:
+        """"" or what the key bound left out, for the recorder's last line."""
+        if not self.left_out:
+            return ""
+        keys = len(self.left_out) if "..." not in self.left_out else f"more than {MAX_CHANNELS}"
+        return f"left out {self.left_out.total()} payloads on {keys} keys past the bound of {self.max_other_keys}"
 
     def written(self) -> int:
         """How many payloads are in the file so far."""
