@@ -139,8 +139,30 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
         return _run(o, bc, plan_run(req, out_dir, journal=run_dir / "sim.journal", launch=launch))
 
 
+# What the demo's recorder (tools/scoring.Recorder) keeps per step of a run of known length, allocated up
+# front for the whole run: the true pose (float32 with TUM files, headless; else float64) and its arrival
+# time, each with a presence byte; per filter a presence byte and, without TUM files, its pose (float64).
+STEP_BYTES_TRUTH = {True: 3 * 4 + 1 + 4 + 1, False: 3 * 8 + 1 + 4 + 1}
+STEP_BYTES_FILTER = {True: 1, False: 1 + 3 * 8 + 1}
+STEP_BUFFER_LIMIT = 4 << 30  # bytes: a longer run is refused at the start (4 GiB: 200 million steps headless)
+
+
+def check_step_buffers(steps: int | None, filters: int, headless: bool) -> None:
+    """UsageError, before anything starts, when the run's per-step buffers would need more than
+    STEP_BUFFER_LIMIT (``--steps 10**12`` would end in a MemoryError once the nodes run)."""
+    if not steps:
+        return
+    per_step = STEP_BYTES_TRUTH[headless] + filters * STEP_BYTES_FILTER[headless]
+    need = steps * per_step
+    if need > STEP_BUFFER_LIMIT:
+        raise UsageError(f"--steps {steps} needs about {need / 2**30:,.0f} GiB for the run's per-step buffers "
+                         f"({per_step} bytes a step with {filters} filters), over the limit of "
+                         f"{STEP_BUFFER_LIMIT / 2**30:.0f} GiB: give at most {STEP_BUFFER_LIMIT // per_step:,} steps")
+
+
 def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
     launch, steps, out_dir = plan.launch, plan.steps, plan.out_dir
+    check_step_buffers(steps, len(plan.filters), o.headless)
     specs = compose(list(plan.specs))  # the processes: a node alone, or the nodes of one `process = NAME`
     endpoint, listen, port = _router_listen(bc)
     router_cfg = replace(bc, listen=listen, mode="router", node_name=bc.node_name or "demo")

@@ -145,6 +145,8 @@ def load_sim_config(path: str | Path | None = None, noise: str | None = None, se
     if hide_ids is not None:
         cfg = replace(cfg, hide_ids=hide_ids)
     check_sim_config(cfg, str(path))
+    if cfg.world.kind == "csv" and cfg.world.csv:
+        check_landmark_rows(cfg.world.csv)
     return cfg
 
 
@@ -199,3 +201,21 @@ def check_sim_config(cfg: SimConfig, where: str = "scenario") -> None:
             problems.append(f"[{section}] {e}")
     if problems:
         raise ConfigError(f"{where}: {problems[0]}")
+
+
+def check_landmark_rows(path: str | Path) -> None:
+    """ConfigError naming the file when a landmark CSV has more than MAX_LANDMARKS rows: checked when the
+    scenario is loaded (``lmsim sim``, ``lmsim demo``, before any node starts), reading lines only up to
+    the limit, instead of a simulator that stalls on the map."""
+    n = 0
+    try:
+        with open(path, "rb") as fh:
+            for line in fh:
+                s = line.strip()
+                if s and not s.startswith(b"#"):
+                    n += 1
+                    if n > MAX_LANDMARKS + 1:  # + 1: a header row
+                        raise ConfigError(f"{path}: more than {MAX_LANDMARKS:,} landmarks (the most a scenario "
+                                          f"may have)")
+    except OSError as e:
+        raise ConfigError(f"{path}: {e.strerror or e}") from None

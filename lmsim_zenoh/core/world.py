@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lmsim_zenoh.core.config import MAX_LANDMARKS
 from lmsim_zenoh.core.geometry import MAX_COORD
 
 # The reference's fixed 20-landmark "demo" map, ids 0..19 in this order.
@@ -101,6 +102,8 @@ def load_csv(path: str | Path) -> LandmarkMap:
     for row in rows:
         if not row or row[0].strip().startswith("#"):
             continue
+        if len(ids) >= MAX_LANDMARKS:
+            raise ValueError(f"{path}: more than {MAX_LANDMARKS:,} landmarks (the most a scenario may have)")
         try:
             i, x, y = int(row[0]), float(row[1]), float(row[2])
         except (ValueError, IndexError):
