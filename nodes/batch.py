@@ -62,11 +62,14 @@ def run(o: BatchOptions, bc) -> int:
     except ClusterError as e:
         log.error("%s", e)
         return 1
-    log.info("%d run(s): %d made (%d failed), %d done before, in %.1f s%s; wrote %s", res.planned, res.made,
-             res.failed, res.skipped, res.wall_s, " (interrupted)" if res.interrupted else "",
-             ", ".join(str(p) for p in res.results.values()))
-    if res.interrupted:
+    wrote = ", ".join(str(p) for p in res.results.values())
+    if res.interrupted:  # one line: what was kept, and how to go on
+        log.error("interrupted: %d of %d run(s) made (%d failed), %d done before, kept in %s; the same command "
+                  "makes the rest; wrote %s", res.made, res.planned - res.skipped, res.failed, res.skipped, o.out,
+                  wrote)
         return 130
+    log.info("%d run(s): %d made (%d failed), %d done before, in %.1f s; wrote %s", res.planned, res.made,
+             res.failed, res.skipped, res.wall_s, wrote)
     return 1 if res.failed else 0
 
 

@@ -5,11 +5,14 @@ lmsim batch stops it cleanly, keeps the runs made, one line, non-zero exit."""
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import ROOT, wait_for
 
 from lmsim_zenoh.core.config import MAX_LANDMARKS
 
@@ -60,3 +63,36 @@ def test_demo_steps_beyond_the_buffers_limit_is_one_line(tmp_path):
     line = one_line(r)
     assert r.returncode == 2 and "--steps 1000000000000 needs about" in line and "per-step buffers" in line, line
     assert "give at most" in line
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_100000_run_batch_stops_cleanly_on_a_signal(tmp_path, sig):
+    """lmsim batch of 100,000 seeds on the default Dask engine: the runs start at once (at most a few tasks
+    are submitted ahead), and SIGTERM or Ctrl-C stops it within seconds: exit 130, the runs made are kept
+    (results.csv lists them, each with its summary), one line says so, no traceback."""
+    (tmp_path / "big.toml").write_text('launch = ["ekf_demo.toml"]\nseeds = "0-99999"\nsteps = 20\n')
+    out = tmp_path / "out"
+    err = tmp_path / "batch.err"
+    with open(err, "w") as fh:
+        p = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh", "batch", "big.toml", "--out", str(out),
+                              "--workers", "1"], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=fh,
+                             stdin=subprocess.DEVNULL, start_new_session=True,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        wait_for(lambda: len(list(out.glob("runs/*/run.json"))) >= 2 or p.poll() is not None, 120, "two runs")
+        assert p.poll() is None, err.read_text()[-3000:]
+        p.send_signal(sig)
+        p.wait(40)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+    text = err.read_text()
+    assert p.returncode == 130, text[-3000:]
+    assert "Traceback" not in text and "TypeError" not in text, text[-3000:]
+    lines = [ln for ln in text.splitlines() if "interrupted" in ln]
+    assert len(lines) == 1 and "of 100000 run(s) made" in lines[0] and "the same command makes the rest" in lines[0]
+    made = int(lines[0].split("interrupted: ")[1].split()[0])
+    runs = {row.split(",")[0] for row in (out / "results.csv").read_text().splitlines()[1:]}  # a row per filter
+    assert made >= 2 and len(runs) == made, (made, runs)
+    assert all((d / "summary.json").exists() for d in out.glob("runs/*") if (d / "run.json").exists())

@@ -12,8 +12,11 @@ filesystem.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import signal
+import threading
 import uuid
 from collections.abc import Iterator
 
@@ -40,15 +43,14 @@ def dask_executor(workers: int | None = None, scheduler: str | None = None):
         raise UsageError(f"--scheduler {scheduler!r}: expected an address like tcp://HOST:8786")
 
     def run(specs: list[RunSpec], engine: str) -> Iterator[RunResult]:
-        client, cluster = _connect(workers, scheduler)
-        try:
-            n = len(client.scheduler_info().get("workers", {}))
-            log.info("Dask cluster %s: %d worker(s); %d run(s) to make", scheduler or "(local)", n, len(specs))
-            yield from _results(client, specs, engine)
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+        with _signals_as_a_flag() as stop:
+            client, cluster = _connect(workers, scheduler)
+            try:
+                n = len(client.scheduler_info().get("workers", {}))
+                log.info("Dask cluster %s: %d worker(s); %d run(s) to make", scheduler or "(local)", n, len(specs))
+                yield from _results(client, specs, engine, stop, window=max(4, 4 * n))
+            finally:
+                _close(client, cluster)
 
     return run
 
@@ -73,22 +75,80 @@ def _connect(workers: int | None, scheduler: str | None):
         raise ClusterError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: {e}") from None
 
 
-def _results(client, specs: list[RunSpec], engine: str) -> Iterator[RunResult]:
-    """Submit every run as a task and yield the results as they complete (a lost task as a failed run)."""
+class Interrupted(KeyboardInterrupt):
+    """SIGINT, SIGTERM or SIGHUP during a batch on Dask: ``str(e)`` is the signal's name."""
+
+
+@contextlib.contextmanager
+def _signals_as_a_flag() -> Iterator[threading.Event]:
+    """While a batch runs on Dask, a stop signal only sets a flag, which the result loop checks: an exception
+    raised at a random point inside Dask's client (a submit, a close) left it broken and ended in its own
+    TypeError traceback. The flag's loop raises :class:`Interrupted` at a point of its own choosing."""
+    stop = threading.Event()
+    stop.signal = ""  # type: ignore[attr-defined]
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    sigs = [sig for sig in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if sig is not None]
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.signal = stop.signal or signal.Signals(signum).name  # type: ignore[attr-defined]
+        stop.set()
+
+    old = {sig: signal.signal(sig, on_signal) for sig in sigs}
+    try:
+        yield stop
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def _close(client, cluster) -> None:
+    """Close the client and the local cluster; an error of Dask's while doing so is only logged (the results
+    are the client's already)."""
+    for what in (client, cluster):
+        if what is None:
+            continue
+        try:
+            what.close()
+        except Exception as e:
+            log.debug("closing %s: %s", type(what).__name__, e)
+
+
+def _results(client, specs: list[RunSpec], engine: str, stop: threading.Event | None = None,
+             window: int = 8) -> Iterator[RunResult]:
+    """Submit the runs as tasks, at most ``window`` at a time (100,000 runs are not 100,000 futures: the
+    batch starts at once and stops at once), and yield the results as they complete (a lost task as a
+    failed run). Raises :class:`Interrupted` once ``stop`` is set."""
     from distributed import as_completed
 
     token = uuid.uuid4().hex[:8]
-    futures = {}
-    for s in specs:
-        fut = client.submit(execute, s, engine, key=f"lmsim-{s.run_id}-{token}", pure=False)
-        futures[fut.key] = (fut, s)
-    pending = as_completed([f for f, _ in futures.values()])
-    for fut in pending:
-        spec = futures.pop(fut.key)[1]
-        try:
-            res = fut.result()
-        except Exception as e:
-            res = RunResult(spec.run_id, "failed", error=f"task lost: {type(e).__name__}: {e}", engine=engine)
-        fut.release()  # the cluster may forget the run's files now: the client has them
-        del fut
-        yield res
+    todo = iter(specs)
+    by_key: dict[str, RunSpec] = {}
+    pending = as_completed()
+
+    def top_up() -> None:
+        while pending.count() < window and (s := next(todo, None)) is not None:
+            fut = client.submit(execute, s, engine, key=f"lmsim-{s.run_id}-{token}", pure=False)
+            by_key[fut.key] = s
+            pending.add(fut)
+
+    top_up()
+    while not pending.is_empty():
+        if stop is not None and stop.is_set():
+            raise Interrupted(getattr(stop, "signal", "") or "SIGINT")
+        if not pending.has_ready():
+            (stop or threading.Event()).wait(0.05)
+            continue
+        for fut in pending.next_batch(block=False):
+            yield _result(fut, by_key.pop(fut.key), engine)
+        top_up()
+
+
+def _result(fut, spec: RunSpec, engine: str) -> RunResult:
+    try:
+        res = fut.result()
+    except Exception as e:
+        res = RunResult(spec.run_id, "failed", error=f"task lost: {type(e).__name__}: {e}", engine=engine)
+    fut.release()  # the cluster may forget the run's files now: the client has them
+    return res
