@@ -107,6 +107,10 @@ def test_a_channel_named_wildcard_is_never_published(tmp_path, router, heard):
     code, err, _ = replay(path, "--connect", router, tmp=tmp_path)
     line = one_error(err)
     assert code == 1 and "left out 1 payloads" in line and "'**' (a wildcard)" in line, err
+    # --any-key adds keys outside the protocol, never a wildcard
+    code, err, _ = replay(path, "--any-key", "--connect", router, tmp=tmp_path)
+    line = one_error(err)
+    assert code == 1 and "'**' (a wildcard)" in line and "--any-key replays" not in line, err
     assert "**" not in heard
 
 
