@@ -33,8 +33,6 @@ from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
 from lmsim_zenoh.wire import protocol as P
 
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
-REANCHOR_S = 3.0  # no state answers the last command this long: take the next state of any step
-STATE_WINDOW = 64  # a filter state this far beyond the last command's step is ignored (forged)
 EARLY_MAX = P.DEFAULT_HISTORY  # states kept until the planner is built (a restart's replay: all of them)
 RESEND_S = 0.5  # no filter state for the last command this long: send it again (lost in a fault)
 ANSWERS_KEPT = 10_000  # goal tokens remembered (a sender repeating a goal gets the first answer again)
@@ -97,8 +95,8 @@ class PlannerLogic(LogicBase):
         self.last_cmd: P.Cmd | None = None
         self.t_cmd = 0.0  # when the last command went out (or was last re-sent)
         self.t_answer = 0.0  # when a filter state last answered a command
-        self.reanchor = False
         self.resent = 0
+        self.ignored_states = 0  # states of the followed filter for a step this planner did not command
         # States before the planner could be built, without their maps: a planner restarted with its filter (one
         # process) gets the filter's replay of the whole run before the grid comes, and must answer each step.
         self.early: list[P.FilterState] = []
@@ -211,26 +209,26 @@ class PlannerLogic(LogicBase):
         return []
 
     def _answers(self, msg: P.FilterState) -> bool:
-        """A state of the followed run for the step last commanded (or a little later); the first state may
-        be any step (a planner that restarts resumes from the newest state). Forged far-ahead steps and
-        another run's states are ignored, so they can never stall the loop."""
+        """A state of the followed run for exactly the step last commanded; the first state may be any step (a
+        planner that restarts without a journal resumes from the newest state). The sim executes only
+        commanded steps, so a state of any other step is forged (or of the past: a filter replaying): it is
+        ignored, counted and warned about. Believed, a state ahead of the commanded step would make the
+        planner command a step the sim never reaches, and re-send that command for ever."""
         if self.init is not None and msg.run not in (None, self.init.run):
             return False
-        if self.sent == 0 or self.reanchor:
+        if self.sent == 0 or msg.step == self.last_cmd_step:
             return True
-        return self.last_cmd_step <= msg.step <= self.last_cmd_step + STATE_WINDOW
+        if msg.step > self.last_cmd_step:  # a past step is a filter replaying its history: normal, quiet
+            self.ignored_states += 1
+            self.ctx.warn("state-ahead", f"filter/state/{msg.filter} for step {msg.step}, past the commanded step "
+                          f"{self.last_cmd_step} (forged): ignored ({self.ignored_states} so far)")
+        return False
 
     def tick(self, now: float) -> list[Out]:
         if self.held and now >= self.deadline():
             out, self.held = self.held, []
             self.t_cmd = now
             return out
-        if self.last_cmd is not None and not self.reanchor and now - self.t_answer > REANCHOR_S:
-            # Nothing answered for long: perhaps the step we wait for was forged or belongs to a past run.
-            # Take the next state of the followed filter, whatever its step.
-            self.reanchor = True
-            self.ctx.warn("reanchor", f"no answer to step {self.last_cmd.step} for {REANCHOR_S:.0f} s: following "
-                          "the next filter state")
         if self.last_cmd is not None and not self.held and not self.finished and now - self.t_cmd > RESEND_S:
             # No state for the last command: the command or the state was lost (a sim, filter or router
             # restart). The sim drops a command it already executed, so sending it again is safe.
@@ -262,7 +260,6 @@ class PlannerLogic(LogicBase):
         fwd, ang, changed = self.planner.step(pose)
         self.last_cmd = P.Cmd(fwd, ang, step + 1, self.init.run)
         self.t_cmd = self.t_answer = now
-        self.reanchor = False
         out: list[Out] = [(P.CMD, self.last_cmd)]
         self.last_cmd_step = step + 1
         self.sent += 1
@@ -296,7 +293,8 @@ class PlannerLogic(LogicBase):
     def status(self) -> str:
         reached = self.planner.goals_reached if self.planner else 0
         resent = f", {self.resent} re-sent" if self.resent else ""
-        return f"sent {self.sent} commands; goals reached {reached}{resent}"
+        ignored = f", {self.ignored_states} states for uncommanded steps ignored" if self.ignored_states else ""
+        return f"sent {self.sent} commands; goals reached {reached}{resent}{ignored}"
 
 
 NODE = NodeDef(

@@ -1,0 +1,97 @@
+"""Issue 25 item 2: a forged or out-of-order message can delay, never stop, a node. Each forgery is put by
+a raw Zenoh session during a real run, with the run's id read off the bus: the loops finish with exit
+status 0, and their TUM files equal a clean run's of the same seed where the forgery is refused; where it
+cannot be refused (a command the sim executed), the run still ends and the nodes say what they saw."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import msgpack
+import pytest
+from conftest import wait_port
+from test_faults import Demo, separate_launch
+
+SEED = 2
+STATE = "filter/state/ekf_slam"
+
+
+class Forger:
+    """A raw client session on a demo's router: once ``key`` reaches ``step``, ``forge(payload dict)`` makes
+    the forgeries from the payload seen there, put from this thread (not from a Zenoh callback)."""
+
+    def __init__(self, endpoint: str, key: str, step: int, forge) -> None:
+        import zenoh
+
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        self.session = zenoh.open(c)
+        self.seen: dict | None = None
+        self.ready = threading.Event()
+
+        def cb(sample) -> None:  # the newest payload from ``step`` on
+            d = msgpack.unpackb(sample.payload.to_bytes())
+            if d["step"] >= step and (self.seen is None or d["step"] > self.seen["step"]):
+                self.seen = d
+                self.ready.set()
+
+        self.sub = self.session.declare_subscriber(key, cb)
+        self.forge = forge
+        self.put = 0
+
+    def fire(self, timeout: float = 60, bursts: int = 1) -> None:
+        """Put the forgeries ``bursts`` times, each made from the newest payload seen then."""
+        import zenoh
+
+        assert self.ready.wait(timeout), "the run did not reach the step"
+        for _ in range(bursts):
+            for key, payload in self.forge(dict(self.seen)):
+                self.session.put(key, msgpack.packb(payload), congestion_control=zenoh.CongestionControl.BLOCK)
+                self.put += 1
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def run(tmp, name: str, launch: str, steps: int, forge=None, key: str = STATE, at: int = 300,
+        bursts: int = 1) -> Demo:
+    d = Demo(tmp, name, "--config", launch, "--steps", str(steps), "--seed", str(SEED))
+    try:
+        if forge is not None:
+            wait_port(d.port, 60)
+            f = Forger(f"tcp/127.0.0.1:{d.port}", key, at, forge)
+            try:
+                f.fire(bursts=bursts)
+                assert f.put
+            finally:
+                f.close()
+        assert d.wait(120) == 0, d.text()[-3000:]
+    finally:
+        d.kill()
+    return d
+
+
+def state_ahead(seen: dict) -> list[tuple[str, dict]]:
+    """The filter's own state of step k, re-stamped k+20: ahead of every command the planner sent."""
+    return [(STATE, {**seen, "step": seen["step"] + 20, "t": seen["t"] + 1.0})]
+
+
+def same_tum(a: Demo, b: Demo, names=("truth", "ekf_slam")) -> None:
+    for n in names:
+        assert (a.out / f"{n}.tum").read_bytes() == (b.out / f"{n}.tum").read_bytes(), n
+
+
+@pytest.mark.parametrize("arrangement", ["separate", "composed"])
+def test_a_state_ahead_of_the_commanded_step_never_stops_the_planner(tmp_path, arrangement):
+    launch = str(separate_launch(tmp_path, "track_demo.toml")) if arrangement == "separate" else "track_demo.toml"
+    steps = 600 if arrangement == "separate" else 1500
+    clean = run(tmp_path, "clean", launch, steps)
+    d = run(tmp_path, "forged", launch, steps, state_ahead)
+    same_tum(clean, d, ("truth",))
+    if arrangement == "separate":
+        assert "past the commanded step" in d.text(), d.text()[-3000:]
+
