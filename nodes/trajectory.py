@@ -93,6 +93,8 @@ class TrajectoryLogic(LogicBase):
         self._probe_step = 0
         self._probe_cmd: tuple[float, float] | None = None
         self.caught_up = 0  # times the tour skipped to where the sim already was
+        self.foreign = 0  # of which the sim had executed another command than this tour's there
+        self.jumped_from: int | None = None  # the last step answered before such a skip, until the sim answers
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -119,6 +121,7 @@ class TrajectoryLogic(LogicBase):
         others)."""
         if self.last_meas < msg.step <= self.sent:
             self.last_meas, self.t_progress = msg.step, now
+            self.jumped_from = None  # the sim answers where the tour is: no going back
             for s in [s for s in self.unanswered if s <= msg.step]:
                 del self.unanswered[s]
         elif msg.step > self.sent:
@@ -149,11 +152,15 @@ class TrajectoryLogic(LogicBase):
         self.ahead_meas.clear()
         if msg is None or self.commands is None or msg.step <= self.sent:
             return False
-        if not self._executed_here(msg):
+        if self._executed_here(msg):
+            self.ctx.log.info("the sim is at step %d already: the tour goes on from step %d", msg.step, msg.step + 1)
+        else:  # the sim drops every command up to msg.step: waiting for it would wedge the tour for good
+            self.foreign += 1
+            self.jumped_from = self.last_meas
             self.ctx.warn("not-ours", f"sim/meas for step {msg.step} (ahead of this tour's {self.sent}) executed "
-                          "another command than this tour's: ignored (another command source, or forged)")
-            return False
-        self.ctx.log.info("the sim is at step %d already: the tour goes on from step %d", msg.step, msg.step + 1)
+                          "another command than this tour's (another command source, or forged): the tour goes on "
+                          f"from step {msg.step + 1}, and back from step {self.last_meas + 1} if the sim does not "
+                          f"answer ({self.foreign} time(s))")
         self.commands, self._probe = self._probe, None
         self.sent = self.last_meas = msg.step
         self.unanswered.clear()
@@ -161,6 +168,24 @@ class TrajectoryLogic(LogicBase):
         if not self.o.fast:
             self.t0 = now - msg.step * self.init.dt  # the next command is due now
         self.caught_up += 1
+        return True
+
+    def _jump_back(self, now: float) -> bool:
+        """After going on from a measurement of another command's step that the sim never answered since (a
+        forged measurement far ahead of the sim), go back to the last step the sim answered and send from
+        there: a forged measurement costs the run a stall, never the run."""
+        if self.jumped_from is None:
+            return False
+        step, self.jumped_from = self.jumped_from, None
+        self.ctx.warn("jump-back", f"no sim/meas after going on from step {self.sent}: back to step {step + 1}")
+        self.commands, self._probe = iter(self._new_tour()), None
+        for _ in range(step):
+            next(self.commands)
+        self.sent = self.last_meas = step
+        self.unanswered.clear()
+        self.t_progress = now
+        if not self.o.fast:
+            self.t0 = now - step * self.init.dt
         return True
 
     def _executed_here(self, msg: P.Meas) -> bool:
@@ -205,7 +230,7 @@ class TrajectoryLogic(LogicBase):
         sim is further on already (this tour was restarted alone): then the tour goes on from there."""
         if not self.unanswered or now - self.t_progress < RESEND_S or now - self.t_resend < RESEND_S:
             return []
-        if self._catch_up(now):
+        if self._catch_up(now) or self._jump_back(now):
             return self._pump(now)
         self.t_resend = now
         self.resent += len(self.unanswered)
@@ -280,7 +305,8 @@ class TrajectoryLogic(LogicBase):
     def status(self) -> str:
         return (f"sent {self.sent}/{self.o.steps} commands, last sim/meas step {self.last_meas}"
                 + (f", {self.resent} re-sent" if self.resent else "")
-                + (f", caught up with the sim {self.caught_up} time(s)" if self.caught_up else ""))
+                + (f", caught up with the sim {self.caught_up} time(s)" if self.caught_up else "")
+                + (f" ({self.foreign} at another command's step)" if self.foreign else ""))
 
 
 NODE = NodeDef(

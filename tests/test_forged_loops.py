@@ -13,6 +13,8 @@ import pytest
 from conftest import wait_port
 from test_faults import Demo, separate_launch
 
+from lmsim_zenoh.wire import protocol as P
+
 SEED = 2
 STATE = "filter/state/ekf_slam"
 
@@ -95,3 +97,19 @@ def test_a_state_ahead_of_the_commanded_step_never_stops_the_planner(tmp_path, a
     if arrangement == "separate":
         assert "past the commanded step" in d.text(), d.text()[-3000:]
 
+
+def cmds_ahead(seen: dict) -> list[tuple[str, dict]]:
+    """Commands of the run for the steps from k+4 to k+603 (k: the newest measurement seen; the sim runs on
+    while they travel, ~1,500 steps/s): those within the sim's window of 64 when they arrive are held and
+    executed in place of the tour's."""
+    return [(P.CMD, {"v": 1, "fwd": 0.2, "ang": 0.1, "step": s, "run": seen["run"]})
+            for s in range(seen["step"] + 4, seen["step"] + 604)]
+
+
+def test_commands_the_tour_did_not_send_never_stop_it(tmp_path):
+    """The sim cannot tell forged commands from the tour's; the tour sees measurements of steps it has not
+    sent, with other commands than its own, and goes on from there instead of waiting for ever."""
+    steps = 3000
+    d = run(tmp_path, "forged", "ekf_demo.toml", steps, cmds_ahead, key=P.MEAS, at=1500, bursts=3)
+    assert len((d.out / "truth.tum").read_bytes().splitlines()) == steps
+    assert "executed another command than this tour's" in d.text(), d.text()[-3000:]
