@@ -10,7 +10,7 @@ import threading
 
 import msgpack
 import pytest
-from conftest import wait_port
+from conftest import wait_for, wait_port
 from test_faults import Demo, separate_launch
 
 from lmsim_zenoh.wire import protocol as P
@@ -60,7 +60,10 @@ class Forger:
 
 
 def run(tmp, name: str, launch: str, steps: int, forge=None, key: str = STATE, at: int = 300,
-        bursts: int = 1) -> Demo:
+        bursts: int = 1, until: str | None = None) -> Demo:
+    """A headless demo; with ``forge``, its forgeries are put once ``key`` reaches step ``at`` (``bursts``
+    times), and again while the demo runs until it logs ``until`` (a race with the run: the sim may have
+    passed the steps aimed at by the time they arrive)."""
     d = Demo(tmp, name, "--config", launch, "--steps", str(steps), "--seed", str(SEED))
     try:
         if forge is not None:
@@ -69,6 +72,9 @@ def run(tmp, name: str, launch: str, steps: int, forge=None, key: str = STATE, a
             try:
                 f.fire(bursts=bursts)
                 assert f.put
+                if until is not None:
+                    wait_for(lambda: until in d.text() or d.p.poll() is not None or f.fire(bursts=bursts), 60,
+                             f"the demo to log {until!r}")
             finally:
                 f.close()
         assert d.wait(120) == 0, d.text()[-3000:]
@@ -96,6 +102,12 @@ def test_a_state_ahead_of_the_commanded_step_never_stops_the_planner(tmp_path, a
     same_tum(clean, d, ("truth",))
     if arrangement == "separate":
         assert "past the commanded step" in d.text(), d.text()[-3000:]
+    # The recorder cannot tell a forged state under the filter's name from the filter's own (docs/security.md):
+    # it keeps the first of each step (the forgery, here: it came first) and counts the second, different one.
+    c, f = clean.summary()["filters"]["ekf_slam"], d.summary()["filters"]["ekf_slam"]
+    assert c["conflicting_states"] == 0 and f["conflicting_states"] == 1, (c, f)
+    assert c["states_without_truth"] == f["states_without_truth"] == 0, (c, f)
+    assert "already recorded with another pose" in d.text()
 
 
 def cmds_ahead(seen: dict) -> list[tuple[str, dict]]:
@@ -109,7 +121,8 @@ def cmds_ahead(seen: dict) -> list[tuple[str, dict]]:
 def test_commands_the_tour_did_not_send_never_stop_it(tmp_path):
     """The sim cannot tell forged commands from the tour's; the tour sees measurements of steps it has not
     sent, with other commands than its own, and goes on from there instead of waiting for ever."""
-    steps = 3000
-    d = run(tmp_path, "forged", "ekf_demo.toml", steps, cmds_ahead, key=P.MEAS, at=1500, bursts=3)
+    steps = 8000
+    warning = "executed another command than this tour's"
+    d = run(tmp_path, "forged", "ekf_demo.toml", steps, cmds_ahead, key=P.MEAS, at=1000, bursts=3, until=warning)
     assert len((d.out / "truth.tum").read_bytes().splitlines()) == steps
-    assert "executed another command than this tour's" in d.text(), d.text()[-3000:]
+    assert warning in d.text(), d.text()[-3000:]

@@ -187,6 +187,8 @@ class _Track:
     late: int = 0  # steps whose first state came LATE_S or more after their truth (caught up from history)
     lost_steps: int = 0  # steps whose state was marked lost
     lost_from: int | None = None
+    recorded: StepArray | None = None  # the pose kept for each step (a second, different state is counted)
+    conflicting: int = 0  # second states for a recorded step with another pose (forged: a real one repeats)
 
 
 class TumStream:
@@ -411,6 +413,14 @@ class Recorder:
             tr = self.filters[msg.filter] = self._track(msg.filter)
         if msg.step > 0 and msg.step not in tr.seen:
             self._first_state(tr, msg, now)
+        elif msg.step > 0 and not np.array_equal(tr.recorded[msg.step], msg.pose):
+            # The first state of a step is kept (deterministic); a filter that repeats a step (a restart)
+            # repeats it bit for bit, so a different one is forged under the filter's name, or the kept one was.
+            tr.conflicting += 1
+            if tr.conflicting == 1 or tr.conflicting % 1000 == 0:
+                log.warning("filter/state/%s: %d state(s) for a step already recorded with another pose (forged "
+                            "under its name?); the first state of each step is kept; summary.json counts them in "
+                            "conflicting_states", msg.filter, tr.conflicting)
         if tr.last is None or msg.step >= tr.last.step:
             tr.last = msg
 
@@ -423,6 +433,7 @@ class Recorder:
             tr.lost_steps += 1
             tr.lost_from = msg.step if tr.lost_from is None else min(tr.lost_from, msg.step)
         tr.seen[msg.step] = ()
+        tr.recorded[msg.step] = msg.pose
         if msg.step % tr.path_every == 0:
             tr.path[msg.step // tr.path_every] = msg.pose
         if tr.poses is not None:
@@ -442,7 +453,8 @@ class Recorder:
         bucket = max(1, -(-n // ERROR_BUCKETS)) if n else 1
         return _Track(StepArray(0, np.uint8, capacity=cap), ErrorStats(bucket, cap // bucket + 1),
                       StepArray(3, np.float32, capacity=cap // every + 1), every,
-                      None if tum is not None else StepArray(3, capacity=cap), tum=tum)
+                      None if tum is not None else StepArray(3, capacity=cap), tum=tum,
+                      recorded=StepArray(3, capacity=cap))
 
     def path_of(self, name: str) -> np.ndarray:
         """A filter's path for the plot: its pose every ``path_every`` steps, and its last one."""
@@ -542,7 +554,11 @@ class Recorder:
                 m: dict[str, Any] = {"steps": e.n, **e.summary(),
                                      "late_steps": tr.late, "missing_steps": n_truth - e.n,
                                      "lost": tr.lost_from is not None, "lost_steps": tr.lost_steps,
-                                     "lost_from_step": tr.lost_from}
+                                     "lost_from_step": tr.lost_from,
+                                     # forgery under the filter's name is detected, not prevented (docs/security.md)
+                                     "conflicting_states": tr.conflicting,
+                                     # states of steps the sim never executed (forged ahead of it, within MAX_AHEAD)
+                                     "states_without_truth": len(tr.waiting)}
                 last = tr.last
                 m["landmarks_seen"] = int(len(last.ids)) if last is not None else 0
                 m["landmark_rmse"] = None
