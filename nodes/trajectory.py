@@ -120,8 +120,10 @@ class TrajectoryLogic(LogicBase):
         """A measurement of this run: of a step this tour commanded, it moves the window (see _ahead for the
         others)."""
         if self.last_meas < msg.step <= self.sent:
+            sent = self.unanswered.get(msg.step)
+            if sent is not None and (sent.fwd, sent.ang) == tuple(msg.cmd):
+                self.jumped_from = None  # the sim executed this tour's command: no going back
             self.last_meas, self.t_progress = msg.step, now
-            self.jumped_from = None  # the sim answers where the tour is: no going back
             for s in [s for s in self.unanswered if s <= msg.step]:
                 del self.unanswered[s]
         elif msg.step > self.sent:

@@ -165,16 +165,20 @@ def test_a_tour_restarted_alone_goes_on_from_the_step_the_sim_is_at():
     assert [(c.step, (c.fwd, c.ang)) for c in out] == [(s, ref[s]) for s in range(121, 129)]
 
 
-def test_a_forged_measurement_ahead_of_a_restarted_tour_does_not_make_it_skip():
+def test_a_forged_measurement_ahead_of_a_restarted_tour_costs_a_stall_never_the_run():
+    """A measurement ahead with another command than the tour's: the sim may have executed it (forged
+    commands), so the tour goes on from there; when the sim does not answer there with the tour's own
+    commands (the measurement was forged, and the next one too), it goes back to where it was."""
     again = _fresh_tour()
     again.handle(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.05, run=RUN), 0.0)
     forged = P.Cmd(0.05, 0.01, 300, RUN)  # a step ahead, with a command this tour never sends there
     again.handle(P.MEAS, _executed(forged), 0.0)
     out = [m for _, m in again.handle(P.TRUTH_LANDMARKS, LANDMARKS, 0.0)]
-    assert [c.step for c in out] == list(range(1, 9)) and again.caught_up == 0
-    again.handle(P.MEAS, _executed(P.Cmd(0.05, 0.01, 301, RUN)), 0.1)
-    resent = [m for _, m in again.tick(1.0)]  # unanswered: sent again, no skip
-    assert [c.step for c in resent] == list(range(1, 9)) and again.sent == 8 and again.caught_up == 0
+    assert [c.step for c in out] == list(range(301, 309)) and again.foreign == 1
+    again.handle(P.MEAS, _executed(P.Cmd(0.05, 0.01, 301, RUN)), 0.1)  # forged too: not the tour's command
+    resent = [m for _, m in again.tick(1.0)]  # unanswered: back to the last step the sim answered
+    assert [c.step for c in resent] == list(range(1, 9)) and again.sent == 8
+    assert again.ctx.warnings["jump-back"] == 1
 
 
 def test_a_followed_state_past_the_commands_sent_does_not_end_the_pacing():
