@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import secrets
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 from lmsim_zenoh.core.geometry import MAX_COORD
 from lmsim_zenoh.core.options import opt
@@ -19,6 +19,7 @@ from lmsim_zenoh.wire import protocol as P
 
 POLL_S = 0.01
 RESEND_S = 0.5  # no answer this long after a goal went out: send it again (then after twice as long, ...)
+SETTLE_S = 0.3  # after a goal's first answer: further answers this long are compared with it (a forged one)
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,8 @@ class _Pending:
     sent: bool = False
     resend_at: float = math.inf
     wait: float = RESEND_S
+    answers: list[P.PlanGoalAck] = field(default_factory=list)
+    settle_at: float = math.inf
 
 
 class GoalLogic(LogicBase):
@@ -84,10 +87,31 @@ class GoalLogic(LogicBase):
         p = next((p for p in self.pending if p.sent and msg.token is not None and p.goal.token == msg.token), None)
         if p is None:
             return []  # another sender's goal
+        if not p.answers:
+            p.settle_at, p.resend_at = now + SETTLE_S, math.inf
+            self.next_poll = min(self.next_poll, p.settle_at)
+        if len(p.answers) < 16:  # a planner answers a repeat alike: a few answers are plenty to compare
+            p.answers.append(msg)
+        return []
+
+    def _settled(self, p: _Pending) -> list[Out]:
+        """The outcome of a goal SETTLE_S after its first answer. Anyone on an open bus can answer with the
+        goal's token (it is in the goal); answers that disagree (taken and rejected: one is forged) are not
+        believed: the goal's outcome is unknown, never a forged "taken". (Answers that agree need no choosing:
+        a planner restarted without its journal answers a repeat under another planner id.)"""
         self.pending.remove(p)
-        self.answers.append(msg)
-        g = p.goal
+        g, msg = p.goal, p.answers[0]
         at = f"({g.x:.2f}, {g.y:.2f})"
+        if len({a.accepted for a in p.answers}) > 1:
+            why = (f"goal {at}: answers that disagree, with its token (from planners "
+                   f"{', '.join(sorted({P.printable(a.planner or '?', 20) for a in p.answers}))}): one is forged, "
+                   "none is believed")
+            if self.once:
+                return list(self.fail(why))
+            self.dropped.append(g)
+            self.ctx.log.warning("%s", why)
+            return []
+        self.answers.append(msg)
         reason = P.printable(msg.reason, P.MAX_REASON)  # any answerer's text, off the wire
         if msg.accepted:
             self.ctx.log.info("the planner took goal %s: %s", at, reason)
@@ -107,6 +131,10 @@ class GoalLogic(LogicBase):
             return []
         self.next_poll = now + POLL_S
         out: list[Out] = []
+        for p in [p for p in self.pending if now >= p.settle_at]:
+            out += self._settled(p)
+            if self.finished:
+                return out
         if any(not p.sent or now >= p.resend_at for p in self.pending) and self.ctx.matched(P.PLAN_GOAL):
             for p in self.pending:
                 if not p.sent:
@@ -121,7 +149,7 @@ class GoalLogic(LogicBase):
                     continue
                 p.resend_at = now + p.wait
                 out.append((P.PLAN_GOAL, p.goal))
-        for p in [p for p in self.pending if now > p.give_up]:
+        for p in [p for p in self.pending if now > p.give_up and not p.answers]:
             self.pending.remove(p)
             g = p.goal
             why = (f"no planner answered on plan/goal_ack within {self.o.timeout:g} s (what listens on plan/goal "

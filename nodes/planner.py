@@ -16,9 +16,11 @@ planner starts afresh from the newest state, with the goals of its command line.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import secrets
-from collections import OrderedDict
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -35,6 +37,7 @@ from lmsim_zenoh.wire import protocol as P
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
 EARLY_MAX = P.DEFAULT_HISTORY  # states kept until the planner is built (a restart's replay: all of them)
 RESEND_S = 0.5  # no filter state for the last command this long: send it again (lost in a fault)
+PER_SENDER = 100  # goals of one sender (the prefix of its tokens) queued at most: no sender fills the queue
 ANSWERS_KEPT = 10_000  # goal tokens remembered (a sender repeating a goal gets the first answer again)
 
 
@@ -101,6 +104,10 @@ class PlannerLogic(LogicBase):
         # process) gets the filter's replay of the whole run before the grid comes, and must answer each step.
         self.early: list[P.FilterState] = []
         self.answered: OrderedDict[str, P.PlanGoalAck] = OrderedDict()  # goal token -> its answer (repeats)
+        # In every answer, so a sender can name who answered; a planner restarted on its journal keeps it.
+        self.id = hashlib.sha256(os.path.abspath(o.journal).encode()).hexdigest()[:16] if o.journal else \
+            secrets.token_hex(8)
+        self.senders: deque[str] = deque()  # the sender of each goal queued in the core, in queue order
         self.journal = PlannerJournal(o.journal, o.digest()) if o.journal else None
         self.quiet = False  # replaying the journal: no log lines for what the first planner already said
 
@@ -160,18 +167,34 @@ class PlannerLogic(LogicBase):
         is a sender repeating a goal it had no answer to: it gets the first answer again."""
         if g.token is not None and g.token in self.answered:
             return [(P.PLAN_GOAL_ACK, self.answered[g.token])] if ack else []
-        ok, reason = self.planner.add_goal(g.x, g.y)
+        ok, reason = self._queue_goal(g)
         if ok and self.journal is not None and not self.quiet:  # a rejected goal changed nothing to replay
             self.journal.goal(g.x, g.y, g.token)
         if not self.quiet:
             (self.ctx.log.info if ok else self.ctx.log.warning)(
                 "goal (%.2f, %.2f) %s", g.x, g.y, reason if ok else f"rejected: {reason}")
-        answer = P.PlanGoalAck(g.x, g.y, ok, reason, g.id, g.token)
+        answer = P.PlanGoalAck(g.x, g.y, ok, reason, g.id, g.token, self.id)
         if g.token is not None:
             self.answered[g.token] = answer
             if len(self.answered) > ANSWERS_KEPT:
                 self.answered.popitem(last=False)
         return [(P.PLAN_GOAL_ACK, answer)] if ack else []
+
+    def _queue_goal(self, g: P.PlanGoal) -> tuple[bool, str]:
+        """The core's verdict, unless the goal's sender (its token's prefix: ``lmsim goal`` and a click session
+        use ``<random>-<n>``; goals without a token are one sender) has PER_SENDER goals queued already: a
+        flood from one sender (forged, or a script gone wrong) cannot fill the queue and refuse everyone
+        else's goals. The queue is first in, first out, so its senders are kept alongside it."""
+        q = self.planner.queue
+        while len(self.senders) > len(q):
+            self.senders.popleft()
+        sender = g.token.rpartition("-")[0] if g.token else ""
+        if Counter(self.senders)[sender] >= PER_SENDER:
+            return False, f"{PER_SENDER} goals of this sender are queued already"
+        ok, reason = self.planner.add_goal(g.x, g.y)
+        if ok and len(q) > len(self.senders):
+            self.senders.append(sender)
+        return ok, reason
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
         if key == P.TRUTH_INIT and self.init is None:

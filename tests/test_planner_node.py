@@ -178,8 +178,34 @@ def test_a_goal_without_an_answer_is_sent_again_with_its_token_until_one_comes()
     (token,) = tokens
     g.handle(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", token="someone-else"), 3.6)
     assert not g.finished  # another sender's answer
-    g.handle(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", token=token), 3.7)
-    assert g.finished and g.exit_code == 0 and g.tick(10.0) == []
+    g.handle(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", token=token, planner="p1"), 3.7)
+    assert g.tick(3.8) == [] and not g.finished  # further answers (a forged one) are awaited a moment
+    assert g.tick(4.1) == [] and g.finished and g.exit_code == 0 and g.tick(10.0) == []
+
+
+def test_a_forged_answer_beside_the_planners_is_not_believed():
+    """Anyone may answer with the goal's token (it is in the goal): two answers from different planners, one
+    of them forged, make the goal's outcome unknown (exit 1), never a forged "taken"."""
+    from lmsim_zenoh.nodes.goal import GoalLogic, GoalOptions
+
+    g = GoalLogic(GoalOptions(50.0, 50.0, timeout=5.0))
+    g.start(_Ctx(), 0.0)
+    ((_, goal),) = g.tick(0.0)
+    g.handle(P.PLAN_GOAL_ACK, P.PlanGoalAck(50.0, 50.0, True, "accepted", token=goal.token, planner="forger"), 0.01)
+    g.handle(P.PLAN_GOAL_ACK, P.PlanGoalAck(50.0, 50.0, False, "off the map", token=goal.token, planner="p1"), 0.02)
+    g.tick(0.5)
+    assert g.finished and g.exit_code == 1 and not g.answers
+
+
+def test_one_sender_cannot_fill_the_planners_goal_queue():
+    from lmsim_zenoh.nodes.planner import PER_SENDER
+
+    planner = closed_loop_logic()
+    flood = [planner.handle(P.PLAN_GOAL, P.PlanGoal(3.0, -7.0, token=f"flood-{i}"), 1.0)[0][1]
+             for i in range(PER_SENDER + 50)]
+    assert sum(a.accepted for a in flood) == PER_SENDER and "of this sender" in flood[-1].reason
+    ((_, real),) = planner.handle(P.PLAN_GOAL, P.PlanGoal(3.0, -7.0, token="real-1"), 1.0)
+    assert real.accepted and real.planner == planner.id == flood[0].planner
 
 
 def test_the_planner_takes_a_token_once_and_answers_a_repeat_alike():
@@ -187,7 +213,7 @@ def test_the_planner_takes_a_token_once_and_answers_a_repeat_alike():
     goal = P.PlanGoal(3.0, -7.0, id=4, token="abc-1")
     first = planner.handle(P.PLAN_GOAL, goal, 1.0)
     again = planner.handle(P.PLAN_GOAL, goal, 1.5)
-    assert first == again == [(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", 4, "abc-1"))]
+    assert first == again == [(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", 4, "abc-1", planner.id))]
     assert list(planner.planner.queue) == [(3.0, -7.0)]
     other = planner.handle(P.PLAN_GOAL, P.PlanGoal(50.0, 0.0, token="abc-2"), 2.0)
     assert other[0][1].accepted is False and "off the map" in other[0][1].reason

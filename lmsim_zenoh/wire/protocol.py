@@ -609,12 +609,12 @@ MAX_TOKEN = 64  # characters of a goal's token
 MAX_REASON = 300  # characters of a planner's answer
 
 
-def _token(d: dict) -> str | None:
-    if "token" not in d:
+def _token(d: dict, field: str = "token") -> str | None:
+    if field not in d:
         return None
-    t = d["token"]
+    t = d[field]
     if not isinstance(t, str) or len(t) > MAX_TOKEN or not valid_name(t):
-        raise DecodeError(f"'token' must be 1-{MAX_TOKEN} of {NAME_CHARS}")
+        raise DecodeError(f"'{field}' must be 1-{MAX_TOKEN} of {NAME_CHARS}")
     return t
 
 
@@ -631,7 +631,9 @@ def _with_goal_refs(d: dict, goal_id: int | None, token: str | None) -> dict:
 class PlanGoalAck:
     """``plan/goal_ack``: a planner's answer to one ``plan/goal``, once its planning core had it: taken
     (``accepted``; ``reason`` "accepted", or "queued" behind the current goal) or rejected (``reason`` why).
-    ``x``, ``y``, ``id`` and ``token`` are the goal's."""
+    ``x``, ``y``, ``id`` and ``token`` are the goal's. ``planner`` (optional): the answering planner's id, a
+    random word per planner process: a sender that gets two answers to one token from different planners
+    (one forged) believes neither."""
 
     x: float
     y: float
@@ -639,10 +641,14 @@ class PlanGoalAck:
     reason: str
     id: int | None = None
     token: str | None = None
+    planner: str | None = None
 
     def to_wire(self) -> dict:
-        return _with_goal_refs({"v": VERSION, "x": float(self.x), "y": float(self.y), "accepted": bool(self.accepted),
-                                "reason": self.reason[:MAX_REASON]}, self.id, self.token)
+        d = _with_goal_refs({"v": VERSION, "x": float(self.x), "y": float(self.y), "accepted": bool(self.accepted),
+                             "reason": self.reason[:MAX_REASON]}, self.id, self.token)
+        if self.planner is not None:
+            d["planner"] = self.planner
+        return d
 
     @classmethod
     def from_wire(cls, d: dict) -> PlanGoalAck:
@@ -652,7 +658,8 @@ class PlanGoalAck:
         reason = _str(d, "reason")
         if len(reason) > MAX_REASON:
             raise DecodeError(f"'reason' longer than {MAX_REASON} characters")
-        return cls(_num(d, "x"), _num(d, "y"), ok, reason, _int(d, "id", default=None), _token(d))
+        return cls(_num(d, "x"), _num(d, "y"), ok, reason, _int(d, "id", default=None), _token(d),
+                   _token(d, "planner"))
 
 
 @dataclass(frozen=True)
