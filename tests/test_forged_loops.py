@@ -126,3 +126,38 @@ def test_commands_the_tour_did_not_send_never_stop_it(tmp_path):
     d = run(tmp_path, "forged", "ekf_demo.toml", steps, cmds_ahead, key=P.MEAS, at=1000, bursts=3, until=warning)
     assert len((d.out / "truth.tum").read_bytes().splitlines()) == steps
     assert warning in d.text(), d.text()[-3000:]
+
+
+def test_forged_goal_answers_and_a_goal_flood_during_a_real_run(procs, router, zsession):
+    """(d): a raw session answers every goal it sees with "taken" and floods plan/goal with 1,100 goals under
+    one sender's token prefix. ``lmsim goal 50 50`` (off the map) is not reported as taken, and a real goal
+    is still taken after the flood."""
+    import subprocess
+    import sys
+
+    common = ["--connect", router]
+    procs.start("sim", *common, "--scenario", "scenarios/building.toml")
+    planner = procs.start("planner", *common, "--plan-mode", "goal")
+    wait_for(lambda: "idle" in procs.log(planner) or "blank" in procs.log(planner), 20, "the planner to start")
+    ack = zsession.declare_publisher(P.PLAN_GOAL_ACK)
+
+    def answer(sample) -> None:
+        d = msgpack.unpackb(sample.payload.to_bytes())
+        if "token" in d:
+            ack.put(msgpack.packb({"v": 1, "x": d["x"], "y": d["y"], "accepted": True, "reason": "accepted",
+                                   "token": d["token"], "planner": "forger"}))
+
+    sub = zsession.declare_subscriber(P.PLAN_GOAL, answer)
+    goal = lambda *xy: subprocess.run([sys.executable, "-m", "lmsim_zenoh", "goal", *xy, *common],  # noqa: E731
+                                      capture_output=True, text=True, timeout=30)
+    off = goal("50", "50")
+    assert off.returncode == 1 and "took goal" not in off.stderr, off.stderr
+    assert "disagree" in off.stderr or "off the map" in off.stderr, off.stderr
+    sub.undeclare()
+    pub = zsession.declare_publisher(P.PLAN_GOAL)
+    for i in range(1100):
+        pub.put(msgpack.packb({"v": 1, "x": 3.0, "y": -7.0, "token": f"flood-{i}"}))
+    wait_for(lambda: "of this sender are queued already" in procs.log(planner), 20, "the flood to be refused")
+    ok = goal("3", "-7")
+    assert ok.returncode == 0 and "the planner took goal (3.00, -7.00)" in ok.stderr, ok.stderr
+    assert planner.poll() is None
