@@ -5,7 +5,11 @@ map, the initial pose and the seed), so a tour restarted with its simulator send
 step 1 again; the simulator drops those it has executed (it replays them from its journal) and the run
 goes on as if nothing happened. A tour restarted alone, while its simulator kept the run's later steps,
 sees their measurements (live, or from the history): when the sim executed this tour's own command at
-such a step, the tour goes on from the next one.
+such a step, the tour goes on from the next one. When the sim executed another command there (forged
+commands, or another command source), the tour goes on from there as well, warned and counted, since the
+sim drops every command up to that step; and when the sim then does not answer with the tour's own
+commands (the measurement itself was forged), it goes back to the last step the sim answered. A forged
+command or measurement costs a stall or the forged steps, never the run.
 
 Real time: one command every dt. ``--fast``: as fast as the pipeline takes them,
 keeping at most ``--window`` commands ahead of the last ``sim/meas`` seen and at most
