@@ -97,7 +97,7 @@ class TrajectoryLogic(LogicBase):
         self._probe_step = 0
         self._probe_cmd: tuple[float, float] | None = None
         self.caught_up = 0  # times the tour skipped to where the sim already was
-        self.foreign = 0  # of which the sim had executed another command than this tour's there
+        self.foreign = 0  # steps the sim executed with another command than this tour's (forged, another source)
         self.jumped_from: int | None = None  # the last step answered before such a skip, until the sim answers
 
     def start(self, ctx, now: float) -> list[Out]:
@@ -127,6 +127,10 @@ class TrajectoryLogic(LogicBase):
             sent = self.unanswered.get(msg.step)
             if sent is not None and (sent.fwd, sent.ang) == tuple(msg.cmd):
                 self.jumped_from = None  # the sim executed this tour's command: no going back
+            elif sent is not None:
+                self.foreign += 1
+                self.ctx.warn("not-ours", f"sim/meas for step {msg.step} executed another command than this tour's "
+                              f"(another command source, or forged; {self.foreign} step(s) so far)")
             self.last_meas, self.t_progress = msg.step, now
             for s in [s for s in self.unanswered if s <= msg.step]:
                 del self.unanswered[s]
@@ -312,7 +316,7 @@ class TrajectoryLogic(LogicBase):
         return (f"sent {self.sent}/{self.o.steps} commands, last sim/meas step {self.last_meas}"
                 + (f", {self.resent} re-sent" if self.resent else "")
                 + (f", caught up with the sim {self.caught_up} time(s)" if self.caught_up else "")
-                + (f" ({self.foreign} at another command's step)" if self.foreign else ""))
+                + (f", {self.foreign} step(s) executed with another command" if self.foreign else ""))
 
 
 NODE = NodeDef(
