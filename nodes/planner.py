@@ -38,6 +38,7 @@ KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial
 EARLY_MAX = P.DEFAULT_HISTORY  # states kept until the planner is built (a restart's replay: all of them)
 RESEND_S = 0.5  # no filter state for the last command this long: send it again (lost in a fault)
 PER_SENDER = 100  # goals of one sender (the prefix of its tokens) queued at most: no sender fills the queue
+FLOOD = "goals of this sender are queued already"
 ANSWERS_KEPT = 10_000  # goal tokens remembered (a sender repeating a goal gets the first answer again)
 
 
@@ -170,7 +171,11 @@ class PlannerLogic(LogicBase):
         ok, reason = self._queue_goal(g)
         if ok and self.journal is not None and not self.quiet:  # a rejected goal changed nothing to replay
             self.journal.goal(g.x, g.y, g.token)
-        if not self.quiet:
+        if self.quiet:
+            pass
+        elif reason.endswith(FLOOD):  # one warning a period for a flood, not one line per goal
+            self.ctx.warn("goal-flood", f"goal ({g.x:.2f}, {g.y:.2f}) rejected: {reason}")
+        else:
             (self.ctx.log.info if ok else self.ctx.log.warning)(
                 "goal (%.2f, %.2f) %s", g.x, g.y, reason if ok else f"rejected: {reason}")
         answer = P.PlanGoalAck(g.x, g.y, ok, reason, g.id, g.token, self.id)
@@ -190,7 +195,7 @@ class PlannerLogic(LogicBase):
             self.senders.popleft()
         sender = g.token.rpartition("-")[0] if g.token else ""
         if Counter(self.senders)[sender] >= PER_SENDER:
-            return False, f"{PER_SENDER} goals of this sender are queued already"
+            return False, f"{PER_SENDER} {FLOOD}"
         ok, reason = self.planner.add_goal(g.x, g.y)
         if ok and len(q) > len(self.senders):
             self.senders.append(sender)
