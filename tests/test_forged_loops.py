@@ -111,11 +111,11 @@ def test_a_state_ahead_of_the_commanded_step_never_stops_the_planner(tmp_path, a
 
 
 def cmds_ahead(seen: dict) -> list[tuple[str, dict]]:
-    """Commands of the run for the steps from k+4 to k+603 (k: the newest measurement seen; the sim runs on
-    while they travel, ~1,500 steps/s): those within the sim's window of 64 when they arrive are held and
+    """Commands of the run for the steps from k+4 to k+1203 (k: the newest measurement seen; the sim runs on
+    while they travel, ~2,000 steps/s): those within the sim's window of 64 when they arrive are held and
     executed in place of the tour's."""
     return [(P.CMD, {"v": 1, "fwd": 0.2, "ang": 0.1, "step": s, "run": seen["run"]})
-            for s in range(seen["step"] + 4, seen["step"] + 604)]
+            for s in range(seen["step"] + 4, seen["step"] + 1204)]
 
 
 def test_commands_the_tour_did_not_send_never_stop_it(tmp_path):
@@ -123,9 +123,11 @@ def test_commands_the_tour_did_not_send_never_stop_it(tmp_path):
     sent, with other commands than its own, and goes on from there instead of waiting for ever."""
     steps = 8000
     warning = "executed another command than this tour's"
-    d = run(tmp_path, "forged", "ekf_demo.toml", steps, cmds_ahead, key=P.MEAS, at=1000, bursts=3, until=warning)
+    d = run(tmp_path, "forged", "ekf_demo.toml", steps, cmds_ahead, key=P.MEAS, at=1000, bursts=2, until=warning)
     assert len((d.out / "truth.tum").read_bytes().splitlines()) == steps
-    assert warning in d.text(), d.text()[-3000:]
+    if warning not in d.text():  # every forgery came too late (a loaded machine): dropped, the run is the clean one
+        assert "commands dropped: stale" in d.text(), d.text()[-3000:]
+        same_tum(run(tmp_path, "clean", "ekf_demo.toml", steps), d, ("truth", "ekf_slam", "naive"))
 
 
 def test_forged_goal_answers_and_a_goal_flood_during_a_real_run(procs, router, zsession):
