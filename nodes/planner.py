@@ -16,9 +16,11 @@ planner starts afresh from the newest state, with the goals of its command line.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import secrets
-from collections import OrderedDict
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -33,10 +35,10 @@ from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
 from lmsim_zenoh.wire import protocol as P
 
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
-REANCHOR_S = 3.0  # no state answers the last command this long: take the next state of any step
-STATE_WINDOW = 64  # a filter state this far beyond the last command's step is ignored (forged)
 EARLY_MAX = P.DEFAULT_HISTORY  # states kept until the planner is built (a restart's replay: all of them)
 RESEND_S = 0.5  # no filter state for the last command this long: send it again (lost in a fault)
+PER_SENDER = 100  # goals of one sender (the prefix of its tokens) queued at most: no sender fills the queue
+FLOOD = "goals of this sender are queued already"
 ANSWERS_KEPT = 10_000  # goal tokens remembered (a sender repeating a goal gets the first answer again)
 
 
@@ -97,12 +99,16 @@ class PlannerLogic(LogicBase):
         self.last_cmd: P.Cmd | None = None
         self.t_cmd = 0.0  # when the last command went out (or was last re-sent)
         self.t_answer = 0.0  # when a filter state last answered a command
-        self.reanchor = False
         self.resent = 0
+        self.ignored_states = 0  # states of the followed filter for a step this planner did not command
         # States before the planner could be built, without their maps: a planner restarted with its filter (one
         # process) gets the filter's replay of the whole run before the grid comes, and must answer each step.
         self.early: list[P.FilterState] = []
         self.answered: OrderedDict[str, P.PlanGoalAck] = OrderedDict()  # goal token -> its answer (repeats)
+        # In every answer, so a sender can name who answered; a planner restarted on its journal keeps it.
+        self.id = hashlib.sha256(os.path.abspath(o.journal).encode()).hexdigest()[:16] if o.journal else \
+            secrets.token_hex(8)
+        self.senders: deque[str] = deque()  # the sender of each goal queued in the core, in queue order
         self.journal = PlannerJournal(o.journal, o.digest()) if o.journal else None
         self.quiet = False  # replaying the journal: no log lines for what the first planner already said
 
@@ -162,18 +168,38 @@ class PlannerLogic(LogicBase):
         is a sender repeating a goal it had no answer to: it gets the first answer again."""
         if g.token is not None and g.token in self.answered:
             return [(P.PLAN_GOAL_ACK, self.answered[g.token])] if ack else []
-        ok, reason = self.planner.add_goal(g.x, g.y)
+        ok, reason = self._queue_goal(g)
         if ok and self.journal is not None and not self.quiet:  # a rejected goal changed nothing to replay
             self.journal.goal(g.x, g.y, g.token)
-        if not self.quiet:
+        if self.quiet:
+            pass
+        elif reason.endswith(FLOOD):  # one warning a period for a flood, not one line per goal
+            self.ctx.warn("goal-flood", f"goal ({g.x:.2f}, {g.y:.2f}) rejected: {reason}")
+        else:
             (self.ctx.log.info if ok else self.ctx.log.warning)(
                 "goal (%.2f, %.2f) %s", g.x, g.y, reason if ok else f"rejected: {reason}")
-        answer = P.PlanGoalAck(g.x, g.y, ok, reason, g.id, g.token)
+        answer = P.PlanGoalAck(g.x, g.y, ok, reason, g.id, g.token, self.id)
         if g.token is not None:
             self.answered[g.token] = answer
             if len(self.answered) > ANSWERS_KEPT:
                 self.answered.popitem(last=False)
         return [(P.PLAN_GOAL_ACK, answer)] if ack else []
+
+    def _queue_goal(self, g: P.PlanGoal) -> tuple[bool, str]:
+        """The core's verdict, unless the goal's sender (its token's prefix: ``lmsim goal`` and a click session
+        use ``<random>-<n>``; goals without a token are one sender) has PER_SENDER goals queued already: a
+        flood from one sender (forged, or a script gone wrong) cannot fill the queue and refuse everyone
+        else's goals. The queue is first in, first out, so its senders are kept alongside it."""
+        q = self.planner.queue
+        while len(self.senders) > len(q):
+            self.senders.popleft()
+        sender = g.token.rpartition("-")[0] if g.token else ""
+        if Counter(self.senders)[sender] >= PER_SENDER:
+            return False, f"{PER_SENDER} {FLOOD}"
+        ok, reason = self.planner.add_goal(g.x, g.y)
+        if ok and len(q) > len(self.senders):
+            self.senders.append(sender)
+        return ok, reason
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
         if key == P.TRUTH_INIT and self.init is None:
@@ -211,26 +237,26 @@ class PlannerLogic(LogicBase):
         return []
 
     def _answers(self, msg: P.FilterState) -> bool:
-        """A state of the followed run for the step last commanded (or a little later); the first state may
-        be any step (a planner that restarts resumes from the newest state). Forged far-ahead steps and
-        another run's states are ignored, so they can never stall the loop."""
+        """A state of the followed run for exactly the step last commanded; the first state may be any step (a
+        planner that restarts without a journal resumes from the newest state). The sim executes only
+        commanded steps, so a state of any other step is forged (or of the past: a filter replaying): it is
+        ignored, counted and warned about. Believed, a state ahead of the commanded step would make the
+        planner command a step the sim never reaches, and re-send that command for ever."""
         if self.init is not None and msg.run not in (None, self.init.run):
             return False
-        if self.sent == 0 or self.reanchor:
+        if self.sent == 0 or msg.step == self.last_cmd_step:
             return True
-        return self.last_cmd_step <= msg.step <= self.last_cmd_step + STATE_WINDOW
+        if msg.step > self.last_cmd_step:  # a past step is a filter replaying its history: normal, quiet
+            self.ignored_states += 1
+            self.ctx.warn("state-ahead", f"filter/state/{msg.filter} for step {msg.step}, past the commanded step "
+                          f"{self.last_cmd_step} (forged): ignored ({self.ignored_states} so far)")
+        return False
 
     def tick(self, now: float) -> list[Out]:
         if self.held and now >= self.deadline():
             out, self.held = self.held, []
             self.t_cmd = now
             return out
-        if self.last_cmd is not None and not self.reanchor and now - self.t_answer > REANCHOR_S:
-            # Nothing answered for long: perhaps the step we wait for was forged or belongs to a past run.
-            # Take the next state of the followed filter, whatever its step.
-            self.reanchor = True
-            self.ctx.warn("reanchor", f"no answer to step {self.last_cmd.step} for {REANCHOR_S:.0f} s: following "
-                          "the next filter state")
         if self.last_cmd is not None and not self.held and not self.finished and now - self.t_cmd > RESEND_S:
             # No state for the last command: the command or the state was lost (a sim, filter or router
             # restart). The sim drops a command it already executed, so sending it again is safe.
@@ -262,7 +288,6 @@ class PlannerLogic(LogicBase):
         fwd, ang, changed = self.planner.step(pose)
         self.last_cmd = P.Cmd(fwd, ang, step + 1, self.init.run)
         self.t_cmd = self.t_answer = now
-        self.reanchor = False
         out: list[Out] = [(P.CMD, self.last_cmd)]
         self.last_cmd_step = step + 1
         self.sent += 1
@@ -296,7 +321,8 @@ class PlannerLogic(LogicBase):
     def status(self) -> str:
         reached = self.planner.goals_reached if self.planner else 0
         resent = f", {self.resent} re-sent" if self.resent else ""
-        return f"sent {self.sent} commands; goals reached {reached}{resent}"
+        ignored = f", {self.ignored_states} states for uncommanded steps ignored" if self.ignored_states else ""
+        return f"sent {self.sent} commands; goals reached {reached}{resent}{ignored}"
 
 
 NODE = NodeDef(

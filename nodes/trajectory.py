@@ -5,7 +5,11 @@ map, the initial pose and the seed), so a tour restarted with its simulator send
 step 1 again; the simulator drops those it has executed (it replays them from its journal) and the run
 goes on as if nothing happened. A tour restarted alone, while its simulator kept the run's later steps,
 sees their measurements (live, or from the history): when the sim executed this tour's own command at
-such a step, the tour goes on from the next one.
+such a step, the tour goes on from the next one. When the sim executed another command there (forged
+commands, or another command source), the tour goes on from there as well, warned and counted, since the
+sim drops every command up to that step; and when the sim then does not answer with the tour's own
+commands (the measurement itself was forged), it goes back to the last step the sim answered. A forged
+command or measurement costs a stall or the forged steps, never the run.
 
 Real time: one command every dt. ``--fast``: as fast as the pipeline takes them,
 keeping at most ``--window`` commands ahead of the last ``sim/meas`` seen and at most
@@ -93,6 +97,8 @@ class TrajectoryLogic(LogicBase):
         self._probe_step = 0
         self._probe_cmd: tuple[float, float] | None = None
         self.caught_up = 0  # times the tour skipped to where the sim already was
+        self.foreign = 0  # steps the sim executed with another command than this tour's (forged, another source)
+        self.jumped_from: int | None = None  # the last step answered before such a skip, until the sim answers
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -118,6 +124,13 @@ class TrajectoryLogic(LogicBase):
         """A measurement of this run: of a step this tour commanded, it moves the window (see _ahead for the
         others)."""
         if self.last_meas < msg.step <= self.sent:
+            sent = self.unanswered.get(msg.step)
+            if sent is not None and (sent.fwd, sent.ang) == tuple(msg.cmd):
+                self.jumped_from = None  # the sim executed this tour's command: no going back
+            elif sent is not None:
+                self.foreign += 1
+                self.ctx.warn("not-ours", f"sim/meas for step {msg.step} executed another command than this tour's "
+                              f"(another command source, or forged; {self.foreign} step(s) so far)")
             self.last_meas, self.t_progress = msg.step, now
             for s in [s for s in self.unanswered if s <= msg.step]:
                 del self.unanswered[s]
@@ -149,11 +162,15 @@ class TrajectoryLogic(LogicBase):
         self.ahead_meas.clear()
         if msg is None or self.commands is None or msg.step <= self.sent:
             return False
-        if not self._executed_here(msg):
+        if self._executed_here(msg):
+            self.ctx.log.info("the sim is at step %d already: the tour goes on from step %d", msg.step, msg.step + 1)
+        else:  # the sim drops every command up to msg.step: waiting for it would wedge the tour for good
+            self.foreign += 1
+            self.jumped_from = self.last_meas
             self.ctx.warn("not-ours", f"sim/meas for step {msg.step} (ahead of this tour's {self.sent}) executed "
-                          "another command than this tour's: ignored (another command source, or forged)")
-            return False
-        self.ctx.log.info("the sim is at step %d already: the tour goes on from step %d", msg.step, msg.step + 1)
+                          "another command than this tour's (another command source, or forged): the tour goes on "
+                          f"from step {msg.step + 1}, and back from step {self.last_meas + 1} if the sim does not "
+                          f"answer ({self.foreign} time(s))")
         self.commands, self._probe = self._probe, None
         self.sent = self.last_meas = msg.step
         self.unanswered.clear()
@@ -161,6 +178,24 @@ class TrajectoryLogic(LogicBase):
         if not self.o.fast:
             self.t0 = now - msg.step * self.init.dt  # the next command is due now
         self.caught_up += 1
+        return True
+
+    def _jump_back(self, now: float) -> bool:
+        """After going on from a measurement of another command's step that the sim never answered since (a
+        forged measurement far ahead of the sim), go back to the last step the sim answered and send from
+        there: a forged measurement costs the run a stall, never the run."""
+        if self.jumped_from is None:
+            return False
+        step, self.jumped_from = self.jumped_from, None
+        self.ctx.warn("jump-back", f"no sim/meas after going on from step {self.sent}: back to step {step + 1}")
+        self.commands, self._probe = iter(self._new_tour()), None
+        for _ in range(step):
+            next(self.commands)
+        self.sent = self.last_meas = step
+        self.unanswered.clear()
+        self.t_progress = now
+        if not self.o.fast:
+            self.t0 = now - step * self.init.dt
         return True
 
     def _executed_here(self, msg: P.Meas) -> bool:
@@ -205,7 +240,7 @@ class TrajectoryLogic(LogicBase):
         sim is further on already (this tour was restarted alone): then the tour goes on from there."""
         if not self.unanswered or now - self.t_progress < RESEND_S or now - self.t_resend < RESEND_S:
             return []
-        if self._catch_up(now):
+        if self._catch_up(now) or self._jump_back(now):
             return self._pump(now)
         self.t_resend = now
         self.resent += len(self.unanswered)
@@ -280,7 +315,8 @@ class TrajectoryLogic(LogicBase):
     def status(self) -> str:
         return (f"sent {self.sent}/{self.o.steps} commands, last sim/meas step {self.last_meas}"
                 + (f", {self.resent} re-sent" if self.resent else "")
-                + (f", caught up with the sim {self.caught_up} time(s)" if self.caught_up else ""))
+                + (f", caught up with the sim {self.caught_up} time(s)" if self.caught_up else "")
+                + (f", {self.foreign} step(s) executed with another command" if self.foreign else ""))
 
 
 NODE = NodeDef(
