@@ -125,16 +125,21 @@ def schema_for(rel_key: str) -> dict:
     return json.loads((SCHEMAS / P.key_spec(rel_key).schema).read_text())
 
 
-@pytest.fixture
-def zsession(router: str):
-    """A raw Zenoh client session on the test router (for publishing garbage and capturing payloads)."""
+def raw_session(endpoint: str):
+    """A raw Zenoh client session on ``endpoint`` (for publishing garbage and capturing payloads); close it."""
     import zenoh
 
     c = zenoh.Config()
     c.insert_json5("mode", '"client"')
-    c.insert_json5("connect/endpoints", json.dumps([router]))
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
     c.insert_json5("scouting/multicast/enabled", "false")
-    s = zenoh.open(c)
+    return zenoh.open(c)
+
+
+@pytest.fixture
+def zsession(router: str):
+    """A raw Zenoh client session on the test router."""
+    s = raw_session(router)
     try:
         yield s
     finally:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from conftest import free_port, wait_for
+from conftest import free_port, raw_session, wait_for
 
 from lmsim_zenoh.core.config import resolve_path
 
@@ -67,13 +67,8 @@ class StepWatch:
     """A raw client session on the demo's router that calls ``at_step`` once a key reaches a step."""
 
     def __init__(self, endpoint: str, key: str, step: int, at_step) -> None:
-        import zenoh
 
-        c = zenoh.Config()
-        c.insert_json5("mode", '"client"')
-        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        c.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(c)
+        self.session = raw_session(endpoint)
         self.fired = threading.Event()
 
         def cb(sample) -> None:

@@ -5,12 +5,11 @@ cannot be refused (a command the sim executed), the run still ends and the nodes
 
 from __future__ import annotations
 
-import json
 import threading
 
 import msgpack
 import pytest
-from conftest import wait_for, wait_port
+from conftest import raw_session, wait_for, wait_port
 from test_faults import Demo, separate_launch
 
 from lmsim_zenoh.wire import protocol as P
@@ -24,13 +23,8 @@ class Forger:
     the forgeries from the payload seen there, put from this thread (not from a Zenoh callback)."""
 
     def __init__(self, endpoint: str, key: str, step: int, forge) -> None:
-        import zenoh
 
-        c = zenoh.Config()
-        c.insert_json5("mode", '"client"')
-        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        c.insert_json5("scouting/multicast/enabled", "false")
-        self.session = zenoh.open(c)
+        self.session = raw_session(endpoint)
         self.seen: dict | None = None
         self.ready = threading.Event()
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from conftest import free_port, wait_for, wait_port
+from conftest import free_port, raw_session, wait_for, wait_port
 
 from lmsim_zenoh.wire import protocol as P
 
@@ -127,11 +127,7 @@ def run_demo(procs, tmp: Path, name: str, flood: bool, n_valid: int = N_FLOOD, s
     top, took = None, 0.0
     if flood:
         wait_port(port, 30)
-        c = zenoh.Config()
-        c.insert_json5("mode", '"client"')
-        c.insert_json5("connect/endpoints", json.dumps([ep]))
-        c.insert_json5("scouting/multicast/enabled", "false")
-        s = zenoh.open(c)
+        s = raw_session(ep)
         try:
             cap = Capture(s, f"{P.TRUTH_POSE}")
             wait_for(lambda: cap.by_key(P.TRUTH_INIT), 60, "sim/truth/init")
