@@ -6,10 +6,10 @@ traceback, and stays below a stated peak RSS (read from the child's rusage)."""
 from __future__ import annotations
 
 import functools
-import os
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import msgpack
@@ -26,19 +26,38 @@ PEAK_RSS_MB = 300  # a replay of any of these files stays below this (a clean re
 STEPS = 200
 
 
+def _hwm_mb(pid: int) -> float | None:
+    """The process's own peak RSS (VmHWM of its address space since its exec), or None once it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError):
+        return None
+    return None
+
+
 def replay(path: Path, *args: str, tmp: Path) -> tuple[int, str, float]:
-    """(exit status, stderr, peak RSS in MB) of ``lmsim replay path args``."""
+    """(exit status, stderr, peak RSS in MB) of ``lmsim replay path args``.
+
+    The peak is sampled from /proc every 5 ms while the child runs, not taken from wait4's ``ru_maxrss``: on
+    Linux that starts from the parent's RSS at the fork (kept across exec), which in a whole-suite pytest
+    process is over 500 MB whatever the child does."""
     err = tmp / f"{path.stem}.err"
+    peak = 0.0
     with open(err, "w") as fh:
         p = subprocess.Popen([sys.executable, "-m", "lmsim_zenoh", "replay", str(path), "--fast", "--linger", "0",
                               *args], stdout=subprocess.DEVNULL, stderr=fh, stdin=subprocess.DEVNULL, cwd=ROOT)
         try:
-            _, status, ru = os.wait4(p.pid, 0)  # the child's own rusage: its peak RSS in KiB
+            while p.poll() is None:
+                peak = max(peak, _hwm_mb(p.pid) or 0.0)
+                time.sleep(0.005)
         finally:
-            p.returncode = 0
-    print(f"{path.name} {' '.join(args[:2])}: exit {os.waitstatus_to_exitcode(status)}, peak RSS "
-          f"{ru.ru_maxrss / 1024:.0f} MB")
-    return os.waitstatus_to_exitcode(status), err.read_text(), ru.ru_maxrss / 1024
+            if p.poll() is None:
+                p.kill()
+            p.wait(30)
+    print(f"{path.name} {' '.join(args[:2])}: exit {p.returncode}, peak RSS {peak:.0f} MB")
+    return p.returncode, err.read_text(), peak
 
 
 def lines(stderr: str) -> list[str]:
