@@ -72,7 +72,8 @@ def one_error(stderr: str) -> str:
 
 
 def meas(step: int) -> bytes:
-    return msgpack.packb({"step": step, "t": step * 0.05, "z": []})
+    return msgpack.packb({"v": 1, "step": step, "t": step * 0.05, "cmd": [0.1, 0.0], "ids": [], "ranges": [],
+                          "bearings": []})
 
 
 def writer(path: Path, chunk_size: int = 4096) -> tuple[Writer, object]:
@@ -113,9 +114,10 @@ def test_a_channel_named_wildcard_is_never_published(tmp_path, router, heard):
     path = tmp_path / "star.mcap"
     w, fh = writer(path)
     add_meas(w)
-    for key in ("**", "plan/goal", "sim/cmd"):  # plan/goal, sim/cmd: not selected by --keys sim/meas
+    for key, d in (("**", {"v": 1, "x": 1.0, "y": 2.0}), ("plan/goal", {"v": 1, "x": 1.0, "y": 2.0}),
+                   ("sim/cmd", {"v": 1, "fwd": 0.1, "ang": 0.0})):  # the last two: not selected by --keys sim/meas
         ch = w.register_channel("msgpack/" + key, "msgpack", 0, {"key": key})
-        w.add_message(ch, log_time=STEPS + 1, publish_time=STEPS, data=msgpack.packb({"goal": [1, 2]}))
+        w.add_message(ch, log_time=STEPS + 1, publish_time=STEPS, data=msgpack.packb(d))
     finish(w, fh)
     code, err, rss = replay(path, "--keys", "sim/meas", "--connect", router, tmp=tmp_path)
     assert code == 0, err
@@ -212,6 +214,17 @@ def _many_channels(path: Path) -> None:
     finish(w, fh)
 
 
+def _malformed_meas(path: Path) -> None:
+    """A sim/meas payload its decoder refuses, among good ones: every subscriber would drop it as malformed."""
+    w, fh = writer(path)
+    ch = w.register_channel("msgpack/sim/meas", "msgpack", 0, {"key": "sim/meas", "latched": "false",
+                                                                 "history": "full"})
+    for i in range(1, 11):
+        data = msgpack.packb({"v": 1, "step": i, "t": "soon"}) if i == 5 else meas(i)
+        w.add_message(ch, log_time=i, publish_time=round(i * 0.05e9), data=data, sequence=i)
+    finish(w, fh)
+
+
 @pytest.mark.parametrize("make,needle", [
     (_junk_json, "a JSON message on sim/cmd is not valid JSON"),
     (_bad_key(""), "'' (empty or unprintable)"),
@@ -219,7 +232,8 @@ def _many_channels(path: Path) -> None:
     (_bad_key("sim/$*"), "'sim/$*' (a wildcard)"),
     (_absurd_time, "has publish time 18446744073709551615 ns"),
     (_many_channels, f"more than {M.MAX_CHANNELS} channels"),
-], ids=["junk-json", "empty-key", "empty-chunk", "wildcard", "time-2^64-1", "10000-channels"])
+    (_malformed_meas, "left out 1 payloads on keys it does not replay: 'sim/meas' (malformed payload)"),
+], ids=["junk-json", "empty-key", "empty-chunk", "wildcard", "time-2^64-1", "10000-channels", "malformed-payload"])
 def test_a_malformed_file_gives_one_line_and_exit_1(tmp_path, router, heard, make, needle):
     path = tmp_path / "bad.mcap"
     make(path)

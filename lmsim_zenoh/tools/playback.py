@@ -39,6 +39,21 @@ def key_refusal(key: str, any_key: bool = False) -> str:
     return "" if any_key else "outside the protocol"
 
 
+def any_key_payload(key: str) -> bool:
+    """Whether ``key`` is outside the protocol (replayed with ``--any-key``; its bytes may be anything)."""
+    return key_refusal(key) != ""
+
+
+def payload_refusal(key: str, payload: bytes) -> str:
+    """Why a protocol key's recorded payload is not replayed ("" if it is): one that its key's decoder
+    refuses would be dropped (and counted as malformed) by every subscriber; a replay does not send it."""
+    try:
+        P.decode(key, payload)
+    except P.DecodeError:
+        return "malformed payload"
+    return ""
+
+
 @dataclass(frozen=True)
 class KeyInfo:
     """A key to publish: how its original publisher declared it, and how many payloads it has."""
@@ -93,6 +108,10 @@ def _walk(path: str | Path, match: Callable[[str], bool], start: int, reading: R
                 refused(r, why)
             continue
         if not match(r.key):
+            continue
+        if not any_key_payload(r.key) and (bad := payload_refusal(r.key, r.payload)):
+            if refused is not None:
+                refused(r, bad)
             continue
         if newest is not None and r.publish_time - newest > MAX_TIME_JUMP_NS:
             reading.truncated = True
