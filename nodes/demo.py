@@ -74,7 +74,9 @@ class DemoOptions:
     stall_timeout: float = O.opt(STALL_S, "headless: seconds without progress before giving up")
     node_zenoh_config: str | None = O.opt(None, "Zenoh config file for every node (given as --zenoh-config, or "
                                           "LMSIM_ZENOH_CONFIG to exec nodes), e.g. configs/zenoh/driver.json5; "
-                                          "default: the embedded router's --zenoh-config", metavar="FILE")
+                                          "{process} in it is each process's name, so each gets its own user, e.g. "
+                                          "configs/zenoh/roles/{process}.json5; default: the embedded router's "
+                                          "--zenoh-config", metavar="FILE")
 
     set_: O.WORDS = O.opt((), "set nodes' options as their launch file would: NODE.OPTION=VALUE ..., NODE a node "
                           "name or a command, VALUE in TOML syntax, e.g. --set filter.association=nearest",
@@ -123,8 +125,6 @@ class AliveNodes:
 
 
 def run(o: DemoOptions, bc: BusConfig) -> int:
-    if o.node_zenoh_config and not Path(o.node_zenoh_config).is_file():
-        raise UsageError(f"--node-zenoh-config: no such file: {o.node_zenoh_config}")
     req = o.request()
     launch = load_run_launch(req)
     out_dir = Path(o.out or Path("out") / launch.path.stem)
@@ -164,6 +164,7 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
     launch, steps, out_dir = plan.launch, plan.steps, plan.out_dir
     check_step_buffers(steps, len(plan.filters), o.headless)
     specs = compose(list(plan.specs))  # the processes: a node alone, or the nodes of one `process = NAME`
+    node_cfgs = node_zenoh_configs(o.node_zenoh_config, [s.name for s in specs])
     endpoint, listen, port = _router_listen(bc)
     router_cfg = replace(bc, listen=listen, mode="router", node_name=bc.node_name or "demo")
     # Headless, the recorder takes the states of the run's own filters only: a name off the wire is never a file.
@@ -183,10 +184,19 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
                  len(specs), " ".join(listen), f", {steps} steps" if steps else "",
                  "" if port == DEFAULT_PORT or listen == bc.listen else
                  f" ({DEFAULT_PORT} is busy: give other nodes --connect {endpoint})")
-        child_bus, node_cfg = _child_bus(o, bc, endpoint)
-        env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace,
-               **({"LMSIM_ZENOH_CONFIG": node_cfg} if node_cfg else {})}
-        sup = Supervisor(specs, lambda s: _argv_for(s, child_bus), ready=alive.ready, env=env)
+        child_bus = _child_bus(bc, endpoint)
+        cfg_of = {s.name: node_cfgs.get(s.name) or (str(Path(bc.zenoh_config).resolve()) if bc.zenoh_config else None)
+                  for s in specs}
+        # Without --node-zenoh-config a child gets the router's own file, then as a client of the embedded
+        # router (a router file's mode and listen endpoints never apply to a node).
+        cfg_flags = {n: ["--zenoh-config", c] + ([] if o.node_zenoh_config else ["--mode", "client"]) if c else []
+                     for n, c in cfg_of.items()}
+        env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace}
+
+        def env_for(s: NodeSpec) -> dict[str, str]:
+            return {**env, **({"LMSIM_ZENOH_CONFIG": cfg_of[s.name]} if cfg_of[s.name] else {})}
+
+        sup = Supervisor(specs, lambda s: _argv_for(s, child_bus + cfg_flags[s.name]), ready=alive.ready, env=env_for)
         rc = _supervise(sup, rec, o, steps, len(plan.filters))
         if o.headless and rc == 0:
             if mcap is not None:
@@ -214,19 +224,26 @@ def _router_listen(bc: BusConfig) -> tuple[str, tuple[str, ...], int | None]:
     return endpoint, (endpoint, *bc.listen), port
 
 
-def _child_bus(o: DemoOptions, bc: BusConfig, endpoint: str) -> tuple[list[str], str | None]:
-    """The Zenoh flags of every lmsim child, and the Zenoh config file they get (if any)."""
+def _child_bus(bc: BusConfig, endpoint: str) -> list[str]:
+    """The Zenoh flags every lmsim child gets (its config file comes on top: node_zenoh_configs)."""
     child_bus = ["--connect", endpoint, "--log-level", logging.getLevelName(log.getEffectiveLevel()).lower()]
     if bc.namespace:
         child_bus += ["--namespace", bc.namespace]
-    # Every child gets a Zenoh config: --node-zenoh-config (its credentials, TLS), else the router's own
-    # --zenoh-config, then as a client of the embedded router (a router file's mode and listen
-    # endpoints never apply to a node).
-    cfg_file = o.node_zenoh_config or bc.zenoh_config
-    node_cfg = str(Path(cfg_file).resolve()) if cfg_file else None
-    if node_cfg:
-        child_bus += ["--zenoh-config", node_cfg] + ([] if o.node_zenoh_config else ["--mode", "client"])
-    return child_bus, node_cfg
+    return child_bus
+
+
+def node_zenoh_configs(template: str | None, processes: list[str]) -> dict[str, str]:
+    """Each process's --node-zenoh-config file, resolved: one file for all, or one per process where the
+    template says ``{process}`` (a user per process: configs/zenoh/roles/{process}.json5). UsageError
+    naming the missing files, before anything starts."""
+    if not template:
+        return {}
+    per = "{process}" in template
+    files = {p: Path(template.replace("{process}", p) if per else template) for p in processes}
+    if missing := sorted({str(f) for f in files.values() if not f.is_file()}):
+        raise UsageError(f"--node-zenoh-config: no such file: {', '.join(missing)}"
+                         + (f" (one per process of the launch file: {', '.join(processes)})" if per else ""))
+    return {p: str(f.resolve()) for p, f in files.items()}
 
 
 def _argv_for(s: NodeSpec, child_bus: list[str]) -> list[str]:

@@ -47,7 +47,8 @@ class Supervisor:
 
     def __init__(self, specs: list[NodeSpec], argv_for: Callable[[NodeSpec], list[str]],
                  ready: Callable[[tuple[str, ...]], bool] = lambda names: True,
-                 out: IO[str] | None = None, env: dict[str, str] | None = None) -> None:
+                 out: IO[str] | None = None,
+                 env: dict[str, str] | Callable[[NodeSpec], dict[str, str]] | None = None) -> None:
         self.procs = [_Proc(s, argv_for(s)) for s in specs]
         self._ready = ready
         self._out = out or sys.stderr
@@ -62,7 +63,8 @@ class Supervisor:
             self._out.flush()
 
     def _start(self, p: _Proc) -> None:
-        env = dict(os.environ if self._env is None else self._env)
+        base = self._env(p.spec) if callable(self._env) else self._env  # per process: its own credentials
+        env = dict(os.environ if base is None else base)
         env.setdefault("PYTHONUNBUFFERED", "1")
         env["LMSIM_NODE_NAME"] = p.spec.name
         # The guard arms the parent-death signal, then execs the node: it dies with us, even on kill -9.
