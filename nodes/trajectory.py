@@ -33,24 +33,13 @@ from lmsim_zenoh.core.motion import Constraints
 from lmsim_zenoh.core.options import comma_list, opt
 from lmsim_zenoh.core.tour import Tour, TourConfig
 from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.runtime.pacing import FOLLOW_S, Follower, FollowPacing  # noqa: F401 (FOLLOW_S: its rule, in the doc)
 from lmsim_zenoh.wire import protocol as P
 
 DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
 STALL_WARN_S = 5.0
 RESEND_S = 0.5  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
-FOLLOW_S = 0.5  # --fast: a filter whose state did not advance for this long no longer paces the tour
 MAX_RUNS_AHEAD = 8  # runs whose newest measurement beyond the tour is kept (one is this tour's)
-
-
-@dataclass
-class _Follower:
-    """A filter seen by a --fast tour: its newest step, when it advanced, whether it paces the tour and how
-    far behind the tour may be ahead of it."""
-
-    step: int
-    t: float
-    pacing: bool
-    allow: int
 
 
 @dataclass(frozen=True)
@@ -91,7 +80,7 @@ class TrajectoryLogic(LogicBase):
         self.unanswered: dict[int, P.Cmd] = {}  # sent, no sim/meas for that step yet
         self.resent = 0
         self.follow = frozenset(o.followed()) if o.fast else frozenset()  # the filters that pace the tour
-        self.followers: dict[str, _Follower] = {}  # --fast: the --follow filters seen, by name
+        self.pacing: FollowPacing | None = None  # --fast: the --follow filters seen (made at start, with the log)
         self.ahead_meas: dict[str | None, P.Meas] = {}  # by run: the newest measurement of a step beyond the tour's
         self._probe = None  # a second copy of the tour, checking what the sim executed ahead of this one
         self._probe_step = 0
@@ -103,7 +92,12 @@ class TrajectoryLogic(LogicBase):
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
         self.t_started = now
+        self.pacing = FollowPacing(self.o.lead, ctx.log)
         return []
+
+    @property
+    def followers(self) -> dict[str, Follower]:
+        return self.pacing.followers if self.pacing is not None else {}
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
         if key == P.TRUTH_INIT:
@@ -209,28 +203,10 @@ class TrajectoryLogic(LogicBase):
         return self._probe_cmd is not None and tuple(self._probe_cmd) == tuple(msg.cmd)
 
     def _follow(self, name: str, step: int, now: float) -> None:
-        f = self.followers.get(name)
-        gap = self.sent - step
-        if f is None or (not f.pacing and step > f.step):
-            # New, or advancing again after a silence: it paces from where it is, however far behind (it may be
-            # catching up from the history), and is never let fall further behind than that.
-            f = self.followers[name] = _Follower(step, now, True, max(self.o.lead, gap))
-        elif step > f.step:
-            # Behind by more than the lead: the tour goes on at half the filter's pace, so the gap closes.
-            f.allow = self.o.lead if gap <= self.o.lead else max(self.o.lead, f.allow - (step - f.step) // 2)
-            f.step, f.t = step, now
+        self.pacing.follow(name, step, self.sent, now)
 
     def _paced(self, step: int, now: float) -> bool:
-        """Whether command ``step`` must wait for a filter (--fast: no filter that keeps advancing may fall more
-        than its allowance behind: ``lead``, or the gap it had when it came); a filter silent for FOLLOW_S
-        stops pacing (cut off, killed: it must not stall the run) until it advances again."""
-        wait = False
-        for f in self.followers.values():
-            if f.pacing and now - f.t >= FOLLOW_S:
-                f.pacing = False
-                self.ctx.log.info("filter state silent for %.1f s (at step %d): not waiting for it", FOLLOW_S, f.step)
-            wait = wait or (f.pacing and step - f.step > f.allow)
-        return wait
+        return self.pacing.paced(step, now)
 
     def tick(self, now: float) -> list[Out]:
         return self._pump(now) + self._resend(now)

@@ -26,20 +26,26 @@ from lmsim_zenoh.core.geometry import wrap
 
 @dataclass(frozen=True)
 class Constraints:
-    """Per-step command limits: fwd in [0, d_max], ang in [-th_max, th_max]."""
+    """Per-step command limits: fwd in [d_min, d_max], ang in [-th_max, th_max].
+
+    ``d_min`` is 0 for the simulated vehicle (it never reverses); a recorded robot that does (a dataset
+    source, :mod:`lmsim_zenoh.core.mrclam`) announces a negative one."""
 
     d_max: float = 0.1
     th_max: float = 0.0546
+    d_min: float = 0.0
 
     def check(self) -> None:
-        """Raise ValueError unless 0 <= d_max <= 1000 m and 0 <= th_max <= pi."""
+        """Raise ValueError unless 0 <= d_max <= 1000 m, -1000 m <= d_min <= 0 and 0 <= th_max <= pi."""
         if not 0 <= self.d_max <= 1e3:
             raise ValueError(f"d_max must be in [0, 1000] m per step, got {self.d_max!r}")
+        if not -1e3 <= self.d_min <= 0:
+            raise ValueError(f"d_min must be in [-1000, 0] m per step, got {self.d_min!r}")
         if not 0 <= self.th_max <= np.pi:
             raise ValueError(f"th_max must be in [0, pi] rad per step, got {self.th_max!r}")
 
     def clip(self, fwd: float, ang: float) -> tuple[float, float]:
-        return (float(min(max(fwd, 0.0), self.d_max)), float(min(max(ang, -self.th_max), self.th_max)))
+        return (float(min(max(fwd, self.d_min), self.d_max)), float(min(max(ang, -self.th_max), self.th_max)))
 
 
 def is_stop(fwd: float, ang: float) -> bool:

@@ -33,8 +33,9 @@ def meas_problem(m: P.Meas, init: P.TruthInit, map_ids: frozenset[int] | None = 
     if abs(m.t - m.step * init.dt) > 1e-6 * max(1.0, m.step * init.dt):
         return f"t {m.t} is not step x dt = {m.step * init.dt}"
     c = init.constraints
-    if c is not None and not (-EPS <= m.cmd[0] <= c.d_max + EPS and abs(m.cmd[1]) <= c.th_max + EPS):
-        return f"executed command {list(m.cmd)} outside the constraints (d_max {c.d_max}, th_max {c.th_max})"
+    if c is not None and not (c.d_min - EPS <= m.cmd[0] <= c.d_max + EPS and abs(m.cmd[1]) <= c.th_max + EPS):
+        return (f"executed command {list(m.cmd)} outside the constraints (d_min {c.d_min}, d_max {c.d_max}, "
+                f"th_max {c.th_max})")
     if n == 0:
         return None
     return _readings_problem(m, init) or _ids_problem(m, init, map_ids)

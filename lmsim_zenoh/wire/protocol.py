@@ -204,6 +204,31 @@ def _run(d: dict) -> str | None:
     return r
 
 
+MAX_SOURCE_ITEMS = 16  # entries of sim/truth/init's source map
+MAX_SOURCE_TEXT = 256  # characters of one of its string values
+
+
+def _source(d: dict) -> dict[str, str | float] | None:
+    """sim/truth/init's optional ``source``: at most MAX_SOURCE_ITEMS names (the name rule) to short strings or
+    finite numbers."""
+    s = d.get("source")
+    if s is None:
+        return None
+    if not isinstance(s, dict) or len(s) > MAX_SOURCE_ITEMS:
+        raise DecodeError(f"'source' must be a map of at most {MAX_SOURCE_ITEMS} entries")
+    out: dict[str, str | float] = {}
+    for k, v in s.items():
+        if not valid_name(k):
+            raise DecodeError(f"'source': names are 1-{MAX_NAME} of {NAME_CHARS}")
+        if isinstance(v, str) and len(v) <= MAX_SOURCE_TEXT:
+            out[k] = v
+        elif isinstance(v, int | float) and not isinstance(v, bool):
+            out[k] = _finite(v, f"source.{k}")
+        else:
+            raise DecodeError(f"'source.{printable(str(k))}' must be a number or at most {MAX_SOURCE_TEXT} characters")
+    return out
+
+
 def _with_run(d: dict, run: str | None) -> dict:
     if run is not None:
         d["run"] = run
@@ -385,7 +410,9 @@ class TruthInit:
     optional so that a filter can default to the simulator's models when they are there. Every
     value is range-checked like a scenario file (positive dt and sigmas, finite bounded pose).
     ``run`` (optional): a random id of this run, stamped on every per-step payload of the sim, so
-    that filters and the planner follow one run and drop payloads of another.
+    that filters and the planner follow one run and drop payloads of another. ``source`` (optional):
+    where a run that is not simulated comes from, a small flat map of names to strings and numbers
+    (a dataset source's dataset, robot, original start time and how its noise was found).
     """
 
     pose: np.ndarray
@@ -396,8 +423,12 @@ class TruthInit:
     hide_ids: bool = False
     bound: float | None = None
     run: str | None = None
+    source: dict[str, str | float] | None = None
 
     _GROUPS: ClassVar[dict[str, type]] = {"noise": NoiseProfile, "constraints": Constraints, "sensor": SensorLimits}
+    # Fields added to a group after v1: optional on the wire (absent: the default), sent only when not the default,
+    # so a payload of the simulated vehicle is what it always was.
+    _ADDED: ClassVar[dict[str, float]] = {"d_min": 0.0}
 
     def to_wire(self) -> dict:
         d: dict[str, Any] = {"v": VERSION, "pose": _fl(self.pose), "dt": float(self.dt),
@@ -405,9 +436,12 @@ class TruthInit:
         for g in self._GROUPS:
             val = getattr(self, g)
             if val is not None:
-                d[g] = {f.name: float(getattr(val, f.name)) for f in fields(val)}
+                d[g] = {f.name: float(getattr(val, f.name)) for f in fields(val)
+                        if self._ADDED.get(f.name, math.nan) != getattr(val, f.name)}
         if self.bound is not None:
             d["bound"] = float(self.bound)
+        if self.source is not None:
+            d["source"] = dict(self.source)
         return _with_run(d, self.run)
 
     @classmethod
@@ -420,7 +454,7 @@ class TruthInit:
             sub = d[g]
             if not isinstance(sub, dict):
                 raise DecodeError(f"{g!r} must be a map")
-            val = typ(**{f.name: _num(sub, f.name) for f in fields(typ)})
+            val = typ(**{f.name: _num(sub, f.name, default=cls._ADDED.get(f.name, ...)) for f in fields(typ)})
             try:
                 val.check()
             except ValueError as e:
@@ -436,7 +470,7 @@ class TruthInit:
         if bound is not None and not 0 < bound <= MAX_COORD:
             raise DecodeError(f"'bound' must be in (0, {MAX_COORD:g}], got {bound}")
         return cls(_pose(_req(d, "pose"), bounded=True), dt, groups["noise"], groups["constraints"],
-                   groups["sensor"], hide, bound, _run(d))
+                   groups["sensor"], hide, bound, _run(d), _source(d))
 
 
 @dataclass(frozen=True)
