@@ -39,6 +39,8 @@ class BatchOptions:
     scheduler: str | None = O.opt(None, "an existing Dask scheduler (its workers make the runs) instead of a "
                                   "local cluster", metavar="tcp://HOST:8786")
     rerun: bool = O.opt(False, "make every run again, also those already finished in DIR")
+    dataset: str | None = O.opt(None, "the recorded dataset of every run (KIND:DIR, e.g. mrclam:/data/MRCLAM6), "
+                                "over the sweep file's dataset", metavar="KIND:DIR")
 
     def check(self) -> None:
         if not self.sweep:
@@ -50,7 +52,7 @@ class BatchOptions:
 
 
 def run(o: BatchOptions, bc) -> int:
-    sweep = load_sweep(o.sweep)
+    sweep = load_sweep(o.sweep, o.dataset)
     executor = dask_executor(o.workers, o.scheduler)
     where = o.scheduler or f"{o.workers or default_workers()} local worker(s)"
     log.info("%s: %d runs, engine %s, on %s, into %s", sweep.path.name, len(sweep.runs), o.engine, where, o.out)

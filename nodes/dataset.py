@@ -45,6 +45,7 @@ NOISE_CHOICES = ("calibrate", *NOISE_PROFILES)
 FAST_BATCH = 256  # --fast: steps published per tick at most (the node stays responsive to stops and states)
 LIMIT_MARGIN = 1.05  # the announced limits over the log's extremes (the plausibility checks add 10 sigma too)
 FOV_MARGIN = 0.05  # rad beyond the widest bearing seen
+SIGMAS = ("sigma_fwd", "sigma_ang", "sigma_range", "sigma_bearing")
 
 
 @dataclass(frozen=True)
@@ -59,8 +60,8 @@ class DatasetOptions:
                      run="fast")
     follow: str = opt("", "--fast: filters (state names, comma-separated) that pace the steps (default: none)")
     lead: int = opt(1000, "--fast: steps allowed ahead of the slowest --follow filter")
-    noise: str = opt("calibrate", "noise profile announced to the filters: calibrate (from the ground truth) or a "
-                     "named profile", choices=NOISE_CHOICES)
+    noise: str | None = opt(None, "noise profile announced to the filters: calibrate (from the ground truth; the "
+                            "default) or a named profile", choices=NOISE_CHOICES, run="noise")
     sigma_fwd: float | None = opt(None, "odometry sigma per step on the distance (m; wins over --noise)")
     sigma_ang: float | None = opt(None, "odometry sigma per step on the turn (rad; wins over --noise)")
     sigma_range: float | None = opt(None, "range sigma (m; wins over --noise)")
@@ -81,7 +82,7 @@ class DatasetOptions:
             raise ValueError("--history and --lead must be >= 1, --window in (0, 60] s")
         if not all(P.valid_name(n) for n in comma_list(self.follow)):
             raise ValueError(f"--follow {self.follow!r}: filter names are letters, digits, '_', '-', '.'")
-        for name in ("sigma_fwd", "sigma_ang", "sigma_range", "sigma_bearing"):
+        for name in SIGMAS:
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise ValueError(f"--{name.replace('_', '-')} must be a positive number")
@@ -103,7 +104,7 @@ def noise_of(o: DatasetOptions, run: MrclamRun) -> tuple[NoiseProfile, NoiseEsti
     """The announced noise: a named profile or the calibrated one (a sigma the data cannot give: the default
     profile's), with the explicit ``--sigma-*`` over it; and the estimate when calibrated."""
     est = None
-    if o.noise == "calibrate":
+    if (o.noise or "calibrate") == "calibrate":
         est = calibrate(run, o.window)
         fallback = NOISE_PROFILES[DEFAULT_NOISE]
         base = NoiseProfile(*(v if math.isfinite(v) else getattr(fallback, k) for k, v in
@@ -111,8 +112,7 @@ def noise_of(o: DatasetOptions, run: MrclamRun) -> tuple[NoiseProfile, NoiseEsti
                                ("sigma_range", est.sigma_range), ("sigma_bearing", est.sigma_bearing))))
     else:
         base = NOISE_PROFILES[o.noise]
-    given = {k: getattr(o, k) for k in ("sigma_fwd", "sigma_ang", "sigma_range", "sigma_bearing")
-             if getattr(o, k) is not None}
+    given = {k: getattr(o, k) for k in SIGMAS if getattr(o, k) is not None}
     return replace(base, **given), est
 
 
@@ -174,11 +174,16 @@ class DatasetLogic(LogicBase):
         self._rate = (time.monotonic(), 0)
         self.told_end = False
 
+    def given(self) -> list[str]:
+        """The sigmas given explicitly (they win over --noise)."""
+        return [k for k in SIGMAS if getattr(self.o, k) is not None]
+
     def source(self) -> dict[str, str | float]:
         d = self.data
         return {"dataset": self.o.kind, "directory": Path(self.o.directory).name[-P.MAX_SOURCE_TEXT:], "robot": d.robot,
-                "t0": d.t0, "steps": self.n, "noise": self.o.noise,
-                **{k: v for k, v in d.counts.items() if k in ("sightings", "misread_barcodes", "robot_sightings")}}
+                "t0": d.t0, "steps": self.n, "noise": self.o.noise or "calibrate",
+                **{k: v for k, v in d.counts.items() if k in ("sightings", "misread_barcodes", "robot_sightings")},
+                **({"sigmas_given": ",".join(self.given())} if self.given() else {})}
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -186,11 +191,13 @@ class DatasetLogic(LogicBase):
         self.pacing = FollowPacing(self.o.lead, ctx.log)
         ctx.log.info("%s %s robot %d: %d steps of %g s from t0 %.3f, %d landmarks, counts %s", self.o.kind,
                      self.o.directory, d.robot, self.n, d.dt, d.t0, len(d.landmark_ids), d.counts)
-        ctx.log.info("noise %s: sigma fwd=%.6g ang=%.6g range=%.6g bearing=%.6g%s", self.o.noise, n.sigma_fwd,
+        ctx.log.info("noise %s: sigma fwd=%.6g ang=%.6g range=%.6g bearing=%.6g%s%s", self.o.noise or "calibrate",
+                     n.sigma_fwd,
                      n.sigma_ang, n.sigma_range, n.sigma_bearing,
                      f" (calibrated over {self.estimate.windows} odometry windows of {self.estimate.window_steps} "
                      f"steps and {self.estimate.sightings} sightings; range bias {self.estimate.range_bias:.4g} m, "
-                     f"bearing bias {self.estimate.bearing_bias:.4g} rad)" if self.estimate else "")
+                     f"bearing bias {self.estimate.bearing_bias:.4g} rad)" if self.estimate else "",
+                     f"; given: {', '.join(self.given())}" if self.given() else "")
         init = P.TruthInit(d.init_pose.copy(), d.dt, noise=n, constraints=self.constraints, sensor=self.sensor,
                            hide_ids=False, bound=self.bound, run=self.run, source=self.source())
         out: list[Out] = [(P.TRUTH_INIT, init), (P.TRUTH_LANDMARKS, P.TruthLandmarks(d.landmark_ids.copy(),

@@ -63,8 +63,13 @@ class DemoOptions:
     headless: bool = O.opt(False, "no viewer (unless --rrd); run --steps fast and exit")
     steps: int | None = O.opt(None, "steps to run (headless default 1000)")
     seed: int | None = O.opt(None, "seed passed to the simulator and the command source")
-    noise: str | None = O.opt(None, "noise profile of the simulator (overrides the scenario's)",
-                              choices=tuple(NOISE_PROFILES))
+    noise: str | None = O.opt(None, "noise profile of the simulator (overrides the scenario's); with a dataset also "
+                              "calibrate (from its ground truth, the dataset node's default)",
+                              choices=(*NOISE_PROFILES, "calibrate"))
+    dataset: str | None = O.opt(None, "a recorded dataset instead of the simulator: KIND:DIR, e.g. "
+                                "mrclam:/data/MRCLAM_Dataset6 (the data drives: no tour or planner)",
+                                metavar="KIND:DIR")
+    robot: int | None = O.opt(None, "with --dataset: the robot to play (default 1)")
     out: str | None = O.opt(None, "headless: output directory (default out/<config>)", metavar="DIR")
     rrd: str | None = O.opt(None, "record the viewer to FILE.rrd (runs the viewer)", metavar="FILE")
     mcap: str | None = O.opt(None, "record every key of the run to FILE.mcap (as lmsim record)", metavar="FILE")
@@ -86,7 +91,7 @@ class DemoOptions:
 
     def request(self) -> RunRequest:
         return RunRequest(self.config, self.headless, self.steps, self.seed, self.noise, self.scenario, self.goal,
-                          self.rrd, self.set_)
+                          self.rrd, self.set_, self.dataset, self.robot)
 
 
 def _local_listen(listen: tuple[str, ...]) -> str | None:

@@ -207,5 +207,6 @@ def load_mrclam(directory: Path, robot: int, dt: float = 0.02) -> MrclamRun:
     sightings, counts = _sightings(meas, barcodes, ids, t0, dt, n)
     counts.update({"steps": n, "steps_without_motion": int(np.count_nonzero(np.all(cmd == 0.0, axis=1))),
                    "odometry_rows": int(odo.shape[0]), "groundtruth_rows": int(gt.shape[0])})
-    return MrclamRun(robot=robot, dt=float(dt), t0=base_us / 1e6 + t0, init_pose=init, landmark_ids=ids, landmark_xy=xy,
+    t0_abs = (base_us + round(t0 * 1e6)) / 1e6  # the dataset clock, to the microsecond
+    return MrclamRun(robot=robot, dt=float(dt), t0=t0_abs, init_pose=init, landmark_ids=ids, landmark_xy=xy,
                      cmd=cmd, truth=truth, sightings=sightings, counts=counts, landmark_sd=sd)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from lmsim_zenoh.core import options as O
 from lmsim_zenoh.core.config import ConfigError, load_sim_config
+from lmsim_zenoh.core.mrclam import load_mrclam
 from lmsim_zenoh.launch.launchfile import (
     LaunchSpec,
     NodeSpec,
@@ -75,6 +76,9 @@ def plan_run(req: RunRequest, out_dir: Path, journal: Path | None = None, launch
     ``journal``: where the sim keeps its journal (the bus demo's restarts resume from it)."""
     launch = launch or load_run_launch(req)
     steps = req.steps if req.steps is not None else (1000 if req.headless else None)
+    logged = dataset_steps(launch)
+    if logged is not None:  # a recorded run is as long as its log: --steps may shorten it
+        steps = min(req.steps, logged) if req.steps is not None else (logged if req.headless else None)
     mode = "headless" if req.headless else "live"
     values = run_values(req, launch, steps, journal)
     specs = tuple(replace(n, options=node_options(n, values)) if n.options is not None else n for n in launch.nodes
@@ -86,6 +90,20 @@ def plan_run(req: RunRequest, out_dir: Path, journal: Path | None = None, launch
     _check_filter_names(launch, filters)
     return RunPlan(launch, steps, seed, specs, out_dir, filters,
                    tuple(f for s in specs for f in smoothed_names(s)) if req.headless else ())
+
+
+def dataset_steps(launch: LaunchSpec) -> int | None:
+    """The steps the launch's dataset node plays (its log's, or its own ``steps`` when shorter); None without one.
+    The log is read here too: a run of unknown length has no end to wait for."""
+    node = next((n for n in launch.nodes if n.command == "dataset"), None)
+    if node is None:
+        return None
+    o = node.options
+    try:
+        n = load_mrclam(Path(o.directory).expanduser(), o.robot, o.dt).steps
+    except ValueError as e:
+        raise ConfigError(f"dataset: {e}") from None
+    return min(n, o.steps) if "steps" in node.set_options and o.steps is not None else n
 
 
 def _check_filter_names(launch: LaunchSpec, filters: tuple[str, ...]) -> None:

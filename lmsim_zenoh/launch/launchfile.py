@@ -286,6 +286,8 @@ class RunRequest:
     goal: O.PAIRS = ()
     rrd: str | None = None
     overrides: O.WORDS = ()  # NODE.OPTION=VALUE, as the launch file would set them
+    dataset: str | None = None  # KIND:DIR: a recorded dataset drives the run instead of the sim (with_dataset)
+    robot: int | None = None  # the dataset's robot
 
 
 def parse_override(word: str) -> tuple[str, str, str]:
@@ -328,9 +330,80 @@ def load_run_launch(req: RunRequest) -> LaunchSpec:
         launch = replace(launch, scenario=str(resolve_path(req.scenario)))
     if launch.scenario:
         load_sim_config(launch.scenario)  # a mistake in the scenario is one line, before any node starts
+    if req.dataset or req.robot is not None:
+        launch = with_dataset(launch, req.dataset, req.robot)
+    if req.noise == "calibrate" and not any(n.command == "dataset" for n in launch.nodes):
+        raise O.UsageError("--noise calibrate needs a dataset (--dataset KIND:DIR, or a dataset node in the launch "
+                           "file): a simulated run has its scenario's noise")
     if req.goal and not any(n.command == "planner" for n in launch.nodes):
         raise O.UsageError(f"--goal needs a planner node; {launch.path.name} has none")
     return apply_overrides(launch, req.overrides) if req.overrides else launch
+
+
+# The nodes a recorded dataset replaces: the simulator and whatever commands it (the data drives the run).
+DRIVING = ("sim", "trajectory", "planner", "goal", "click_goal")
+
+
+def parse_dataset(source: str) -> tuple[str, str]:
+    """``KIND:DIR`` (``mrclam:/data/MRCLAM6``) -> (kind, directory)."""
+    kind, sep, directory = source.partition(":")
+    if not (sep and kind and directory):
+        raise O.UsageError(f"--dataset {source!r}: expected KIND:DIR, e.g. mrclam:/data/MRCLAM_Dataset6")
+    return kind, directory
+
+
+def with_dataset(launch: LaunchSpec, source: str | None, robot: int | None) -> LaunchSpec:
+    """The launch with a dataset node (``lmsim dataset``) in place of the simulator and its command sources.
+
+    A launch file that has a dataset node keeps it (``source``/``robot`` given are set on it); otherwise the
+    sim, tour, planner and goal nodes go and a node ``dataset`` comes in their place, waiting for the nodes they
+    waited for and, headless, paced by the filters the tour followed (else by every filter of the launch)."""
+    own = [n for n in launch.nodes if n.command == "dataset"]
+    table: dict[str, Any] = {}
+    if source:
+        table["kind"], table["directory"] = parse_dataset(source)
+    if robot is not None:
+        table["robot"] = robot
+    if own:
+        nodes = tuple(_set_options(n, table) if n.command == "dataset" else n for n in launch.nodes)
+        return replace(launch, nodes=nodes)
+    if not source:
+        raise O.UsageError(f"--robot needs a dataset: --dataset KIND:DIR, or a dataset node in {launch.path.name}")
+    gone = [n for n in launch.nodes if n.command in DRIVING]
+    kept = [n for n in launch.nodes if n.command not in DRIVING]
+    names = {n.name for n in kept}
+    follow = [f for n in gone if n.command == "trajectory" for f in O.comma_list(getattr(n.options, "follow", ""))]
+    if not follow:
+        follow = [f for n in kept if n.command == "filter" for f in _filter_states(n)]
+    waits = tuple(dict.fromkeys(w for n in gone for w in n.wait_for if w in names)) or \
+        tuple(n.name for n in kept if n.command == "filter")
+    name = "dataset" if "dataset" not in names else "dataset-source"
+    table["follow"] = ",".join(dict.fromkeys(follow))
+    try:
+        options = launch_options("dataset", [], table)
+    except ValueError as e:
+        raise O.OptionError(f"--dataset {source}: {e}") from None
+    spec = NodeSpec(name=name, command="dataset", options=options, set_options=frozenset(table),
+                    restart="on-failure", max_restarts=2, wait_for=waits)
+    kept = [replace(n, wait_for=tuple(w for w in n.wait_for if w in names)) for n in kept]
+    return replace(launch, nodes=(spec, *kept), description=f"{source}, robot {options.robot}, in place of the "
+                   f"simulator and its command sources ({', '.join(n.name for n in gone) or 'none'})")
+
+
+def _filter_states(spec: NodeSpec) -> list[str]:
+    prefix = "filter/state/"
+    return [p.key[len(prefix):] for p in _node_def(spec.command).outputs(spec.options) if p.key.startswith(prefix)]
+
+
+def _set_options(n: NodeSpec, table: dict[str, Any]) -> NodeSpec:
+    """``n`` with the options of ``table`` set as its launch file would set them."""
+    if not table:
+        return n
+    try:
+        opts = launch_options(n.command, O.to_argv(n.options), table)
+    except ValueError as e:
+        raise O.OptionError(f"node {n.name!r}: {e}") from None
+    return replace(n, options=opts, set_options=n.set_options | frozenset(table))
 
 
 def run_values(req: RunRequest, launch: LaunchSpec, steps: int | None, journal: Path | None) -> dict[str, Any]:

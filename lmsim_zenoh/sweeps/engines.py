@@ -31,6 +31,7 @@ ENGINES = ("inproc", "bus")
 BUS_STALL_S = 60.0  # the bus demo gives up after this long without a step
 KEEP = re.compile(r"^(truth|[A-Za-z0-9_.-]+)\.tum$|^summary\.(json|png)$")  # what a run returns (no journal)
 LOG_TAIL = 20
+DATASET_STEPS = 100_000  # a dataset run of unknown length: the timeout counts this many steps (MRCLAM logs: < 50,000)
 
 
 @dataclass
@@ -89,13 +90,16 @@ def _free_port() -> int:
 def bus_argv(spec: RunSpec, out: Path, port: int) -> list[str]:
     """``lmsim demo --headless`` for ``spec``: its own router on ``port``, its own namespace."""
     argv = [sys.executable, "-m", "lmsim_zenoh", "demo", "--config", spec.launch, "--headless",
-            "--steps", str(spec.steps), "--seed", str(spec.seed), "--out", str(out),
+            *(["--steps", str(spec.steps)] if spec.steps is not None else []), "--seed", str(spec.seed),
+            "--out", str(out),
             "--listen", f"tcp/127.0.0.1:{port}", "--namespace", f"batch-{os.getpid()}-{port}",
             "--stall-timeout", str(BUS_STALL_S), "--log-level", "warning"]
     if spec.noise:
         argv += ["--noise", spec.noise]
     if spec.scenario:
         argv += ["--scenario", spec.scenario]
+    if spec.dataset:
+        argv += ["--dataset", spec.dataset] + (["--robot", str(spec.robot)] if spec.robot is not None else [])
     for x, y in spec.goal:
         argv += ["--goal", repr(x), repr(y)]
     argv += [f"--set={w}" for w in spec.overrides]
@@ -106,7 +110,7 @@ def _bus(spec: RunSpec, out: Path, res: RunResult) -> None:
     log_path = out.parent / "demo.log"
     # The guard ends the demo (and so its nodes) when this worker dies, even by kill -9.
     argv = [sys.executable, "-m", "lmsim_zenoh.runtime.guard", str(os.getpid()), *bus_argv(spec, out, _free_port())]
-    timeout = 120.0 + spec.steps * 0.05
+    timeout = 120.0 + (spec.steps if spec.steps is not None else DATASET_STEPS) * 0.05
     with open(log_path, "w") as fh:
         p = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                              start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})

@@ -28,7 +28,8 @@ from lmsim_zenoh.sweeps.sweep import RunSpec, Sweep, label
 RUN_COLUMNS = ["run_id", "launch", "scenario", "noise", "seed", "steps", "filter"]
 TAIL_COLUMNS = ["wall_s", "engine", "host", "status", "error"]
 # summary.json keys that are not metrics of the run (they are columns already, or bookkeeping)
-NOT_METRICS = {"filters", "nodes", "config", "seed", "steps", "wall_s", "ignored_states", "ignored_filters"}
+NOT_METRICS = {"filters", "nodes", "config", "seed", "steps", "wall_s", "ignored_states", "ignored_filters", "source",
+               "noise"}
 REPORT_METRICS = ("ate_rmse", "mean_nees", "mean_pos_err", "landmark_rmse")
 
 
@@ -115,10 +116,21 @@ def collect(sweep: Sweep, store: RunStore) -> list[Row]:
             continue
         run_metrics = {("pipeline_wall_s" if k == "wall_s" else k): v for k, v in summary.items()
                        if k not in NOT_METRICS - {"wall_s"}}
+        run_metrics.update(_recorded(summary))
         for name, m in summary.get("filters", {}).items():
             fm = {("filter_steps" if k == "steps" else k): v for k, v in m.items()}
             rows.append(Row(spec, name, {**fm, **run_metrics}, rec))
     return rows
+
+
+def _recorded(summary: dict) -> dict[str, Any]:
+    """A recorded run's (a dataset's) columns: its robot and the noise announced to the filters."""
+    src = summary.get("source")
+    if not isinstance(src, dict):
+        return {}
+    noise = summary.get("noise") if isinstance(summary.get("noise"), dict) else {}
+    return {"robot": src.get("robot"), "noise_source": src.get("noise"),
+            **{f"noise_{k}": v for k, v in noise.items()}}
 
 
 def write_csv(rows: list[Row], path: Path) -> None:

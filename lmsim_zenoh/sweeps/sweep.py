@@ -10,6 +10,9 @@ A sweep file (TOML)::
     steps = 1000                                 # an integer or a list
     goal = [[3.0, -7.0]]                         # optional: --goal for the launch files with a planner
     summary_png = false                          # also keep each run's summary.png (default false)
+    dataset = "mrclam:/data/MRCLAM_Dataset6"     # optional: recorded datasets (KIND:DIR, one or a list) drive
+    robot = [1, 2, 3, 4, 5]                      #   the runs instead of the sim; their robots (default 1); steps
+                                                 #   default to each whole log (lmsim batch --dataset sets it too)
 
     [set]                                        # optional: options of the launch files' nodes, for every run
     filter = { type = "ekf_slam,ukf_slam,naive" } #   NODE (a node name or a command) = { OPTION = VALUE }
@@ -34,7 +37,8 @@ from lmsim_zenoh.core import options as O
 from lmsim_zenoh.core.config import CONFIG_DIR, NOISE_PROFILES, PROJECT_ROOT, ConfigError, resolve_path
 from lmsim_zenoh.launch.launchfile import RunRequest, apply_overrides, load_launch
 
-KEYS = ("description", "launch", "scenarios", "noise", "seeds", "steps", "goal", "summary_png", "set")
+KEYS = ("description", "launch", "scenarios", "noise", "seeds", "steps", "goal", "summary_png", "set", "dataset",
+        "robot")
 MAX_RUNS = 100_000  # a sweep beyond this is a typo in a seed range
 
 
@@ -47,17 +51,19 @@ class RunSpec:
     scenario: str | None
     noise: str | None
     seed: int
-    steps: int
+    steps: int | None  # None: a dataset's whole log
     goal: O.PAIRS = ()
     overrides: O.WORDS = ()
     summary_png: bool = False
     scenario_name: str = ""  # the scenario's short name, also when it is the launch file's (for the tables)
+    dataset: str | None = None  # KIND:DIR of a recorded dataset that drives the run instead of the sim
+    robot: int | None = None
 
     def request(self) -> RunRequest:
         return RunRequest(self.launch, True, self.steps, self.seed, self.noise, self.scenario, self.goal,
-                          overrides=self.overrides)
+                          overrides=self.overrides, dataset=self.dataset, robot=self.robot)
 
-    def condition(self) -> tuple[str, str, str, int]:
+    def condition(self) -> tuple[str, str, str, int | None]:
         """What the seeds of one comparison share: launch file, scenario, noise, steps."""
         return (label(self.launch), self.scenario_name, self.noise or "", self.steps)
 
@@ -174,16 +180,19 @@ def _goal(data: dict, where: str) -> O.PAIRS:
     return tuple((float(x), float(y)) for x, y in v)
 
 
-def load_sweep(path: str | Path) -> Sweep:
-    """Read and check a sweep file and plan its runs (a mistake is a ConfigError naming the file)."""
+def load_sweep(path: str | Path, dataset: str | None = None) -> Sweep:
+    """Read and check a sweep file and plan its runs (a mistake is a ConfigError naming the file). ``dataset``
+    (``lmsim batch --dataset``): the one dataset of every run, over the file's ``dataset``."""
     p = resolve_path(path)
     where = str(p)
     data = _read(p, where)
     launches = _list(data, "launch", where, str, [])
     scenarios: list[str | None] = [s or None for s in _list(data, "scenarios", where, str, [""])]
     noises = _noises(data, where)
-    steps = _list(data, "steps", where, int, [1000])
-    if any(s < 1 for s in steps):
+    recorded = _recorded(data, dataset, where)
+    steps: list[int | None] = [None] if recorded[0][0] and "steps" not in data else _list(data, "steps", where, int,
+                                                                                           [1000])
+    if any(s is not None and s < 1 for s in steps):
         raise ConfigError(f"{where}: steps must be >= 1")
     seeds = parse_seeds(data["seeds"], where)
     goal = _goal(data, where)
@@ -191,16 +200,19 @@ def load_sweep(path: str | Path) -> Sweep:
     description = _typed(data, "description", "", str, "a string", where)
     per_launch = _per_launch(launches, _overrides(data, where), goal, p.parent, where)
     scen = [portable(resolve_path(s, p.parent)) if s and _exists(s, p.parent) else s for s in scenarios]
-    n = len(per_launch) * len(scen) * len(noises) * len(steps) * len(seeds)
+    n = len(per_launch) * len(scen) * len(noises) * len(steps) * len(seeds) * len(recorded)
     if n > MAX_RUNS:
         raise ConfigError(f"{where}: {n} runs; at most {MAX_RUNS}")
     runs, ids = [], set()
-    for (launch, g, words, own), sc, noise, st, seed in itertools.product(per_launch, scen, noises, steps, seeds):
-        name = label(sc) if sc else own
-        rid = _unique(_run_id(launch, name, noise, st, seed), ids)
-        runs.append(RunSpec(rid, launch, sc, noise, seed, st, g, words, png, name))
+    for (launch, g, words, own), sc, (ds, robot), noise, st, seed in itertools.product(per_launch, scen, recorded,
+                                                                                       noises, steps, seeds):
+        name = _dataset_label(ds) if ds else label(sc) if sc else own
+        parts = (name, f"r{robot}") if ds else (name,)
+        rid = _unique(_run_id(launch, "-".join(parts), noise, st, seed), ids)
+        runs.append(RunSpec(rid, launch, sc, noise, seed, st, g, words, png, name, ds, robot))
     dims = {"launch": [label(x) for x, *_ in per_launch],
-            "scenario": list(dict.fromkeys(label(s) if s else own for s in scen for *_, own in per_launch)),
+            "scenario": list(dict.fromkeys(label(s) if s else own for s in scen for *_, own in per_launch))
+            if not recorded[0][0] else list(dict.fromkeys(_dataset_label(d) for d, _ in recorded)),
             "noise": noises, "steps": steps, "seeds": seeds}
     return Sweep(p, description, tuple(runs), dims)
 
@@ -222,9 +234,33 @@ def _read(p: Path, where: str) -> dict[str, Any]:
 def _noises(data: dict, where: str) -> list[str | None]:
     noises: list[str | None] = [n or None for n in _list(data, "noise", where, str, [""])]
     for n in noises:
-        if n is not None and n not in NOISE_PROFILES:
-            raise ConfigError(f"{where}: noise {n!r} is not one of {', '.join(NOISE_PROFILES)}")
+        if n is not None and n not in NOISE_PROFILES and n != "calibrate":
+            raise ConfigError(f"{where}: noise {n!r} is not one of {', '.join(NOISE_PROFILES)} (or calibrate, with a "
+                              "dataset)")
     return noises
+
+
+def _recorded(data: dict, dataset: str | None, where: str) -> list[tuple[str | None, int | None]]:
+    """The (dataset, robot) pairs of the runs: [(None, None)] for simulated runs."""
+    sets: list[str | None] = [d or None for d in ([dataset] if dataset else _list(data, "dataset", where, str, [""]))]
+    if "robot" in data and sets == [None]:
+        raise ConfigError(f"{where}: robot needs a dataset: dataset = \"KIND:DIR\" or lmsim batch --dataset KIND:DIR")
+    for d in sets:
+        if d is not None and not re.fullmatch(r"[A-Za-z0-9_]+:.+", d):
+            raise ConfigError(f"{where}: dataset {d!r}: expected KIND:DIR, e.g. mrclam:/data/MRCLAM_Dataset6")
+    if sets == [None]:
+        if "noise" in data and "calibrate" in _list(data, "noise", where, str, [""]):
+            raise ConfigError(f"{where}: noise calibrate needs a dataset")
+        return [(None, None)]
+    robots = _list(data, "robot", where, int, [1])
+    if any(r < 1 for r in robots):
+        raise ConfigError(f"{where}: robots are subjects >= 1")
+    return [(d, r) for d in sets for r in robots]
+
+
+def _dataset_label(source: str) -> str:
+    """A dataset's short name: its directory's."""
+    return Path(source.partition(":")[2].rstrip("/")).name or source
 
 
 def _typed(data: dict, key: str, default: Any, kind: type, what: str, where: str) -> Any:
@@ -267,8 +303,8 @@ def _exists(name: str, base: Path) -> bool:
     return True
 
 
-def _run_id(launch: str, scenario: str, noise: str | None, steps: int, seed: int) -> str:
-    parts = [label(launch), scenario or "noscenario", *([noise] if noise else []), f"n{steps}", f"s{seed}"]
+def _run_id(launch: str, scenario: str, noise: str | None, steps: int | None, seed: int) -> str:
+    parts = [label(launch), scenario or "noscenario", *([noise] if noise else []), f"n{steps or 'all'}", f"s{seed}"]
     return re.sub(r"[^A-Za-z0-9_.-]", "_", "-".join(parts))
 
 

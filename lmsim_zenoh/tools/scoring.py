@@ -18,7 +18,7 @@ import os
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -571,6 +571,7 @@ class Recorder:
             for name in self.expect_smoothed:  # a smoother that never sent a state either
                 out["filters"].setdefault(name, self._smoothed_summary(name, steps))
         out["true_landmarks"] = int(len(self.landmarks.ids)) if self.landmarks is not None else None
+        out.update(self._source())
         out["true_landmarks_seen"] = self.true_landmarks_seen()
         if self.grid is not None:
             out["collisions"] = self.collisions
@@ -595,6 +596,16 @@ class Recorder:
                 out["ignored_filters"] = list(self._ignored_names) + (["..."] if self._ignored_more else [])
         if extra:
             out.update(extra)
+        return out
+
+    def _source(self) -> dict[str, Any]:
+        """A recorded run's summary entries: where it comes from and the noise it announced."""
+        init = self.init
+        if init is None or init.source is None:
+            return {}
+        out: dict[str, Any] = {"source": dict(init.source)}
+        if init.noise is not None:
+            out["noise"] = {f.name: getattr(init.noise, f.name) for f in fields(init.noise)}
         return out
 
     def write(self, out_dir: str | Path, steps: int, seed: int | None, extra: dict | None = None) -> dict:

@@ -222,6 +222,8 @@ def _source(d: dict) -> dict[str, str | float] | None:
             raise DecodeError(f"'source': names are 1-{MAX_NAME} of {NAME_CHARS}")
         if isinstance(v, str) and len(v) <= MAX_SOURCE_TEXT:
             out[k] = v
+        elif isinstance(v, int) and not isinstance(v, bool) and abs(v) < 2**53:
+            out[k] = v  # a count or an id stays an integer
         elif isinstance(v, int | float) and not isinstance(v, bool):
             out[k] = _finite(v, f"source.{k}")
         else:
