@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -84,7 +85,8 @@ def test_sweep_mistakes_are_one_line(tmp_path, text, why):
 
 def test_the_shipped_sweeps_load():
     for p in sorted((ROOT / "configs" / "sweeps").glob("*.toml")):
-        assert load_sweep(p).runs, p
+        recorded = "robot" in tomllib.loads(p.read_text())  # a dataset's sweep: its directory is the user's
+        assert load_sweep(p, "mrclam:/data/MRCLAM_Dataset6" if recorded else None).runs, p
     ref = load_sweep("sweeps/reference.toml")
     assert len(ref.runs) == 2 * 10 and {r.steps for r in ref.runs} == {1000}
     kinds = ref.runs[0].overrides[0].split("=", 1)[1].split(",")

@@ -214,3 +214,51 @@ def test_dataset6_robot1_first_2000_steps(tmp_path):
     assert s["filters"]["ekf_slam"]["missing_steps"] == 0
     assert len(res.files["truth.tum"].splitlines()) == 2000
 
+
+
+def _meas_steps(outs) -> list[int]:
+    return [m.step for k, m in outs if k == P.MEAS]
+
+
+def test_real_time_pacing_and_follow(dataset, tmp_path):
+    """Real time: step k is published once k-1 step lengths have passed; --fast --follow: at most --lead steps
+    ahead of the followed filter, and no longer once it is silent for FOLLOW_S."""
+    from conftest import LogicCtx
+
+    from lmsim_zenoh.nodes.dataset import DatasetLogic
+    from lmsim_zenoh.runtime.pacing import FOLLOW_S
+
+    rt = DatasetLogic(DatasetOptions(directory=str(dataset), robot=1, steps=100))
+    out = list(rt.start(LogicCtx(), 10.0))
+    assert [k for k, _ in out] == [P.TRUTH_INIT, P.TRUTH_LANDMARKS]
+    init = out[0][1]
+    assert init.source["robot"] == 1 and init.source["noise"] == "calibrate" and init.run == rt.run
+    assert _meas_steps(rt.tick(10.0)) == [1]
+    assert _meas_steps(rt.tick(10.0 + 0.02 * 4.5)) == [2, 3, 4, 5]  # step k at 10 + (k - 1) dt
+    assert rt.deadline() == pytest.approx(10.0 + 0.02 * 5)
+    assert _meas_steps(rt.tick(100.0))[-1] == 100 and rt.deadline() == math.inf and rt.tick(200.0) == []
+
+    fast = DatasetLogic(DatasetOptions(directory=str(dataset), robot=1, fast=True, follow="naive", lead=50,
+                                       journal=str(tmp_path / "j")))
+    fast.start(LogicCtx(), 0.0)
+    sent = _meas_steps(fast.tick(0.0))
+    assert len(sent) > 50  # nobody to follow yet: a first batch goes out
+    state = P.FilterState(10, 0.2, "naive", np.zeros(3), np.eye(3), np.zeros(0, np.int64), np.zeros((0, 2)),
+                          np.zeros((0, 2, 2)), run=fast.run)
+    fast.handle(f"{P.FILTER_STATE}/naive", state, 0.01)
+    assert fast.tick(0.02) == []  # the filter is far behind: wait for it
+    assert _meas_steps(fast.tick(0.02 + FOLLOW_S))  # silent: no longer waited for
+    # the journal holds every published step's command, in order, for a restart
+    lines = (tmp_path / "j").read_text().splitlines()
+    assert len(lines) - 1 == fast.sent and lines[1].split() == [repr(c) for c in
+                                                                 (fast.data.cmd[0] * fast.data.dt).tolist()]
+
+
+def test_source_on_the_wire():
+    init = P.TruthInit(np.zeros(3), 0.02, source={"dataset": "mrclam", "robot": 3, "t0": 1248444187.156})
+    back = P.TruthInit.from_wire(msgpack.unpackb(msgpack.packb(init.to_wire())))
+    assert back.source == {"dataset": "mrclam", "robot": 3, "t0": 1248444187.156}
+    assert isinstance(back.source["robot"], int)
+    for bad in ({"x": True}, {"x": "y" * 300}, {f"k{i}": 1 for i in range(17)}, {"bad name!": 1}, {"x": [1]}):
+        with pytest.raises(P.DecodeError):
+            P.TruthInit.from_wire({**init.to_wire(), "source": bad})
