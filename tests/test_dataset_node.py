@@ -262,3 +262,25 @@ def test_source_on_the_wire():
     for bad in ({"x": True}, {"x": "y" * 300}, {f"k{i}": 1 for i in range(17)}, {"bad name!": 1}, {"x": [1]}):
         with pytest.raises(P.DecodeError):
             P.TruthInit.from_wire({**init.to_wire(), "source": bad})
+
+
+def test_demo_mcap_records_the_dataset_run(tmp_path, dataset):
+    """``lmsim demo --dataset ... --mcap`` records it like any run: every step, and the init with the dataset's
+    original start time."""
+    from conftest import free_port
+
+    from lmsim_zenoh.tools.mcap_io import read_messages
+
+    rec = tmp_path / "run.mcap"
+    r = _lmsim("demo", "--dataset", f"mrclam:{dataset}", "--robot", "2", "--headless", "--steps", "300", "--out",
+               str(tmp_path / "out"), "--mcap", str(rec), "--listen", f"tcp/127.0.0.1:{free_port()}", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    keys: dict[str, int] = {}
+    init = None
+    for m in read_messages(rec):
+        keys[m.key] = keys.get(m.key, 0) + 1
+        if m.key == P.TRUTH_INIT:
+            init = P.TruthInit.from_wire(msgpack.unpackb(m.payload))
+    assert keys[P.MEAS] == keys[P.TRUTH_POSE] == 300 and keys[f"{P.FILTER_STATE}/ekf_slam"] >= 300
+    assert init is not None and init.source["robot"] == 2
+    assert init.source["t0"] == pytest.approx(load_mrclam(dataset, 2).t0, abs=1e-6)
