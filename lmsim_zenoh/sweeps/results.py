@@ -194,8 +194,10 @@ def write_markdown(sweep: Sweep, rows: list[Row], path: Path, command: str = "")
     if command:
         lines += [f"Made by `{command}`.", ""]
     seeds = sweep.dims.get("seeds", [])
+    robots = sorted({r.robot for r in sweep.runs if r.robot is not None})
+    over = f"the seeds and robots {_ranges(robots)}" if robots else "the seeds"
     lines += [f"{len(made)} of {len(sweep.runs)} runs made, {len(failed)} failed; seeds {_ranges(seeds)}"
-              + (f"; {', '.join(fixed)}" if fixed else "") + ". Median and 90th percentile over the seeds.", ""]
+              + (f"; {', '.join(fixed)}" if fixed else "") + f". Median and 90th percentile over {over}.", ""]
     head = ["condition", "filter", "runs"] + [f"{m} {q}" for m in REPORT_METRICS for q in ("median", "p90")]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for cond, by_filter in conditions(rows).items():
