@@ -741,7 +741,11 @@ class Shutdown(Exception):
 
 
 def install_signal_handlers() -> None:
-    """SIGTERM raises :class:`Shutdown` in the main thread (SIGINT already raises KeyboardInterrupt)."""
+    """SIGTERM raises :class:`Shutdown` in the main thread, SIGINT KeyboardInterrupt, whatever disposition the
+    process inherited: a background job of a non-interactive shell (``lmsim record x.mcap & ... kill -INT $!``)
+    starts with SIGINT ignored, and would otherwise never stop on Ctrl-C or ``kill -INT``."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
     def on_term(signum: int, frame: Any) -> None:
         raise Shutdown(signal.Signals(signum).name)
     signal.signal(signal.SIGTERM, on_term)
