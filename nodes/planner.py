@@ -48,6 +48,9 @@ class PlannerOptions:
     filter: str | None = opt(None, "follow filter/state/NAME (default: the first filter seen)", metavar="NAME")
     goal: PAIRS = opt((), "initial goal (repeatable; more arrive on plan/goal)", metavar="X Y", run="goal")
     steps: int = opt(0, "stop after this many commands (0: run until stopped)", run="steps")
+    after_goals: str = opt("run", "once the last goal given (--goal) is reached: run on (wait for more goals), or "
+                           "stop commanding (a headless run ends there)", choices=("run", "stop"),
+                           run="after_goals")
     fast: bool = opt(False, "as fast as the loop goes (default: one command per dt of sim time, in real time)",
                      run="fast")
     seed: int = opt(0, "seed of the auto mode's goal choice", run="seed")
@@ -286,6 +289,11 @@ class PlannerLogic(LogicBase):
         if self.journal is not None and not self.quiet:  # before anyone sees the command
             self.journal.state(step, float(pose[0]), float(pose[1]), float(pose[2]))
         fwd, ang, changed = self.planner.step(pose)
+        if self._goals_done():  # the run ends at this step: no command for the next one
+            self.finished = True
+            self.ctx.log.info("step %d: the last goal is reached (%d goals); stopping (--after-goals stop)", step,
+                              self.planner.goals_reached)
+            return [(P.PLAN_PATH, self._path_msg(step))]
         self.last_cmd = P.Cmd(fwd, ang, step + 1, self.init.run)
         self.t_cmd = self.t_answer = now
         out: list[Out] = [(P.CMD, self.last_cmd)]
@@ -293,10 +301,7 @@ class PlannerLogic(LogicBase):
         self.sent += 1
         if changed:
             out.append((P.PLAN_PATH, self._path_msg(step)))
-        if self.planner.status != self.last_status:
-            self.last_status = self.planner.status
-            if not self.quiet:
-                self.ctx.log.info("step %d: %s", step, self.planner.status)
+        self._say_status(step)
         if self.o.steps and self.sent >= self.o.steps:
             self.finished = True
         if not self.o.fast:  # real time: step k+1 goes out no earlier than k * dt after the first
@@ -306,6 +311,18 @@ class PlannerLogic(LogicBase):
                 self.held = out
                 return []
         return out
+
+    def _say_status(self, step: int) -> None:
+        if self.planner.status != self.last_status:
+            self.last_status = self.planner.status
+            if not self.quiet:
+                self.ctx.log.info("step %d: %s", step, self.planner.status)
+
+    def _goals_done(self) -> bool:
+        """--after-goals stop: every goal of the command line is reached and none is left queued or pursued."""
+        p = self.planner
+        return (self.o.after_goals == "stop" and bool(self.o.goal) and self.o.plan_mode in ("goal", "direct")
+                and p.goals_reached >= len(self.o.goal) and p.goal is None and not p.queue)
 
     def _path_msg(self, step: int) -> P.PlanPath:
         return P.PlanPath(step, step * self.init.dt, self.planner.path, self.planner.goal, self.o.plan_mode,

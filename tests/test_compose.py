@@ -98,7 +98,7 @@ def test_track_composed_equals_separate_and_inproc_and_delivers_once(tmp_path, a
 
 
 def test_goal_composed_equals_separate(tmp_path):
-    goal = ("--goal", "8", "-8")
+    goal = ("--goal", "8", "-8", "--after-goals", "run")  # reached at ~306: on to --steps, standing still
     separate = demo(tmp_path, "separate", str(separate_launch(tmp_path, "goal_demo.toml")), *goal)
     same_tum(demo(tmp_path, "composed", "goal_demo.toml", *goal), separate)
     same_tum(demo(tmp_path, "nav", str(filter_and_planner(tmp_path, "goal_demo.toml")), *goal), separate)
@@ -246,6 +246,7 @@ def test_kill_9_of_the_planner_alone_changes_nothing(tmp_path, launch, goals):
     sep = separate_launch(tmp_path, launch)
     assert 'command = "planner"\nrestart = "on-failure"' in sep.read_text()
     steps = 1500
+    goals = (*goals, "--after-goals", "run")  # past both goals: the run goes on to --steps
     clean = demo(tmp_path, "clean", str(sep), *goals, steps=steps)
     d = kill_at(tmp_path, "killed", "planner", STATE, 600, "started planner", "--config", str(sep),
                 "--steps", str(steps), "--seed", str(SEED), *goals)
@@ -260,7 +261,8 @@ def test_a_fast_loop_in_one_process_is_listed_and_takes_goals_while_it_runs(tmp_
     """goal_demo headless: sim, filter and planner in one process run the whole --fast loop as one chain of
     direct calls. Its nodes are on the bus while it runs (they were declared only once the chain ended: `lmsim
     nodes` did not list them and `lmsim goal` found no planner), and a goal reaches the planner mid-run."""
-    d = Demo(tmp_path, "fast", "--config", "goal_demo.toml", "--steps", "1000000", "--seed", str(SEED))
+    d = Demo(tmp_path, "fast", "--config", "goal_demo.toml", "--steps", "1000000", "--seed", str(SEED),
+             "--after-goals", "run")  # no --goal: the goals come from `lmsim goal`
     try:
         wait_for(lambda: "idle: waiting for a goal" in d.text(), 60, "the loop to run")
         bus = ["--connect", f"tcp/127.0.0.1:{d.port}"]

@@ -29,7 +29,8 @@ def test_goal_demo_reaches_a_goal_through_doorways(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["goals_reached"] == 1 and s["collisions"] == 0
     assert s["final_goal_dist"] <= 0.2
-    assert s["steps"] == 700 and s["filters"]["ekf_slam"]["steps"] == 700
+    # The run ends at the step the planner reached its (last) goal: no standing-still steps in the averages.
+    assert s["goals_done_step"] == s["steps"] < 700 and s["filters"]["ekf_slam"]["steps"] == s["steps"]
 
 
 def test_lmsim_goal_is_accepted_or_rejected_with_a_reason(procs, router):

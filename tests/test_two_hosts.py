@@ -243,7 +243,7 @@ def test_a_goal_from_b_is_answered_by_the_planner_on_a(two_hosts: TwoHosts, tmp_
     """goal_demo on A (`--listen tcp/0.0.0.0:7447`), `lmsim goal` on B: the planner's answer crosses back."""
     A, B = two_hosts.a, two_hosts.b
     demo = A.lmsim("demo", "--config", "goal_demo.toml", "--headless", "--steps", "1000000", "--seed", "1",
-                   "--out", str(tmp_path / "goal"), "--listen", "tcp/0.0.0.0:7447", name="demo")
+                   "--after-goals", "run", "--out", str(tmp_path / "goal"), "--listen", "tcp/0.0.0.0:7447", name="demo")
     demo.wait_log("idle: waiting for a goal", 60)
     on_b = ["--connect", f"tcp/{A.addr}:7447"]
     off = B.run_lmsim("goal", "50", "0", *on_b, timeout=60)

@@ -49,6 +49,7 @@ RUN_VALUES: Mapping[str, str] = MappingProxyType({
     "scenario": "the launch file's scenario, or lmsim demo --scenario",
     "noise": "lmsim demo --noise",
     "goal": "lmsim demo --goal",
+    "after_goals": "lmsim demo --after-goals (headless; default stop)",
     "save": "lmsim demo --rrd",
     "journal": "the sim's journal of this run",
     "planner_journal": "a planner's journal of this run, next to the sim's (one per planner node)",

@@ -15,9 +15,12 @@ import logging
 import threading
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from lmsim_zenoh.core import options as O
 from lmsim_zenoh.core.config import ConfigError, load_sim_config
+from lmsim_zenoh.core.geometry import WORLD_BOUND
+from lmsim_zenoh.core.motion import Constraints
 from lmsim_zenoh.launch.launchfile import (
     LaunchSpec,
     NodeSpec,
@@ -27,6 +30,8 @@ from lmsim_zenoh.launch.launchfile import (
     node_options,
     run_values,
 )
+from lmsim_zenoh.planning.goal_planner import Planner
+from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.runtime.node import LocalBus, NodeDef
 from lmsim_zenoh.runtime.registry import definition
 from lmsim_zenoh.tools.scoring import RESERVED, Recorder, output_path, reserved_name
@@ -49,6 +54,8 @@ class RunPlan:
     out_dir: Path
     filters: tuple[str, ...] = field(default=())  # the filter/state/<name> keys the run waits for
     smoothed: tuple[str, ...] = field(default=())  # the filter/smoothed/<name> trajectories that follow the last step
+    goals: int = 0  # headless: the goals its planner is given (the run ends at the last one with after_goals stop)
+    after_goals: str = "stop"
 
 
 def filter_names(spec: NodeSpec, key: str = P.FILTER_STATE) -> list[str]:
@@ -84,8 +91,69 @@ def plan_run(req: RunRequest, out_dir: Path, journal: Path | None = None, launch
         seed = load_sim_config(launch.scenario).seed
     filters = tuple(f for s in specs for f in filter_names(s))
     _check_filter_names(launch, filters)
+    goals = check_goals(launch, specs, req.headless and req.after_goals == "stop")
     return RunPlan(launch, steps, seed, specs, out_dir, filters,
-                   tuple(f for s in specs for f in smoothed_names(s)) if req.headless else ())
+                   tuple(f for s in specs for f in smoothed_names(s)) if req.headless else (), goals, req.after_goals)
+
+
+GOAL_MODES = ("goal", "direct")  # the planner modes that follow the user's goals
+
+
+def check_goals(launch: LaunchSpec, specs: tuple[NodeSpec, ...], need_goals: bool) -> int:
+    """The number of goals the run's goal planner is given, after checking them on the map the sim publishes
+    (the planner would reject them one by one once running, leaving the vehicle standing and the metrics
+    meaningless): a goal off the map or in an obstacle is a UsageError, and so is a goal planner without
+    goals when ``need_goals`` (a headless run that stops at its last goal). A live run, or a headless one
+    with ``--after-goals run``, may take its goals from ``lmsim goal`` and clicks while it runs."""
+    planners = [s for s in specs if s.command == "planner" and s.options is not None
+                and s.options.plan_mode in GOAL_MODES]
+    if not planners:
+        return 0
+    core = _planner_core(specs, planners[0].options)
+    for s in planners:
+        goals = s.options.goal
+        if not goals and need_goals:
+            raise O.UsageError(f"{launch.path.name}: planner {s.name!r} ({s.options.plan_mode} mode) has no goal, so "
+                               "a headless run would stand still: give --goal X Y (repeatable; goals queue), "
+                               f"--set {s.name}.plan_mode=auto for random goals, or --after-goals run to send goals "
+                               "with `lmsim goal X Y` while it runs")
+        for x, y in goals:
+            why = core.check_goal(float(x), float(y))
+            if why:
+                raise O.UsageError(f"--goal {x:g} {y:g}: {why} ({_map_name(specs)}); the planner would reject it "
+                                   "and the vehicle would not move")
+    return max(len(s.options.goal) for s in planners)
+
+
+def _sim_world(specs: tuple[NodeSpec, ...]):
+    sim = next((s for s in specs if s.command == "sim" and s.options is not None), None)
+    if sim is None or not getattr(sim.options, "scenario", None):
+        return None, None
+    world = load_sim_config(sim.options.scenario).world
+    return world, (sim.options.map or world.occ_map)
+
+
+def _map_name(specs: tuple[NodeSpec, ...]) -> str:
+    world, occ = _sim_world(specs)
+    if world is None:
+        return "the planner's default map"
+    return f"map {Path(occ).name}" if occ else "no occupancy map"
+
+
+def _planner_core(specs: tuple[NodeSpec, ...], opts: Any) -> Planner:
+    """The planner core as the run's planner will build it: on the grid of the sim's occupancy map (its
+    scenario's, or the sim's --map), else on a blank map of the world's bound."""
+    world, occ = _sim_world(specs)
+    grid = None
+    bound = world.bound if world is not None else WORLD_BOUND
+    if occ:
+        try:
+            grid = OccupancyGrid.from_image(occ, bound=world.bound, size=world.occ_map_size,
+                                            threshold=world.occ_threshold, balloon=world.occ_map_balloon_amt)
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"occupancy map {occ}: {e}") from None
+    params = replace(opts.params(), bound=bound)
+    return Planner(grid, Constraints(), opts.plan_mode, params=params)
 
 
 def _check_filter_names(launch: LaunchSpec, filters: tuple[str, ...]) -> None:
@@ -99,6 +167,14 @@ def _check_filter_names(launch: LaunchSpec, filters: tuple[str, ...]) -> None:
     twice = sorted({f for f in filters if filters.count(f) > 1})
     if twice:
         raise ConfigError(f"{launch.path.name}: two filters named {', '.join(twice)}: each writes <name>.tum")
+
+
+def goals_end(rec: Recorder, plan: RunPlan) -> int | None:
+    """The step a headless run ends at because its planner reached the last of its goals (``after_goals =
+    "stop"``: the planner sends no command after it), else None (the run ends at ``plan.steps``)."""
+    if plan.goals and plan.after_goals == "stop" and rec.goals_done_step is not None:
+        return min(rec.goals_done_step, plan.steps) if plan.steps else rec.goals_done_step
+    return None
 
 
 def write_outputs(rec: Recorder, plan: RunPlan, restarts: dict[str, int], png: bool = True) -> dict:
@@ -138,7 +214,7 @@ def run_inproc(plan: RunPlan, png: bool = True) -> dict:
         raise O.UsageError(f"exec node(s) {', '.join(exec_nodes)} run only as processes: use the bus engine")
     plan.out_dir.mkdir(parents=True, exist_ok=True)
     bus = LocalBus()
-    rec = Recorder(plan.out_dir, plan.steps, plan.smoothed, filters=plan.filters)
+    rec = Recorder(plan.out_dir, plan.steps, plan.smoothed, filters=plan.filters, goals=plan.goals)
     bus.taps.append(rec.on_message)
     errors = _Errors()
     logging.getLogger("lmsim").addHandler(errors)
@@ -152,12 +228,14 @@ def run_inproc(plan: RunPlan, png: bool = True) -> dict:
         failed = lambda: [(n, rc) for n, rc in bus.failed() if n in required]  # noqa: E731
         # Checked before every message: the truth's top step first, a cheap test that rules out most. The
         # smoothed trajectories come right after the last states (in the same round of messages).
-        bus.run(until=lambda: (rec.truth.top() >= plan.steps and rec.complete(plan.steps, len(plan.filters))
+        steps = lambda: goals_end(rec, plan) or plan.steps  # noqa: E731
+        bus.run(until=lambda: (rec.truth.top() >= steps() and rec.complete(steps(), len(plan.filters))
                                and not rec.smoothed_missing()) or bool(failed()), max_ticks=INPROC_IDLE_ROUNDS)
     finally:
         bus.close()
         logging.getLogger("lmsim").removeHandler(errors)
     failed = failed()
+    plan = replace(plan, steps=steps())
     if failed or not rec.complete(plan.steps, len(plan.filters)):
         top, fs = rec.progress()
         why = (", ".join(f"required node {n} failed (exit {rc})" for n, rc in failed) if failed

@@ -96,7 +96,9 @@ class Planner:
         self._fan_cache: tuple = ()
 
     # -- goals ----------------------------------------------------------------------------------
-    def _check_goal(self, x: float, y: float) -> str:
+    def check_goal(self, x: float, y: float) -> str:
+        """Why (x, y) cannot be a goal on this planner's map ("" if it can): off the map, in an obstacle or
+        too close to one (the same verdict :meth:`add_goal` gives; ``lmsim demo`` asks it before a run starts)."""
         reason = off_map_reason(x, y, self.grid, self.params.bound)
         if reason or self.grid is None:
             return reason
@@ -110,7 +112,7 @@ class Planner:
         """Queue a goal; returns (accepted, reason). Off-map or occupied goals are rejected."""
         if self.mode in ("auto", "local"):
             return False, f"goals are chosen by the planner in {self.mode} mode"
-        reason = self._check_goal(float(x), float(y))
+        reason = self.check_goal(float(x), float(y))
         if reason:
             return False, reason
         if len(self.queue) >= MAX_QUEUED_GOALS:  # a flood of goals (forged, or a script gone wrong)

@@ -189,6 +189,7 @@ class _Track:
     lost_from: int | None = None
     recorded: StepArray | None = None  # the pose kept for each step (a second, different state is counted)
     conflicting: int = 0  # second states for a recorded step with another pose (forged: a real one repeats)
+    after: ErrorStats | None = None  # the errors of the steps after the last goal was reached (a run that ran on)
 
 
 class TumStream:
@@ -237,13 +238,16 @@ class Recorder:
                                 Port(f"{P.FILTER_SMOOTHED}/*", live=True), Port(P.PLAN_PATH))
 
     def __init__(self, out_dir: str | Path | None = None, steps: int | None = None,
-                 expect_smoothed: tuple[str, ...] = (), filters: tuple[str, ...] | None = None) -> None:
+                 expect_smoothed: tuple[str, ...] = (), filters: tuple[str, ...] | None = None,
+                 goals: int = 0) -> None:
         """With ``out_dir`` (and the run's ``steps``), TUM files are written there as the run goes.
 
         ``expect_smoothed``: filters that should send ``filter/smoothed/<name>`` at the end of the run; the
         summary says ``"smoothed": "missing"`` for one that did not. ``filters``: the filters the run has
         (the run plan's): the states and smoothed trajectories of any other name are ignored and counted;
-        None: any name the rules allow, up to MAX_FILTERS."""
+        None: any name the rules allow, up to MAX_FILTERS. ``goals``: how many goals the run's planner was given;
+        the step it reached the last one at ends the goal part of the run (``goals_done_step``): the errors of
+        the steps after it are summed apart (``after_goals`` in the summary)."""
         expected = (*(filters or ()), *expect_smoothed)
         bad = [n for n in expected if not P.valid_name(n) or reserved_name(n)]
         if bad:
@@ -280,6 +284,8 @@ class Recorder:
         self.last_goal: tuple[float, float] | None = None
         self.goals_reached = 0
         self.reached_at: list[tuple[int, tuple[float, float] | None]] = []  # (step, goal) per goal reached
+        self.goals_total = goals
+        self.goals_done_step: int | None = None
         self._handlers = self._handler_table()
         self._written = False  # write() closed the TUM streams
 
@@ -495,7 +501,12 @@ class Recorder:
 
     def _score(self, tr: _Track, step: int, pose: np.ndarray, cov: np.ndarray) -> None:
         if self.steps_max is None or step <= self.steps_max:
-            tr.errors.add(step, *metrics.step_errors(self.truth_at(step), pose, cov))
+            errors = tr.errors
+            if self.goals_done_step is not None and step > self.goals_done_step:
+                if tr.after is None:
+                    tr.after = ErrorStats(tr.errors.bucket, 16)
+                errors = tr.after
+            errors.add(step, *metrics.step_errors(self.truth_at(step), pose, cov))
 
     def truth_at(self, step: int) -> np.ndarray:
         """The true pose of ``step`` as the sim sent it (float64) while it is recent, else as kept."""
@@ -507,6 +518,8 @@ class Recorder:
         if msg.goals_reached is not None and msg.goals_reached > self.goals_reached:
             self.goals_reached = msg.goals_reached
             self.reached_at.append((msg.step, self.last_goal))  # before a queued next goal replaces it
+            if self.goals_total and self.goals_reached >= self.goals_total and self.goals_done_step is None:
+                self.goals_done_step = msg.step
         if msg.goal is not None and msg.mode != "local":  # a local target is not a user's goal
             self.last_goal = msg.goal
 
@@ -552,7 +565,8 @@ class Recorder:
             for name, tr in sorted(self.filters.items()):
                 e = tr.errors
                 m: dict[str, Any] = {"steps": e.n, **e.summary(),
-                                     "late_steps": tr.late, "missing_steps": n_truth - e.n,
+                                     "late_steps": tr.late,
+                                     "missing_steps": n_truth - e.n - (tr.after.n if tr.after is not None else 0),
                                      "lost": tr.lost_from is not None, "lost_steps": tr.lost_steps,
                                      "lost_from_step": tr.lost_from,
                                      # forgery under the filter's name is detected, not prevented (docs/security.md)
@@ -565,6 +579,8 @@ class Recorder:
                 if last is not None and self.landmarks is not None and len(last.ids):
                     m["landmark_rmse"] = metrics.landmark_rmse(self.landmarks.ids, self.landmarks.xy, last.ids,
                                                                last.landmarks, by_id=last.id_source == "truth")
+                if tr.after is not None:  # the run went on after its last goal: that part apart
+                    m["after_goals"] = {"steps": tr.after.n, **tr.after.summary()}
                 if name in self.smoothed or name in self.expect_smoothed:
                     m.update(self._smoothed_summary(name, steps))
                 out["filters"][name] = m
@@ -576,25 +592,34 @@ class Recorder:
             out["collisions"] = self.collisions
         with self._lock:
             if self.plan_paths:  # laps and goals describe a planner's run; a tour's laps would mean nothing
-                ts = self.truth.steps()
-                truth = self.truth.rows(ts[ts <= steps]).reshape(-1, 3)
-                if self.init is not None and len(truth):
-                    truth = np.vstack([self.init.pose, truth])
-                out["laps"] = round(laps_around(truth[:, :2]), 3) if len(truth) else 0.0
-                out["goals_reached"] = self.goals_reached
-                out["last_goal"] = list(self.last_goal) if self.last_goal else None
-                out["final_goal_dist"] = (round(float(np.hypot(*(truth[-1, :2] - self.last_goal))), 4)
-                                          if self.last_goal and len(truth) else None)
-                # The true distance to each goal at the step the planner declared it reached.
-                out["reached_goal_dists"] = [
-                    round(float(np.hypot(*(self.truth[s][:2] - np.asarray(g)))), 4)
-                    for s, g in self.reached_at if g is not None and s in self.truth]
+                out.update(self._plan_summary(steps))
         with self._lock:
             out["ignored_states"] = dict(sorted(self.ignored.items()))  # by reason; {} for a clean run
             if self._ignored_names:
                 out["ignored_filters"] = list(self._ignored_names) + (["..."] if self._ignored_more else [])
         if extra:
             out.update(extra)
+        return out
+
+    def _plan_summary(self, steps: int) -> dict[str, Any]:
+        """Laps and goals (under the lock)."""
+        out: dict[str, Any] = {}
+        ts = self.truth.steps()
+        truth = self.truth.rows(ts[ts <= steps]).reshape(-1, 3)
+        if self.init is not None and len(truth):
+            truth = np.vstack([self.init.pose, truth])
+        out["laps"] = round(laps_around(truth[:, :2]), 3) if len(truth) else 0.0
+        out["goals_reached"] = self.goals_reached
+        if self.goals_total:
+            out["goals_given"] = self.goals_total
+            out["goals_done_step"] = self.goals_done_step
+        out["last_goal"] = list(self.last_goal) if self.last_goal else None
+        out["final_goal_dist"] = (round(float(np.hypot(*(truth[-1, :2] - self.last_goal))), 4)
+                                  if self.last_goal and len(truth) else None)
+        # The true distance to each goal at the step the planner declared it reached.
+        out["reached_goal_dists"] = [
+            round(float(np.hypot(*(self.truth[s][:2] - np.asarray(g)))), 4)
+            for s, g in self.reached_at if g is not None and s in self.truth]
         return out
 
     def write(self, out_dir: str | Path, steps: int, seed: int | None, extra: dict | None = None) -> dict:
