@@ -30,7 +30,7 @@ from pathlib import Path
 
 from lmsim_zenoh.core import options as O
 from lmsim_zenoh.core.config import NOISE_PROFILES
-from lmsim_zenoh.launch.headless import RunPlan, plan_run, write_outputs
+from lmsim_zenoh.launch.headless import RunPlan, goals_end, plan_run, write_outputs
 from lmsim_zenoh.launch.launchfile import NodeSpec, RunRequest, compose, load_run_launch
 from lmsim_zenoh.launch.supervisor import Supervisor, lmsim_argv
 from lmsim_zenoh.nodes.record import open_writer, subscribe_recording
@@ -46,6 +46,7 @@ from lmsim_zenoh.runtime.bus import (
     split_endpoint,
 )
 from lmsim_zenoh.runtime.node import Tool
+from lmsim_zenoh.runtime.runfile import DemoRun, advertised
 from lmsim_zenoh.tools.mcap_io import McapWriter
 from lmsim_zenoh.tools.scoring import Recorder
 from lmsim_zenoh.wire import protocol as P
@@ -70,7 +71,11 @@ class DemoOptions:
     mcap: str | None = O.opt(None, "record every key of the run to FILE.mcap (as lmsim record)", metavar="FILE")
     scenario: str | None = O.opt(None, "scenario TOML for the simulator, instead of the launch file's (e.g. "
                                  "scenarios/grid.toml)", metavar="FILE")
-    goal: O.PAIRS = O.opt((), "goal for the planner (repeatable: goals queue)", metavar="X Y")
+    goal: O.PAIRS = O.opt((), "goal for the planner (repeatable: goals queue); checked on the sim's map before "
+                          "the run starts", metavar="X Y")
+    after_goals: str = O.opt("stop", "headless, once the planner reached its last --goal: stop the run there, or "
+                             "run on to --steps (summary.json gives the steps after it apart, as after_goals)",
+                             choices=("stop", "run"))
     stall_timeout: float = O.opt(STALL_S, "headless: seconds without progress before giving up")
     node_zenoh_config: str | None = O.opt(None, "Zenoh config file for every node (given as --zenoh-config, or "
                                           "LMSIM_ZENOH_CONFIG to exec nodes), e.g. configs/zenoh/driver.json5; "
@@ -86,7 +91,7 @@ class DemoOptions:
 
     def request(self) -> RunRequest:
         return RunRequest(self.config, self.headless, self.steps, self.seed, self.noise, self.scenario, self.goal,
-                          self.rrd, self.set_)
+                          self.rrd, self.set_, self.after_goals)
 
 
 def _local_listen(listen: tuple[str, ...]) -> str | None:
@@ -168,11 +173,13 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
     router_cfg = replace(bc, listen=listen, mode="router", node_name=bc.node_name or "demo")
     # Headless, the recorder takes the states of the run's own filters only: a name off the wire is never a file.
     rec = Recorder(out_dir if o.headless else None, steps, plan.smoothed if o.headless else (),
-                   filters=plan.filters if o.headless else None)
+                   filters=plan.filters if o.headless else None, goals=plan.goals if o.headless else 0)
     alive = AliveNodes(frozenset(n for s in plan.specs for n in (s.name, *s.wait_for, *(m.name for m in s.members))))
     # The recording closes after the session: it finishes the file once no callback can write any more.
     with open_writer(o.mcap, bc, metadata={"config": launch.path.name}) if o.mcap else nullcontext() as mcap, \
-            Bus(router_cfg, "demo", log) as bus:
+            Bus(router_cfg, "demo", log) as bus, \
+            advertised(DemoRun(os.getpid(), endpoint, bc.namespace, launch.path.name, time.time())):
+        # (the run file: tools given no --connect find this demo's router, on whatever port it got)
         bus.watch_nodes(alive.on_node)
         for port_ in Recorder.INPUTS:
             bus.subscribe(port_.key, rec.on_message, latched=port_.latched, history=port_.history)
@@ -187,8 +194,10 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
         env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace,
                **({"LMSIM_ZENOH_CONFIG": node_cfg} if node_cfg else {})}
         sup = Supervisor(specs, lambda s: _argv_for(s, child_bus), ready=alive.ready, env=env)
-        rc = _supervise(sup, rec, o, steps, len(plan.filters))
+        rc = _supervise(sup, rec, o, plan)
         if o.headless and rc == 0:
+            plan = replace(plan, steps=goals_end(rec, plan) or steps)  # a run that ended at its last goal
+            steps = plan.steps
             if mcap is not None:
                 _wait_recorded(mcap, rec, steps)
             # The filter states the bus dropped as malformed (a forged name among them) count as ignored too.
@@ -262,11 +271,13 @@ def _log_written(out_dir: Path, summary: dict) -> None:
                        for n, m in summary["filters"].items() if m.get("ate_rmse") is not None))
 
 
-def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, steps: int | None, expected_filters: int) -> int:
-    """Poll the supervisor until the run ends: headless when every step is in, live on Ctrl-C."""
+def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, plan: RunPlan) -> int:
+    """Poll the supervisor until the run ends: headless when every step is in (or the step of the last goal,
+    with --after-goals stop), live on Ctrl-C."""
     rc = 0
     tty = sys.stderr.isatty()
-    watch = _HeadlessWatch(rec, steps, expected_filters, o.stall_timeout, tty, last_progress=time.monotonic())
+    watch = _HeadlessWatch(rec, plan.steps, len(plan.filters), o.stall_timeout, tty, last_progress=time.monotonic(),
+                           plan=plan)
     told_done: set[str] = set()
     try:
         while True:
@@ -304,10 +315,13 @@ class _HeadlessWatch:
     last_top: int = -1
     last_line: float = 0.0
     done_at: float | None = None  # when every state was in (then the smoothed trajectories may follow)
+    plan: RunPlan | None = None
 
     def poll(self, now: float, top: int, fs: dict[str, int]) -> int | None:
         """The run's exit status once it is over, else None."""
         rec, steps = self.rec, self.steps
+        if self.plan is not None and (end := goals_end(rec, self.plan)) is not None:
+            steps = end
         if rec.complete(steps, self.expected_filters):
             if self.done_at is None:
                 _progress_line(top, steps, fs, rec.rate(steps)[2], self.tty, final=True)

@@ -16,6 +16,7 @@ import logging
 import os
 import sys
 import threading
+import time
 from dataclasses import dataclass
 
 import msgpack
@@ -23,10 +24,12 @@ import zenoh
 
 from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
+from lmsim_zenoh.runtime.keys import check_protocol_key
 from lmsim_zenoh.runtime.node import Tool
 from lmsim_zenoh.wire import protocol as P
 
 log = logging.getLogger("lmsim.echo")
+QUIET_SAY_S = 2.0  # seconds between "no messages yet" lines on stderr while nothing has come
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,7 @@ class EchoOptions:
     raw: bool = opt(False, "add the msgpack bytes as hex (field \"msgpack\"); malformed payloads too, with the reason")
     no_validate: bool = opt(False, "print payloads without validating them")
     no_bytes: bool = opt(False, "elide binary fields (grid cells, images)")
+    any_key: bool = opt(False, "KEY need not match a protocol key (another application's; so with --raw)")
 
 
 def _latched_keys(pattern: str) -> list[str]:
@@ -92,10 +96,13 @@ class _Printer:
 
 
 def run(args: EchoOptions, bc: BusConfig) -> int:
-    try:
-        zenoh.KeyExpr(args.key)
-    except Exception:
-        raise UsageError(f"bad key expression {args.key!r}") from None
+    if args.any_key or args.raw:
+        try:
+            zenoh.KeyExpr(args.key)
+        except Exception:
+            raise UsageError(f"bad key expression {args.key!r}") from None
+    else:
+        check_protocol_key(args.key)
     on_payload = _Printer(args)
     with Bus(bc, "echo", log) as bus:
         latched = _latched_keys(args.key)
@@ -103,11 +110,15 @@ def run(args: EchoOptions, bc: BusConfig) -> int:
             bus.subscribe_raw_latched(k, on_payload)
         bus.subscribe_raw(args.key, lambda k, p: None if k in latched else on_payload(k, p),
                           history="last" if P.history_of(args.key) == "last" else "")
+        t0 = said = time.monotonic()
         while not on_payload.done.wait(0.5):  # timed: signals are handled whichever thread they hit
-            pass
+            if on_payload.count == 0 and time.monotonic() - said >= QUIET_SAY_S:  # as hz's "no messages yet"
+                said = time.monotonic()
+                log.info("%s: no messages yet (%.0f s; `lmsim nodes` lists who runs)", P.printable(args.key),
+                         said - t0)
     if on_payload.closed:  # a closed pipe is a normal end: no traceback at the final flush, status 0
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 
-TOOL = Tool("echo", "print decoded payloads of a key as JSON lines", EchoOptions, run)
+TOOL = Tool("echo", "print decoded payloads of a key as JSON lines", EchoOptions, run, one_shot=True)

@@ -167,4 +167,4 @@ class GoalLogic(LogicBase):
 
 NODE = NodeDef(command="goal", summary="send a goal point to the planner (plan/goal) and wait for its answer",
                options=GoalOptions, inputs=lambda o: (Port(P.PLAN_GOAL_ACK),),
-               outputs=lambda o: (Port(P.PLAN_GOAL),), make=GoalLogic)
+               outputs=lambda o: (Port(P.PLAN_GOAL),), make=GoalLogic, one_shot=True)

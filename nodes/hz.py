@@ -18,6 +18,7 @@ import zenoh
 
 from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
+from lmsim_zenoh.runtime.keys import check_protocol_key
 from lmsim_zenoh.runtime.node import Tool
 from lmsim_zenoh.tools.rates import RateWindow
 from lmsim_zenoh.wire import protocol as P
@@ -31,6 +32,7 @@ class HzOptions:
     window: int = opt(10_000, "intervals the statistics are over")
     period: float = opt(1.0, "seconds between reports")
     count: int = opt(0, "exit after this many reports (0: never)", short="-n")
+    any_key: bool = opt(False, "KEY need not match a protocol key (another application's)")
 
     def check(self) -> None:
         if not self.key:
@@ -44,10 +46,13 @@ class HzOptions:
 
 
 def run(o: HzOptions, bc: BusConfig) -> int:
-    try:
-        zenoh.KeyExpr(o.key)
-    except Exception:
-        raise UsageError(f"bad key expression {o.key!r}") from None
+    if o.any_key:
+        try:
+            zenoh.KeyExpr(o.key)
+        except Exception:
+            raise UsageError(f"bad key expression {o.key!r}") from None
+    else:
+        check_protocol_key(o.key)
     windows: dict[str, RateWindow] = {}
     lock = threading.Lock()
 

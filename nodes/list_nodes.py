@@ -42,4 +42,4 @@ def run(o: NodesOptions, bc: BusConfig) -> int:
     return 0
 
 
-TOOL = Tool("nodes", "list the running nodes (liveliness)", NodesOptions, run)
+TOOL = Tool("nodes", "list the running nodes (liveliness)", NodesOptions, run, one_shot=True)

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -17,6 +18,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SCHEMAS = ROOT / "schemas"
+# The demos of a test advertise their router in a run directory of the test session's own, so a tool a test
+# starts without --connect never finds a demo someone else runs on this machine (lmsim_zenoh.runtime.runfile).
+os.environ.setdefault("LMSIM_RUN_DIR", tempfile.mkdtemp(prefix="lmsim-test-run-"))
 
 
 class LogicCtx:

@@ -40,13 +40,14 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from lmsim_zenoh.core.options import UsageError
+from lmsim_zenoh.runtime import runfile
 from lmsim_zenoh.runtime.endpoints import endpoint_list, split_endpoint, tcp_address
 from lmsim_zenoh.runtime.history import StepHistory
 from lmsim_zenoh.runtime.node import RateLimitedLog
@@ -73,6 +74,9 @@ class BusConfig:
     zenoh_config: str | None = None
     node_name: str | None = None  # name in `lmsim nodes`; default: the command's
     connect_timeout: float = DEFAULT_CONNECT_TIMEOUT  # seconds to reach the router (inf: for ever)
+    # A one-shot tool (nodes, echo, goal) without --connect-timeout: nothing listening at a local endpoint
+    # fails at once instead of waiting connect_timeout for a router that is not coming.
+    fail_if_refused: bool = False
 
 
 def add_bus_args(p: argparse.ArgumentParser) -> None:
@@ -92,9 +96,9 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
                         "command-line endpoints and mode override it")
     g.add_argument("--node-name", default=None, metavar="NAME",
                    help="this node's name in `lmsim nodes` (default: the command's name)")
-    g.add_argument("--connect-timeout", type=float, default=DEFAULT_CONNECT_TIMEOUT, metavar="S",
+    g.add_argument("--connect-timeout", type=float, default=None, metavar="S",
                    help="give up (exit 1) when no router accepted us within S seconds (inf: wait for ever); "
-                        "default %(default)s")
+                        f"default {DEFAULT_CONNECT_TIMEOUT:g} (one-shot tools: at once when nothing listens)")
 
 
 def bus_config_from_args(a: argparse.Namespace) -> BusConfig:
@@ -110,10 +114,36 @@ def bus_config_from_args(a: argparse.Namespace) -> BusConfig:
     name = a.node_name
     if name is not None and not protocol.valid_name(name):
         raise UsageError(f"bad --node-name {name!r}: use {protocol.NAME_CHARS}")
-    timeout = getattr(a, "connect_timeout", DEFAULT_CONNECT_TIMEOUT)
-    if not timeout >= 0:
+    timeout = getattr(a, "connect_timeout", None)
+    if timeout is not None and not timeout >= 0:
         raise UsageError(f"bad --connect-timeout {timeout}: expected seconds >= 0 (or inf)")
-    return BusConfig(tuple(a.connect), tuple(a.listen), a.mode, ns, a.zenoh_config, name, timeout)
+    return BusConfig(tuple(a.connect), tuple(a.listen), a.mode, ns, a.zenoh_config, name,
+                     DEFAULT_CONNECT_TIMEOUT if timeout is None else timeout,
+                     fail_if_refused=timeout is None and getattr(getattr(a, "definition", None), "one_shot", False))
+
+
+def _find_router(bc: BusConfig) -> tuple[BusConfig, str]:
+    """Where a session given no endpoint to connect to goes, and what to tell the user about it ("": they
+    chose): the newest running ``lmsim demo`` of its namespace (its run file, :mod:`.runfile`), else the
+    default router (whoever holds 7447)."""
+    if bc.connect or bc.mode == "router" or bc.listen or _file_connects(bc):
+        return bc, ""
+    run, others = runfile.find_demo(bc.namespace)
+    if run is None:
+        return bc, (f"joined the Zenoh router at {DEFAULT_ROUTER} (no lmsim demo advertised in {runfile.run_dir()}; "
+                    "--connect to choose)")
+    more = f"; also running: {', '.join(r.describe() for r in others)} (--connect to choose)" if others else ""
+    return replace(bc, connect=(run.endpoint,)), f"joined {run.describe()}{more}"
+
+
+def _file_connects(bc: BusConfig) -> bool:
+    """Whether the --zenoh-config file says where to connect."""
+    if not bc.zenoh_config:
+        return False
+    try:
+        return bool(_endpoints(zenoh.Config.from_file(bc.zenoh_config), "connect"))
+    except Exception:  # a bad file is reported when the session opens
+        return True
 
 
 def zenoh_config(bc: BusConfig) -> zenoh.Config:
@@ -319,15 +349,19 @@ class Bus:
 
     # -- lifecycle
     def __enter__(self) -> Bus:
+        self.cfg, joined = _find_router(self.cfg)
         conf = zenoh_config(self.cfg)
         try:
-            self._session = open_session(conf, self.cfg.connect_timeout, self.log)
+            self._session = open_session(conf, self.cfg.connect_timeout, self.log,
+                                         fail_if_refused=self.cfg.fail_if_refused)
         except (SessionError, Shutdown):
             raise
         except Exception as e:
             raise UsageError(f"cannot open Zenoh session: {e}") from None
         self._watch = ReachWatch.start_for(conf, self._session, self.log)
         self._zid = str(self._session.info.zid())
+        if joined:
+            self.log.info("%s", joined)
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -247,6 +247,7 @@ class NodeDef:
     make: Callable[[Any], Any]  # options -> logic
     name: Callable[[Any], str] = field(default=lambda o: "")  # default liveliness name from the options
     options_for: Callable[[list[str] | dict[str, Any]], type] | None = None  # options type from argv / table
+    one_shot: bool = False  # a command that asks once and ends (lmsim goal): see Tool.one_shot
 
     def options_type(self, given: list[str] | dict[str, Any] | None = None) -> type:
         return self.options_for(given or []) if self.options_for is not None else self.options
@@ -263,6 +264,7 @@ class Tool:
     options: type
     run: Callable[[Any, Any], int]
     stop_deadline: float | None = None
+    one_shot: bool = False  # asks the bus once and ends (nodes, echo, goal): a refused connection fails at once
 
     def options_type(self, given: list[str] | dict[str, Any] | None = None) -> type:
         return self.options

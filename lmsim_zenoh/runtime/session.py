@@ -24,6 +24,7 @@ forever, deaf to SIGINT and SIGTERM. So here:
 from __future__ import annotations
 
 import atexit
+import ipaddress
 import json
 import logging
 import math
@@ -58,13 +59,15 @@ class SessionError(Exception):
 # -- opening
 
 def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
-                 log: logging.Logger | None = None) -> zenoh.Session:
+                 log: logging.Logger | None = None, fail_if_refused: bool = False) -> zenoh.Session:
     """Open a session within ``connect_timeout`` seconds (``inf``: wait for ever, ``0``: one try).
 
     Raises :class:`SessionError` when no endpoint to connect to could be reached in time or the
     session was refused; other Zenoh errors (a bad config, a busy listen port) propagate as they
     are. KeyboardInterrupt and signal exceptions raised while waiting propagate at once; a session
-    that opens after we stopped waiting is closed by its helper thread.
+    that opens after we stopped waiting is closed by its helper thread. ``fail_if_refused`` (a one-shot
+    tool): when every endpoint is on this machine and nothing listens there, fail at once (the connection
+    was refused: no router is coming up in the next second for a command that asks once).
     """
     log = log or logging.getLogger("lmsim.session")
     _check_files(conf)
@@ -76,6 +79,9 @@ def open_session(conf: zenoh.Config, connect_timeout: float = DEFAULT_CONNECT_TI
         session = _open_once(conf, None)
         log.debug("Zenoh session open (%s)", mode)
         return session
+    if fail_if_refused and all(_refused(ep) for ep in endpoints):
+        raise SessionError(f"cannot reach a Zenoh router at {', '.join(endpoints)}: connection refused (nothing "
+                           "listens there: start `lmsim demo` or `lmsim router`, or --connect to another one)")
     attempt = _Attempt(conf, endpoints, connect_timeout, t0, wait)
     session = attempt.client() if mode == "client" else attempt.peer(log)
     wait.done(mode)
@@ -284,6 +290,22 @@ def _listens(ep: str) -> bool:
         with socket.create_connection(hp, timeout=1.0):
             return True
     except OSError:
+        return False
+
+
+def _refused(ep: str) -> bool:
+    """True when ``ep`` is a TCP endpoint on this machine that refuses connections (nothing listens)."""
+    hp = tcp_address(ep)
+    if hp is None:
+        return False
+    try:
+        if not ipaddress.ip_address(socket.gethostbyname(hp[0]) if ":" not in hp[0] else hp[0]).is_loopback:
+            return False  # another machine: it may be slow or come up; keep --connect-timeout
+        with socket.create_connection(hp, timeout=0.5):
+            return False
+    except ConnectionRefusedError:
+        return True
+    except (OSError, ValueError):
         return False
 
 
