@@ -30,7 +30,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
@@ -75,6 +75,29 @@ def check_reachable(url: str, timeout: float = REACH_TIMEOUT_S) -> None:
     except OSError as e:
         raise UsageError(f"cannot reach the Rerun viewer at {url} ({parts.hostname}:{port}): "
                          f"{e.strerror or e}") from None
+
+
+def port_free(host: str, port: int) -> bool:
+    """True when a TCP listener may bind ``host:port`` (nothing listens there)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+        return True
+
+
+def free_port(host: str, avoid: int = 0) -> int:
+    """A port free on ``host`` (the system's pick), other than ``avoid``."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    while True:
+        with socket.socket(family) as s:
+            s.bind((host, 0))
+            port = s.getsockname()[1]
+        if port != avoid:
+            return port
 
 
 def _rerun_binary() -> str:
@@ -194,7 +217,7 @@ class ViewerLogic(LogicBase):
 
         The SDK's server sink and web viewer always listen on every interface; the ``rerun`` program
         binds where it is told. It runs under the guard, so it dies with this node."""
-        o = self.o
+        o = self.o = self._free_ports(self.o)
         exe = _rerun_binary()
         argv = [exe, "--serve-web", "--bind", o.serve_host, "--port", str(o.grpc_port), "--web-viewer-port",
                 str(o.web_port), "--server-memory-limit", o.memory_limit]
@@ -209,10 +232,25 @@ class ViewerLogic(LogicBase):
                                  f"(ports {o.grpc_port}/{o.web_port} in use?)")
             try:
                 with socket.create_connection((local, o.grpc_port), timeout=0.5):
-                    return f"rerun+http://{local}:{o.grpc_port}/proxy"
+                    if self.server.poll() is None:  # ours that answered, not one that died on a taken port
+                        return f"rerun+http://{local}:{o.grpc_port}/proxy"
             except OSError:
                 time.sleep(0.1)
         raise UsageError(f"the Rerun server did not listen on {o.serve_host}:{o.grpc_port} in {SERVER_START_S:.0f} s")
+
+    def _free_ports(self, o: ViewerNodeOptions) -> ViewerNodeOptions:
+        """``o`` with a free port for each of --grpc-port and --web-port that is taken (a second viewer: its
+        server would die on the taken port, and it would log to the first viewer's as if its own), said."""
+        grpc, web = o.grpc_port, o.web_port
+        if not port_free(o.serve_host, grpc):
+            grpc = free_port(o.serve_host)
+        if not port_free(o.serve_host, web) or web == grpc:
+            web = free_port(o.serve_host, avoid=grpc)
+        if (grpc, web) != (o.grpc_port, o.web_port):
+            self.ctx.log.warning("port %s on %s is taken (another viewer?): serving on gRPC port %d and web port %d "
+                                 "instead", "/".join(str(p) for p, q in ((o.grpc_port, grpc), (o.web_port, web))
+                                                     if p != q), o.serve_host, grpc, web)
+        return replace(o, grpc_port=grpc, web_port=web)
 
     def close(self) -> None:
         try:
@@ -258,6 +296,7 @@ class ViewerLogic(LogicBase):
             log.info("recording to %s", o.save)
         rec.set_sinks(*sinks, default_blueprint=viewer.blueprint())
         if self.serve:
+            o = self.o  # with the ports it really got
             exposed = o.serve_host not in ("127.0.0.1", "localhost", "::1")
             host = (_host_ip() if o.serve_host in ("0.0.0.0", "::") else o.serve_host) if exposed else "127.0.0.1"
             grpc = f"rerun+http://{host}:{o.grpc_port}/proxy"
