@@ -11,6 +11,7 @@ import argparse
 import ctypes
 import logging
 import os
+import re
 import sys
 
 import lmsim_zenoh.runtime.blas_threads  # noqa: F401  (first of the package's imports: before anything imports numpy)
@@ -39,6 +40,13 @@ class OneLineRecords(logging.Filter):
 ONE_LINE = OneLineRecords()
 
 
+def plain(text: str) -> str:
+    """Help text from a docstring: RST roles and double backticks as the plain backticks a terminal reader
+    expects (``:mod:`x.y``` and ````lmsim demo```` -> ```lmsim demo```)."""
+    text = re.sub(r":[a-z]+:`~?([^`]+)`", r"`\1`", text)
+    return re.sub(r"``([^`]+)``", r"`\1`", text)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one clear line, exit 2
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
@@ -54,12 +62,16 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     invoked = next((a for a in argv if not a.startswith("-")), None)
     for command in registry.commands():
         d = registry.definition(command)
-        sp = sub.add_parser(command, help=d.summary, description=registry.module_doc(command).strip(),
+        sp = sub.add_parser(command, help=plain(d.summary), description=plain(registry.module_doc(command).strip()),
                             formatter_class=argparse.RawDescriptionHelpFormatter)
         cls = d.options_type(argv[argv.index(command) + 1:] if command == invoked else None)
         add_to_parser(sp, cls)
         sp.set_defaults(options_type=cls, definition=d)
-        add_bus_args(sp)
+        if getattr(d, "bus_flags", True):
+            add_bus_args(sp)
+        for a in sp._actions:  # option help from the declarations (some quote docstrings)
+            if a.help:
+                a.help = plain(a.help)
         sp.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
                         help="log verbosity; default %(default)s")
     return p

@@ -74,4 +74,5 @@ def run(o: BatchOptions, bc) -> int:
 
 
 TOOL = Tool("batch", "run a sweep of headless runs (seeds x noise x launch files) on Dask", BatchOptions, run,
-            stop_deadline=30.0)  # after Ctrl-C: stop the cluster and write the results of the runs made
+            stop_deadline=30.0,  # after Ctrl-C: stop the cluster and write the results of the runs made
+            bus_flags=False)  # each run has its own router (--engine bus) or none (inproc): no Zenoh flags

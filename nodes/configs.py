@@ -61,4 +61,5 @@ def run(o: ConfigsOptions, bc: object) -> int:
     return 0
 
 
-TOOL = Tool("configs", "list the built-in launch files, scenarios and maps, or print one", ConfigsOptions, run)
+TOOL = Tool("configs", "list the built-in launch files, scenarios and maps, or print one", ConfigsOptions, run,
+            bus_flags=False)

@@ -69,6 +69,8 @@ class DemoOptions:
     out: str | None = O.opt(None, "headless: output directory (default out/<config>)", metavar="DIR")
     rrd: str | None = O.opt(None, "record the viewer to FILE.rrd (runs the viewer)", metavar="FILE")
     mcap: str | None = O.opt(None, "record every key of the run to FILE.mcap (as lmsim record)", metavar="FILE")
+    hide_ids: bool | None = O.opt(None, "the sim sends ids = -1 (filters associate detections themselves), as "
+                                  "lmsim sim --hide-ids; default: the scenario's")
     scenario: str | None = O.opt(None, "scenario TOML for the simulator, instead of the launch file's (e.g. "
                                  "scenarios/grid.toml)", metavar="FILE")
     goal: O.PAIRS = O.opt((), "goal for the planner (repeatable: goals queue); checked on the sim's map before "
@@ -91,7 +93,7 @@ class DemoOptions:
 
     def request(self) -> RunRequest:
         return RunRequest(self.config, self.headless, self.steps, self.seed, self.noise, self.scenario, self.goal,
-                          self.rrd, self.set_, self.after_goals)
+                          self.rrd, self.set_, after_goals=self.after_goals, hide_ids=self.hide_ids)
 
 
 def _local_listen(listen: tuple[str, ...]) -> str | None:

@@ -23,7 +23,8 @@ class SimOptions:
     seed: int | None = opt(None, "seed of the world and all noise (default: the scenario's)", run="seed")
     noise: str | None = opt(None, "noise profile (overrides the scenario)", choices=tuple(NOISE_PROFILES),
                             run="noise")
-    hide_ids: bool | None = opt(None, "send ids = -1 in sim/meas: filters must associate detections themselves")
+    hide_ids: bool | None = opt(None, "send ids = -1 in sim/meas: filters must associate detections themselves",
+                                run="hide_ids")
     landmarks: str | None = opt(None, "landmark file (id,x,y) instead of the scenario's world", metavar="CSV")
     map: str | None = opt(None, "occupancy map image (PNG/JPG) published on sim/grid (overrides the scenario's "
                           "occ_map)", metavar="IMAGE")

@@ -10,7 +10,8 @@ Output (combinable; default: --spawn when a display is available, else --serve):
                          loopback unless --serve-host HOST (e.g. 0.0.0.0 for other machines); prints
                          the URLs to open in a browser or with `rerun rerun+http://HOST:PORT/proxy`
   --rerun-connect URL    an already running viewer, e.g. rerun+http://HOST:9876/proxy
-  --save FILE.rrd        record to a file; alone it is the only output (as in `lmsim demo --headless --rrd`)
+  --rrd FILE.rrd         record to a file; alone it is the only output (as `lmsim demo --headless --rrd`;
+                         --save FILE.rrd, the old spelling, does the same)
 
 --connect, like every node's, is the Zenoh endpoint. An unreachable viewer URL is an error at start-up.
 
@@ -135,7 +136,8 @@ class ViewerNodeOptions:
     serve: bool = opt(False, "serve gRPC + the web viewer and print their URLs")
     rerun_connect: str | None = opt(None, "log to a running Rerun viewer, e.g. rerun+http://HOST:9876/proxy (or "
                                     "its web viewer link)", metavar="URL")
-    save: str | None = opt(None, "record to FILE (.rrd)", metavar="FILE", run="save")
+    save: str | None = opt(None, "record to FILE.rrd (as lmsim demo --rrd; --save is the old spelling)",
+                           metavar="FILE", run="save", flag="--rrd", short="--save")
     grpc_port: int = opt(9876, "gRPC port")
     web_port: int = opt(9090, "--serve: web viewer port")
     serve_host: str = opt("127.0.0.1", "--serve: the address the gRPC server and the web viewer listen on "
@@ -167,7 +169,7 @@ class ViewerLogic(LogicBase):
         if not (o.spawn or o.serve or self.url or o.save):
             self.spawn, self.serve = has_display(), not has_display()
         if self.spawn and not has_display():
-            raise UsageError("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --serve or --save")
+            raise UsageError("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --serve or --rrd FILE")
         if self.url is not None:
             check_reachable(self.url)
         self.viewer = None

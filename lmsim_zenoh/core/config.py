@@ -6,6 +6,7 @@ A scenario file has the sections [world], [vehicle], [sensor], [noise] and
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
@@ -115,7 +116,21 @@ def resolve_path(p: str | Path, base: Path | None = None) -> Path:
     for c in candidates:
         if c.exists():
             return c.resolve()
-    raise ConfigError(f"file not found: {p}")
+    raise ConfigError(f"file not found: {p}{_closest_config(p)}")
+
+
+def _closest_config(p: Path) -> str:
+    """"; did you mean X?" for the built-in file (under configs/) whose path is closest to ``p``, and where
+    to see them all."""
+    if p.is_absolute() or not CONFIG_DIR.is_dir():
+        return ""
+    known = [str(f.relative_to(CONFIG_DIR)) for f in CONFIG_DIR.rglob("*") if f.is_file()]
+    close = difflib.get_close_matches(str(p), known, n=1, cutoff=0.6) or difflib.get_close_matches(
+        p.name, [Path(k).name for k in known], n=1, cutoff=0.6)
+    if close:
+        match = next(k for k in known if k == close[0] or Path(k).name == close[0])
+        return f"; did you mean {match}? (`lmsim configs` lists them)"
+    return " (`lmsim configs` lists the built-in ones)"
 
 
 def load_sim_config(path: str | Path | None = None, noise: str | None = None, seed: int | None = None,

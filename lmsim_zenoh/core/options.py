@@ -49,6 +49,7 @@ RUN_VALUES: Mapping[str, str] = MappingProxyType({
     "scenario": "the launch file's scenario, or lmsim demo --scenario",
     "noise": "lmsim demo --noise",
     "goal": "lmsim demo --goal",
+    "hide_ids": "lmsim demo --hide-ids",
     "after_goals": "lmsim demo --after-goals (headless; default stop)",
     "save": "lmsim demo --rrd",
     "journal": "the sim's journal of this run",

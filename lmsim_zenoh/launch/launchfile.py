@@ -286,6 +286,7 @@ class RunRequest:
     goal: O.PAIRS = ()
     rrd: str | None = None
     overrides: O.WORDS = ()  # NODE.OPTION=VALUE, as the launch file would set them
+    hide_ids: bool | None = None  # the sim's --hide-ids (None: the scenario's)
     after_goals: str = "stop"  # headless, once a planner reached its last goal: stop the run there, or run on
 
 
@@ -340,7 +341,7 @@ def run_values(req: RunRequest, launch: LaunchSpec, steps: int | None, journal: 
     is the sim's; each planner keeps its own next to it."""
     return {"seed": req.seed, "steps": steps, "fast": True if req.headless else None, "scenario": launch.scenario,
             "noise": req.noise, "goal": req.goal or None, "save": req.rrd,
-            "after_goals": req.after_goals if req.headless else None,
+            "after_goals": req.after_goals if req.headless else None, "hide_ids": req.hide_ids,
             "journal": str(journal) if journal is not None else None,
             "planner_journal": (lambda name: str(journal.with_name(f"planner-{name}.journal")))
             if journal is not None else None}

@@ -102,6 +102,8 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
 
 
 def bus_config_from_args(a: argparse.Namespace) -> BusConfig:
+    if not hasattr(a, "connect"):  # a command without the Zenoh flags (lmsim batch, configs)
+        return BusConfig()
     if a.zenoh_config and not Path(a.zenoh_config).is_file():
         raise UsageError(f"--zenoh-config: no such file: {a.zenoh_config}")
     for ep in list(a.connect) + list(a.listen):

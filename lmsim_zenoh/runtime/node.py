@@ -265,6 +265,7 @@ class Tool:
     run: Callable[[Any, Any], int]
     stop_deadline: float | None = None
     one_shot: bool = False  # asks the bus once and ends (nodes, echo, goal): a refused connection fails at once
+    bus_flags: bool = True  # takes the Zenoh flags (not batch: its runs have routers of their own; not configs)
 
     def options_type(self, given: list[str] | dict[str, Any] | None = None) -> type:
         return self.options

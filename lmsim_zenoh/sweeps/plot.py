@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from lmsim_zenoh.sweeps.results import Row, condition_label, conditions, values, varying_parts
-from lmsim_zenoh.tools.report import PALETTE, _bgr
+from lmsim_zenoh.tools.report import _bgr, filter_rgb
 
 METRICS = (("ate_rmse", "ATE RMSE (m)"), ("mean_nees", "mean pose NEES (3 = consistent)"))
 PANEL_W, PANEL_H = 620, 380
@@ -136,7 +136,7 @@ def render_results(rows: list[Row], title: str = "") -> np.ndarray:
     colors: dict[str, tuple[int, int, int]] = {}
     for r in rows:
         if r.ok and r.filter not in colors:
-            colors[r.filter] = _bgr(PALETTE[len(colors) % len(PALETTE)])
+            colors[r.filter] = _bgr(filter_rgb(r.filter))  # as in each run's summary.png
     n = max(len(by_cond), 1)
     head = 40
     img = np.full((head + n * PANEL_H, len(METRICS) * PANEL_W, 3), 255, np.uint8)

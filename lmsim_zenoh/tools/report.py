@@ -10,6 +10,7 @@ Rerun viewer shares (palette, ellipse outlines), so they stay Rerun-free.
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -24,10 +25,20 @@ if TYPE_CHECKING:
     from lmsim_zenoh.tools.scoring import Recorder
     from lmsim_zenoh.wire import protocol as P
 
-# RGB; one colour per filter by order of appearance.
+# RGB; the filter colours of summary.png and results.png (see filter_rgb).
 PALETTE: tuple[tuple[int, int, int], ...] = (
     (255, 99, 71), (30, 144, 255), (218, 112, 214), (255, 165, 0), (0, 206, 209), (154, 205, 50),
     (255, 105, 180), (139, 69, 19))
+# The built-in filter kinds, each with its own PALETTE entry (the names filters_demo gives its filters).
+KNOWN_FILTERS = ("ekf_slam", "ukf_slam", "graph_slam", "ekf_loc", "ukf_loc", "ekf_map", "naive")
+
+
+def filter_rgb(name: str) -> tuple[int, int, int]:
+    """A filter's colour, the same in every picture of any run: by its name (a built-in kind's own entry of
+    the palette, another name by a stable hash of it), never by its order among the run's filters."""
+    if name in KNOWN_FILTERS:
+        return PALETTE[KNOWN_FILTERS.index(name)]
+    return PALETTE[zlib.crc32(name.encode()) % len(PALETTE)]
 TRUTH_RGB = (40, 170, 40)
 GOAL_BGR = (200, 0, 200)
 ELLIPSE_POINTS = 33
@@ -178,8 +189,8 @@ def _draw_true_landmarks(img: np.ndarray, fr: _Frame,
 def _draw_tracks(img: np.ndarray, fr: _Frame, tracks: dict, n_sigma: float, legend: _Legend) -> None:
     """Each filter's path and last landmark estimates with their ellipses, in its palette colour."""
     aa = cv2.LINE_AA
-    for k, (name, (poses, last, ate)) in enumerate(tracks.items()):
-        col = _bgr(PALETTE[k % len(PALETTE)])
+    for name, (poses, last, ate) in tracks.items():
+        col = _bgr(filter_rgb(name))
         if len(poses) > 1:
             cv2.polylines(img, [fr.pts(poses[:, :2])], False, col, 2, aa)
         label = name
@@ -340,14 +351,32 @@ def render_errors(rec: Recorder, width: int = 900, height: int = 420) -> np.ndar
     img = np.full((height, width, 3), 255, np.uint8)
     half = height // 2
     _plot_series(img, (0, half), series, 0, "position error (m)", None)
-    _plot_series(img, (half, height), series, 2, "NEES (3-DOF; 3 is consistent)", 3.0)
+    _plot_series(img, (half, height), series, 2, "NEES (3-DOF; 3 is consistent; log scale, every peak drawn)", 3.0,
+                 log=True)
+    _series_legend(img, (0, height), series)
     return img
 
 
-def _plot_series(img: np.ndarray, rows: tuple[int, int], series: dict, col: int, label: str,
-                 ref: float | None) -> None:
+LEGEND_W = 120  # the right margin of the error plots: the filters' names, beside the lines, not over them
+
+
+def _series_legend(img: np.ndarray, rows: tuple[int, int], series: dict) -> None:
     aa, font = cv2.LINE_AA, cv2.FONT_HERSHEY_SIMPLEX
-    left, right, top, bottom = 64, 24, rows[0] + 30, rows[1] - 34
+    x = img.shape[1] - LEGEND_W + 8
+    step = min(18, max(10, (rows[1] - rows[0] - 40) // max(len(series), 1)))
+    for k, name in enumerate(series):
+        y = rows[0] + 40 + step * k
+        color = _bgr(filter_rgb(name))
+        cv2.line(img, (x, y - 4), (x + 14, y - 4), color, 2, aa)
+        cv2.putText(img, name[:14], (x + 20, y), font, 0.42, color, 1, aa)
+
+
+def _plot_series(img: np.ndarray, rows: tuple[int, int], series: dict, col: int, label: str,
+                 ref: float | None, log: bool = False) -> None:
+    """One plot of column ``col`` of every filter's series; ``log``: a log y axis over the whole range (NEES
+    spans decades: a linear axis clipped its peaks), else linear up to the 99.5th percentile."""
+    aa, font = cv2.LINE_AA, cv2.FONT_HERSHEY_SIMPLEX
+    left, right, top, bottom = 64, LEGEND_W, rows[0] + 30, rows[1] - 34
     w, h = img.shape[1] - left - right, bottom - top
     cv2.rectangle(img, (left, top), (left + w, bottom), (250, 250, 250), -1)
     cv2.rectangle(img, (left, top), (left + w, bottom), (160, 160, 160), 1)
@@ -358,22 +387,61 @@ def _plot_series(img: np.ndarray, rows: tuple[int, int], series: dict, col: int,
         cv2.putText(img, "no filter states", (left + 10, top + h // 2), font, 0.5, (90, 90, 90), 1, aa)
         return
     smax = max(int(max(st[-1] for _, (st, _) in have)), 1)
-    ymax = float(np.percentile(vals, 99.5)) * 1.1 or 1.0  # a few outliers must not flatten the rest
+    box = (left, top, w, h)
+    if log:
+        axis = _log_axis(vals, ref)
+        _log_series_ticks(img, box, axis, smax)
+    else:
+        ymax = float(np.percentile(vals, 99.5)) * 1.1 or 1.0  # a few outliers must not flatten the rest
+        if ref is not None:
+            ymax = max(ymax, ref * 1.5)
+        axis = (0.0, ymax)
+        _series_ticks(img, box, ymax, smax)
     if ref is not None:
-        ymax = max(ymax, ref * 1.5)
-    _series_ticks(img, (left, top, w, h), ymax, smax)
-    if ref is not None:
-        y = int(bottom - ref / ymax * h)
+        y = int(round(_to_y(np.array([ref]), box, axis, log)[0]))
         for x in range(left, left + w, 12):
             cv2.line(img, (x, y), (min(x + 6, left + w), y), (120, 120, 120), 1, aa)
-    for k, (name, s) in enumerate(series.items()):
+    for name, s in series.items():
         if s is None:
             continue
-        color = _bgr(PALETTE[k % len(PALETTE)])
-        px = _series_pixels(s, col, (left, top, w, h), ymax, smax)
+        px = _series_pixels(s, col, box, axis, smax, log)
         if len(px) > 1:
-            cv2.polylines(img, [px.reshape(-1, 1, 2)], False, color, 1, aa)
-        cv2.putText(img, name, (left + w - 140, top + 18 + 18 * k), font, 0.45, color, 1, aa)
+            cv2.polylines(img, [px.reshape(-1, 1, 2)], False, _bgr(filter_rgb(name)), 1, aa)
+
+
+def _log_axis(vals: np.ndarray, ref: float | None) -> tuple[float, float]:
+    """Whole decades from the 0.5th percentile of the positive values (or ref / 10) to the largest value."""
+    pos = vals[vals > 0]
+    lo = float(np.percentile(pos, 0.5)) if len(pos) else 1.0
+    hi = float(pos.max()) if len(pos) else 10.0
+    if ref is not None:
+        lo, hi = min(lo, ref / 10), max(hi, ref * 10)
+    return 10.0 ** math.floor(math.log10(lo)), 10.0 ** math.ceil(math.log10(hi))
+
+
+def _to_y(v: np.ndarray, box: tuple[int, int, int, int], axis: tuple[float, float], log: bool) -> np.ndarray:
+    """Pixel rows of values on a plot's y axis (clipped to the box: a linear axis leaves out the top 0.5%)."""
+    _, top, _, h = box
+    lo, hi = axis
+    if log:
+        frac = (np.log10(np.clip(v, lo, hi)) - math.log10(lo)) / (math.log10(hi) - math.log10(lo))
+    else:
+        frac = np.clip(v, lo, hi) / hi
+    return top + h - frac * h
+
+
+def _log_series_ticks(img: np.ndarray, box: tuple[int, int, int, int], axis: tuple[float, float], smax: int) -> None:
+    """Decade grid lines and values of a log y axis, and the step axis."""
+    aa, font = cv2.LINE_AA, cv2.FONT_HERSHEY_SIMPLEX
+    left, top, w, h = box
+    e0, e1 = round(math.log10(axis[0])), round(math.log10(axis[1]))
+    for e in range(e0, e1 + 1):
+        y = int(round(_to_y(np.array([10.0 ** e]), box, axis, True)[0]))
+        cv2.line(img, (left, y), (left + w, y), (225, 225, 225), 1)
+        t = f"{10.0 ** e:g}"
+        (tw, th), _ = cv2.getTextSize(t, font, 0.42, 1)
+        cv2.putText(img, t, (left - 8 - tw, y + th // 2), font, 0.42, (60, 60, 60), 1, aa)
+    _step_ticks(img, box, smax)
 
 
 def _series_ticks(img: np.ndarray, box: tuple[int, int, int, int], ymax: float, smax: int) -> None:
@@ -388,6 +456,13 @@ def _series_ticks(img: np.ndarray, box: tuple[int, int, int, int], ymax: float, 
         t = f"{yv:g}"
         (tw, th), _ = cv2.getTextSize(t, font, 0.42, 1)
         cv2.putText(img, t, (left - 8 - tw, y + th // 2), font, 0.42, (60, 60, 60), 1, aa)
+    _step_ticks(img, box, smax)
+
+
+def _step_ticks(img: np.ndarray, box: tuple[int, int, int, int], smax: int) -> None:
+    aa, font = cv2.LINE_AA, cv2.FONT_HERSHEY_SIMPLEX
+    left, top, w, h = box
+    bottom = top + h
     xstep = _nice_step(smax, 8)
     for xv in np.arange(0.0, smax + 1e-9, xstep):
         x = int(left + xv / smax * w)
@@ -397,15 +472,14 @@ def _series_ticks(img: np.ndarray, box: tuple[int, int, int, int], ymax: float, 
     cv2.putText(img, "step", (left + w - 30, bottom + 30), font, 0.45, (60, 60, 60), 1, aa)
 
 
-def _series_pixels(s: tuple[np.ndarray, np.ndarray], col: int, box: tuple[int, int, int, int], ymax: float,
-                   smax: int) -> np.ndarray:
+def _series_pixels(s: tuple[np.ndarray, np.ndarray], col: int, box: tuple[int, int, int, int],
+                   axis: tuple[float, float], smax: int, log: bool = False) -> np.ndarray:
     """The pixels (n, 2) of column ``col`` of one series (steps, rows) in a plot box (left, top, w, h)."""
     left, top, w, h = box
-    bottom = top + h
     st, v = s
     ok = np.isfinite(v[:, col])
     xs = left + st[ok] / smax * w
-    ys = bottom - np.clip(v[ok, col], 0.0, ymax) / ymax * h
+    ys = _to_y(v[ok, col], box, axis, log)
     px = np.round(np.column_stack([xs, ys])).astype(np.int32)
     if len(px) > 2 * w:  # many steps per pixel column: draw each column's extent, what the eye sees anyway
         cols, start = np.unique(px[:, 0], return_index=True)
