@@ -3,8 +3,8 @@
 A demo writes ``demo-<pid>.json`` (its router's endpoint, namespace, launch file, PID) into the run
 directory (``$XDG_RUNTIME_DIR/lmsim``, else ``~/.cache/lmsim/run``) once its router listens, and removes
 it at exit. A command given no ``--connect`` (and no connect endpoints in a ``--zenoh-config`` file)
-looks there first (:func:`find_demo`): it joins the newest demo of its namespace that is still alive
-(a file whose PID is gone, or whose endpoint no longer listens, is stale and removed), and says which one;
+looks there first (:func:`find_demo`): it joins the newest demo of its namespace that is alive and
+listening (a file whose PID is gone is stale and removed), and says which one;
 so the tools find a demo that had to move off the default port 7447, and never join whoever holds 7447
 without saying so.
 """
@@ -97,19 +97,21 @@ def _read(path: Path) -> DemoRun | None:
 
 
 def live_demos() -> list[DemoRun]:
-    """The demos whose run file is there and whose process is alive and listening, newest first; stale files
-    are removed."""
+    """The demos whose run file is there and whose process is alive and listening, newest first. A file
+    whose process is gone (killed before it could remove it) is stale and removed; one that does not listen
+    where we can reach it (starting, stopping, or in another network namespace) is left alone."""
     found = []
     for path in sorted(run_dir().glob("demo-*.json")):
         run = _read(path)
-        if run is None or not _alive(run.pid) or not _listens(run.endpoint):
+        if run is None or not _alive(run.pid):
             try:
                 path.unlink(missing_ok=True)
                 log.debug("removed the stale run file %s", path)
             except OSError:
                 pass
             continue
-        found.append(run)
+        if _listens(run.endpoint):
+            found.append(run)
     return sorted(found, key=lambda r: r.started, reverse=True)
 
 
