@@ -53,3 +53,12 @@ def test_a_headless_goal_run_ends_at_its_last_goal_or_runs_on_apart(tmp_path):
     # The goal part is the same run as the one that stopped; the standing-still part is summed apart.
     assert f["steps"] == end and f["ate_rmse"] == g["ate_rmse"] and f["missing_steps"] == 0
     assert f["after_goals"]["steps"] == 100 and f["after_goals"]["ate_rmse"] > 0
+
+
+@pytest.mark.parametrize("engine", ["inproc", "bus"])
+def test_a_batch_row_with_a_goal_off_the_map_fails_with_the_reason(engine):
+    from lmsim_zenoh.sweeps.engines import execute
+    from lmsim_zenoh.sweeps.sweep import RunSpec
+
+    res = execute(RunSpec("g", "goal_demo.toml", None, None, 0, 100, goal=((300.0, -7.0),)), engine)
+    assert res.status == "failed" and "is off the map" in res.error and not res.files, res
