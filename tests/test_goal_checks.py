@@ -31,6 +31,12 @@ def test_a_headless_goal_run_without_goals_says_how_to_give_them(tmp_path):
     assert plan_run(replace(GOAL, goal=(), after_goals="run"), tmp_path).goals == 0
 
 
+def test_a_goal_for_a_planner_that_chooses_its_own_is_refused(tmp_path):
+    with pytest.raises(UsageError, match=r"chooses its own goals \(auto mode\)"):
+        plan_run(RunRequest("auto_demo.toml", headless=True, steps=10, goal=((3.0, -7.0),)), tmp_path)
+    assert plan_run(RunRequest("auto_demo.toml", headless=True, steps=10), tmp_path).goals == 0
+
+
 def test_the_cli_says_it_in_one_line_with_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "demo", "--headless", "--config", "goal_demo.toml",
                         "--goal", "300", "-7", "--steps", "100", "--out", str(tmp_path / "o")],

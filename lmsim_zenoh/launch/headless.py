@@ -105,8 +105,13 @@ def check_goals(launch: LaunchSpec, specs: tuple[NodeSpec, ...], need_goals: boo
     meaningless): a goal off the map or in an obstacle is a UsageError, and so is a goal planner without
     goals when ``need_goals`` (a headless run that stops at its last goal). A live run, or a headless one
     with ``--after-goals run``, may take its goals from ``lmsim goal`` and clicks while it runs."""
-    planners = [s for s in specs if s.command == "planner" and s.options is not None
-                and s.options.plan_mode in GOAL_MODES]
+    all_planners = [s for s in specs if s.command == "planner" and s.options is not None]
+    for s in all_planners:
+        if s.options.goal and s.options.plan_mode not in GOAL_MODES:
+            raise O.UsageError(f"--goal: planner {s.name!r} of {launch.path.name} chooses its own goals "
+                               f"({s.options.plan_mode} mode) and would reject it; give --set "
+                               f"{s.name}.plan_mode=goal, or no --goal")
+    planners = [s for s in all_planners if s.options.plan_mode in GOAL_MODES]
     if not planners:
         return 0
     core = _planner_core(specs, planners[0].options)
