@@ -10,7 +10,8 @@ Output (combinable; default: --spawn when a display is available, else --serve):
                          loopback unless --serve-host HOST (e.g. 0.0.0.0 for other machines); prints
                          the URLs to open in a browser or with `rerun rerun+http://HOST:PORT/proxy`
   --rerun-connect URL    an already running viewer, e.g. rerun+http://HOST:9876/proxy
-  --save FILE.rrd        record to a file; alone it is the only output (as in `lmsim demo --headless --rrd`)
+  --rrd FILE.rrd         record to a file; alone it is the only output (as `lmsim demo --headless --rrd`;
+                         --save FILE.rrd, the old spelling, does the same)
 
 --connect, like every node's, is the Zenoh endpoint. An unreachable viewer URL is an error at start-up.
 
@@ -30,7 +31,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
@@ -77,6 +78,29 @@ def check_reachable(url: str, timeout: float = REACH_TIMEOUT_S) -> None:
                          f"{e.strerror or e}") from None
 
 
+def port_free(host: str, port: int) -> bool:
+    """True when a TCP listener may bind ``host:port`` (nothing listens there)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+        return True
+
+
+def free_port(host: str, avoid: int = 0) -> int:
+    """A port free on ``host`` (the system's pick), other than ``avoid``."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    while True:
+        with socket.socket(family) as s:
+            s.bind((host, 0))
+            port = s.getsockname()[1]
+        if port != avoid:
+            return port
+
+
 def _rerun_binary() -> str:
     """The ``rerun`` program itself (the rerun-sdk wheel ships it in ``rerun_cli``; the ``rerun`` script on
     PATH is a Python wrapper that would leave it running when the wrapper is stopped)."""
@@ -112,7 +136,8 @@ class ViewerNodeOptions:
     serve: bool = opt(False, "serve gRPC + the web viewer and print their URLs")
     rerun_connect: str | None = opt(None, "log to a running Rerun viewer, e.g. rerun+http://HOST:9876/proxy (or "
                                     "its web viewer link)", metavar="URL")
-    save: str | None = opt(None, "record to FILE (.rrd)", metavar="FILE", run="save")
+    save: str | None = opt(None, "record to FILE.rrd (as lmsim demo --rrd; --save is the old spelling)",
+                           metavar="FILE", run="save", flag="--rrd", short="--save")
     grpc_port: int = opt(9876, "gRPC port")
     web_port: int = opt(9090, "--serve: web viewer port")
     serve_host: str = opt("127.0.0.1", "--serve: the address the gRPC server and the web viewer listen on "
@@ -144,7 +169,7 @@ class ViewerLogic(LogicBase):
         if not (o.spawn or o.serve or self.url or o.save):
             self.spawn, self.serve = has_display(), not has_display()
         if self.spawn and not has_display():
-            raise UsageError("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --serve or --save")
+            raise UsageError("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --serve or --rrd FILE")
         if self.url is not None:
             check_reachable(self.url)
         self.viewer = None
@@ -194,7 +219,7 @@ class ViewerLogic(LogicBase):
 
         The SDK's server sink and web viewer always listen on every interface; the ``rerun`` program
         binds where it is told. It runs under the guard, so it dies with this node."""
-        o = self.o
+        o = self.o = self._free_ports(self.o)
         exe = _rerun_binary()
         argv = [exe, "--serve-web", "--bind", o.serve_host, "--port", str(o.grpc_port), "--web-viewer-port",
                 str(o.web_port), "--server-memory-limit", o.memory_limit]
@@ -209,10 +234,25 @@ class ViewerLogic(LogicBase):
                                  f"(ports {o.grpc_port}/{o.web_port} in use?)")
             try:
                 with socket.create_connection((local, o.grpc_port), timeout=0.5):
-                    return f"rerun+http://{local}:{o.grpc_port}/proxy"
+                    if self.server.poll() is None:  # ours that answered, not one that died on a taken port
+                        return f"rerun+http://{local}:{o.grpc_port}/proxy"
             except OSError:
                 time.sleep(0.1)
         raise UsageError(f"the Rerun server did not listen on {o.serve_host}:{o.grpc_port} in {SERVER_START_S:.0f} s")
+
+    def _free_ports(self, o: ViewerNodeOptions) -> ViewerNodeOptions:
+        """``o`` with a free port for each of --grpc-port and --web-port that is taken (a second viewer: its
+        server would die on the taken port, and it would log to the first viewer's as if its own), said."""
+        grpc, web = o.grpc_port, o.web_port
+        if not port_free(o.serve_host, grpc):
+            grpc = free_port(o.serve_host)
+        if not port_free(o.serve_host, web) or web == grpc:
+            web = free_port(o.serve_host, avoid=grpc)
+        if (grpc, web) != (o.grpc_port, o.web_port):
+            self.ctx.log.warning("port %s on %s is taken (another viewer?): serving on gRPC port %d and web port %d "
+                                 "instead", "/".join(str(p) for p, q in ((o.grpc_port, grpc), (o.web_port, web))
+                                                     if p != q), o.serve_host, grpc, web)
+        return replace(o, grpc_port=grpc, web_port=web)
 
     def close(self) -> None:
         try:
@@ -258,6 +298,7 @@ class ViewerLogic(LogicBase):
             log.info("recording to %s", o.save)
         rec.set_sinks(*sinks, default_blueprint=viewer.blueprint())
         if self.serve:
+            o = self.o  # with the ports it really got
             exposed = o.serve_host not in ("127.0.0.1", "localhost", "::1")
             host = (_host_ip() if o.serve_host in ("0.0.0.0", "::") else o.serve_host) if exposed else "127.0.0.1"
             grpc = f"rerun+http://{host}:{o.grpc_port}/proxy"

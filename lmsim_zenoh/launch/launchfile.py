@@ -288,6 +288,8 @@ class RunRequest:
     overrides: O.WORDS = ()  # NODE.OPTION=VALUE, as the launch file would set them
     dataset: str | None = None  # KIND:DIR: a recorded dataset drives the run instead of the sim (with_dataset)
     robot: int | None = None  # the dataset's robot
+    hide_ids: bool | None = None  # the sim's --hide-ids (None: the scenario's)
+    after_goals: str = "stop"  # headless, once a planner reached its last goal: stop the run there, or run on
 
 
 def parse_override(word: str) -> tuple[str, str, str]:
@@ -412,6 +414,7 @@ def run_values(req: RunRequest, launch: LaunchSpec, steps: int | None, journal: 
     is the sim's; each planner keeps its own next to it."""
     return {"seed": req.seed, "steps": steps, "fast": True if req.headless else None, "scenario": launch.scenario,
             "noise": req.noise, "goal": req.goal or None, "save": req.rrd,
+            "after_goals": req.after_goals if req.headless else None, "hide_ids": req.hide_ids,
             "journal": str(journal) if journal is not None else None,
             "planner_journal": (lambda name: str(journal.with_name(f"planner-{name}.journal")))
             if journal is not None else None}
