@@ -16,8 +16,9 @@ Output (combinable; default: --spawn when a display is available, else --serve):
 
 The viewer never slows the simulation: per-step samples wait in Zenoh ring
 buffers (the Zenoh thread never waits for Python), every pose is logged, and the
-heavy frame (ellipses, landmarks, rays) is drawn only for the latest sample of
-each batch, counting the others as skipped.
+heavy frame (ellipses, landmarks, rays) is drawn for every --every-th step (10).
+Each entity's rows go out together every --batch seconds (0.5 with a live
+output, 2 with --save alone): a recording of few, large chunks.
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ REACH_TIMEOUT_S = 2.0
 FINAL_QUIET_S = 0.3  # on stop: keep draining until nothing arrived for this long ...
 FINAL_MAX_S = 1.5  # ... or this long at most (the supervisor kills after 3 s)
 SERVER_START_S = 20.0  # `rerun --serve-web` starting up
+EVERY = 10  # heavy frames on every 10th step: 2 a second live (the rerun_log default)
+LIVE_BATCH_S = 0.5  # a live view lags by this at most (Rerun's own batcher holds data for 0.2 s anyway)
+SAVE_BATCH_S = 2.0  # --save alone: nobody watches, fewer chunks
 
 
 def grpc_url(url: str) -> str:
@@ -120,12 +124,18 @@ class ViewerNodeOptions:
                           metavar="HOST")
     memory_limit: str = opt("512MiB", "--serve: data kept for late viewers (oldest dropped first)")
     n_sigma: float = opt(2.0, "covariance ellipses at n sigma")
+    every: int = opt(EVERY, "draw the ellipses, estimated landmarks and rays of the steps that are multiples of K",
+                     metavar="K")
+    batch: float | None = opt(None, "seconds between two sends of an entity's rows (default: 0.5 with a live "
+                              "output, 2 with --save alone)", metavar="S")
     fps: float = opt(30.0, "batches drawn per second at most (every pose is logged anyway)")
     nice: int = opt(10, "CPU niceness increment of this process, so drawing yields to the simulation (0: none)")
 
     def check(self) -> None:
         if self.n_sigma <= 0 or self.fps <= 0:
             raise ValueError("--n-sigma and --fps must be positive")
+        if self.every < 1 or (self.batch is not None and not self.batch >= 0):
+            raise ValueError("--every must be >= 1 and --batch >= 0 seconds")
         if self.rerun_connect is not None and not self.rerun_connect.lower().startswith(RERUN_SCHEMES):
             raise ValueError(f"--rerun-connect: expected a Rerun URL ({', '.join(RERUN_SCHEMES)}...), "
                              f"got {self.rerun_connect!r}")
@@ -228,7 +238,7 @@ class ViewerLogic(LogicBase):
     def _close_recording(self) -> None:
         if self.viewer is None:
             return
-        self.viewer.drain()
+        self.viewer.close()
         try:
             self.viewer.rec.flush(timeout_sec=1.0)
         except Exception as e:  # a viewer that went away must not turn a clean stop into a failure
@@ -242,7 +252,9 @@ class ViewerLogic(LogicBase):
 
         o, log = self.o, self.ctx.log
         rec = rr.RecordingStream("lmsim", recording_id=None)
-        viewer = SimViewer(rec, ViewerOptions(n_sigma=o.n_sigma))
+        live = self.spawn or self.url or self.serve
+        batch = o.batch if o.batch is not None else LIVE_BATCH_S if live else SAVE_BATCH_S
+        viewer = SimViewer(rec, ViewerOptions(n_sigma=o.n_sigma, every=o.every, batch_s=batch))
         sinks = []
         if self.spawn:
             rr.spawn(port=o.grpc_port, connect=False, memory_limit="50%")

@@ -122,14 +122,17 @@ def saved_viewer(path: Path):
     return rec, v
 
 
-def saved(rec, path: Path) -> dict[str, list]:
-    """Finish the recording of :func:`saved_viewer` and read it back."""
+def saved(rec, path: Path, v=None) -> dict[str, list]:
+    """Finish the recording of :func:`saved_viewer` (``v``: its viewer, whose held rows go out first) and read it
+    back."""
+    if v is not None:
+        v.close()
     rec.flush(timeout_sec=5)
     rec.disconnect()
     return read_rrd(path)
 
 
-def test_batches_log_every_pose_and_one_heavy_frame(tmp_path: Path) -> None:
+def test_batches_log_every_pose_and_the_heavy_frame_of_every_kth_step(tmp_path: Path) -> None:
     path = tmp_path / "unit.rrd"
     rec, v = saved_viewer(path)
     v.push(P.TRUTH_LANDMARKS, P.TruthLandmarks(np.arange(4), np.array([[0, 1], [1, 1], [2, 1], [3, 1.0]])))
@@ -138,17 +141,24 @@ def test_batches_log_every_pose_and_one_heavy_frame(tmp_path: Path) -> None:
         v.push("filter/state/a", state("a", k))
         v.push("filter/state/b", state("b", k, n_lm=k % 5))
     st = v.drain()
-    assert (st.truth, st.states, st.frames) == (50, 100, 2)
-    assert st.skipped == 2 * 49  # heavy frames drawn for the latest state of each filter only
+    assert (st.truth, st.states, st.frames, st.skipped) == (50, 100, 2 * 5, 0)  # steps 10, 20, ..., 50
     v.push(P.TRUTH_POSE, truth(53))  # a gap: 51, 52 missing
     v.drain()
-    by = saved(rec, path)
+    by = saved(rec, path, v)
     assert len(static_points(by["/world/landmarks/true"])) == 4
     for f in ("a", "b"):
         assert list(temporal_steps(by[f"/world/filters/{f}/pose"])) == list(range(1, 51))
         assert list(temporal_steps(by[f"/errors/position/{f}"])) == list(range(1, 51))
         assert list(temporal_steps(by[f"/errors/nees/{f}"])) == list(range(1, 51))
-        assert has_component(by[f"/world/filters/{f}/cov"], "LineStrips2D:strips", static=False)
+        for e in ("cov", "landmarks", "landmark_cov"):
+            assert list(temporal_steps(by[f"/world/filters/{f}/{e}"])) == [10, 20, 30, 40, 50], e
+        # Sent in batches: one chunk per entity here (a drain within batch_s of the first, then close()).
+        assert len([c for c in by[f"/world/filters/{f}/pose"] if not c.is_static]) == 1
+    # The rows of a step keep their own instances: b has k % 5 landmarks at step k (none at 10, 20, ...).
+    lm = [c for c in by["/world/filters/b/landmarks"] if not c.is_static][0].to_record_batch()
+    assert [len(r) for r in lm.column("Points2D:positions").to_pylist()] == [0] * 5
+    lm = [c for c in by["/world/filters/a/landmark_cov"] if not c.is_static][0].to_record_batch()
+    assert [len(r) for r in lm.column("LineStrips2D:strips").to_pylist()] == [3] * 5
     assert list(temporal_steps(by["/world/truth/pose"])) == [*range(1, 51), 53]
     texts = log_texts(by["/log"])
     assert any("step gap in sim/truth/pose: 50 -> 53" in t for t in texts), texts
@@ -167,7 +177,7 @@ def test_the_planners_answers_to_goals_are_in_the_log_and_a_rejected_goal_is_not
     v.push(P.PLAN_GOAL, P.PlanGoal(3.0, -7.0, token="t-2"))
     v.push(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", token="t-2"))
     v.drain()
-    by = saved(rec, path)
+    by = saved(rec, path, v)
     texts = log_texts(by["/log"])
     assert "the planner rejected goal (-3.00, 1.20): goal (-3.00, 1.20) is inside an obstacle" in texts, texts
     assert "the planner took goal (3.00, -7.00): accepted" in texts, texts
@@ -179,7 +189,7 @@ def test_the_planners_answers_to_goals_are_in_the_log_and_a_rejected_goal_is_not
     v.push(P.PLAN_GOAL, P.PlanGoal(-3.0, 1.2, token="t-3"))
     v.push(P.PLAN_GOAL_ACK, P.PlanGoalAck(-3.0, 1.2, False, "inside an obstacle", token="t-3"))
     v.drain()
-    goal = saved(rec, tmp_path / "pursued.rrd")["/world/plan/goal"]
+    goal = saved(rec, tmp_path / "pursued.rrd", v)["/world/plan/goal"]
     assert not has_component(goal, "Clear:is_recursive")
     last = [c for c in goal if not c.is_static][-1].to_record_batch().column("Points2D:positions").to_pylist()[-1]
     assert last == [[3.0, -7.0]]
@@ -236,6 +246,14 @@ def test_headless_run_rrd_has_truth_estimates_errors_and_grid(tmp_path: Path) ->
         assert set(range(1, steps + 1)) <= set(temporal_steps(by[f"/errors/heading/{f}"]).tolist())
         assert len(temporal_steps(by[f"/errors/landmarks/{f}"])) >= steps
     assert has_component(by["/world/filters/ekf_slam/landmark_cov"], "LineStrips2D:strips", static=False)
+    # The heavy frames of a fast run: every 10th step (the viewer's --every), not just the last of each batch.
+    tenth = set(range(10, steps + 1, 10))
+    for e in ("filters/ekf_slam/cov", "filters/ekf_slam/landmarks", "filters/ekf_slam/landmark_cov",
+              "filters/naive/cov", "meas/rays"):
+        got = set(temporal_steps(by[f"/world/{e}"]).tolist())
+        assert tenth <= got <= set(range(0, steps + 1, 10)), (e, sorted(tenth - got)[:10])
+    # Few chunks: rows go out per entity in batches (2 s with --save alone), not one chunk per step.
+    assert len([c for c in by["/world/truth/pose"] if not c.is_static]) < 10
     # NEES where the pose covariance is positive definite (not at step 1, right after a zero initial P).
     assert set(range(2, steps + 1)) <= set(temporal_steps(by["/errors/nees/ekf_slam"]).tolist())
     assert set(range(1, steps + 1)) <= set(temporal_steps(by["/world/truth/pose"]).tolist())

@@ -5,12 +5,17 @@ them to a ``rr.RecordingStream``. ``push`` is cheap and thread-safe (Zenoh
 callbacks call it); ``drain`` runs on the main thread and processes everything
 queued since the last call:
 
-* every truth pose and every filter state is logged, as one ``send_columns``
-  per entity per batch (poses, trajectory segments, error series): cheap, so the
-  viewer keeps up at thousands of steps/s;
-* the heavy frame (covariance ellipses, estimated landmarks with ellipses,
-  measurement rays) is drawn only for the latest sample of the batch; the
-  others are counted as skipped frames.
+* every truth pose and every filter state is logged (poses, trajectory segments,
+  error series); the heavy frame (the pose's covariance ellipse, estimated
+  landmarks with their ellipses, measurement rays) for the steps that are
+  multiples of ``every`` (10 by default: 2 frames/s at 20 steps/s), whatever the
+  batches, so a headless recording draws them as regularly as a live one;
+* the rows of each entity are held and sent together, as one ``send_columns``
+  per entity every ``batch_s`` seconds (or BATCH_ROWS rows): a recording has a
+  few chunks per entity and second instead of one per entity and step (a chunk
+  carries its schema: ~1.5 KB), and the viewer keeps up at thousands of steps/s;
+* what does not change is logged once, ``static=True``: the y-flip, the true
+  map, the grid and every entity's colours and radii.
 
 Entity tree (the world is y-up: ``world`` carries a static y-flip)::
 
@@ -51,6 +56,9 @@ TRUE_LANDMARK_COLOR = (250, 250, 250)
 RAY_COLOR = (255, 230, 80, 160)
 PLAN_COLOR = (0, 255, 255)
 QUEUE_MAX = 100_000  # samples held per stream before the oldest are dropped (counted as skipped)
+EVERY = 10  # the heavy frame is drawn for the steps that are multiples of this
+BATCH_S = 1.0  # seconds between two send_columns of an entity (what a live view lags behind at most)
+BATCH_ROWS = 20_000  # rows held over all entities before they are sent whatever the time
 MAX_ELLIPSES = 5_000  # landmark ellipses drawn per frame at most
 ARROW_LEN = 0.6
 TRUTH_KEEP = 20_000  # truth poses kept for matching filter states to the truth of the same step
@@ -74,6 +82,65 @@ def _segments(prev: np.ndarray | None, xy: np.ndarray) -> np.ndarray:
 @dataclass
 class ViewerOptions:
     n_sigma: float = 2.0  # covariance ellipses at this many standard deviations
+    every: int = EVERY  # heavy frames (ellipses, estimated landmarks, rays) on the steps that are multiples of this
+    batch_s: float = BATCH_S  # per-entity rows sent together at most this often (0: at every drain)
+
+
+def _cat(parts: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    return np.concatenate(parts) if parts else np.zeros((0, *shape))
+
+
+class _Batch:
+    """The rows of one entity waiting for their ``send_columns``: blocks of rows, each block a tuple of arrays
+    (one per component, first axis the rows), or, with ``lengths``, one row of ``lengths`` instances."""
+
+    def __init__(self, build: Callable[[list[tuple]], rr.ComponentColumnList], variable: bool = False) -> None:
+        self.build = build
+        self.variable = variable
+        self.steps: list[np.ndarray] = []
+        self.ts: list[np.ndarray] = []
+        self.blocks: list[tuple] = []
+        self.rows = 0
+
+    def add(self, steps: np.ndarray, ts: np.ndarray, *block) -> None:
+        self.steps.append(np.asarray(steps, dtype=np.int64).reshape(-1))
+        self.ts.append(np.asarray(ts, dtype=float).reshape(-1))
+        self.blocks.append(block)
+        self.rows += len(self.steps[-1])
+
+    def send(self, rec: rr.RecordingStream, path: str) -> None:
+        if not self.rows:
+            return
+        steps, ts, blocks = self.steps, self.ts, self.blocks
+        self.steps, self.ts, self.blocks, self.rows = [], [], [], 0  # sent or not: a bad row is not tried again
+        idx = [rr.TimeColumn("step", sequence=np.concatenate(steps)),
+               rr.TimeColumn("sim_time", duration=np.concatenate(ts))]
+        cols = self.build(blocks)
+        if self.variable:
+            cols = cols.partition([len(b[0]) for b in blocks])
+        rec.send_columns(path, idx, cols)
+
+
+def _arrows(blocks: list[tuple]) -> rr.ComponentColumnList:
+    return rr.Arrows2D.columns(origins=_cat([b[0] for b in blocks], (2,)), vectors=_cat([b[1] for b in blocks], (2,)))
+
+
+def _strips(blocks: list[tuple]) -> rr.ComponentColumnList:
+    """One strip per row (trajectory segments, pose ellipses) or, variable, a row's strips (landmark ellipses)."""
+    return rr.LineStrips2D.columns(strips=list(_cat([b[0] for b in blocks], (2, 2))))
+
+
+def _labelled_strips(blocks: list[tuple]) -> rr.ComponentColumnList:
+    return rr.LineStrips2D.columns(strips=list(_cat([b[0] for b in blocks], (2, 2))),
+                                   labels=[x for b in blocks for x in b[1]])
+
+
+def _points(blocks: list[tuple]) -> rr.ComponentColumnList:
+    return rr.Points2D.columns(positions=_cat([b[0] for b in blocks], (2,)), labels=[x for b in blocks for x in b[1]])
+
+
+def _scalars(blocks: list[tuple]) -> rr.ComponentColumnList:
+    return rr.Scalars.columns(scalars=_cat([b[0] for b in blocks], ()))
 
 
 @dataclass
@@ -117,7 +184,9 @@ class SimViewer:
         self.truth: dict[int, np.ndarray] = {}
         self.truth_top: int | None = None
         self._truth_last_xy: np.ndarray | None = None
-        self._pending_meas: P.Meas | None = None
+        self._pending_meas: deque[P.Meas] = deque(maxlen=64)  # every-th measurements waiting for their true pose
+        self._batches: dict[str, _Batch] = {}  # entity -> its rows not sent yet
+        self._sent_at: float | None = None
         self.bound: float = WORLD_BOUND
         self.landmarks: P.TruthLandmarks | None = None
         self.grid: P.Grid | None = None
@@ -160,6 +229,8 @@ class SimViewer:
         r.log("world", rr.Transform3D(scale=[*VIEW_SCALE_XY, 1.0]), static=True)
         r.log("world/truth/pose", rr.Arrows2D.from_fields(colors=[TRUTH_COLOR], radii=[0.06]), static=True)
         r.log("world/truth/path", rr.LineStrips2D.from_fields(colors=[TRUTH_COLOR], radii=[0.03]),
+              static=True)
+        r.log("world/meas/rays", rr.LineStrips2D.from_fields(colors=[RAY_COLOR], radii=[0.015], show_labels=False),
               static=True)
         r.log("stats/steps_per_s", rr.SeriesLines(colors=[(200, 200, 200)], names=["steps/s"]), static=True)
         r.log("stats/skipped_frames", rr.SeriesLines(colors=[(255, 140, 0)], names=["skipped frames"]),
@@ -213,6 +284,13 @@ class SimViewer:
             if tr.pending:
                 self._guard(self._match_errors, tr)
         self._guard(self._on_rate)
+        now = self._clock()
+        if self._sent_at is None:
+            self._sent_at = now
+        if (now - self._sent_at >= self.opt.batch_s
+                or sum(b.rows for b in self._batches.values()) >= BATCH_ROWS):
+            self.send_batches()
+            self._sent_at = now
         with self._overflow_lock:
             dropped, self.overflowed = self.overflowed, 0
         if dropped:
@@ -222,6 +300,23 @@ class SimViewer:
         self.frames += st.frames
         self._flush_events()
         return st
+
+    def send_batches(self) -> None:
+        """Send every entity's rows held so far (at the end of a recording: :meth:`close`)."""
+        for path, b in self._batches.items():
+            self._guard(b.send, self.rec, path)
+
+    def close(self) -> None:
+        """Log what is still queued and held; the recording is then complete."""
+        self.drain()
+        self.send_batches()
+
+    def _rows(self, path: str, build: Callable[[list[tuple]], rr.ComponentColumnList],
+              variable: bool = False) -> _Batch:
+        b = self._batches.get(path)
+        if b is None:
+            b = self._batches[path] = _Batch(build, variable)
+        return b
 
     def _draw_states(self, states: list[P.FilterState], st: DrainStats) -> None:
         """The batch's filter states, per filter; past MAX_TRACKS filters, further ones are counted, not drawn."""
@@ -249,9 +344,6 @@ class SimViewer:
     def _set_time(self, step: int, t: float) -> None:
         self.rec.set_time("step", sequence=int(step))
         self.rec.set_time("sim_time", duration=float(t))
-
-    def _indexes(self, steps: np.ndarray, ts: np.ndarray) -> list[rr.TimeColumn]:
-        return [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("sim_time", duration=ts)]
 
     def _misc_handler_table(self) -> dict[str, Callable[[Any], None]]:
         return {P.TRUTH_INIT: self._on_init, P.TRUTH_LANDMARKS: self._on_landmarks, P.GRID: self._on_grid,
@@ -326,11 +418,8 @@ class SimViewer:
         steps = np.array([m.step for m in batch], dtype=np.int64)
         ts = np.array([m.t for m in batch], dtype=float)
         poses = np.array([m.pose for m in batch], dtype=float).reshape(-1, 3)
-        idx = self._indexes(steps, ts)
-        self.rec.send_columns("world/truth/pose", idx,
-                              rr.Arrows2D.columns(origins=poses[:, :2], vectors=_heading_vectors(poses)))
-        self.rec.send_columns("world/truth/path", idx,
-                              rr.LineStrips2D.columns(strips=_segments(self._truth_last_xy, poses[:, :2])))
+        self._rows("world/truth/pose", _arrows).add(steps, ts, poses[:, :2], _heading_vectors(poses))
+        self._rows("world/truth/path", _strips).add(steps, ts, _segments(self._truth_last_xy, poses[:, :2]))
         self._truth_last_xy = poses[-1, :2].copy()
         for m in batch:
             self.truth[m.step] = m.pose
@@ -342,26 +431,23 @@ class SimViewer:
                 del self.truth[s]
 
     def _on_meas(self, batch: list[P.Meas], st: DrainStats) -> None:
-        if batch:
-            batch.sort(key=lambda m: m.step)
-            if self._pending_meas is not None:
-                st.skipped += 1
-            st.skipped += len(batch) - 1
-            self._pending_meas = batch[-1]
-        m = self._pending_meas
-        if m is None:
-            return
-        pose = self.truth.get(m.step)
-        if pose is None:
-            return  # its true pose has not arrived yet: draw it next time
-        self._pending_meas = None
-        heading = pose[2] + m.bearings
-        ends = pose[:2] + m.ranges[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
-        strips = np.stack([np.broadcast_to(pose[:2], ends.shape), ends], axis=1)
-        self._set_time(m.step, m.t)
-        self.rec.log("world/meas/rays", rr.LineStrips2D(
-            strips, colors=[RAY_COLOR], radii=[0.015],
-            labels=[str(int(i)) if i >= 0 else "?" for i in m.ids], show_labels=False))
+        """The rays of the every-th steps, from their true pose (which may come in a later batch)."""
+        batch.sort(key=lambda m: m.step)
+        self._pending_meas.extend(m for m in batch if m.step % self.opt.every == 0)
+        top = self.truth_top if self.truth_top is not None else -1
+        waiting: list[P.Meas] = []
+        rays = self._rows("world/meas/rays", _labelled_strips, variable=True)
+        for m in _pop_all(self._pending_meas):
+            pose = self.truth.get(m.step)
+            if pose is None:
+                if m.step > top - 1000:  # its true pose has not arrived yet: draw it next time
+                    waiting.append(m)
+                continue
+            heading = pose[2] + m.bearings
+            ends = pose[:2] + m.ranges[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+            strips = np.stack([np.broadcast_to(pose[:2], ends.shape), ends], axis=1)
+            rays.add([m.step], [m.t], strips, [str(int(i)) if i >= 0 else "?" for i in m.ids])
+        self._pending_meas.extend(waiting)
 
     def _track(self, name: str) -> _Track:
         tr = self.tracks.get(name)
@@ -371,6 +457,10 @@ class SimViewer:
             r, base = self.rec, f"world/filters/{name}"
             r.log(f"{base}/pose", rr.Arrows2D.from_fields(colors=[color], radii=[0.06]), static=True)
             r.log(f"{base}/path", rr.LineStrips2D.from_fields(colors=[color], radii=[0.03]), static=True)
+            r.log(f"{base}/cov", rr.LineStrips2D.from_fields(colors=[color], radii=[0.02]), static=True)
+            r.log(f"{base}/landmarks", rr.Points2D.from_fields(colors=[color], radii=[0.09], show_labels=False),
+                  static=True)
+            r.log(f"{base}/landmark_cov", rr.LineStrips2D.from_fields(colors=[color], radii=[0.015]), static=True)
             for metric in METRICS:
                 r.log(f"errors/{metric}/{name}", rr.SeriesLines(colors=[color], names=[name]), static=True)
             self.event(f"new filter {name!r}")
@@ -387,21 +477,18 @@ class SimViewer:
         steps = np.array([m.step for m in batch], dtype=np.int64)
         ts = np.array([m.t for m in batch], dtype=float)
         poses = np.array([m.pose for m in batch], dtype=float).reshape(-1, 3)
-        idx = self._indexes(steps, ts)
         base = f"world/filters/{name}"
-        self.rec.send_columns(f"{base}/pose", idx,
-                              rr.Arrows2D.columns(origins=poses[:, :2], vectors=_heading_vectors(poses)))
-        self.rec.send_columns(f"{base}/path", idx,
-                              rr.LineStrips2D.columns(strips=_segments(tr.last_xy, poses[:, :2])))
-        self.rec.send_columns(f"errors/landmarks/{name}", idx,
-                              rr.Scalars.columns(scalars=np.array([len(m.ids) for m in batch], dtype=float)))
+        self._rows(f"{base}/pose", _arrows).add(steps, ts, poses[:, :2], _heading_vectors(poses))
+        self._rows(f"{base}/path", _strips).add(steps, ts, _segments(tr.last_xy, poses[:, :2]))
+        self._rows(f"errors/landmarks/{name}", _scalars).add(steps, ts, np.array([len(m.ids) for m in batch], float))
         tr.last_xy = poses[-1, :2].copy()
         tr.last_step = int(steps[-1])
         tr.poses += len(batch)
         tr.pending.extend(batch)
-        self._frame(tr, batch[-1])
-        st.frames += 1
-        st.skipped += len(batch) - 1
+        for m in batch:
+            if m.step % self.opt.every == 0:
+                self._frame(tr, m)
+                st.frames += 1
 
     def _match_errors(self, tr: _Track) -> None:
         """Error series for the pending states whose true pose is known (same step)."""
@@ -416,29 +503,24 @@ class SimViewer:
         cov = np.array([m.pose_cov for m in ready], dtype=float).reshape(-1, 3, 3)
         pos, yaw = metrics.pose_errors(truth, est)
         nees = metrics.nees(truth, est, cov)
-        idx = self._indexes(np.array([m.step for m in ready], dtype=np.int64),
-                            np.array([m.t for m in ready], dtype=float))
-        self.rec.send_columns(f"errors/position/{tr.name}", idx, rr.Scalars.columns(scalars=pos))
-        self.rec.send_columns(f"errors/heading/{tr.name}", idx, rr.Scalars.columns(scalars=yaw))
+        steps = np.array([m.step for m in ready], dtype=np.int64)
+        ts = np.array([m.t for m in ready], dtype=float)
+        self._rows(f"errors/position/{tr.name}", _scalars).add(steps, ts, pos)
+        self._rows(f"errors/heading/{tr.name}", _scalars).add(steps, ts, yaw)
         ok = np.isfinite(nees)
         if ok.any():
-            good = [m for m, k in zip(ready, ok, strict=True) if k]
-            idx_ok = self._indexes(np.array([m.step for m in good], dtype=np.int64),
-                                   np.array([m.t for m in good], dtype=float))
-            self.rec.send_columns(f"errors/nees/{tr.name}", idx_ok, rr.Scalars.columns(scalars=nees[ok]))
+            self._rows(f"errors/nees/{tr.name}", _scalars).add(steps[ok], ts[ok], nees[ok])
 
     def _frame(self, tr: _Track, m: P.FilterState) -> None:
-        """The heavy part, for the latest state only: ellipses and estimated landmarks."""
-        r, base, n = self.rec, f"world/filters/{tr.name}", self.opt.n_sigma
-        self._set_time(m.step, m.t)
-        r.log(f"{base}/cov", rr.LineStrips2D(ellipse_strips(m.pose[None, :2], m.pose_cov[None, :2, :2], n),
-                                             colors=[tr.color], radii=[0.02]))
+        """The heavy part, for the every-th steps: the pose's ellipse, estimated landmarks and their ellipses."""
+        base, n = f"world/filters/{tr.name}", self.opt.n_sigma
+        step, t = [m.step], [m.t]
+        self._rows(f"{base}/cov", _strips).add(step, t, ellipse_strips(m.pose[None, :2], m.pose_cov[None, :2, :2], n))
         k = min(len(m.ids), MAX_ELLIPSES)
-        r.log(f"{base}/landmarks", rr.Points2D(m.landmarks, colors=[tr.color], radii=[0.09],
-                                               labels=[str(int(i)) for i in m.ids], show_labels=False))
-        r.log(f"{base}/landmark_cov", rr.LineStrips2D(
-            ellipse_strips(m.landmarks[:k], m.landmark_cov[:k], n) if k else np.zeros((0, 2, 2)),
-            colors=[tr.color], radii=[0.015]))
+        self._rows(f"{base}/landmarks", _points, variable=True).add(
+            step, t, np.asarray(m.landmarks, float).reshape(-1, 2), [str(int(i)) for i in m.ids])
+        self._rows(f"{base}/landmark_cov", _strips, variable=True).add(
+            step, t, ellipse_strips(m.landmarks[:k], m.landmark_cov[:k], n))
 
     def _on_rate(self) -> None:
         now = self._clock()
@@ -472,8 +554,8 @@ class SimViewer:
 
     def summary(self) -> str:
         per = ", ".join(f"{n}={t.poses}" for n, t in self.tracks.items()) or "none"
-        return (f"logged {self.truth_poses} true poses, filter states {per}; {self.frames} frames drawn, "
-                f"{self.skipped} skipped (latest-only)")
+        return (f"logged {self.truth_poses} true poses, filter states {per}; {self.frames} frames drawn (every "
+                f"{self.opt.every} steps), {self.skipped} samples skipped")
 
 
 def _pop_all(q: deque) -> list:
