@@ -535,9 +535,8 @@ class SimViewer:
             return
         rate = max(0, top - self._rate_step) / dt
         step, t = self._time
-        self._set_time(step, t)
-        self.rec.log("stats/steps_per_s", rr.Scalars(rate))
-        self.rec.log("stats/skipped_frames", rr.Scalars(float(self.skipped)))
+        self._rows("stats/steps_per_s", _scalars).add([step], [t], np.array([rate]))
+        self._rows("stats/skipped_frames", _scalars).add([step], [t], np.array([float(self.skipped)]))
         self._rate_t, self._rate_step = now, top
 
     def _flush_events(self) -> None:
