@@ -68,6 +68,7 @@ class DemoOptions:
     out: str | None = O.opt(None, "headless: output directory (default out/<config>)", metavar="DIR")
     rrd: str | None = O.opt(None, "record the viewer to FILE.rrd (runs the viewer)", metavar="FILE")
     mcap: str | None = O.opt(None, "record every key of the run to FILE.mcap (as lmsim record)", metavar="FILE")
+    foxglove: bool = O.opt(False, "--mcap: also write channels in Foxglove's schemas (as lmsim record --foxglove)")
     scenario: str | None = O.opt(None, "scenario TOML for the simulator, instead of the launch file's (e.g. "
                                  "scenarios/grid.toml)", metavar="FILE")
     goal: O.PAIRS = O.opt((), "goal for the planner (repeatable: goals queue)", metavar="X Y")
@@ -83,6 +84,8 @@ class DemoOptions:
     def check(self) -> None:
         if self.steps is not None and self.steps < 1:
             raise ValueError("--steps must be >= 1")
+        if self.foxglove and not self.mcap:
+            raise ValueError("--foxglove writes into the --mcap FILE recording: give --mcap too")
 
     def request(self) -> RunRequest:
         return RunRequest(self.config, self.headless, self.steps, self.seed, self.noise, self.scenario, self.goal,
@@ -171,7 +174,8 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
                    filters=plan.filters if o.headless else None)
     alive = AliveNodes(frozenset(n for s in plan.specs for n in (s.name, *s.wait_for, *(m.name for m in s.members))))
     # The recording closes after the session: it finishes the file once no callback can write any more.
-    with open_writer(o.mcap, bc, metadata={"config": launch.path.name}) if o.mcap else nullcontext() as mcap, \
+    with open_writer(o.mcap, bc, metadata={"config": launch.path.name}, foxglove=o.foxglove) if o.mcap \
+            else nullcontext() as mcap, \
             Bus(router_cfg, "demo", log) as bus:
         bus.watch_nodes(alive.on_node)
         for port_ in Recorder.INPUTS:

@@ -41,6 +41,8 @@ class RecordOptions:
     flush: float = opt(FLUSH_S, "seconds between chunk flushes (what a kill -9 can lose)")
     chunk_size: int = opt(CHUNK_SIZE, "uncompressed bytes per chunk")
     compression: str = opt("zstd", "chunk compression", choices=tuple(COMPRESSION))
+    foxglove: bool = opt(False, "also write foxglove/... channels in Foxglove's schemas (SceneUpdate, PosesInFrame, "
+                         "FrameTransform) for its 3D panel; needs the [foxglove] extra")
 
     def check(self) -> None:
         if not self.out:
@@ -135,12 +137,15 @@ def open_writer(path: str, bc: BusConfig, **kw: Any) -> McapWriter:
         return McapWriter(out, namespace=bc.namespace, **kw)
     except OSError as e:
         raise UsageError(f"cannot write {path}: {e.strerror or e}") from None
+    except ImportError as e:  # foxglove=True without Foxglove's schema package
+        raise UsageError(f"--foxglove needs the [foxglove] extra (pip install 'lmsim-zenoh[foxglove]'): {e}") from None
 
 
 def run(o: RecordOptions, bc: BusConfig) -> int:
     patterns = check_patterns(o.keys)
     writer = open_writer(o.out, bc, chunk_size=o.chunk_size, compression=o.compression,
-                         keep_msgpack=not o.json_only, flush_s=o.flush, metadata={"keys": " ".join(patterns)})
+                         keep_msgpack=not o.json_only, flush_s=o.flush, metadata={"keys": " ".join(patterns)},
+                         foxglove=o.foxglove)
     stop = threading.Event()
     try:
         with Bus(bc, "record", log) as bus:
@@ -167,7 +172,8 @@ def _status(w: McapWriter) -> str:
     left = f"; {w.left_out_status()}" if w.left_out else ""
     if not w.counts:
         return "nothing recorded yet" + left
-    return f"{sum(w.counts.values())} messages: {key_counts(w.counts)}{left}"
+    fox = f"; Foxglove: {key_counts(w.fox_counts)}" if w.fox_counts else ""
+    return f"{sum(w.counts.values())} messages: {key_counts(w.counts)}{fox}{left}"
 
 
 TOOL = Tool("record", "record keys to an MCAP file (JSON per the schemas + the msgpack bytes)", RecordOptions, run)

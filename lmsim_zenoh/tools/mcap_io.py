@@ -9,7 +9,9 @@ One recorded key gives two channels that share the key's JSON Schema (schema enc
 * topic ``msgpack/KEY``, message encoding ``msgpack``: the payload's original bytes, which
   ``lmsim replay`` publishes again, so that a replay is bit-identical to the live run.
 
-A key outside the protocol (no schema) is kept as its ``msgpack/KEY`` channel only. Log time is the
+A key outside the protocol (no schema) is kept as its ``msgpack/KEY`` channel only. With ``foxglove=True``
+the writer also draws the run in Foxglove's well-known schemas (``foxglove/...`` channels, protobuf:
+:mod:`lmsim_zenoh.tools.foxglove_mcap`), which readers of the key channels ignore. Log time is the
 receive time (ns since the Unix epoch), publish time the sim time (``t``, or the newest ``t`` seen for
 a payload without one). Chunks are small and flushed every ``flush_s``, so a recorder killed with
 ``kill -9`` leaves a file that :func:`read_messages` reads up to the last flushed chunk.
@@ -46,7 +48,7 @@ from lmsim_zenoh.wire import protocol as P
 
 SCHEMA_DIR = PROJECT_ROOT / "schemas"
 SCHEMA_ENCODING = "jsonschema"
-JSON, MSGPACK = "json", "msgpack"
+JSON, MSGPACK, PROTOBUF = "json", "msgpack", "protobuf"
 RAW_PREFIX = "msgpack/"  # topic prefix of the channels holding the original bytes
 CHUNK_SIZE = 256 * 1024  # uncompressed bytes per chunk (about 50 steps of the default demo)
 FLUSH_S = 0.5
@@ -140,13 +142,22 @@ class McapWriter:
 
     def __init__(self, path: str | Path, *, namespace: str = "", chunk_size: int = CHUNK_SIZE,
                  compression: str = "zstd", keep_msgpack: bool = True, flush_s: float | None = FLUSH_S,
-                 metadata: dict[str, str] | None = None) -> None:
+                 metadata: dict[str, str] | None = None, foxglove: bool = False) -> None:
+        started_ns = time.time_ns()
+        # Foxglove's schemas first: without the [foxglove] extra this raises ImportError before a file exists.
+        self._fox = None
+        if foxglove:
+            from lmsim_zenoh.tools.foxglove_mcap import FoxgloveScene
+
+            self._fox = FoxgloveScene(started_ns)
+        self._fox_channels: dict[str, int] = {}
+        self.fox_counts: Counter[str] = Counter()
         self.path = Path(path)
         self._fh: IO[bytes] = open(self.path, "wb")
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=COMPRESSION[compression])
         self._w.start(profile="", library=f"lmsim-zenoh {__version__}")
         self._w.add_metadata("lmsim", {"namespace": namespace, "version": __version__,
-                                       "started_ns": str(time.time_ns()), **(metadata or {})})
+                                       "started_ns": str(started_ns), **(metadata or {})})
         self._fh.flush()  # a valid (empty) recording from the start: readers never see a file without its magic
         self._keep_msgpack = keep_msgpack
         self._lock = threading.Lock()
@@ -245,9 +256,31 @@ class McapWriter:
                     self._w.add_message(cid, log_time=now, data=body, publish_time=pub, sequence=self._seq[cid])
                     self._seq[cid] += 1
             self.counts[rel_key] += 1
+            if self._fox is not None and known:
+                self._write_foxglove(rel_key, msg, pub)
             if isinstance(step, int):
                 self.top_step[rel_key] = max(self.top_step.get(rel_key, -1), step)
         return True
+
+    def _write_foxglove(self, rel_key: str, msg: Any, pub: int) -> None:
+        """The Foxglove messages of one payload (under the lock); log time = their timestamp, the step's time."""
+        for fm in self._fox.convert(rel_key, msg):
+            cid = self._fox_channels.get(fm.topic)
+            if cid is None:
+                cid = self._fox_channels[fm.topic] = self._foxglove_channel(fm.topic, rel_key, fm.message)
+            self._w.add_message(cid, log_time=fm.stamp_ns, data=fm.message.SerializeToString(), publish_time=pub,
+                                sequence=self._seq[cid])
+            self._seq[cid] += 1
+            self.fox_counts[fm.topic] += 1
+
+    def _foxglove_channel(self, topic: str, rel_key: str, message: Any) -> int:
+        from lmsim_zenoh.tools.foxglove_mcap import descriptor_set
+
+        name = message.DESCRIPTOR.full_name
+        if name not in self._schemas:
+            self._schemas[name] = self._w.register_schema(name=name, encoding=PROTOBUF,
+                                                          data=descriptor_set(type(message)))
+        return self._w.register_channel(topic, PROTOBUF, self._schemas[name], {"from": rel_key})
 
     def left_out_status(self) -> str:
         """"" or what the key bound left out, for the recorder's last line."""
