@@ -13,5 +13,6 @@ from __future__ import annotations
 COMMANDS: dict[str, str] = {
     "sim": "sim", "trajectory": "trajectory", "filter": "filter", "planner": "planner", "goal": "goal",
     "viewer": "viewer", "demo": "demo", "batch": "batch", "router": "router", "echo": "echo", "hz": "hz",
-    "record": "record", "replay": "replay", "nodes": "list_nodes", "configs": "configs", "compose": "compose",
+    "record": "record", "replay": "replay", "foxglove": "foxglove", "nodes": "list_nodes", "configs": "configs",
+    "compose": "compose",
 }

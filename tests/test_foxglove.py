@@ -5,13 +5,16 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import subprocess
 import sys
+import time
 from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import free_port, wait_for
 
 pytest.importorskip("foxglove_schemas_protobuf")
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
@@ -136,11 +139,63 @@ def test_foxglove_without_its_extra_or_without_mcap_is_one_line_exit_2(tmp_path:
     (fake / "__init__.py").write_text("raise ImportError('No module named foxglove_schemas_protobuf')\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(fake.parent), os.environ.get("PYTHONPATH", "")])}
     for args in (("record", str(tmp_path / "x.mcap"), "--foxglove", "--connect", "tcp/127.0.0.1:1"),
-                 ("demo", "--headless", "--steps", "10", "--mcap", str(tmp_path / "y.mcap"), "--foxglove")):
+                 ("demo", "--headless", "--steps", "10", "--mcap", str(tmp_path / "y.mcap"), "--foxglove"),
+                 ("foxglove", "--connect", "tcp/127.0.0.1:1")):
         p = lmsim(*args, cwd=tmp_path, env=env, timeout=60)
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
         assert p.returncode == 2 and len(lines) == 1 and "[foxglove]" in lines[0], (args, p.stderr)
-        assert not (tmp_path / args[1]).exists() or args[0] == "demo"
+    assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "y.mcap").exists()
     p = lmsim("demo", "--headless", "--steps", "10", "--foxglove", cwd=tmp_path, timeout=60)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and "--mcap" in lines[0], p.stderr
+
+
+def test_the_live_bridge_answers_a_websocket_client(procs, router: str) -> None:
+    """`lmsim foxglove` on Foxglove's WebSocket protocol: a client gets the server info, the channels'
+    advertisements with their schemas, and, subscribed, the vehicle's frame of each published true pose."""
+    pytest.importorskip("foxglove")
+    ws_client = pytest.importorskip("websockets.sync.client")
+    from lmsim_zenoh.runtime.bus import Bus, BusConfig
+    from lmsim_zenoh.wire import protocol as P
+
+    port = free_port()
+    bridge = procs.start("foxglove", "--port", str(port), "--connect", router, name="foxglove")
+    wait_for(lambda: "Foxglove WebSocket server on ws://127.0.0.1:" in procs.log(bridge), 30, "the bridge to listen")
+    with Bus(BusConfig(connect=(router,), mode="client"), "test") as bus, \
+            ws_client.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
+                              open_timeout=10) as ws:
+        info = json.loads(ws.recv(timeout=10))
+        assert info["op"] == "serverInfo", info
+        pose = bus.publisher(P.TRUTH_POSE)
+        pose.wait_matched(10.0)
+        channels: dict[str, dict] = {}
+        got: list[FrameTransform] = []
+        step = 0
+        deadline = 60.0
+        end = time.monotonic() + deadline
+        while not got and time.monotonic() < end:
+            step += 1
+            pose.put(P.TruthPose(step, step * 0.05, np.array([0.1 * step, 2.0, 0.5])))
+            try:
+                frame = ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            if isinstance(frame, str):
+                m = json.loads(frame)
+                if m["op"] == "advertise":
+                    for ch in m["channels"]:
+                        channels[ch["topic"]] = ch
+                    if "foxglove/tf" in channels:
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": 7, "channelId": channels["foxglove/tf"]["id"]}]}))
+            elif frame[0] == 1:  # a message: opcode, subscription id, log time, payload
+                sub, _ = struct.unpack_from("<IQ", frame, 1)
+                assert sub == 7
+                got.append(FrameTransform.FromString(frame[13:]))
+        tf_channel = channels["foxglove/tf"]
+        assert (tf_channel["encoding"], tf_channel["schemaName"]) == ("protobuf", "foxglove.FrameTransform")
+        assert got, f"no message on foxglove/tf in {deadline:.0f} s; channels {sorted(channels)}"
+        tf = got[0]
+        assert (tf.parent_frame_id, tf.child_frame_id, tf.translation.y) == ("world", "vehicle", 2.0)
+        assert np.isclose(2 * np.arctan2(tf.rotation.z, tf.rotation.w), 0.5)
+    assert procs.stop(bridge) == 0, procs.log(bridge)
