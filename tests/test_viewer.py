@@ -168,6 +168,30 @@ def test_batches_log_every_pose_and_the_heavy_frame_of_every_kth_step(tmp_path: 
     assert ca.to_pylist() != cb.to_pylist()
 
 
+def test_rays_of_every_kth_step_however_many_come_in_one_batch(tmp_path: Path) -> None:
+    """A fast run hands the viewer hundreds of steps per drain: the rays of each 10th step are drawn, from the true
+    pose of that step (which may come in a later drain)."""
+    path = tmp_path / "rays.rrd"
+    rec, v = saved_viewer(path)
+    meas = [P.Meas(k, k * 0.05, (1.0, 0.0), np.array([3, -1]), np.array([2.0, 3.0]), np.array([0.1, -0.2]))
+            for k in range(1, 1001)]
+    for k in range(1, 991):
+        v.push(P.TRUTH_POSE, truth(k))
+    for m in meas:
+        v.push(P.MEAS, m)
+    v.drain()
+    for k in range(991, 1001):  # the true poses of the last steps after their measurements
+        v.push(P.TRUTH_POSE, truth(k))
+    v.drain()
+    rays = saved(rec, path, v)["/world/meas/rays"]
+    assert list(temporal_steps(rays)) == list(range(10, 1001, 10))
+    rows = [c for c in rays if not c.is_static][0].to_record_batch()
+    first = rows.column("LineStrips2D:strips").to_pylist()[0]  # step 10: two rays from the true pose (1.0, 0.05)
+    assert np.allclose(first[0][0], [1.0, 0.05]) and np.allclose(first[0][1], [1.0 + 2 * np.cos(0.1),
+                                                                               0.05 + 2 * np.sin(0.1)])
+    assert rows.column("LineStrips2D:labels").to_pylist()[0] == ["3", "?"]
+
+
 def test_the_planners_answers_to_goals_are_in_the_log_and_a_rejected_goal_is_not_drawn(tmp_path: Path) -> None:
     path = tmp_path / "goals.rrd"
     rec, v = saved_viewer(path)

@@ -184,7 +184,7 @@ class SimViewer:
         self.truth: dict[int, np.ndarray] = {}
         self.truth_top: int | None = None
         self._truth_last_xy: np.ndarray | None = None
-        self._pending_meas: deque[P.Meas] = deque(maxlen=64)  # every-th measurements waiting for their true pose
+        self._pending_meas: deque[P.Meas] = deque(maxlen=64)  # every-th measurements still waiting for their true pose
         self._batches: dict[str, _Batch] = {}  # entity -> its rows not sent yet
         self._sent_at: float | None = None
         self.bound: float = WORLD_BOUND
@@ -433,11 +433,10 @@ class SimViewer:
     def _on_meas(self, batch: list[P.Meas], st: DrainStats) -> None:
         """The rays of the every-th steps, from their true pose (which may come in a later batch)."""
         batch.sort(key=lambda m: m.step)
-        self._pending_meas.extend(m for m in batch if m.step % self.opt.every == 0)
         top = self.truth_top if self.truth_top is not None else -1
         waiting: list[P.Meas] = []
         rays = self._rows("world/meas/rays", _labelled_strips, variable=True)
-        for m in _pop_all(self._pending_meas):
+        for m in [*_pop_all(self._pending_meas), *(m for m in batch if m.step % self.opt.every == 0)]:
             pose = self.truth.get(m.step)
             if pose is None:
                 if m.step > top - 1000:  # its true pose has not arrived yet: draw it next time
