@@ -443,7 +443,7 @@ def test_the_viewer_draws_at_most_max_tracks_filters_and_only_states_on_their_ow
     v.push(f"{P.FILTER_STATE}/f000", _state("other"))
     v.drain()
     assert len(v.tracks) == MAX_TRACKS and v.untracked == 20 and "other" not in v.tracks
-    by = saved(rec, path)
+    by = saved(rec, path, v)
     assert not any("f040" in e for e in by) and any("f000" in e for e in by)
 
 
