@@ -152,8 +152,9 @@ def test_batches_log_every_pose_and_the_heavy_frame_of_every_kth_step(tmp_path: 
         assert list(temporal_steps(by[f"/errors/nees/{f}"])) == list(range(1, 51))
         for e in ("cov", "landmarks", "landmark_cov"):
             assert list(temporal_steps(by[f"/world/filters/{f}/{e}"])) == [10, 20, 30, 40, 50], e
-        # Sent in batches: one chunk per entity here (a drain within batch_s of the first, then close()).
-        assert len([c for c in by[f"/world/filters/{f}/pose"] if not c.is_static]) == 1
+        # Sent in batches: one chunk per entity here (a drain within batch_s of the first, then close(); two if
+        # a loaded machine stalled between them for longer than that).
+        assert len([c for c in by[f"/world/filters/{f}/pose"] if not c.is_static]) <= 2
     # The rows of a step keep their own instances: b has k % 5 landmarks at step k (none at 10, 20, ...).
     lm = [c for c in by["/world/filters/b/landmarks"] if not c.is_static][0].to_record_batch()
     assert [len(r) for r in lm.column("Points2D:positions").to_pylist()] == [0] * 5

@@ -92,7 +92,8 @@ def _cat(parts: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
 
 class _Batch:
     """The rows of one entity waiting for their ``send_columns``: blocks of rows, each block a tuple of arrays
-    (one per component, first axis the rows), or, with ``lengths``, one row of ``lengths`` instances."""
+    (one per component, first axis the rows), or, ``variable``, each block one row of ``len(block[0])``
+    instances (a frame's landmarks, ellipses or rays)."""
 
     def __init__(self, build: Callable[[list[tuple]], rr.ComponentColumnList], variable: bool = False) -> None:
         self.build = build
@@ -278,7 +279,7 @@ class SimViewer:
         if truth:
             st.truth = len(truth)
             self._guard(self._on_truth, truth)
-        self._guard(self._on_meas, meas, st)
+        self._guard(self._on_meas, meas)
         self._draw_states(states, st)
         for tr in self.tracks.values():
             if tr.pending:
@@ -430,7 +431,7 @@ class SimViewer:
             for s in sorted(self.truth)[: len(self.truth) - TRUTH_KEEP]:
                 del self.truth[s]
 
-    def _on_meas(self, batch: list[P.Meas], st: DrainStats) -> None:
+    def _on_meas(self, batch: list[P.Meas]) -> None:
         """The rays of the every-th steps, from their true pose (which may come in a later batch)."""
         batch.sort(key=lambda m: m.step)
         top = self.truth_top if self.truth_top is not None else -1
