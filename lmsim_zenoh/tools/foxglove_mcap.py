@@ -5,16 +5,12 @@ protobuf classes (the ``foxglove-schemas-protobuf`` package, the ``[foxglove]`` 
 :class:`~lmsim_zenoh.tools.mcap_io.McapWriter` writes beside the key channels (message encoding
 ``protobuf``, the schema's ``FileDescriptorSet`` as schema data, as Foxglove reads them):
 
-========================================  ======================  ==============================================
-topic                                     schema                  what, when
-========================================  ======================  ==============================================
-``foxglove/tf``                           foxglove.FrameTransform ``world`` -> ``vehicle``: the true pose, each step
-``foxglove/truth/landmarks``              foxglove.SceneUpdate    the true landmarks with their ids (once)
-``foxglove/truth/path``                   foxglove.PosesInFrame   the true trajectory, every EVERY-th step
-``foxglove/filters/<f>/path``             foxglove.PosesInFrame   a filter's trajectory, every EVERY-th step
-``foxglove/filters/<f>/estimate``         foxglove.SceneUpdate    its pose (arrow) and n-sigma ellipse, estimated
-                                                                  landmarks and their ellipses, every EVERY-th step
-========================================  ======================  ==============================================
+* ``foxglove/tf`` (foxglove.FrameTransform): ``world`` -> ``vehicle``, the true pose, every step;
+* ``foxglove/truth/landmarks`` (foxglove.SceneUpdate): the true landmarks with their ids, once;
+* ``foxglove/truth/path`` (foxglove.PosesInFrame): the true trajectory, every EVERY-th step;
+* ``foxglove/filters/<f>/path`` (foxglove.PosesInFrame): a filter's trajectory, every EVERY-th step;
+* ``foxglove/filters/<f>/estimate`` (foxglove.SceneUpdate): its pose (arrow) and n-sigma ellipse, estimated
+  landmarks and their ellipses, every EVERY-th step.
 
 Everything is in the frame ``world`` (x east, y north, z up; the map at z = 0). Timestamps (and the
 messages' log times) are the run's step times: the recording's start plus the sim time ``t``, so the scene
