@@ -199,3 +199,20 @@ def test_the_live_bridge_answers_a_websocket_client(procs, router: str) -> None:
         assert (tf.parent_frame_id, tf.child_frame_id, tf.translation.y) == ("world", "vehicle", 2.0)
         assert np.isclose(2 * np.arctan2(tf.rotation.z, tf.rotation.w), 0.5)
     assert procs.stop(bridge) == 0, procs.log(bridge)
+
+
+def test_a_long_runs_path_messages_stay_bounded() -> None:
+    from lmsim_zenoh.tools.foxglove_mcap import MAX_PATH_POSES, FoxgloveScene
+    from lmsim_zenoh.wire import protocol as P
+
+    scene = FoxgloveScene(epoch_ns=1_000, every=10)
+    sizes = []
+    for k in range(1, 50_001):
+        for fm in scene.convert(P.TRUTH_POSE, P.TruthPose(k, k * 0.05, np.array([0.01 * k, 0.0, 0.0]))):
+            if fm.topic == "foxglove/truth/path":
+                sizes.append(len(fm.message.poses))
+                last = PosesInFrame.FromString(fm.message.SerializeToString())
+    assert len(sizes) == 5_000 and max(sizes) <= MAX_PATH_POSES
+    # Every other pose dropped when the path passes the bound: still from the start to (near) the end.
+    xs = [p.position.x for p in last.poses]
+    assert xs[0] == pytest.approx(0.1) and xs[-1] >= 0.01 * (50_000 - 40) and np.all(np.diff(xs) > 0)

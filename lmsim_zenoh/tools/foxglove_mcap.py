@@ -77,24 +77,30 @@ def _pose(out: Any, x: float, y: float, yaw: float = 0.0) -> None:
 
 @dataclass
 class _Path:
-    """A trajectory's poses of every ``stride``-th step so far (MAX_PATH_POSES at most)."""
+    """A trajectory's poses of every ``stride``-th step so far (MAX_PATH_POSES at most), as the one message that
+    grows with it (each path message is this one, restamped: no rebuilding of thousands of poses per step)."""
 
     stride: int
-    poses: list[tuple[float, float, float]] = field(default_factory=list)
+    msg: PosesInFrame = field(default_factory=lambda: PosesInFrame(frame_id=FRAME))
     last_step: int = -1
 
     def add(self, step: int, pose: np.ndarray) -> None:
         if step % self.stride or step <= self.last_step:
             return
         self.last_step = step
-        self.poses.append((float(pose[0]), float(pose[1]), float(pose[2])))
-        if len(self.poses) > MAX_PATH_POSES:
-            self.poses = self.poses[::2]
+        _pose(self.msg.poses.add(), pose[0], pose[1], pose[2])
+        if len(self.msg.poses) > MAX_PATH_POSES:
+            kept = PosesInFrame(frame_id=FRAME)
+            kept.poses.extend(self.msg.poses[::2])
+            self.msg = kept
             self.stride *= 2
 
 
 @dataclass(frozen=True)
 class FoxMessage:
+    """One message to write or send; a path's message is reused by the next one: serialize it before the next
+    :meth:`FoxgloveScene.convert`."""
+
     topic: str
     message: Message
     stamp_ns: int  # the step's time: the recording's start plus the sim time
@@ -160,11 +166,8 @@ class FoxgloveScene:
         yield FoxMessage(f"foxglove/filters/{m.filter}/estimate", self._estimate(m, ns), ns)
 
     def _path_msg(self, path: _Path, ns: int) -> PosesInFrame:
-        out = PosesInFrame(frame_id=FRAME)
-        out.timestamp.FromNanoseconds(ns)
-        for x, y, yaw in path.poses:
-            _pose(out.poses.add(), x, y, yaw)
-        return out
+        path.msg.timestamp.FromNanoseconds(ns)
+        return path.msg
 
     def _estimate(self, m: P.FilterState, ns: int) -> SceneUpdate:
         color = self._colors[m.filter]
