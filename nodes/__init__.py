@@ -13,6 +13,7 @@ from __future__ import annotations
 COMMANDS: dict[str, str] = {
     "sim": "sim", "dataset": "dataset", "trajectory": "trajectory", "filter": "filter", "planner": "planner",
     "goal": "goal", "viewer": "viewer", "demo": "demo", "batch": "batch", "router": "router", "echo": "echo",
-    "hz": "hz", "record": "record", "replay": "replay", "nodes": "list_nodes", "configs": "configs",
+    "hz": "hz", "record": "record", "replay": "replay", "foxglove": "foxglove", "nodes": "list_nodes",
+    "configs": "configs",
     "compose": "compose",
 }
