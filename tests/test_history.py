@@ -3,9 +3,13 @@ by a filter that starts late; the fetched run equals the live one bit for bit.""
 
 from __future__ import annotations
 
+import os
+import signal
+
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from conftest import wait_for
 from test_nodes import Capture
 
@@ -25,8 +29,9 @@ def test_step_history_keeps_the_last_size_steps_in_order():
     h.append(200, b"again")  # a restarted sim publishing its journal again: ignored
     assert h.read(200, 200) == [] and h.read(350, 350)[0][1] == b"p350" * 1
     assert len(h._segs) <= 2  # disk use stays bounded
-    h.append(400, b"after a hole")  # a hole: the history starts afresh
-    assert h.first == 400 and h.read(1, 1000) == [(400, b"after a hole")]
+    h.append(400, b"after a hole")  # a hole (a filter that skipped steps): a new segment, the rest is kept
+    assert h.read(349, 1000) == [(349, b"p349" * 5), (350, b"p350"), (400, b"after a hole")]
+    assert len(h._segs) <= 2
     assert len(h.read(400, 400, max_bytes=1)) == 1  # at least one payload, whatever the limit
     h.close()
     assert h.read(1, 10) == []
@@ -106,4 +111,45 @@ def test_a_filter_started_past_the_end_of_a_short_history_takes_what_it_keeps(pr
     for p in (late, sim):
         assert procs.stop(p) == 0
     assert f"expected step 1, next received is {first}" in procs.log(late)
+    cap.close()
+
+
+def _history(zsession, key: str, lo: int, hi: int) -> dict[int, bytes]:
+    """What ``history/<key>`` answers for lo..hi, by step (MAX_FETCH a query, as a consumer asks)."""
+    got: dict[int, bytes] = {}
+    while lo <= hi:
+        replies = [r.ok.payload.to_bytes() for r in zsession.get(
+            f"{P.HISTORY}/{key}", payload=P.Fetch(key, lo, hi).query_payload(), timeout=10,
+            consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
+        steps = [P.decode(key, p).step for p in replies]
+        got.update(zip(steps, replies, strict=True))
+        if not steps:
+            break
+        lo = max(steps) + 1
+    return got
+
+
+def test_a_filter_serves_its_states_from_its_history_also_after_a_kill_9(procs, router, zsession):
+    """filter/state/<name> has the on-disk history of the sim's keys: a consumer that missed states fetches
+    them; a filter restarted after kill -9 rebuilds them from the sim's history and serves those of its
+    previous life too, bit for bit."""
+    steps = 1200
+    cap = Capture(zsession, "filter/state/**")
+    procs.start("sim", "--connect", router, "--seed", "5")
+    filt = procs.start("filter", "--connect", router, "--type", "ekf_slam")
+    wait_for(lambda: len(cap.by_key("filter/state/ekf_slam")) >= 1, 30, "the filter to start")
+    traj = procs.start("trajectory", "--connect", router, "--steps", str(steps), "--fast", "--seed", "5")
+    assert traj.wait(300) == 0, procs.log(traj)
+    wait_for(lambda: steps in cap.steps("filter/state/ekf_slam"), 60, "the filter to finish")
+    live = {P.decode("filter/state/ekf_slam", p).step: p for p in cap.by_key("filter/state/ekf_slam")}
+    served = _history(zsession, "filter/state/ekf_slam", 1, steps)
+    assert sorted(served) == list(range(1, steps + 1))
+    assert all(served[s] == live[s] for s in served)  # the very payloads published
+    os.kill(filt.pid, signal.SIGKILL)
+    filt.wait(10)
+    procs.start("filter", "--connect", router, "--type", "ekf_slam")
+    wait_for(lambda: len(_history(zsession, "filter/state/ekf_slam", steps, steps)) == 1, 60,
+             "the restarted filter to replay the run")
+    again = _history(zsession, "filter/state/ekf_slam", 1, steps)
+    assert sorted(again) == list(range(1, steps + 1)) and all(again[s] == live[s] for s in again)
     cap.close()

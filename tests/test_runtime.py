@@ -68,7 +68,8 @@ class FakeBus:
         self.stats = SimpleNamespace(decode_errors=Counter())
         self.subscribed = threading.Event()
 
-    def publisher(self, key: str, *, latched: bool = False, history: str = "", cache: int | None = None) -> FakePub:
+    def publisher(self, key: str, *, latched: bool = False, history: str = "", cache: int | None = None,
+                  store: int = 0) -> FakePub:
         return FakePub(self, key)
 
     def subscribe(self, key: str, handler, *, latched: bool = False, history: str = "", on_miss=None,

@@ -199,7 +199,8 @@ class NodeRuntime:
         for u in self.units:
             for p in u.nd.outputs(u.opts):
                 if p.key not in shared:
-                    shared[p.key] = self.bus.publisher(p.key, latched=p.latched, history=p.history, cache=p.cache)
+                    shared[p.key] = self.bus.publisher(p.key, latched=p.latched, history=p.history, cache=p.cache,
+                                                       store=p.stored_steps)
                 u.pubs[p.key] = shared[p.key]
 
     def _start(self) -> None:

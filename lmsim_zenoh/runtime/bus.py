@@ -386,23 +386,26 @@ class Bus:
 
     # -- publishing
     def publisher(self, rel: str, *, latched: bool = False, lossless: bool = True, express: bool = False,
-                  history: str = "", cache: int | None = None) -> Publisher:
-        """``history`` "full" or "last" (see the module docstring); ``cache`` overrides the samples kept."""
+                  history: str = "", cache: int | None = None, store: int = 0) -> Publisher:
+        """``history`` "full" or "last" (see the module docstring); ``cache`` overrides the samples kept;
+        ``store``: the steps kept on disk behind ``history/<rel>`` (a "full" key: ``cache``, whatever this says)."""
         key = self.key(rel)
-        store = None
+        steps = None
         if latched:
             zpub = _latched_publisher(self.session, key)
         elif history:
             n = cache if cache is not None else (protocol.DEFAULT_HISTORY if history == "full" else 1)
             zpub = _history_publisher(self.session, key, min(n, protocol.MEMORY_CACHE))
-            if history == "full":
-                store = StepHistory(n)
-                self._serve_history(rel, store)
+            steps = n if history == "full" else (store or None)
         else:
             cc = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
             zpub = self.session.declare_publisher(key, congestion_control=cc, express=express)
+        store_ = None
+        if steps:
+            store_ = StepHistory(steps)
+            self._serve_history(rel, store_)
         self._decls.append(zpub)
-        return Publisher(zpub, key, store, self.trace, rel)
+        return Publisher(zpub, key, store_, self.trace, rel)
 
     def _serve_history(self, rel: str, store: StepHistory) -> None:
         """The queryable ``history/<rel>``: the kept payloads of the steps a query asks for."""
@@ -436,6 +439,10 @@ class Bus:
                 continue
             msg = self.decode(f.key, reply.ok.payload.to_bytes())
             step = getattr(msg, "step", None)
+            if f.run is not None and getattr(msg, "run", None) not in (None, f.run):
+                self.warn(f"fetch-other-run:{f.key}", f"ignored history replies on {f.key} of run "
+                          f"{protocol.printable(getattr(msg, 'run', None))}: following run {f.run}")
+                continue
             if msg is not None and isinstance(step, int) and f.lo <= step <= f.hi:
                 got.setdefault(step, msg)
         return [got[s] for s in sorted(got)]

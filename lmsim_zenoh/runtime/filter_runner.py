@@ -182,7 +182,7 @@ class FilterRunner:
     def _fetch(self, key: str, lo: int, hi: int) -> None:
         if key not in self.fetching:
             self.fetching.add(key)
-            self.requests.append(P.Fetch(key, lo, hi))
+            self.requests.append(P.Fetch(key, lo, hi, self.run))
 
     def ready(self, now: float, log_gap) -> list[P.Meas]:
         """The measurements that can be processed now, in step order."""

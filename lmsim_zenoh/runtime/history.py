@@ -10,6 +10,9 @@ Storage: segments of ``size`` steps, each an index file of fixed records (step, 
 data file of the payloads, both anonymous temporary files (unlinked at creation: nothing is left on
 disk when the process ends, even on ``kill -9``). Two segments are kept, so at least the last
 ``size`` steps are always served and the disk use is bounded by about ``2 × size`` payloads.
+
+Any node's per-step output can have one (``Port.store``, :func:`lmsim_zenoh.wire.protocol.stored`): the
+sim's ``sim/meas`` and ``sim/truth/pose``, every filter's ``filter/state/<name>`` and ``filter/smoothed/<name>``.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import os
 import struct
 import tempfile
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import IO
 
@@ -52,8 +56,9 @@ class _Segment:
 
 class StepHistory:
     """The payloads of one key by step, the last ``size`` steps at least. Steps are appended in
-    increasing order without holes (a step at or below the last one is ignored: a restarted sim
-    publishing its journal again); a hole starts the history afresh from the new step.
+    increasing order (a step at or below the last one is ignored: a restarted sim publishing its
+    journal again); a hole (a filter that skipped steps it could not recover) starts a new segment,
+    so what came before it is still served while it is among the last ``size`` steps.
 
     Thread-safe: the publisher appends while the queryable reads.
     """
@@ -82,9 +87,8 @@ class StepHistory:
         with self._lock:
             if self._last is not None and step <= self._last:
                 return
-            if self._last is not None and step != self._last + 1:
-                self._drop_all()
-            if not self._segs or self._segs[-1].count >= self.size:
+            hole = self._last is not None and step != self._last + 1
+            if hole or not self._segs or self._segs[-1].count >= self.size:
                 self._segs.append(_Segment(step))
                 if len(self._segs) > 2:
                     self._segs.pop(0).close()
@@ -101,8 +105,8 @@ class StepHistory:
             if self._last is None:
                 return out
             oldest = self._last - self.size + 1
-            for step in range(max(lo, oldest, 1), min(hi, self._last) + 1):
-                p = next((p for seg in self._segs if (p := seg.get(step)) is not None), None)
+            for seg, step in self._steps(max(lo, oldest, 1), min(hi, self._last)):
+                p = seg.get(step)
                 if p is None:
                     continue
                 total += len(p)
@@ -110,6 +114,12 @@ class StepHistory:
                     break
                 out.append((step, p))
         return out
+
+    def _steps(self, lo: int, hi: int) -> Iterator[tuple[_Segment, int]]:
+        """(segment, step) for the steps lo..hi the segments hold, in order (over a hole at once)."""
+        for seg in self._segs:
+            for step in range(max(lo, seg.first), min(hi, seg.first + seg.count - 1) + 1):
+                yield seg, step
 
     def _drop_all(self) -> None:
         for seg in self._segs:

@@ -67,6 +67,8 @@ class Port:
     keep: int = 20_000  # observed inputs: the newest samples the ring holds between two reads
     newest: bool = False  # observed inputs: only the newest valid message of each key per read is decoded and
     # handed over (a node that needs to know where a stream is, not every message: a --fast tour's pacing)
+    store: int | None = None  # outputs: the steps kept on disk behind history/<key> (0: none; default: the
+    # protocol's, DEFAULT_HISTORY for a key it says is stored, see protocol.stored)
 
     @property
     def latched(self) -> bool:
@@ -75,6 +77,13 @@ class Port:
     @property
     def history(self) -> str:
         return "" if self.live else P.history_of(self.key)
+
+    @property
+    def stored_steps(self) -> int:
+        """The steps an output's publisher keeps on disk (0: no on-disk history)."""
+        if self.store is not None:
+            return self.store
+        return P.DEFAULT_HISTORY if P.stored(self.key) else 0
 
 
 class Context(Protocol):

@@ -718,13 +718,16 @@ class KeySpec:
 
     ``history``: "" none; "full" the publisher caches every sample (up to its history size) and
     subscribers fetch what they missed (late joiners, restarts, partitions); "last" only the newest
-    sample is cached (a restarted follower resumes from it).
+    sample is cached (a restarted follower resumes from it). ``stored``: the publisher also keeps every step
+    on disk and serves ``history/<key>`` (a "full" key always does), so a consumer that missed steps of a key
+    with only its newest sample cached (a filter's states) fetches them as a filter fetches ``sim/meas``.
     """
 
     key: str
     cls: type
     latched: bool = False
     history: str = ""
+    stored: bool = False
 
     @property
     def schema(self) -> str:
@@ -736,8 +739,8 @@ class KeySpec:
 KEYS: MappingProxyType[str, KeySpec] = MappingProxyType({k.key: k for k in (
     KeySpec(CMD, Cmd), KeySpec(MEAS, Meas, history="full"), KeySpec(TRUTH_POSE, TruthPose, history="full"),
     KeySpec(TRUTH_LANDMARKS, TruthLandmarks, latched=True), KeySpec(TRUTH_INIT, TruthInit, latched=True),
-    KeySpec(GRID, Grid, latched=True), KeySpec(FILTER_STATE, FilterState, history="last"),
-    KeySpec(FILTER_SMOOTHED, FilterSmoothed, history="last"), KeySpec(PLAN_GOAL, PlanGoal),
+    KeySpec(GRID, Grid, latched=True), KeySpec(FILTER_STATE, FilterState, history="last", stored=True),
+    KeySpec(FILTER_SMOOTHED, FilterSmoothed, history="last", stored=True), KeySpec(PLAN_GOAL, PlanGoal),
     KeySpec(PLAN_GOAL_ACK, PlanGoalAck), KeySpec(PLAN_PATH, PlanPath))})
 CODECS: MappingProxyType[str, Codec] = MappingProxyType({k: Codec(k, spec.cls) for k, spec in KEYS.items()})
 LATCHED: tuple[str, ...] = tuple(k for k, spec in KEYS.items() if spec.latched)
@@ -769,6 +772,15 @@ def history_of(rel_key: str) -> str:
     return KEYS[rel_key].history if rel_key in KEYS else ""
 
 
+def stored(rel_key: str) -> bool:
+    """Whether a publisher of this key keeps every step on disk behind ``history/<key>`` (a wildcard: False)."""
+    for k in PER_FILTER:
+        if rel_key.startswith(k + "/") and "*" not in rel_key:
+            return KEYS[k].stored or KEYS[k].history == "full"
+    spec = KEYS.get(rel_key)
+    return spec is not None and (spec.stored or spec.history == "full")
+
+
 def codec_for(rel_key: str) -> Codec:
     """The codec of a relative key; ``filter/state/<name>`` uses the filter-state codec."""
     return CODECS[key_spec(rel_key).key]
@@ -788,12 +800,14 @@ class Fetch:
     the replies are the kept payloads of those steps (the first ``MAX_FETCH`` kept ones), each as
     published on ``key``: a query from a step the history no longer keeps gets its first kept steps.
     A logic returns ``(FETCH, Fetch(...))``; the replies come back to it as ordinary inputs of
-    ``key``, then its ``on_fetched(key, Fetched(...), now)``.
+    ``key``, then its ``on_fetched(key, Fetched(...), now)``. ``run`` (not on the wire): replies of another run
+    (a second sim in the namespace, a filter following it) are ignored.
     """
 
     key: str
     lo: int
     hi: int
+    run: str | None = None
 
     def query_payload(self) -> bytes:
         return _pack({"v": VERSION, "from": int(self.lo), "to": int(self.hi)})
