@@ -45,6 +45,7 @@ from lmsim_zenoh.runtime.bus import (
     port_is_free,
     split_endpoint,
 )
+from lmsim_zenoh.runtime.catchup import CatchUp
 from lmsim_zenoh.runtime.node import Tool
 from lmsim_zenoh.tools.mcap_io import McapWriter
 from lmsim_zenoh.tools.scoring import Recorder
@@ -71,7 +72,10 @@ class DemoOptions:
     scenario: str | None = O.opt(None, "scenario TOML for the simulator, instead of the launch file's (e.g. "
                                  "scenarios/grid.toml)", metavar="FILE")
     goal: O.PAIRS = O.opt((), "goal for the planner (repeatable: goals queue)", metavar="X Y")
-    stall_timeout: float = O.opt(STALL_S, "headless: seconds without progress before giving up")
+    stall_timeout: float = O.opt(STALL_S, "headless: seconds without progress (no new step, live or from a "
+                                 "history) before giving up")
+    best_effort: bool = O.opt(False, "headless: exit 0 even when steps are missing from the outputs (what no "
+                              "history had; summary.json's missing_steps); default: exit status 3")
     node_zenoh_config: str | None = O.opt(None, "Zenoh config file for every node (given as --zenoh-config, or "
                                           "LMSIM_ZENOH_CONFIG to exec nodes), e.g. configs/zenoh/driver.json5; "
                                           "default: the embedded router's --zenoh-config", metavar="FILE")
@@ -176,6 +180,9 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
         bus.watch_nodes(alive.on_node)
         for port_ in Recorder.INPUTS:
             bus.subscribe(port_.key, rec.on_message, latched=port_.latched, history=port_.history)
+        # Whatever the live subscriptions miss (a link closed under load, a cut) is fetched from the histories.
+        catch = CatchUp(bus, rec.lacking, rec.on_fetched, run=lambda: rec.init.run if rec.init else None,
+                        log=log).start() if o.headless else None
         if mcap is not None:  # live: subscribed before the nodes start, so nothing is missed
             subscribe_recording(bus, mcap, ("**",), live=True)
         bus.announce()
@@ -187,14 +194,20 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
         env = {**os.environ, "LMSIM_CONNECT": endpoint, "LMSIM_NAMESPACE": bc.namespace,
                **({"LMSIM_ZENOH_CONFIG": node_cfg} if node_cfg else {})}
         sup = Supervisor(specs, lambda s: _argv_for(s, child_bus), ready=alive.ready, env=env)
-        rc = _supervise(sup, rec, o, steps, len(plan.filters))
+        try:
+            rc = _supervise(sup, rec, o, steps, len(plan.filters), catch, alive)
+        finally:
+            if catch is not None:
+                catch.stop()
         if o.headless and rc == 0:
             if mcap is not None:
                 _wait_recorded(mcap, rec, steps)
             # The filter states the bus dropped as malformed (a forged name among them) count as ignored too.
             rec.note_ignored("malformed", sum(n for k, n in bus.stats.decode_errors.items()
                                               if k.startswith(tuple(f"{x}/" for x in P.PER_FILTER))))
-            _log_written(out_dir, write_outputs(rec, plan, sup.restarts()))
+            summary = write_outputs(rec, plan, sup.restarts())
+            _log_written(out_dir, summary)
+            rc = _completeness(summary, catch, o.best_effort)
     if mcap is not None and mcap.left_out:
         log.warning("%s: %s", o.mcap, mcap.left_out_status())
     return rc
@@ -255,6 +268,26 @@ def _wait_recorded(mcap: McapWriter, rec: Recorder, steps: int) -> None:
                 ", ".join(k for k in keys if mcap.top_step.get(k, -1) < steps), MCAP_TAIL_S)
 
 
+INCOMPLETE = 3  # headless: exit status of a run whose outputs miss steps (unless --best-effort)
+
+
+def _completeness(summary: dict, catch: CatchUp | None, best_effort: bool) -> int:
+    """The exit status of a finished headless run: 0 when every step of truth and of every filter is in the
+    outputs, else INCOMPLETE (0 with ``best_effort``), with one line saying what is missing and why."""
+    short = {n: m["missing_steps"] for n, m in summary["filters"].items() if m.get("missing_steps")}
+    smoothed = [n for n, m in summary["filters"].items() if m.get("smoothed") == "missing"]
+    if not short and not smoothed:
+        return 0
+    gone = catch.unavailable() if catch is not None else {}
+    what = ", ".join([*(f"{n} misses {k} step(s)" for n, k in sorted(short.items())),
+                      *(f"no smoothed trajectory from {n}" for n in smoothed)])
+    (log.warning if best_effort else log.error)(
+        "incomplete outputs: %s (summary.json's missing_steps; no history had them%s)%s", what,
+        f": {', '.join(f'{k} {v}' for k, v in sorted(gone.items()))}" if gone else "",
+        "" if best_effort else f"; exit status {INCOMPLETE} (--best-effort: 0)")
+    return 0 if best_effort else INCOMPLETE
+
+
 def _log_written(out_dir: Path, summary: dict) -> None:
     log.info("wrote %s: %.0f steps/s, %s", out_dir, summary["steps_per_s"] or 0,
              ", ".join(f"{n} ate_rmse={m['ate_rmse']:.3f} m" + (f" (smoothed {m['smoothed_ate_rmse']:.3f} m)" if
@@ -262,11 +295,13 @@ def _log_written(out_dir: Path, summary: dict) -> None:
                        for n, m in summary["filters"].items() if m.get("ate_rmse") is not None))
 
 
-def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, steps: int | None, expected_filters: int) -> int:
+def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, steps: int | None, expected_filters: int,
+               catch: CatchUp | None = None, alive: AliveNodes | None = None) -> int:
     """Poll the supervisor until the run ends: headless when every step is in, live on Ctrl-C."""
     rc = 0
     tty = sys.stderr.isatty()
-    watch = _HeadlessWatch(rec, steps, expected_filters, o.stall_timeout, tty, last_progress=time.monotonic())
+    watch = _HeadlessWatch(rec, steps, expected_filters, o.stall_timeout, tty, last_progress=time.monotonic(),
+                           catch=catch, alive=alive, names=tuple(p.spec.name for p in sup.procs))
     told_done: set[str] = set()
     try:
         while True:
@@ -278,8 +313,9 @@ def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, steps: int | None
             top, fs = rec.progress()
             if not o.headless:
                 _say_tour_ended(sup, top, told_done)
-            if top != watch.last_top:
-                watch.last_top, watch.last_progress = top, now
+            got = rec.received() + (catch.fetched() if catch is not None else 0)
+            if got != watch.last_got:  # a step came, live or from a history: slow, not stalled
+                watch.last_top, watch.last_got, watch.last_progress = top, got, now
             if o.headless and (end := watch.poll(now, top, fs)) is not None:
                 return end
             time.sleep(0.02)
@@ -302,13 +338,28 @@ class _HeadlessWatch:
     tty: bool
     last_progress: float
     last_top: int = -1
+    last_got: int = -1
     last_line: float = 0.0
     done_at: float | None = None  # when every state was in (then the smoothed trajectories may follow)
+    catch: CatchUp | None = None
+    alive: AliveNodes | None = None
+    names: tuple[str, ...] = ()  # the run's processes (for the stall verdict)
+
+    def _all_in(self, now: float) -> bool:
+        """Every step of truth and of each filter is in, or (caught up) truly cannot be had."""
+        rec, c = self.rec, self.catch
+        if c is None:
+            return rec.complete(self.steps, self.expected_filters)
+        top, fs = rec.progress()
+        there = top >= self.steps and len(fs) >= self.expected_filters
+        # (the smoothed trajectories have their own wait, SMOOTHED_WAIT_S, below; the catch-up asks for them too)
+        settled = c.settled(now, lambda key: not key.startswith(P.FILTER_SMOOTHED))
+        return there and settled and (rec.complete(self.steps, self.expected_filters) or rec.quiet(now))
 
     def poll(self, now: float, top: int, fs: dict[str, int]) -> int | None:
         """The run's exit status once it is over, else None."""
         rec, steps = self.rec, self.steps
-        if rec.complete(steps, self.expected_filters):
+        if self._all_in(now):
             if self.done_at is None:
                 _progress_line(top, steps, fs, rec.rate(steps)[2], self.tty, final=True)
                 self.done_at = now
@@ -321,12 +372,24 @@ class _HeadlessWatch:
                 return 0
             return None
         if now - self.last_progress > self.stall_timeout:
-            log.error("no progress for %.0f s (truth at step %d, filters %s); giving up", self.stall_timeout, top, fs)
+            log.error("no progress for %.0f s (truth at step %d, filters %s%s); %s; giving up", self.stall_timeout,
+                      top, fs, f", {self.catch.status()}" if self.catch and self.catch.status() else "",
+                      self._verdict())
             return 1
         if now - self.last_line >= (0.5 if self.tty else 2.0):
-            _progress_line(top, steps, fs, rec.rate(steps)[2], self.tty)
+            _progress_line(top, steps, fs, rec.rate(steps)[2], self.tty,
+                           catching=self.catch.status() if self.catch is not None else "")
             self.last_line = now
         return None
+
+    def _verdict(self) -> str:
+        """Which nodes are gone (no liveliness token) and which are alive yet made no progress (wedged)."""
+        if self.alive is None or not self.names:
+            return "no node named"
+        gone = [n for n in self.names if not self.alive.ready((n,))]
+        live = [n for n in self.names if n not in gone]
+        return "; ".join([*([f"gone (no liveliness): {', '.join(gone)}"] if gone else []),
+                          *([f"alive but not progressing (wedged): {', '.join(live)}"] if live else [])])
 
 
 def _say_tour_ended(sup: Supervisor, top: int, told: set[str]) -> None:
@@ -341,10 +404,11 @@ def _say_tour_ended(sup: Supervisor, top: int, told: set[str]) -> None:
 
 
 def _progress_line(top: int, steps: int, fs: dict[str, int], rate: float | None, tty: bool,
-                   final: bool = False) -> None:
+                   final: bool = False, catching: str = "") -> None:
     """``rate``: the recorder's (first to latest true pose, start-up excluded), as summary.json's steps_per_s."""
     filt = " ".join(f"{n}={s}" for n, s in sorted(fs.items()))
-    line = f"step {top}/{steps}  {filt}  " + (f"{rate:.0f} steps/s" if rate is not None else "starting")
+    line = f"step {top}/{steps}  {filt}  " + (f"{rate:.0f} steps/s" if rate is not None else "starting") + \
+        (f"  {catching}" if catching else "")
     sys.stderr.write(("\r" + line + ("\n" if final else "")) if tty else line + "\n")
     sys.stderr.flush()
 

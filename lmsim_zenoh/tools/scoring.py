@@ -36,6 +36,7 @@ TRUTH_EXACT = 4096  # newest true poses also kept in float64 (scoring); a filter
 # is scored against the float32 copy (errors differ from float64 ones in the 7th digit)
 RESERVED = ("truth", "summary")  # names of a run's own outputs, never a filter's (nor any "<name>_smoothed")
 NAMED_IGNORED = 10  # ignored filter names warned of one by one; then one warning for all further names
+QUIET_S = 1.0  # a stream that brought nothing new this long is asked for the steps beyond its newest too
 MAX_FILTERS = 64  # filters a recorder without the run plan's list records (then the others are ignored)
 
 log = logging.getLogger("lmsim.recorder")
@@ -98,6 +99,16 @@ class StepArray:
 
     def steps(self) -> np.ndarray:
         return np.flatnonzero(self._has)
+
+    def absent(self, lo: int, hi: int) -> np.ndarray:
+        """The steps lo..hi not present."""
+        if hi < lo:
+            return np.zeros(0, np.int64)
+        has = np.zeros(hi - lo + 1, bool)
+        top = min(hi + 1, len(self._has))
+        if top > lo:
+            has[: top - lo] = self._has[lo:top]
+        return np.flatnonzero(~has) + lo
 
     def keys(self) -> list[int]:
         return self.steps().tolist()
@@ -189,6 +200,7 @@ class _Track:
     lost_from: int | None = None
     recorded: StepArray | None = None  # the pose kept for each step (a second, different state is counted)
     conflicting: int = 0  # second states for a recorded step with another pose (forged: a real one repeats)
+    t_last: float = 0.0  # when its last new state came (monotonic)
 
 
 class TumStream:
@@ -217,6 +229,11 @@ class TumStream:
             self._fh.write(metrics.tum_line(step * self._dt, self._early[step]))
         self._early.clear()
         self._fh.close()
+
+
+def _absent(have: StepArray | None, hi: int) -> np.ndarray:
+    """The steps 1..hi not in ``have`` (all of them for None)."""
+    return np.arange(1, hi + 1) if have is None else have.absent(1, hi)
 
 
 def laps_around(xy: np.ndarray, centre: tuple[float, float] = (0.0, 0.0)) -> float:
@@ -282,8 +299,17 @@ class Recorder:
         self.reached_at: list[tuple[int, tuple[float, float] | None]] = []  # (step, goal) per goal reached
         self._handlers = self._handler_table()
         self._written = False  # write() closed the TUM streams
+        self._t_truth = 0.0  # when the last new true pose came live (monotonic)
+        self._live = True  # the message being taken came live (not from a history)
 
     def on_message(self, key: str, msg: Any) -> None:
+        self._take(key, msg, True)
+
+    def on_fetched(self, key: str, msg: Any) -> None:
+        """A message fetched from a history (it does not make its stream look live: see :meth:`lacking`)."""
+        self._take(key, msg, False)
+
+    def _take(self, key: str, msg: Any, live: bool) -> None:
         now = time.monotonic()
         spec = P.key_spec(key).key
         handler = self._handlers.get(spec)
@@ -292,6 +318,7 @@ class Recorder:
                 return
             if spec in P.PER_FILTER and not self._admit(msg.filter, key, spec):
                 return
+            self._live = live
             if handler is not None:
                 handler(msg, now)
             self.last_time = now
@@ -392,6 +419,8 @@ class Recorder:
         if self.first_time is None:
             self.first_time = now
         first = msg.step not in self.truth
+        if first and self._live:
+            self._t_truth = now
         self.truth[msg.step] = msg.pose
         self._exact[msg.step % TRUTH_EXACT] = msg.pose
         self._exact_step[msg.step % TRUTH_EXACT] = msg.step
@@ -433,6 +462,8 @@ class Recorder:
             tr.lost_steps += 1
             tr.lost_from = msg.step if tr.lost_from is None else min(tr.lost_from, msg.step)
         tr.seen[msg.step] = ()
+        if self._live:
+            tr.t_last = now
         tr.recorded[msg.step] = msg.pose
         if msg.step % tr.path_every == 0:
             tr.path[msg.step // tr.path_every] = msg.pose
@@ -509,6 +540,46 @@ class Recorder:
             self.reached_at.append((msg.step, self.last_goal))  # before a queued next goal replaces it
         if msg.goal is not None and msg.mode != "local":  # a local target is not a user's goal
             self.last_goal = msg.goal
+
+    def lacking(self, now: float, quiet_s: float = QUIET_S) -> dict[str, np.ndarray]:
+        """The steps 1..``steps`` of each per-step key the run needs and the recorder has not received, by key
+        (``sim/truth/pose``, ``filter/state/<name>`` of each filter of the run, ``filter/smoothed/<name>``): the
+        holes below the newest step received, and the steps beyond it too once that stream has been quiet for
+        ``quiet_s`` (a filter merely behind is not asked for what it has not computed yet). What a consumer
+        asks the histories for (:class:`~lmsim_zenoh.runtime.catchup.CatchUp`)."""
+        n = self.steps_max
+        if n is None:
+            return {}
+        out: dict[str, np.ndarray] = {}
+        with self._lock:
+            if self._written or self.init is None or not (self.truth or self.filters):
+                return {}  # the run has not begun: nothing to ask for yet
+            top = min(self.truth.top(), n)
+            quiet = now - self._t_truth >= quiet_s
+            if (miss := _absent(self.truth, n if quiet else top)).size:
+                out[P.TRUTH_POSE] = miss
+            names = sorted(self.expected - set(self.expect_smoothed) if self.expected is not None else self.filters)
+            for name in names:
+                tr = self.filters.get(name)
+                mine = min(tr.seen.top(), n) if tr is not None else 0
+                far = top if tr is None or now - tr.t_last >= quiet_s else mine
+                if (miss := _absent(tr.seen if tr is not None else None, max(mine, far))).size:
+                    out[f"{P.FILTER_STATE}/{name}"] = miss
+            if top >= n and quiet:
+                for name in self.expect_smoothed:
+                    if name not in self.smoothed:
+                        out[f"{P.FILTER_SMOOTHED}/{name}"] = np.array([n])
+        return out
+
+    def quiet(self, now: float, quiet_s: float = QUIET_S) -> bool:
+        """Whether neither the truth nor any filter brought a new step for ``quiet_s``."""
+        with self._lock:
+            return now - max([self._t_truth, *(t.t_last for t in self.filters.values())]) >= quiet_s
+
+    def received(self) -> int:
+        """True poses and filter states received so far (the run's progress, holes filled from a history too)."""
+        with self._lock:
+            return len(self.truth) + sum(len(t.seen) for t in self.filters.values()) + len(self.smoothed)
 
     def progress(self) -> tuple[int, dict[str, int]]:
         """Highest truth step and each filter's highest step."""
