@@ -144,9 +144,9 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
 
 
 # What the demo's recorder (tools/scoring.Recorder) keeps per step of a run of known length, allocated up
-# front for the whole run: the true pose (float32 with TUM files, headless; else float64) and its arrival
-# time, each with a presence byte; per filter a presence byte and, without TUM files, its pose (float64).
-STEP_BYTES_TRUTH = {True: 3 * 4 + 1 + 4 + 1, False: 3 * 8 + 1 + 4 + 1}
+# front for the whole run: the true pose (float32 with TUM files, headless; else float64) with a presence
+# byte; per filter a presence byte and, without TUM files, its pose (float64).
+STEP_BYTES_TRUTH = {True: 3 * 4 + 1, False: 3 * 8 + 1}
 STEP_BYTES_FILTER = {True: 1, False: 1 + 3 * 8 + 1}
 STEP_BUFFER_LIMIT = 4 << 30  # bytes: a longer run is refused at the start (4 GiB: 200 million steps headless)
 

@@ -19,10 +19,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from lmsim_zenoh.core.options import WORDS, opt
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
+from lmsim_zenoh.runtime.catchup import CatchUp
 from lmsim_zenoh.runtime.node import Tool
 from lmsim_zenoh.tools.mcap_io import CHUNK_SIZE, COMPRESSION, FLUSH_S, McapWriter, key_counts
 from lmsim_zenoh.wire import protocol as P
@@ -116,6 +118,41 @@ def subscribe_recording(bus: Bus, writer: McapWriter, patterns: tuple[str, ...],
             bus.subscribe_raw(s.key, on_payload, history=s.history)
 
 
+QUIET_S = 1.0  # a key that recorded no new step this long is asked for the steps up to the newest sim/meas
+
+
+class RecordingGaps:
+    """What a recording lacks of the per-step keys with an on-disk history (``protocol.stored``): the holes
+    below each key's newest step, and once a key has been quiet for QUIET_S, the steps up to the newest
+    ``sim/meas`` (the run's progress). Fed to :class:`~lmsim_zenoh.runtime.catchup.CatchUp`; what it fetches
+    is recorded like a live payload (a step already recorded is not written twice)."""
+
+    def __init__(self, writer: McapWriter, accept: Callable[[str], bool]) -> None:
+        self.writer, self.accept = writer, accept
+
+    def lacking(self, now: float) -> dict[str, np.ndarray]:
+        w = self.writer
+        with w._lock:
+            tops = {k: t for k, t in w.top_step.items() if P.stored(k) and not k.startswith(P.FILTER_SMOOTHED)
+                    and self.accept(k)}
+            run_top = w.top_step.get(P.MEAS, 0)
+            out = {}
+            for k, top in tops.items():
+                hi = max(top, run_top) if now - w.t_top.get(k, now) >= QUIET_S else top
+                have = w.steps.get(k, set())
+                miss = np.array([s for s in range(1, hi + 1) if s not in have], np.int64) if len(have) < hi else \
+                    np.zeros(0, np.int64)
+                if miss.size:
+                    out[k] = miss
+        return out
+
+    def deliver(self, key: str, msg: Any) -> None:
+        with self.writer._lock:
+            if msg.step in self.writer.steps.get(key, ()):
+                return
+        self.writer.submit(key, P.encode(msg))
+
+
 def check_patterns(patterns: tuple[str, ...]) -> tuple[str, ...]:
     for p in patterns:
         try:
@@ -144,18 +181,31 @@ def run(o: RecordOptions, bc: BusConfig) -> int:
     stop = threading.Event()
     try:
         with Bus(bc, "record", log) as bus:
+            catch = None
             try:
                 subscribe_recording(bus, writer, patterns, live=o.live)
                 bus.announce()
+                if not o.live:  # what the live subscriptions miss (paused, cut off) is fetched from the histories
+                    gaps = RecordingGaps(writer, lambda k: _intersects(patterns, k))
+                    catch = CatchUp(bus, gaps.lacking, gaps.deliver, log=log).start()
                 log.info("recording %s to %s", " ".join(patterns), o.out)
                 last = time.monotonic()
+                caught = True
                 # Until Ctrl-C or SIGTERM (KeyboardInterrupt or Shutdown, raised here); the wait is timed so
                 # that a signal is handled whichever thread it hits.
                 while not stop.wait(0.5):
+                    behind = catch.status() if catch is not None else ""
                     if time.monotonic() - last >= REPORT_S:
-                        log.info("%s", _status(writer))
+                        log.info("%s%s", _status(writer), f"; {behind}" if behind else "")
                         last = time.monotonic()
+                    if caught == bool(behind):  # the status line says when it falls behind and when it caught up
+                        caught = not behind
+                        if caught:
+                            log.info("caught up: every step of the per-step keys up to sim/meas step %d recorded",
+                                     writer.top_step.get(P.MEAS, 0))
             finally:
+                if catch is not None:
+                    catch.stop()
                 writer.close()  # before the session closes: callbacks still arriving are ignored
     finally:
         writer.close()

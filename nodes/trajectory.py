@@ -38,7 +38,10 @@ from lmsim_zenoh.wire import protocol as P
 DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
 STALL_WARN_S = 5.0
 RESEND_S = 0.5  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
-FOLLOW_S = 0.5  # --fast: a filter whose state did not advance for this long no longer paces the tour
+# --fast: a filter whose state did not advance for this long no longer paces the tour. On a loaded machine a
+# live filter (or the router between us) is often descheduled for over half a second (docs/faults.md#load):
+# 0.5 s let the sim run away from it there; a filter killed or cut off now holds the tour up 2 s at most.
+FOLLOW_S = 2.0
 MAX_RUNS_AHEAD = 8  # runs whose newest measurement beyond the tour is kept (one is this tour's)
 
 

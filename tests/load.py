@@ -46,6 +46,11 @@ def hogs(n: int, lifetime: float = 600.0) -> Iterator[list[int]]:
 def main() -> int:
     """``python tests/load.py N SECONDS``: N hogs for SECONDS (for manual measurements)."""
     n, secs = int(sys.argv[1]), float(sys.argv[2])
+
+    def on_term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt  # the hogs are stopped by the ``with`` block, not left to their lifetime
+
+    signal.signal(signal.SIGTERM, on_term)
     with hogs(n, secs) as pids:
         print("hogs:", *pids, flush=True)
         try:

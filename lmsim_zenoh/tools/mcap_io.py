@@ -156,6 +156,8 @@ class McapWriter:
         self._sim_ns = 0
         self.counts: Counter[str] = Counter()
         self.top_step: dict[str, int] = {}
+        self.steps: dict[str, set[int]] = {}  # the steps recorded per key (what a catch-up still lacks)
+        self.t_top: dict[str, float] = {}  # when each key's newest step was recorded (monotonic)
         self.max_other_keys = MAX_OTHER_KEYS
         self.left_out: Counter[str] = Counter()  # payloads not recorded because the key bound was reached
         self._others: Counter[str] = Counter()
@@ -246,7 +248,10 @@ class McapWriter:
                     self._seq[cid] += 1
             self.counts[rel_key] += 1
             if isinstance(step, int):
-                self.top_step[rel_key] = max(self.top_step.get(rel_key, -1), step)
+                if step > self.top_step.get(rel_key, -1):
+                    self.top_step[rel_key] = step
+                    self.t_top[rel_key] = time.monotonic()
+                self.steps.setdefault(rel_key, set()).add(step)
         return True
 
     def left_out_status(self) -> str:

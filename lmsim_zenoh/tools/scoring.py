@@ -29,7 +29,6 @@ from lmsim_zenoh.core.sensing import SensorLimits, range_bearing_many, visible
 from lmsim_zenoh.runtime.node import Port
 from lmsim_zenoh.wire import protocol as P
 
-LATE_S = 1.0  # a filter's first state for a step this long after the step's truth counts as late
 PATH_POINTS = 20_000  # a filter's path keeps about this many poses (the plot's)
 ERROR_BUCKETS = 4096  # the error plot's resolution (the summary's means are exact over every step)
 TRUTH_EXACT = 4096  # newest true poses also kept in float64 (scoring); a filter catching up from further back
@@ -195,7 +194,7 @@ class _Track:
     waiting: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # state before its truth
     tum: TumStream | None = None
     last: P.FilterState | None = None
-    late: int = 0  # steps whose first state came LATE_S or more after their truth (caught up from history)
+    late: int = 0  # steps whose state came only from a history (missed live, caught up)
     lost_steps: int = 0  # steps whose state was marked lost
     lost_from: int | None = None
     recorded: StepArray | None = None  # the pose kept for each step (a second, different state is counted)
@@ -285,9 +284,6 @@ class Recorder:
                                capacity=cap)
         self._exact = np.zeros((TRUTH_EXACT, 3))  # ring: row step % TRUTH_EXACT
         self._exact_step = np.full(TRUTH_EXACT, -1, np.int64)
-        self._t0 = time.monotonic()
-        # when each step's truth first arrived (seconds since _t0)
-        self.truth_time = StepArray(1, np.float32, capacity=cap)
         self.truth_tum: TumStream | None = None
         self.collisions = 0
         self.filters: dict[str, _Track] = {}
@@ -425,7 +421,6 @@ class Recorder:
         self._exact[msg.step % TRUTH_EXACT] = msg.pose
         self._exact_step[msg.step % TRUTH_EXACT] = msg.step
         if first:
-            self.truth_time[msg.step] = now - self._t0
             if self.truth_tum is not None:
                 self.truth_tum.add(msg.step, msg.pose)
             for tr in self.filters.values():  # states that came before their truth
@@ -456,7 +451,7 @@ class Recorder:
     def _first_state(self, tr: _Track, msg: P.FilterState, now: float) -> None:
         """A filter's first state for a step: counted (late, lost), kept (path, poses, TUM) and scored, now or
         when the step's truth comes."""
-        if msg.step in self.truth_time and now - self._t0 - float(self.truth_time[msg.step][0]) >= LATE_S:
+        if not self._live:
             tr.late += 1
         if msg.lost:
             tr.lost_steps += 1
