@@ -126,13 +126,13 @@ def separate_launch(tmp: Path, name: str = "ekf_demo.toml", commands: tuple[str,
     return out
 
 
-def _kill_at(tmp: Path, node: str, step: int, launch: str = "ekf_demo.toml") -> Demo:
+def _kill_at(tmp: Path, node: str, step: int, launch: str = "ekf_demo.toml", *args: str) -> Demo:
     # The sim is killed at its own step (the filters may lag far behind it: killed at theirs, the sim could
     # be done already and the run end before its restart says anything). The watch starts once the tour's
     # process has started (before that no step is taken).
     key = "sim/truth/pose" if node == process_of("sim", launch) else "filter/state/ekf_slam"
     return kill_at(tmp, f"kill-{node}", node, key, step, f"started {process_of('trajectory', launch)}",
-                   "--config", launch, "--steps", str(STEPS), "--seed", "3")
+                   "--config", launch, "--steps", str(STEPS), "--seed", "3", *args)
 
 
 def _same_tum(a: Path, b: Path) -> None:
@@ -168,7 +168,9 @@ def test_a_filter_restarted_past_the_history_marks_itself_lost(tmp_path):
                       '[[node]]\nname = "filters"\ncommand = "filter"\nargs = ["--type", "ekf_slam,naive"]\n'
                       'restart = "on-failure"\n'
                       '[[node]]\nname = "trajectory"\ncommand = "trajectory"\nwait_for = ["sim", "filters"]\n')
-    d = _kill_at(tmp_path, "filters", 1500, str(launch))
+    # --best-effort: the steps the filter skipped are missing for good, which is otherwise exit status 3.
+    d = _kill_at(tmp_path, "filters", 1500, str(launch), "--best-effort")
+    assert "incomplete outputs: ekf_slam misses" in d.text(), d.text()[-3000:]
     s = d.summary()
     assert s["nodes"]["filters"]["restarts"] == 1
     for name in ("ekf_slam", "naive"):

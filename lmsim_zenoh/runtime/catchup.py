@@ -30,6 +30,7 @@ BACKOFF_MAX_S = 4.0
 PASSED_TRIES = 3  # answers that went past a step before it counts as unavailable
 FETCH_TIMEOUT_S = 10.0
 RANGES_PER_ROUND = 16  # queries per key per round (then the others' turn)
+OPEN = 2**62  # no limit on a hole's length in one query
 
 
 @dataclass
@@ -101,9 +102,10 @@ class CatchUp:
                 st.outstanding = int(steps.size)
             if not steps.size or now < st.next_try or self._stop.is_set():
                 continue
-            # One step past each hole as well: a history that has it but not the hole went past the hole (the
-            # producer skipped those steps, or no longer keeps them); one that has neither may just be behind.
-            got = sum(self._fetch(key, st, lo, hi) for lo, hi in ranges(steps)[:RANGES_PER_ROUND])
+            # Each hole whole (a history answers the first MAX_FETCH steps it keeps of a range), and one step past
+            # it: a history that has that step but not the hole went past the hole (the producer skipped those
+            # steps, or no longer keeps them); one that has neither may just be behind.
+            got = sum(self._fetch(key, st, lo, hi) for lo, hi in ranges(steps, limit=OPEN)[:RANGES_PER_ROUND])
             with self._lock:
                 st.backoff = 0.0 if got else min(max(2 * st.backoff, BACKOFF_MIN_S), BACKOFF_MAX_S)
                 st.next_try = time.monotonic() + st.backoff
