@@ -208,7 +208,7 @@ class PlannerLogic(LogicBase):
                 return self._build(now)
             else:
                 self.ready_since = now  # give the latched grid a moment to arrive
-        elif key == P.GRID and self.planner is None:
+        elif key == P.GRID and self.planner is None and (self.init is None or msg.run in (None, self.init.run)):
             self.grid = OccupancyGrid.from_msg(msg)
             if self.init is not None:
                 return self._build(now)

@@ -96,9 +96,9 @@ class SimLogic(LogicBase):
         init = P.TruthInit(sim.pose.copy(), cfg.dt, noise=n, constraints=cfg.constraints, sensor=cfg.sensor,
                            hide_ids=cfg.hide_ids, bound=cfg.world.bound, run=self.run)
         out: list[Out] = [(P.TRUTH_INIT, init), (P.TRUTH_LANDMARKS, P.TruthLandmarks(sim.landmarks.ids,
-                                                                                      sim.landmarks.xy))]
+                                                                                      sim.landmarks.xy, self.run))]
         if self.grid is not None:
-            out.append((P.GRID, self.grid.to_msg()))
+            out.append((P.GRID, replace(self.grid.to_msg(), run=self.run)))
         if self.journal is not None and len(self.journal):
             ctx.log.info("resuming run %s from %s: replaying %d steps", self.run, self.journal.path,
                          len(self.journal))

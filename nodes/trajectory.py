@@ -112,8 +112,11 @@ class TrajectoryLogic(LogicBase):
         if key == P.TRUTH_INIT:
             if self.init is None or msg.run == self.init.run:  # one run: another's init is forged or stale
                 self.init = msg
+                if self.landmarks is not None and self.landmarks.run not in (None, msg.run):
+                    self.landmarks = None  # another sim's map came first: wait for this run's
         elif key == P.TRUTH_LANDMARKS:
-            self.landmarks = msg
+            if self.init is None or msg.run in (None, self.init.run):
+                self.landmarks = msg
         elif key == P.MEAS and self.init is None:
             self._ahead(msg)  # the history of a sim that ran on, before its init: kept by run
         elif key == P.MEAS and msg.run == self.init.run:

@@ -19,8 +19,8 @@ calls for latched keys live in :func:`_latched_publisher` and
   that starts late or restarts replays every step from 1, and one that was cut off gets the
   steps it missed once the link is back, while the publisher's memory stays flat. They are
   lossless (``CongestionControl.BLOCK``: a slow subscriber slows the sim), and a link that stays
-  blocked for ``BLOCKED_LINK_S`` is closed (Zenoh's default is 5 s), so a subscriber cut off from
-  the network stalls the simulation for less than a second; it reconnects when the network is
+  blocked for ``BLOCKED_LINK_S`` (2 s) is closed (Zenoh's default is 5 s), so a subscriber cut off from
+  the network stalls the simulation for 2 s at most; it reconnects when the network is
   back and recovers the rest from the history.
 * Every received payload is decoded by the key's codec; a malformed one is
   counted, logged (rate-limited, with the key and the reason) and dropped.
@@ -56,7 +56,10 @@ from lmsim_zenoh.wire import protocol
 
 DEFAULT_PORT = 7447
 HEARTBEAT_S = 0.2  # sample-miss heartbeat of publishers with history
-BLOCKED_LINK_S = 0.8  # a link whose queue stays full this long is closed (its peer recovers from history)
+# A link whose queue stays full this long is closed (its peer recovers from history). 0.8 s closed links on a
+# loaded machine that were only slow (a process descheduled, the demo's router starved): 19,162 of 20,000
+# filter states lost live under 6 CPU hogs, none at 2 s (docs/faults.md#a-loaded-machine).
+BLOCKED_LINK_S = 2.0
 RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}  # reconnect within ~1 s
 DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 log = logging.getLogger("lmsim.bus")

@@ -343,7 +343,10 @@ class FilterLogic(LogicBase):
         if key == P.MEAS:
             dropped = r.add_meas(msg)
         elif key == P.TRUTH_LANDMARKS:
-            r.set_landmarks(msg)
+            if r._other_run(msg.run):  # another sim's map (a second sim in the namespace): never mixed in
+                dropped = "other-run", f"dropped sim/truth/landmarks of run {msg.run}: following run {r.run}"
+            else:
+                r.set_landmarks(msg)
         elif key == P.TRUTH_POSE:
             dropped = r.add_truth_pose(msg)
         if dropped is not None:

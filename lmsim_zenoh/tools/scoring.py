@@ -375,8 +375,8 @@ class Recorder:
     def _handler_table(self) -> dict[str, Any]:
         return {P.TRUTH_POSE: self._on_truth, P.FILTER_STATE: self._on_state, P.PLAN_PATH: self._on_path,
                 P.TRUTH_INIT: self._on_init, P.FILTER_SMOOTHED: self._on_smoothed,
-                P.TRUTH_LANDMARKS: lambda m, _: setattr(self, "landmarks", m),
-                P.GRID: lambda m, _: setattr(self, "grid", m)}
+                P.TRUTH_LANDMARKS: lambda m, _: self._foreign(m.run, 0) or setattr(self, "landmarks", m),
+                P.GRID: lambda m, _: self._foreign(m.run, 0) or setattr(self, "grid", m)}
 
     def _on_init(self, msg: P.TruthInit, now: float) -> None:
         if self.init is None or msg.run == self.init.run:  # follow one run (a restarted sim resumes it)

@@ -357,13 +357,16 @@ class TruthPose:
 
 @dataclass(frozen=True)
 class TruthLandmarks:
-    """``sim/truth/landmarks`` (latched): the true map."""
+    """``sim/truth/landmarks`` (latched): the true map. ``run`` (optional): the run it belongs to (a second sim
+    in the namespace publishes another map)."""
 
     ids: np.ndarray
     xy: np.ndarray
+    run: str | None = None
 
     def to_wire(self) -> dict:
-        return {"v": VERSION, "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "xy": _fl(self.xy)}
+        return _with_run({"v": VERSION, "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "xy": _fl(self.xy)},
+                         self.run)
 
     @classmethod
     def from_wire(cls, d: dict) -> TruthLandmarks:
@@ -372,7 +375,7 @@ class TruthLandmarks:
         _same_len(ids=ids, xy=xy)
         if len(set(ids.tolist())) != len(ids):
             raise DecodeError("'ids' must be unique")
-        return cls(ids, xy)
+        return cls(ids, xy, _run(d))
 
 
 @dataclass(frozen=True)
@@ -542,7 +545,8 @@ class Grid:
     ``rows x cols`` cells; row 0 is the top of the map (largest y). Cell (r, c)
     has its centre at x = origin[0] + (c + 0.5) * resolution,
     y = origin[1] + (rows - r - 0.5) * resolution, with origin the world's
-    lower-left corner. ``image_png`` is the colour map image for display.
+    lower-left corner. ``image_png`` is the colour map image for display. ``run`` (optional): the run it
+    belongs to.
     """
 
     rows: int
@@ -552,13 +556,14 @@ class Grid:
     raw: np.ndarray  # rows x cols bool
     inflated: np.ndarray  # rows x cols bool
     image_png: bytes = b""
+    run: str | None = None
 
     def to_wire(self) -> dict:
-        return {"v": VERSION, "rows": int(self.rows), "cols": int(self.cols),
-                "resolution": float(self.resolution), "origin": _fl(self.origin),
-                "raw": np.ascontiguousarray(self.raw, dtype=np.uint8).tobytes(),
-                "inflated": np.ascontiguousarray(self.inflated, dtype=np.uint8).tobytes(),
-                "image_png": bytes(self.image_png)}
+        return _with_run({"v": VERSION, "rows": int(self.rows), "cols": int(self.cols),
+                          "resolution": float(self.resolution), "origin": _fl(self.origin),
+                          "raw": np.ascontiguousarray(self.raw, dtype=np.uint8).tobytes(),
+                          "inflated": np.ascontiguousarray(self.inflated, dtype=np.uint8).tobytes(),
+                          "image_png": bytes(self.image_png)}, self.run)
 
     @classmethod
     def from_wire(cls, d: dict) -> Grid:
@@ -578,7 +583,7 @@ class Grid:
         png = d.get("image_png", b"")
         if not isinstance(png, bytes):
             raise DecodeError("'image_png' must be bytes")
-        return cls(rows, cols, res, (float(origin[0]), float(origin[1])), cells[0], cells[1], png)
+        return cls(rows, cols, res, (float(origin[0]), float(origin[1])), cells[0], cells[1], png, _run(d))
 
 
 @dataclass(frozen=True)
