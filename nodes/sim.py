@@ -84,6 +84,7 @@ class SimLogic(LogicBase):
         if self.journal is not None:
             self.run = self.journal.run
         self.held: dict[int, P.Cmd] = {}
+        self.started = time.time()  # announced in sim/truth/init: of two sims in a namespace the later gives way
         self.dropped: Counter[str] = Counter()
         self._rate = (time.monotonic(), 0)
 
@@ -94,7 +95,7 @@ class SimLogic(LogicBase):
                      len(sim.landmarks), cfg.world.kind, cfg.seed, n.sigma_fwd, n.sigma_ang, n.sigma_range,
                      n.sigma_bearing, f", grid {self.grid.rows}x{self.grid.cols}" if self.grid else "")
         init = P.TruthInit(sim.pose.copy(), cfg.dt, noise=n, constraints=cfg.constraints, sensor=cfg.sensor,
-                           hide_ids=cfg.hide_ids, bound=cfg.world.bound, run=self.run)
+                           hide_ids=cfg.hide_ids, bound=cfg.world.bound, run=self.run, started=self.started)
         out: list[Out] = [(P.TRUTH_INIT, init), (P.TRUTH_LANDMARKS, P.TruthLandmarks(sim.landmarks.ids,
                                                                                       sim.landmarks.xy, self.run))]
         if self.grid is not None:
@@ -107,6 +108,8 @@ class SimLogic(LogicBase):
         return out
 
     def handle(self, key: str, cmd: P.Cmd, now: float) -> list[Out]:
+        if key == P.TRUTH_INIT:
+            return self._other_sim(cmd, now)
         count = self.sim.step_count
         if cmd.run is not None and cmd.run != self.run:
             return self._drop("other-run", f"dropped sim/cmd for run {cmd.run}: this is run {self.run}")
@@ -123,6 +126,25 @@ class SimLogic(LogicBase):
         while (nxt := self.held.pop(self.sim.step_count + 1, None)) is not None:
             out += self._step(nxt.fwd, nxt.ang)
         return out
+
+    def _other_sim(self, init: P.TruthInit, now: float) -> list[Out]:
+        """Another sim's sim/truth/init (or this one's own, ignored): one namespace holds one run. The sim
+        started later (``started``; one that does not say is taken as earlier unless this one has stepped)
+        exits with status 2 and one line; the other says so once and goes on, as every node keeps following
+        its first run."""
+        if init.run == self.run or init.run is None:
+            return []
+        later = (self.started, self.run) > (init.started, init.run) if init.started is not None else \
+            self.sim.step_count == 0
+        if later:
+            self.ctx.log.error("another simulator (run %s) is already running in this namespace: not starting a "
+                               "second run here (stop it, or give this one another --namespace)",
+                               P.printable(init.run))
+            self.finished, self.exit_code = True, 2
+        else:
+            self.ctx.warn("second-sim", f"a second simulator (run {P.printable(init.run)}) appeared in this "
+                          f"namespace; this one goes on with run {self.run} and every node follows its first run")
+        return []
 
     def _drop(self, why: str, msg: str) -> list[Out]:
         self.dropped[why] += 1
@@ -156,7 +178,7 @@ class SimLogic(LogicBase):
 
 NODE = NodeDef(
     command="sim", summary="run the simulator", options=SimOptions,
-    inputs=lambda o: (Port(P.CMD),),
+    inputs=lambda o: (Port(P.CMD), Port(P.TRUTH_INIT)),  # sim/truth/init: another sim in the namespace
     outputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.GRID), Port(P.MEAS, cache=o.history),
                        Port(P.TRUTH_POSE, cache=o.history)),
     make=SimLogic)

@@ -110,6 +110,9 @@ class TrajectoryLogic(LogicBase):
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
         if key == P.TRUTH_INIT:
+            if self.init is not None and msg.run != self.init.run:
+                self.ctx.warn("other-run-init", f"ignoring sim/truth/init of run {P.printable(msg.run)}: a second "
+                              f"simulator in this namespace? this tour follows run {self.init.run}")
             if self.init is None or msg.run == self.init.run:  # one run: another's init is forged or stale
                 self.init = msg
                 if self.landmarks is not None and self.landmarks.run not in (None, msg.run):

@@ -388,7 +388,8 @@ class TruthInit:
     optional so that a filter can default to the simulator's models when they are there. Every
     value is range-checked like a scenario file (positive dt and sigmas, finite bounded pose).
     ``run`` (optional): a random id of this run, stamped on every per-step payload of the sim, so
-    that filters and the planner follow one run and drop payloads of another.
+    that filters and the planner follow one run and drop payloads of another. ``started`` (optional): when
+    the sim started (Unix time, s): of two sims in one namespace, the later one gives way.
     """
 
     pose: np.ndarray
@@ -399,6 +400,7 @@ class TruthInit:
     hide_ids: bool = False
     bound: float | None = None
     run: str | None = None
+    started: float | None = None
 
     _GROUPS: ClassVar[dict[str, type]] = {"noise": NoiseProfile, "constraints": Constraints, "sensor": SensorLimits}
 
@@ -411,6 +413,8 @@ class TruthInit:
                 d[g] = {f.name: float(getattr(val, f.name)) for f in fields(val)}
         if self.bound is not None:
             d["bound"] = float(self.bound)
+        if self.started is not None:
+            d["started"] = float(self.started)
         return _with_run(d, self.run)
 
     @classmethod
@@ -439,7 +443,7 @@ class TruthInit:
         if bound is not None and not 0 < bound <= MAX_COORD:
             raise DecodeError(f"'bound' must be in (0, {MAX_COORD:g}], got {bound}")
         return cls(_pose(_req(d, "pose"), bounded=True), dt, groups["noise"], groups["constraints"],
-                   groups["sensor"], hide, bound, _run(d))
+                   groups["sensor"], hide, bound, _run(d), _num(d, "started", default=None))
 
 
 @dataclass(frozen=True)
