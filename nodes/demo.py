@@ -18,6 +18,7 @@ nodes start, so the file holds every step and every filter state from step 0.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import shlex
 import sys
@@ -33,7 +34,7 @@ from lmsim_zenoh.core.config import NOISE_PROFILES
 from lmsim_zenoh.launch.headless import RunPlan, plan_run, write_outputs
 from lmsim_zenoh.launch.launchfile import NodeSpec, RunRequest, compose, load_run_launch
 from lmsim_zenoh.launch.supervisor import Supervisor, lmsim_argv
-from lmsim_zenoh.nodes.record import open_writer, subscribe_recording
+from lmsim_zenoh.nodes.record import RecordingGaps, open_writer, subscribe_recording
 from lmsim_zenoh.runtime.bus import (
     DEFAULT_PORT,
     Bus,
@@ -183,8 +184,12 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
         # Whatever the live subscriptions miss (a link closed under load, a cut) is fetched from the histories.
         catch = CatchUp(bus, rec.lacking, rec.on_fetched, run=lambda: rec.init.run if rec.init else None,
                         log=log).start() if o.headless else None
-        if mcap is not None:  # live: subscribed before the nodes start, so nothing is missed
+        gaps = mcatch = None
+        if mcap is not None:  # live: subscribed before the nodes start; what they miss is fetched as lmsim record does
             subscribe_recording(bus, mcap, ("**",), live=True)
+            gaps = RecordingGaps(mcap, lambda k: True)
+            mcatch = CatchUp(bus, gaps.lacking, gaps.deliver, run=lambda: rec.init.run if rec.init else None,
+                             log=log).start()
         bus.announce()
         log.info("%s: %s; %d nodes, router on %s%s%s", launch.path.name, launch.description or "no description",
                  len(specs), " ".join(listen), f", {steps} steps" if steps else "",
@@ -201,7 +206,10 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
                 catch.stop()
         if o.headless and rc == 0:
             if mcap is not None:
-                _wait_recorded(mcap, rec, steps)
+                _wait_recorded(mcap, rec, steps, gaps)
+        if mcatch is not None:
+            mcatch.stop()
+        if o.headless and rc == 0:
             # The filter states the bus dropped as malformed (a forged name among them) count as ignored too.
             rec.note_ignored("malformed", sum(n for k, n in bus.stats.decode_errors.items()
                                               if k.startswith(tuple(f"{x}/" for x in P.PER_FILTER))))
@@ -252,14 +260,15 @@ def _argv_for(s: NodeSpec, child_bus: list[str]) -> list[str]:
     return lmsim_argv(s.command, *O.to_argv(s.options), *child_bus, "--node-name", s.name)
 
 
-def _wait_recorded(mcap: McapWriter, rec: Recorder, steps: int) -> None:
+def _wait_recorded(mcap: McapWriter, rec: Recorder, steps: int, gaps: RecordingGaps | None = None) -> None:
     """The recording's own subscriptions trail the summary's (its writer turns every payload into JSON;
     after a restart in a long --fast run, the replayed steps put it seconds behind): wait for its last
-    step of the truth and of every filter the summary has, for as long as the writer makes progress."""
+    step of the truth and of every filter the summary has, and for the steps it is catching up (``gaps``),
+    for as long as the writer makes progress."""
     keys = [P.MEAS, P.TRUTH_POSE] + [f"{P.FILTER_STATE}/{n}" for n in rec.progress()[1]]
     written, since = -1, time.monotonic()
     while time.monotonic() - since < MCAP_TAIL_S:
-        if all(mcap.top_step.get(k, -1) >= steps for k in keys):
+        if all(mcap.top_step.get(k, -1) >= steps for k in keys) and (gaps is None or not gaps.lacking(math.inf)):
             return
         if (n := mcap.written()) != written:  # still writing: the deadline counts from its last payload
             written, since = n, time.monotonic()
