@@ -19,8 +19,9 @@ calls for latched keys live in :func:`_latched_publisher` and
   that starts late or restarts replays every step from 1, and one that was cut off gets the
   steps it missed once the link is back, while the publisher's memory stays flat. They are
   lossless (``CongestionControl.BLOCK``: a slow subscriber slows the sim), and a link that stays
-  blocked for ``BLOCKED_LINK_S`` (2 s) is closed (Zenoh's default is 5 s), so a subscriber cut off from
-  the network stalls the simulation for 2 s at most; it reconnects when the network is
+  blocked for ``BLOCKED_LINK_S`` (0.8 s; Zenoh's default is 5 s, which a session whose links all stay on
+  this machine keeps: ``LOCAL_BLOCKED_LINK_S``) is closed, so a subscriber cut off from the network stalls
+  the simulation for less than a second; it reconnects when the network is
   back and recovers the rest from the history.
 * Every received payload is decoded by the key's codec; a malformed one is
   counted, logged (rate-limited, with the key and the reason) and dropped.
@@ -56,10 +57,13 @@ from lmsim_zenoh.wire import protocol
 
 DEFAULT_PORT = 7447
 HEARTBEAT_S = 0.2  # sample-miss heartbeat of publishers with history
-# A link whose queue stays full this long is closed (its peer recovers from history). 0.8 s closed links on a
-# loaded machine that were only slow (a process descheduled, the demo's router starved): 19,162 of 20,000
-# filter states lost live under 6 CPU hogs, none at 2 s (docs/faults.md#a-loaded-machine).
-BLOCKED_LINK_S = 2.0
+# A link whose queue stays full this long is closed (its peer recovers from history): a subscriber on another
+# machine that is cut off stalls the sim this long at most.
+BLOCKED_LINK_S = 0.8
+# The same for a session whose every link is on this machine (nothing there is "cut off", only slow): on a
+# loaded machine 0.8 s and 2 s closed the links of live, descheduled nodes (up to 19,162 of 20,000 filter states
+# lost live under 6 CPU hogs), 5 s (Zenoh's default) almost none (docs/faults.md#a-loaded-machine).
+LOCAL_BLOCKED_LINK_S = 5.0
 RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}  # reconnect within ~1 s
 DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 log = logging.getLogger("lmsim.bus")
@@ -135,8 +139,8 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
     _set_endpoints(bc, conf, user_set, mode)
     _warn_if_peers_are_out_of_reach(conf, mode)
     if not user_set("transport/link/tx/queue/congestion_control/block/wait_before_close"):
-        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
-                          str(int(BLOCKED_LINK_S * 1e6)))
+        wait = LOCAL_BLOCKED_LINK_S if _machine_local(conf) else BLOCKED_LINK_S
+        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", str(int(wait * 1e6)))
     if not user_set("connect/retry"):
         # Reconnect within a second of a router's return (Zenoh's default backs off to 4 s).
         conf.insert_json5("connect/retry", json.dumps(RECONNECT))
@@ -172,6 +176,15 @@ def _set_endpoints(bc: BusConfig, conf: zenoh.Config, user_set: Callable[[str], 
         # A client listens only where the command line says (a router's file given to a node must not
         # make it bind the router's port).
         conf.insert_json5("listen/endpoints", json.dumps(listen))
+
+
+def _machine_local(conf: zenoh.Config) -> bool:
+    """Whether every link of the session stays on this machine: it connects and listens on loopback only (or
+    local sockets) and does not scout."""
+    if json.loads(conf.get_json("scouting/multicast/enabled")):
+        return False
+    return all(is_local_endpoint(e) for e in _endpoints(conf, "connect")) and \
+        all(is_local_endpoint(e, listening=True) for e in _endpoints(conf, "listen"))
 
 
 def _warn_if_peers_are_out_of_reach(conf: zenoh.Config, mode: str) -> None:
