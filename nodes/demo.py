@@ -18,6 +18,7 @@ nodes start, so the file holds every step and every filter state from step 0.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import shlex
 import sys
@@ -33,7 +34,7 @@ from lmsim_zenoh.core.config import NOISE_PROFILES
 from lmsim_zenoh.launch.headless import RunPlan, goals_end, plan_run, write_outputs
 from lmsim_zenoh.launch.launchfile import NodeSpec, RunRequest, compose, load_run_launch
 from lmsim_zenoh.launch.supervisor import Supervisor, lmsim_argv
-from lmsim_zenoh.nodes.record import open_writer, subscribe_recording
+from lmsim_zenoh.nodes.record import RecordingGaps, open_writer, subscribe_recording
 from lmsim_zenoh.runtime.bus import (
     DEFAULT_PORT,
     Bus,
@@ -45,6 +46,7 @@ from lmsim_zenoh.runtime.bus import (
     port_is_free,
     split_endpoint,
 )
+from lmsim_zenoh.runtime.catchup import CatchUp
 from lmsim_zenoh.runtime.node import Tool
 from lmsim_zenoh.runtime.runfile import DemoRun, advertised
 from lmsim_zenoh.tools.mcap_io import McapWriter
@@ -84,7 +86,10 @@ class DemoOptions:
     after_goals: str = O.opt("stop", "headless, once the planner reached its last --goal: stop the run there, or "
                              "run on to --steps (summary.json gives the steps after it apart, as after_goals)",
                              choices=("stop", "run"))
-    stall_timeout: float = O.opt(STALL_S, "headless: seconds without progress before giving up")
+    stall_timeout: float = O.opt(STALL_S, "headless: seconds without progress (no new step, live or from a "
+                                 "history) before giving up")
+    best_effort: bool = O.opt(False, "headless: exit 0 even when steps are missing from the outputs (what no "
+                              "history had; summary.json's missing_steps); default: exit status 3")
     node_zenoh_config: str | None = O.opt(None, "Zenoh config file for every node (given as --zenoh-config, or "
                                           "LMSIM_ZENOH_CONFIG to exec nodes), e.g. configs/zenoh/driver.json5; "
                                           "{process} in it is each process's name, so each gets its own user, e.g. "
@@ -156,9 +161,9 @@ def run(o: DemoOptions, bc: BusConfig) -> int:
 
 
 # What the demo's recorder (tools/scoring.Recorder) keeps per step of a run of known length, allocated up
-# front for the whole run: the true pose (float32 with TUM files, headless; else float64) and its arrival
-# time, each with a presence byte; per filter a presence byte and, without TUM files, its pose (float64).
-STEP_BYTES_TRUTH = {True: 3 * 4 + 1 + 4 + 1, False: 3 * 8 + 1 + 4 + 1}
+# front for the whole run: the true pose (float32 with TUM files, headless; else float64) with a presence
+# byte; per filter a presence byte and, without TUM files, its pose (float64).
+STEP_BYTES_TRUTH = {True: 3 * 4 + 1, False: 3 * 8 + 1}
 STEP_BYTES_FILTER = {True: 1, False: 1 + 3 * 8 + 1}
 STEP_BUFFER_LIMIT = 4 << 30  # bytes: a longer run is refused at the start (4 GiB: 200 million steps headless)
 
@@ -196,8 +201,15 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
         bus.watch_nodes(alive.on_node)
         for port_ in Recorder.INPUTS:
             bus.subscribe(port_.key, rec.on_message, latched=port_.latched, history=port_.history)
-        if mcap is not None:  # live: subscribed before the nodes start, so nothing is missed
+        # Whatever the live subscriptions miss (a link closed under load, a cut) is fetched from the histories.
+        catch = CatchUp(bus, rec.lacking, rec.on_fetched, run=lambda: rec.init.run if rec.init else None,
+                        log=log).start() if o.headless else None
+        gaps = mcatch = None
+        if mcap is not None:  # live: subscribed before the nodes start; what they miss is fetched as lmsim record does
             subscribe_recording(bus, mcap, ("**",), live=True)
+            gaps = RecordingGaps(mcap, lambda k: True)
+            mcatch = CatchUp(bus, gaps.lacking, gaps.deliver, run=lambda: rec.init.run if rec.init else None,
+                             log=log).start()
         bus.announce()
         log.info("%s: %s; %d nodes, router on %s%s%s", launch.path.name, launch.description or "no description",
                  len(specs), " ".join(listen), f", {steps} steps" if steps else "",
@@ -216,16 +228,25 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
             return {**env, **({"LMSIM_ZENOH_CONFIG": cfg_of[s.name]} if cfg_of[s.name] else {})}
 
         sup = Supervisor(specs, lambda s: _argv_for(s, child_bus + cfg_flags[s.name]), ready=alive.ready, env=env_for)
-        rc = _supervise(sup, rec, o, plan)
+        try:
+            rc = _supervise(sup, rec, o, plan, catch, alive)
+        finally:
+            if catch is not None:
+                catch.stop()
         if o.headless and rc == 0:
             plan = replace(plan, steps=goals_end(rec, plan) or steps)  # a run that ended at its last goal
             steps = plan.steps
             if mcap is not None:
-                _wait_recorded(mcap, rec, steps)
+                _wait_recorded(mcap, rec, steps, gaps)
+        if mcatch is not None:
+            mcatch.stop()
+        if o.headless and rc == 0:
             # The filter states the bus dropped as malformed (a forged name among them) count as ignored too.
             rec.note_ignored("malformed", sum(n for k, n in bus.stats.decode_errors.items()
                                               if k.startswith(tuple(f"{x}/" for x in P.PER_FILTER))))
-            _log_written(out_dir, write_outputs(rec, plan, sup.restarts()))
+            summary = write_outputs(rec, plan, sup.restarts())
+            _log_written(out_dir, summary)
+            rc = _completeness(summary, catch, o.best_effort)
     if mcap is not None and mcap.left_out:
         log.warning("%s: %s", o.mcap, mcap.left_out_status())
     return rc
@@ -277,20 +298,41 @@ def _argv_for(s: NodeSpec, child_bus: list[str]) -> list[str]:
     return lmsim_argv(s.command, *O.to_argv(s.options), *child_bus, "--node-name", s.name)
 
 
-def _wait_recorded(mcap: McapWriter, rec: Recorder, steps: int) -> None:
+def _wait_recorded(mcap: McapWriter, rec: Recorder, steps: int, gaps: RecordingGaps | None = None) -> None:
     """The recording's own subscriptions trail the summary's (its writer turns every payload into JSON;
     after a restart in a long --fast run, the replayed steps put it seconds behind): wait for its last
-    step of the truth and of every filter the summary has, for as long as the writer makes progress."""
+    step of the truth and of every filter the summary has, and for the steps it is catching up (``gaps``),
+    for as long as the writer makes progress."""
     keys = [P.MEAS, P.TRUTH_POSE] + [f"{P.FILTER_STATE}/{n}" for n in rec.progress()[1]]
     written, since = -1, time.monotonic()
     while time.monotonic() - since < MCAP_TAIL_S:
-        if all(mcap.top_step.get(k, -1) >= steps for k in keys):
+        if all(mcap.top_step.get(k, -1) >= steps for k in keys) and (gaps is None or not gaps.lacking(math.inf)):
             return
         if (n := mcap.written()) != written:  # still writing: the deadline counts from its last payload
             written, since = n, time.monotonic()
         time.sleep(0.02)
     log.warning("the recording misses the last steps of %s (its writer stopped %.0f s ago)",
                 ", ".join(k for k in keys if mcap.top_step.get(k, -1) < steps), MCAP_TAIL_S)
+
+
+INCOMPLETE = 3  # headless: exit status of a run whose outputs miss steps (unless --best-effort)
+
+
+def _completeness(summary: dict, catch: CatchUp | None, best_effort: bool) -> int:
+    """The exit status of a finished headless run: 0 when every step of truth and of every filter is in the
+    outputs, else INCOMPLETE (0 with ``best_effort``), with one line saying what is missing and why."""
+    short = {n: m["missing_steps"] for n, m in summary["filters"].items() if m.get("missing_steps")}
+    smoothed = [n for n, m in summary["filters"].items() if m.get("smoothed") == "missing"]
+    if not short and not smoothed:
+        return 0
+    gone = catch.unavailable() if catch is not None else {}
+    what = ", ".join([*(f"{n} misses {k} step(s)" for n, k in sorted(short.items())),
+                      *(f"no smoothed trajectory from {n}" for n in smoothed)])
+    (log.warning if best_effort else log.error)(
+        "incomplete outputs: %s (summary.json's missing_steps; no history had them%s)%s", what,
+        f": {', '.join(f'{k} {v}' for k, v in sorted(gone.items()))}" if gone else "",
+        "" if best_effort else f"; exit status {INCOMPLETE} (--best-effort: 0)")
+    return 0 if best_effort else INCOMPLETE
 
 
 def _log_written(out_dir: Path, summary: dict) -> None:
@@ -300,13 +342,14 @@ def _log_written(out_dir: Path, summary: dict) -> None:
                        for n, m in summary["filters"].items() if m.get("ate_rmse") is not None))
 
 
-def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, plan: RunPlan) -> int:
+def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, plan: RunPlan, catch: CatchUp | None = None,
+               alive: AliveNodes | None = None) -> int:
     """Poll the supervisor until the run ends: headless when every step is in (or the step of the last goal,
     with --after-goals stop), live on Ctrl-C."""
     rc = 0
     tty = sys.stderr.isatty()
     watch = _HeadlessWatch(rec, plan.steps, len(plan.filters), o.stall_timeout, tty, last_progress=time.monotonic(),
-                           plan=plan)
+                           plan=plan, catch=catch, alive=alive, names=tuple(p.spec.name for p in sup.procs))
     told_done: set[str] = set()
     try:
         while True:
@@ -318,8 +361,9 @@ def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, plan: RunPlan) ->
             top, fs = rec.progress()
             if not o.headless:
                 _say_tour_ended(sup, top, told_done)
-            if top != watch.last_top:
-                watch.last_top, watch.last_progress = top, now
+            got = rec.received() + (catch.fetched() if catch is not None else 0)
+            if got != watch.last_got:  # a step came, live or from a history: slow, not stalled
+                watch.last_top, watch.last_got, watch.last_progress = top, got, now
             if o.headless and (end := watch.poll(now, top, fs)) is not None:
                 return end
             time.sleep(0.02)
@@ -342,16 +386,31 @@ class _HeadlessWatch:
     tty: bool
     last_progress: float
     last_top: int = -1
+    last_got: int = -1
     last_line: float = 0.0
     done_at: float | None = None  # when every state was in (then the smoothed trajectories may follow)
     plan: RunPlan | None = None
+    catch: CatchUp | None = None
+    alive: AliveNodes | None = None
+    names: tuple[str, ...] = ()  # the run's processes (for the stall verdict)
+
+    def _all_in(self, now: float, steps: int) -> bool:
+        """Every step of truth and of each filter is in, or (caught up) truly cannot be had."""
+        rec, c = self.rec, self.catch
+        if c is None:
+            return rec.complete(steps, self.expected_filters)
+        top, fs = rec.progress()
+        there = top >= steps and len(fs) >= self.expected_filters
+        # (the smoothed trajectories have their own wait, SMOOTHED_WAIT_S, below; the catch-up asks for them too)
+        settled = c.settled(now, lambda key: not key.startswith(P.FILTER_SMOOTHED))
+        return there and settled and (rec.complete(steps, self.expected_filters) or rec.quiet(now))
 
     def poll(self, now: float, top: int, fs: dict[str, int]) -> int | None:
         """The run's exit status once it is over, else None."""
         rec, steps = self.rec, self.steps
         if self.plan is not None and (end := goals_end(rec, self.plan)) is not None:
             steps = end
-        if rec.complete(steps, self.expected_filters):
+        if self._all_in(now, steps):
             if self.done_at is None:
                 _progress_line(top, steps, fs, rec.rate(steps)[2], self.tty, final=True)
                 self.done_at = now
@@ -364,12 +423,24 @@ class _HeadlessWatch:
                 return 0
             return None
         if now - self.last_progress > self.stall_timeout:
-            log.error("no progress for %.0f s (truth at step %d, filters %s); giving up", self.stall_timeout, top, fs)
+            log.error("no progress for %.0f s (truth at step %d, filters %s%s); %s; giving up", self.stall_timeout,
+                      top, fs, f", {self.catch.status()}" if self.catch and self.catch.status() else "",
+                      self._verdict())
             return 1
         if now - self.last_line >= (0.5 if self.tty else 2.0):
-            _progress_line(top, steps, fs, rec.rate(steps)[2], self.tty)
+            _progress_line(top, steps, fs, rec.rate(steps)[2], self.tty,
+                           catching=self.catch.status() if self.catch is not None else "")
             self.last_line = now
         return None
+
+    def _verdict(self) -> str:
+        """Which nodes are gone (no liveliness token) and which are alive yet made no progress (wedged)."""
+        if self.alive is None or not self.names:
+            return "no node named"
+        gone = [n for n in self.names if not self.alive.ready((n,))]
+        live = [n for n in self.names if n not in gone]
+        return "; ".join([*([f"gone (no liveliness): {', '.join(gone)}"] if gone else []),
+                          *([f"alive but not progressing (wedged): {', '.join(live)}"] if live else [])])
 
 
 def _say_tour_ended(sup: Supervisor, top: int, told: set[str]) -> None:
@@ -384,10 +455,11 @@ def _say_tour_ended(sup: Supervisor, top: int, told: set[str]) -> None:
 
 
 def _progress_line(top: int, steps: int, fs: dict[str, int], rate: float | None, tty: bool,
-                   final: bool = False) -> None:
+                   final: bool = False, catching: str = "") -> None:
     """``rate``: the recorder's (first to latest true pose, start-up excluded), as summary.json's steps_per_s."""
     filt = " ".join(f"{n}={s}" for n, s in sorted(fs.items()))
-    line = f"step {top}/{steps}  {filt}  " + (f"{rate:.0f} steps/s" if rate is not None else "starting")
+    line = f"step {top}/{steps}  {filt}  " + (f"{rate:.0f} steps/s" if rate is not None else "starting") + \
+        (f"  {catching}" if catching else "")
     sys.stderr.write(("\r" + line + ("\n" if final else "")) if tty else line + "\n")
     sys.stderr.flush()
 

@@ -101,10 +101,16 @@ class TrajectoryLogic(LogicBase):
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
         if key == P.TRUTH_INIT:
+            if self.init is not None and msg.run != self.init.run:
+                self.ctx.warn("other-run-init", f"ignoring sim/truth/init of run {P.printable(msg.run)}: a second "
+                              f"simulator in this namespace? this tour follows run {self.init.run}")
             if self.init is None or msg.run == self.init.run:  # one run: another's init is forged or stale
                 self.init = msg
+                if self.landmarks is not None and self.landmarks.run not in (None, msg.run):
+                    self.landmarks = None  # another sim's map came first: wait for this run's
         elif key == P.TRUTH_LANDMARKS:
-            self.landmarks = msg
+            if self.init is None or msg.run in (None, self.init.run):
+                self.landmarks = msg
         elif key == P.MEAS and self.init is None:
             self._ahead(msg)  # the history of a sim that ran on, before its init: kept by run
         elif key == P.MEAS and msg.run == self.init.run:

@@ -11,7 +11,10 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-FOLLOW_S = 0.5  # a followed filter whose state did not advance for this long no longer paces the source
+# A followed filter whose state did not advance for this long no longer paces the source. On a loaded machine a
+# live filter (or the router between us) is often descheduled for over half a second (docs/faults.md#load):
+# 0.5 s let the sim run away from it there; a filter killed or cut off now holds the source up 2 s at most.
+FOLLOW_S = 2.0
 
 
 @dataclass

@@ -167,6 +167,8 @@ class McapWriter:
         self._sim_ns = 0
         self.counts: Counter[str] = Counter()
         self.top_step: dict[str, int] = {}
+        self.steps: dict[str, set[int]] = {}  # the steps recorded per key (what a catch-up still lacks)
+        self.t_top: dict[str, float] = {}  # when each key's newest step was recorded (monotonic)
         self.max_other_keys = MAX_OTHER_KEYS
         self.left_out: Counter[str] = Counter()  # payloads not recorded because the key bound was reached
         self._others: Counter[str] = Counter()
@@ -259,8 +261,15 @@ class McapWriter:
             if self._fox is not None and known:
                 self._write_foxglove(rel_key, msg, pub)
             if isinstance(step, int):
-                self.top_step[rel_key] = max(self.top_step.get(rel_key, -1), step)
+                self._note_step(rel_key, step)
         return True
+
+    def _note_step(self, rel_key: str, step: int) -> None:
+        """The steps recorded per key (under the lock): what a catch-up asks for, and the newest's arrival."""
+        if step > self.top_step.get(rel_key, -1):
+            self.top_step[rel_key] = step
+            self.t_top[rel_key] = time.monotonic()
+        self.steps.setdefault(rel_key, set()).add(step)
 
     def _write_foxglove(self, rel_key: str, msg: Any, pub: int) -> None:
         """The Foxglove messages of one payload (under the lock); log time = their timestamp, the step's time."""

@@ -384,13 +384,16 @@ class TruthPose:
 
 @dataclass(frozen=True)
 class TruthLandmarks:
-    """``sim/truth/landmarks`` (latched): the true map."""
+    """``sim/truth/landmarks`` (latched): the true map. ``run`` (optional): the run it belongs to (a second sim
+    in the namespace publishes another map)."""
 
     ids: np.ndarray
     xy: np.ndarray
+    run: str | None = None
 
     def to_wire(self) -> dict:
-        return {"v": VERSION, "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "xy": _fl(self.xy)}
+        return _with_run({"v": VERSION, "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "xy": _fl(self.xy)},
+                         self.run)
 
     @classmethod
     def from_wire(cls, d: dict) -> TruthLandmarks:
@@ -399,7 +402,7 @@ class TruthLandmarks:
         _same_len(ids=ids, xy=xy)
         if len(set(ids.tolist())) != len(ids):
             raise DecodeError("'ids' must be unique")
-        return cls(ids, xy)
+        return cls(ids, xy, _run(d))
 
 
 @dataclass(frozen=True)
@@ -414,7 +417,8 @@ class TruthInit:
     ``run`` (optional): a random id of this run, stamped on every per-step payload of the sim, so
     that filters and the planner follow one run and drop payloads of another. ``source`` (optional):
     where a run that is not simulated comes from, a small flat map of names to strings and numbers
-    (a dataset source's dataset, robot, original start time and how its noise was found).
+    (a dataset source's dataset, robot, original start time and how its noise was found). ``started`` (optional): when
+    the sim started (Unix time, s): of two sims in one namespace, the later one gives way.
     """
 
     pose: np.ndarray
@@ -426,6 +430,7 @@ class TruthInit:
     bound: float | None = None
     run: str | None = None
     source: dict[str, str | float] | None = None
+    started: float | None = None
 
     _GROUPS: ClassVar[dict[str, type]] = {"noise": NoiseProfile, "constraints": Constraints, "sensor": SensorLimits}
     # Fields added to a group after v1: optional on the wire (absent: the default), sent only when not the default,
@@ -444,6 +449,8 @@ class TruthInit:
             d["bound"] = float(self.bound)
         if self.source is not None:
             d["source"] = dict(self.source)
+        if self.started is not None:
+            d["started"] = float(self.started)
         return _with_run(d, self.run)
 
     @classmethod
@@ -472,7 +479,8 @@ class TruthInit:
         if bound is not None and not 0 < bound <= MAX_COORD:
             raise DecodeError(f"'bound' must be in (0, {MAX_COORD:g}], got {bound}")
         return cls(_pose(_req(d, "pose"), bounded=True), dt, groups["noise"], groups["constraints"],
-                   groups["sensor"], hide, bound, _run(d), _source(d))
+                   groups["sensor"], hide, bound, _run(d), _source(d),
+                   _num(d, "started", default=None))
 
 
 @dataclass(frozen=True)
@@ -578,7 +586,8 @@ class Grid:
     ``rows x cols`` cells; row 0 is the top of the map (largest y). Cell (r, c)
     has its centre at x = origin[0] + (c + 0.5) * resolution,
     y = origin[1] + (rows - r - 0.5) * resolution, with origin the world's
-    lower-left corner. ``image_png`` is the colour map image for display.
+    lower-left corner. ``image_png`` is the colour map image for display. ``run`` (optional): the run it
+    belongs to.
     """
 
     rows: int
@@ -588,13 +597,14 @@ class Grid:
     raw: np.ndarray  # rows x cols bool
     inflated: np.ndarray  # rows x cols bool
     image_png: bytes = b""
+    run: str | None = None
 
     def to_wire(self) -> dict:
-        return {"v": VERSION, "rows": int(self.rows), "cols": int(self.cols),
-                "resolution": float(self.resolution), "origin": _fl(self.origin),
-                "raw": np.ascontiguousarray(self.raw, dtype=np.uint8).tobytes(),
-                "inflated": np.ascontiguousarray(self.inflated, dtype=np.uint8).tobytes(),
-                "image_png": bytes(self.image_png)}
+        return _with_run({"v": VERSION, "rows": int(self.rows), "cols": int(self.cols),
+                          "resolution": float(self.resolution), "origin": _fl(self.origin),
+                          "raw": np.ascontiguousarray(self.raw, dtype=np.uint8).tobytes(),
+                          "inflated": np.ascontiguousarray(self.inflated, dtype=np.uint8).tobytes(),
+                          "image_png": bytes(self.image_png)}, self.run)
 
     @classmethod
     def from_wire(cls, d: dict) -> Grid:
@@ -614,7 +624,7 @@ class Grid:
         png = d.get("image_png", b"")
         if not isinstance(png, bytes):
             raise DecodeError("'image_png' must be bytes")
-        return cls(rows, cols, res, (float(origin[0]), float(origin[1])), cells[0], cells[1], png)
+        return cls(rows, cols, res, (float(origin[0]), float(origin[1])), cells[0], cells[1], png, _run(d))
 
 
 @dataclass(frozen=True)
@@ -754,13 +764,16 @@ class KeySpec:
 
     ``history``: "" none; "full" the publisher caches every sample (up to its history size) and
     subscribers fetch what they missed (late joiners, restarts, partitions); "last" only the newest
-    sample is cached (a restarted follower resumes from it).
+    sample is cached (a restarted follower resumes from it). ``stored``: the publisher also keeps every step
+    on disk and serves ``history/<key>`` (a "full" key always does), so a consumer that missed steps of a key
+    with only its newest sample cached (a filter's states) fetches them as a filter fetches ``sim/meas``.
     """
 
     key: str
     cls: type
     latched: bool = False
     history: str = ""
+    stored: bool = False
 
     @property
     def schema(self) -> str:
@@ -772,8 +785,8 @@ class KeySpec:
 KEYS: MappingProxyType[str, KeySpec] = MappingProxyType({k.key: k for k in (
     KeySpec(CMD, Cmd), KeySpec(MEAS, Meas, history="full"), KeySpec(TRUTH_POSE, TruthPose, history="full"),
     KeySpec(TRUTH_LANDMARKS, TruthLandmarks, latched=True), KeySpec(TRUTH_INIT, TruthInit, latched=True),
-    KeySpec(GRID, Grid, latched=True), KeySpec(FILTER_STATE, FilterState, history="last"),
-    KeySpec(FILTER_SMOOTHED, FilterSmoothed, history="last"), KeySpec(PLAN_GOAL, PlanGoal),
+    KeySpec(GRID, Grid, latched=True), KeySpec(FILTER_STATE, FilterState, history="last", stored=True),
+    KeySpec(FILTER_SMOOTHED, FilterSmoothed, history="last", stored=True), KeySpec(PLAN_GOAL, PlanGoal),
     KeySpec(PLAN_GOAL_ACK, PlanGoalAck), KeySpec(PLAN_PATH, PlanPath))})
 CODECS: MappingProxyType[str, Codec] = MappingProxyType({k: Codec(k, spec.cls) for k, spec in KEYS.items()})
 LATCHED: tuple[str, ...] = tuple(k for k, spec in KEYS.items() if spec.latched)
@@ -805,6 +818,15 @@ def history_of(rel_key: str) -> str:
     return KEYS[rel_key].history if rel_key in KEYS else ""
 
 
+def stored(rel_key: str) -> bool:
+    """Whether a publisher of this key keeps every step on disk behind ``history/<key>`` (a wildcard: False)."""
+    for k in PER_FILTER:
+        if rel_key.startswith(k + "/") and "*" not in rel_key:
+            return KEYS[k].stored or KEYS[k].history == "full"
+    spec = KEYS.get(rel_key)
+    return spec is not None and (spec.stored or spec.history == "full")
+
+
 def codec_for(rel_key: str) -> Codec:
     """The codec of a relative key; ``filter/state/<name>`` uses the filter-state codec."""
     return CODECS[key_spec(rel_key).key]
@@ -824,12 +846,14 @@ class Fetch:
     the replies are the kept payloads of those steps (the first ``MAX_FETCH`` kept ones), each as
     published on ``key``: a query from a step the history no longer keeps gets its first kept steps.
     A logic returns ``(FETCH, Fetch(...))``; the replies come back to it as ordinary inputs of
-    ``key``, then its ``on_fetched(key, Fetched(...), now)``.
+    ``key``, then its ``on_fetched(key, Fetched(...), now)``. ``run`` (not on the wire): replies of another run
+    (a second sim in the namespace, a filter following it) are ignored.
     """
 
     key: str
     lo: int
     hi: int
+    run: str | None = None
 
     def query_payload(self) -> bytes:
         return _pack({"v": VERSION, "from": int(self.lo), "to": int(self.hi)})
