@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from filter_sim import run_filter, simulate
@@ -147,9 +149,10 @@ def test_one_predict_one_update_by_hand():
 
 
 def _correlated_filter(n_lm: int = 5, seed: int = 3) -> EkfSlam:
-    """An EkfSlam whose P has real cross-covariances (a few predict/update cycles)."""
+    """An EkfSlam whose P has real cross-covariances (a few predict/update cycles). Its readings are random,
+    not drawn from the model, so the outlier gate is off: these tests check the update's algebra."""
     rng = np.random.default_rng(seed)
-    f = EkfSlam([0, 0, 0.2], V * 100, W * 10, P0=np.diag([1e-3, 1e-3, 1e-4]), capacity=2)
+    f = EkfSlam([0, 0, 0.2], V * 100, W * 10, P0=np.diag([1e-3, 1e-3, 1e-4]), capacity=2, outlier_gate=math.inf)
     ids = np.arange(n_lm)
     f.update(ids, rng.uniform(1, 3, n_lm), rng.uniform(-1, 1, n_lm))
     for _ in range(3):

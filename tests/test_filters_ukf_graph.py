@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from functools import cache
 
+import math
+
 import numpy as np
 import pytest
 from filter_sim import Run, hide_ids, run_filter, simulate, simulate_tour
@@ -135,7 +137,9 @@ def test_ukf_loc_with_tiny_noise_equals_ekf_loc_on_one_step():
 def test_ukf_slam_with_tiny_noise_equals_ekf_slam():
     run = simulate(seed=4, steps=60)
     V, W = _tiny()
-    e, u = EkfSlam(run.poses[0], V, W), UkfSlam(run.poses[0], V, W, observability="standard")
+    # the tiny noise is not the simulation's: every innovation would fail the outlier gate, so it is off
+    e = EkfSlam(run.poses[0], V, W, outlier_gate=math.inf)
+    u = UkfSlam(run.poses[0], V, W, observability="standard", outlier_gate=math.inf)
     for cmd, m in zip(run.cmds, run.meas, strict=True):
         for f in (e, u):
             f.predict(*cmd)
@@ -250,7 +254,9 @@ def test_graph_stop_factorizations_and_propagated_pose_covariance():
     sm = outs["qr"].smoothed_trajectory()
     assert sm.shape == (150, 3)
     np.testing.assert_array_equal(sm[40:45], np.repeat(sm[39:40], 5, axis=0))
-    np.testing.assert_allclose(sm, outs["cholesky"].smoothed_trajectory(), atol=1e-6)
+    # the two factorizations' Levenberg-Marquardt runs stop at their own iterate (within its 1e-9 relative
+    # error tolerance, through the robust kernel's reweighting): a few microradians apart
+    np.testing.assert_allclose(sm, outs["cholesky"].smoothed_trajectory(), atol=1e-5)
     np.testing.assert_allclose(outs["qr"].estimate().pose, outs["cholesky"].estimate().pose, atol=1e-6)
     with pytest.raises(ValueError, match="ids"):
         outs["qr"].update(np.array([-1]), np.array([1.0]), np.array([0.0]))

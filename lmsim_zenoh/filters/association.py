@@ -17,11 +17,14 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from lmsim_zenoh.core import sensing
 from lmsim_zenoh.core.geometry import wrap_angle
+from lmsim_zenoh.filters import gating
 
 CHI2_2DOF_99 = 9.21  # 99% gate for a 2-D innovation
 
@@ -47,7 +50,9 @@ class SlamAssociation:
 
     The filter provides ``_slot`` (id -> state slot), ``_batch_update(slots, ranges, bearings)``,
     ``_insert(ids, ranges, bearings)``, ``_predicted_readings(slots)``, ``_prune_tentative()``,
-    ``_pose_and_landmarks()`` and the bookkeeping arrays ``_ids``, ``_hits``, ``_last_seen``.
+    ``_pose_and_landmarks()``, ``_pose_block()``, the bookkeeping arrays ``_ids``, ``_hits``, ``_last_seen``
+    and ``outliers`` (an :class:`~lmsim_zenoh.filters.gating.OutlierGate`: with known ids, readings of landmarks
+    already in the state pass it before the update; a landmark's first reading has nothing to be tested against).
     """
 
     _slot: dict[int, int]
@@ -61,6 +66,7 @@ class SlamAssociation:
     ambiguity: float
     confirm: int
     prefilter_margin: float
+    outliers: gating.OutlierGate
 
     def _update_known(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
         ids_l = ids.tolist()
@@ -69,12 +75,20 @@ class SlamAssociation:
         slot_of = self._slot
         slots_l = [slot_of.get(i, -1) for i in ids_l]
         if -1 not in slots_l:  # every landmark already in the state: the usual step, without masks
-            self._batch_update(np.array(slots_l, dtype=np.int64), ranges, bearings)
+            slots = np.array(slots_l, dtype=np.int64)
+            ok = self._screen(ids, slots, ranges, bearings)
+            if ok is None:
+                self._batch_update(slots, ranges, bearings)
+            else:
+                self._batch_update(slots[ok], ranges[ok], bearings[ok])
             return
         slots = np.array(slots_l, dtype=np.int64)
-        known = slots >= 0
+        known = np.flatnonzero(slots >= 0)
+        ok = self._screen(ids[known], slots[known], ranges[known], bearings[known])
+        if ok is not None:
+            known = known[ok]
         self._batch_update(slots[known], ranges[known], bearings[known])
-        new_idx = np.flatnonzero(~known)
+        new_idx = np.flatnonzero(slots < 0)
         if new_idx.size == 0:
             return
         _, first = np.unique(ids[new_idx], return_index=True)
@@ -84,6 +98,26 @@ class SlamAssociation:
         if again.size:
             self._batch_update(np.array([self._slot[int(i)] for i in ids[again]], dtype=np.int64),
                                ranges[again], bearings[again])
+
+    def _screen(self, ids: np.ndarray, slots: np.ndarray, ranges: np.ndarray,
+                bearings: np.ndarray) -> np.ndarray | None:
+        """The outlier gate (:mod:`~lmsim_zenoh.filters.gating`) over readings of landmarks in the state: None
+        when every reading is used, else the mask of those used; a re-admitted reading first inflates the
+        pose covariance (``_pose_block()``, scaled in place) to fit it."""
+        if ids.size == 0 or not math.isfinite(self.outliers.gate):
+            return None
+        zhat, S = self._predicted_readings(slots)
+        nu = np.stack([ranges - zhat[:, 0], wrap_angle(bearings - zhat[:, 1])], axis=1)
+        use, back = self.outliers.screen(ids, gating.mahalanobis2(nu, S))
+        if back.any():
+            pose, lms = self._pose_and_landmarks()
+            Pxx = self._pose_block()
+            _, Hx, _ = sensing.observation_jacobians_many(pose, lms[slots[back]])
+            Sx = Hx @ Pxx @ Hx.transpose(0, 2, 1)
+            alpha = max(gating.inflation(n, s, sx, self.outliers.gate) for n, s, sx in zip(nu[back], S[back], Sx,
+                                                                                          strict=True))
+            Pxx *= alpha
+        return None if use.all() else use
 
     def _update_nearest(self, ranges: np.ndarray, bearings: np.ndarray) -> None:
         m = ranges.size
@@ -121,6 +155,10 @@ class SlamAssociation:
         raise NotImplementedError
 
     def _batch_update(self, slots: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _pose_block(self) -> np.ndarray:
+        """A writable view of the 3x3 pose block of the joint covariance."""
         raise NotImplementedError
 
     def _insert(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:

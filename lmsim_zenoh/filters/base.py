@@ -16,6 +16,7 @@ get the step's true pose with :meth:`Filter.set_true_pose` before ``update``.
 from __future__ import annotations
 
 import abc
+from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any, ClassVar
 
@@ -29,7 +30,9 @@ from lmsim_zenoh.wire.protocol import FilterState
 class Estimate:
     """A filter's published state: maps 1:1 onto :class:`~lmsim_zenoh.wire.protocol.FilterState`.
 
-    ``landmark_cov[k]`` is the 2x2 marginal covariance of ``landmarks[k]`` (id ``ids[k]``).
+    ``landmark_cov[k]`` is the 2x2 marginal covariance of ``landmarks[k]`` (id ``ids[k]``). ``stats``: the
+    filter's counters so far (non-negative integers by name: ``gated``, ``readmitted`` of the outlier gate,
+    :mod:`~lmsim_zenoh.filters.gating`), published as the state's optional ``stats``.
     """
 
     pose: np.ndarray  # (3,)
@@ -38,11 +41,13 @@ class Estimate:
     landmarks: np.ndarray  # (n, 2)
     landmark_cov: np.ndarray  # (n, 2, 2)
     id_source: str = "truth"  # "filter" when the ids are the filter's own (unknown data association)
+    stats: Mapping[str, int] | None = None  # counters of the run so far, e.g. {"gated": 3, "readmitted": 1}
 
     def to_filter_state(self, step: int, t: float, filter_name: str, lost: bool = False,
                         run: str | None = None) -> FilterState:
         return FilterState(step, t, filter_name, self.pose, self.pose_cov, self.ids, self.landmarks,
-                           self.landmark_cov, self.id_source, lost, run)
+                           self.landmark_cov, self.id_source, lost, run,
+                           dict(self.stats) if self.stats else None)
 
 
 def noise_covariances(noise: NoiseProfile) -> tuple[np.ndarray, np.ndarray]:

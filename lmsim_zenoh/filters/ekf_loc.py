@@ -12,6 +12,10 @@ not in the true map are skipped; with hidden ids (-1) a reading is associated
 to the nearest true landmark inside the chi-square ``gate`` (mutually
 exclusive, :func:`~lmsim_zenoh.filters.association.greedy_assign`). Until the
 map is set, ``update`` does nothing (the filter dead-reckons).
+
+Outliers: a reading whose innovation fails the chi-square ``outlier_gate`` (with its own
+S_i = Hx_i P Hx_i^T + W) is not used; a landmark's ``readmit``-th gated sighting in a row is used
+after all, with P inflated to fit it (:mod:`~lmsim_zenoh.filters.gating`).
 """
 
 from __future__ import annotations
@@ -26,6 +30,15 @@ from lmsim_zenoh.core.geometry import wrap
 from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
+from lmsim_zenoh.filters.gating import (
+    GATE_HELP,
+    OUTLIER_GATE,
+    READMIT,
+    READMIT_HELP,
+    OutlierGate,
+    inflation,
+    mahalanobis2,
+)
 
 
 class EkfLoc(Filter):
@@ -38,9 +51,12 @@ class EkfLoc(Filter):
     class Options:
         gate: float = opt(CHI2_2DOF_99, "hidden ids: chi-square gate of a match to a true landmark (2 DOF)")
         prefilter_margin: float = opt(2.0, "hidden ids: true landmarks within max(range) + this (m) are tested")
+        outlier_gate: float = opt(OUTLIER_GATE, GATE_HELP)
+        readmit: int = opt(READMIT, READMIT_HELP)
 
     def __init__(self, init_pose, V, W, options: EkfLoc.Options | None = None, *, P0=None, **given: Any) -> None:
         super().__init__(init_pose, V, W, options, **given)
+        self.outliers = OutlierGate(float(self.options.outlier_gate), int(self.options.readmit))
         self.gate = float(self.options.gate)
         self.prefilter_margin = float(self.options.prefilter_margin)
         self.x = self.init_pose.copy()
@@ -91,6 +107,18 @@ class EkfLoc(Filter):
         for k, i in enumerate(use):
             zhat, H[2 * k : 2 * k + 2], _ = sensing.observation_jacobians(self.x, self._map_xy[idx[i]])
             nu[2 * k : 2 * k + 2] = (ranges[i] - zhat[0], wrap(bearings[i] - zhat[1]))
+        Hk = H.reshape(m, 2, 3)
+        Sx = Hk @ self.P @ Hk.transpose(0, 2, 1)
+        nuk = nu.reshape(m, 2)
+        ok, back = self.outliers.screen(self._map_ids[idx[use]], mahalanobis2(nuk, Sx + self.W))
+        if back.any():  # a lost filter: widen P until the re-admitted sightings fit the gate
+            self.P = self.P * max(inflation(nuk[k], Sx[k] + self.W, Sx[k], self.outliers.gate)
+                                  for k in np.flatnonzero(back))
+        if not ok.all():
+            m = int(ok.sum())
+            if m == 0:
+                return
+            H, nu = Hk[ok].reshape(2 * m, 3), nuk[ok].reshape(-1)
         Wst = np.kron(np.eye(m), self.W)
         PHt = self.P @ H.T
         S = H @ PHt
@@ -103,4 +131,4 @@ class EkfLoc(Filter):
         self.P = 0.5 * (P + P.T)
 
     def estimate(self) -> Estimate:
-        return Estimate(self.x.copy(), self.P.copy(), *empty_landmarks())
+        return Estimate(self.x.copy(), self.P.copy(), *empty_landmarks(), stats=self.outliers.stats())

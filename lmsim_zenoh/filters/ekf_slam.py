@@ -60,6 +60,7 @@ from lmsim_zenoh.core.geometry import wrap
 from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, SlamAssociation
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
+from lmsim_zenoh.filters.gating import GATE_HELP, OUTLIER_GATE, READMIT, READMIT_HELP, OutlierGate
 
 NOISE_BLOCKS_KEPT = 32  # readings per step up to which the stacked noise matrix is kept (0.4 MB in all)
 
@@ -81,6 +82,8 @@ class EkfSlam(SlamAssociation, Filter):
         ambiguity: float = opt(6.0, "nearest: drop a match whose rival is less than this farther (squared "
                                "Mahalanobis units)")
         prefilter_margin: float = opt(2.0, "nearest: landmarks within max(range) + this (m) are tested")
+        outlier_gate: float = opt(OUTLIER_GATE, GATE_HELP)
+        readmit: int = opt(READMIT, READMIT_HELP)
 
     def __init__(self, init_pose, V, W, options: EkfSlam.Options | None = None, *, P0=None, capacity: int = 16,
                  symmetrize_every: int = 100, **given: Any) -> None:
@@ -94,6 +97,7 @@ class EkfSlam(SlamAssociation, Filter):
         self.gate = float(o.gate)
         self.new_gate = float(o.new_gate) if o.new_gate is not None else 4.0 * self.gate
         self.prefilter_margin = float(o.prefilter_margin)
+        self.outliers = OutlierGate(float(o.outlier_gate), int(o.readmit))
         self.symmetrize_every = int(symmetrize_every)
         self.ambiguity = float(o.ambiguity)
         self.confirm = int(o.confirm)
@@ -186,6 +190,9 @@ class EkfSlam(SlamAssociation, Filter):
                 m = 0.5 * (a + b.T)
                 a[...] = m
                 b[...] = m.T
+
+    def _pose_block(self) -> np.ndarray:
+        return self.cov[:3, :3]
 
     def _pose_and_landmarks(self) -> tuple[np.ndarray, np.ndarray]:
         return self._x[:3], self._x[3 : self.dim].reshape(-1, 2)
@@ -364,4 +371,5 @@ class EkfSlam(SlamAssociation, Filter):
         lcov[:, 1] = lcov[:, 2] = 0.5 * (lcov[:, 1] + lcov[:, 2])
         Pxx = self.cov[:3, :3]
         return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots], self._x.take(xy),
-                        lcov.reshape(-1, 2, 2), "filter" if self.association == "nearest" else "truth")
+                        lcov.reshape(-1, 2, 2), "filter" if self.association == "nearest" else "truth",
+                        self.outliers.stats())

@@ -48,6 +48,7 @@ cost O(n) Bayes-tree queries every ``marginals_every`` steps.
 from __future__ import annotations
 
 import importlib.util
+import math
 import sys
 from dataclasses import dataclass, field
 from types import ModuleType
@@ -56,7 +57,9 @@ from typing import Any
 import numpy as np
 
 from lmsim_zenoh.core import motion, sensing
+from lmsim_zenoh.core.geometry import wrap_angle
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
+from lmsim_zenoh.filters.gating import GATE_HELP, OUTLIER_GATE, READMIT, READMIT_HELP, OutlierGate, mahalanobis2
 
 
 def _lazy_module(name: str) -> ModuleType:
@@ -75,6 +78,9 @@ def _lazy_module(name: str) -> ModuleType:
 
 
 gtsam = _lazy_module("gtsam")
+
+
+ZERO3 = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 
 
 def X(k: int) -> int:
@@ -122,6 +128,13 @@ class GraphSlam(Filter):
         pose_marginal: str = field(default="every", metadata={
             "help": "pose covariance: the iSAM2 marginal every step, or propagated between marginal steps",
             "choices": ("every", "propagate")})
+        robust: str = field(default="huber", metadata={
+            "help": "noise model of the landmark readings: Gaussian with a Huber or Cauchy M-estimator "
+                    "(gtsam.noiseModel.Robust), or none (plain Gaussian)", "choices": ("huber", "cauchy", "none")})
+        robust_k: float = field(default=3.0, metadata={
+            "help": "the M-estimator's threshold / scale, in standard deviations of the whitened reading error"})
+        outlier_gate: float = field(default=OUTLIER_GATE, metadata={"help": GATE_HELP})
+        readmit: int = field(default=READMIT, metadata={"help": READMIT_HELP})
 
     def __init__(self, init_pose, V, W, options: GraphSlam.Options | None = None, *,
                  prior_sigmas: tuple[float, float, float] = (1e-6, 1e-6, 1e-6), **given: Any) -> None:
@@ -135,6 +148,8 @@ class GraphSlam(Filter):
                              "marginals_every >= 1 required")
         if o.factorization not in ("auto", "cholesky", "qr"):
             raise ValueError(f"factorization must be auto, cholesky or qr, got {o.factorization!r}")
+        if o.robust not in ("huber", "cauchy", "none") or not o.robust_k > 0:
+            raise ValueError(f"robust must be huber, cauchy or none and robust_k > 0, got {o.robust!r}, {o.robust_k!r}")
         if o.pose_marginal not in ("every", "propagate"):
             raise ValueError(f"pose_marginal must be 'every' or 'propagate', got {o.pose_marginal!r}")
         self.odom_floor = float(o.odom_floor)
@@ -146,6 +161,10 @@ class GraphSlam(Filter):
         self.isam = self._new_isam()
         # W is (range, bearing); BearingRangeFactor2D measures (bearing, range).
         self._meas_noise = gtsam.noiseModel.Gaussian.Covariance(self.W[::-1, ::-1].copy())
+        if o.robust != "none":
+            est = (gtsam.noiseModel.mEstimator.Huber if o.robust == "huber" else gtsam.noiseModel.mEstimator.Cauchy)
+            self._meas_noise = gtsam.noiseModel.Robust.Create(est.Create(float(o.robust_k)), self._meas_noise)
+        self.outliers = OutlierGate(float(o.outlier_gate), int(o.readmit))
         self._factors = gtsam.NonlinearFactorGraph()  # every factor, for a rebuild with QR
         self._graph = gtsam.NonlinearFactorGraph()  # pending: added to iSAM2 at the next update()
         self._values = gtsam.Values()
@@ -154,9 +173,16 @@ class GraphSlam(Filter):
         self._graph.add(gtsam.PriorFactorPose2(X(0), self._pose, gtsam.noiseModel.Diagonal.Sigmas(
             np.array(prior_sigmas))))
         self._values.insert(X(0), self._pose)
-        self._step_pose: list[int] = []  # pose index of each step (update() call)
+        # per step (update() call): (keyframe index, the motion since that keyframe, steps since it)
+        self._step_pose: list[tuple[int, Any, int]] = []
+        self._key_motion: list[tuple[Any, int]] = []  # per keyframe k >= 1: (motion from k - 1, its steps)
+        self._acc = gtsam.Pose2()  # the motion since the newest keyframe,
+        self._acc_cov = ZERO3  # the covariance of its tangent-space noise (rows of floats),
+        self._V_fl = (float(self.V[0, 0]), float(self.V[0, 1]), float(self.V[1, 1]))
+        self._acc_steps = 0  # and the steps it took
         self._lm_ids: list[int] = []  # landmark ids in order of first sight
-        self._lm_known: set[int] = set()
+        self._lm_index: dict[int, int] = {}  # landmark id -> its row in _lm_xy, _lm_cov
+        self._order = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))  # estimate(): rows, ids in id order
         self._lm_xy = np.zeros((0, 2))
         self._lm_cov = np.zeros((0, 2, 2))
         self._lm_cov_n = 0  # landmarks covered by the last marginals
@@ -177,36 +203,70 @@ class GraphSlam(Filter):
     def predict(self, fwd: float, ang: float) -> None:
         if motion.is_stop(fwd, ang):
             return  # the vehicle stood still: same pose, no factor
-        k = self._k
-        T = gtsam.Pose2(float(fwd), 0.0, float(ang))
-        noise = gtsam.noiseModel.Gaussian.Covariance(odometry_covariance(ang, self.V, self.odom_floor))
-        self._graph.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), T, noise))
+        fwd, ang = float(fwd), float(ang)
+        T = gtsam.Pose2(fwd, 0.0, ang)
+        # The motion since the newest keyframe pose, and the covariance of its tangent-space noise: with
+        # A Exp(e_A) T Exp(e_T) = A T Exp(Ad(T^-1) e_A + e_T), C <- Ad(T^-1) C Ad(T^-1)^T + Sigma_T, where
+        # Ad(T^-1) = [[c, s, s fwd], [-s, c, c fwd], [0, 0, 1]] (c, s of ang). In Python floats: numpy's
+        # per-call cost on 3x3 matrices was most of a step.
+        c, s = math.cos(ang), math.sin(ang)
+        (a00, a01, a02), (_, a11, a12), (_, _, a22) = self._acc_cov
+        u0, u1 = s * fwd, c * fwd
+        # R = Ad C (rows), then R Ad^T; C symmetric
+        r00, r01, r02 = c * a00 + s * a01 + u0 * a02, c * a01 + s * a11 + u0 * a12, c * a02 + s * a12 + u0 * a22
+        r10, r11, r12 = -s * a00 + c * a01 + u1 * a02, -s * a01 + c * a11 + u1 * a12, -s * a02 + c * a12 + u1 * a22
+        v00, v01, v11 = self._V_fl
+        f2 = self.odom_floor * self.odom_floor
+        # Sigma_T = J V J^T + floor^2 I, J = [[c, 0], [-s, 0], [0, 1]] (odometry_covariance)
+        b00 = c * r00 + s * r01 + u0 * r02 + c * c * v00 + f2
+        b01 = -s * r00 + c * r01 + u1 * r02 - c * s * v00
+        b02 = r02 + c * v01
+        b11 = -s * r10 + c * r11 + u1 * r12 + s * s * v00 + f2
+        b12 = r12 - s * v01
+        b22 = a22 + v11 + f2
+        self._acc_cov = ((b00, b01, b02), (b01, b11, b12), (b02, b12, b22))
+        self._acc = self._acc.compose(T)
+        self._acc_steps += 1
         th = self._pose.theta()
         self._pose = self._pose.compose(T)
+        # the propagated covariance, replaced by the marginal at the next keyframe
+        self._pose_cov = motion.pose_cov_step(self._pose_cov, self.V, fwd, math.cos(th), math.sin(th))
+
+    def _keyframe(self) -> None:
+        """A pose variable for the newest pose: the odometry since the last one becomes one between factor."""
+        if self._acc_steps == 0:
+            return  # no motion since the last keyframe: the readings attach to it
+        k = self._k
+        self._graph.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), self._acc,
+                                                 gtsam.noiseModel.Gaussian.Covariance(np.array(self._acc_cov))))
         self._values.insert(X(k + 1), self._pose)
+        self._key_motion.append((self._acc, self._acc_steps))
         self._k = k + 1
-        F, G = motion.jacobians(np.array([0.0, 0.0, th]), fwd)
-        P = F @ self._pose_cov @ F.T + G @ self.V @ G.T
-        self._pose_cov = 0.5 * (P + P.T)  # the propagated covariance, replaced by the marginal below
+        self._acc, self._acc_cov, self._acc_steps = gtsam.Pose2(), ZERO3, 0
 
     def update(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
         ids, ranges, bearings = as_readings(ids, ranges, bearings)
         if ids.size and ids.min() < 0:
             raise ValueError("graph_slam needs landmark ids; got id -1 (use ukf_slam/ekf_slam association='nearest')")
         self._steps += 1
-        self._step_pose.append(self._k)
+        use = self._screen(ids, ranges, bearings)
+        if not use.any():
+            # Odometry alone tells the graph nothing the prediction does not: the newest pose is the composed one
+            # and its covariance the propagated one (predict); the motion goes in with the next readings.
+            self._step_pose.append((self._k, self._acc, self._acc_steps))
+            return
+        self._keyframe()
+        self._step_pose.append((self._k, gtsam.Pose2(), 0))
         xk = X(self._k)
         pose = np.array([self._pose.x(), self._pose.y(), self._pose.theta()])
         new = False
-        for j, r, b in zip(ids.tolist(), ranges.tolist(), bearings.tolist(), strict=True):
+        for j, r, b in zip(ids[use].tolist(), ranges[use].tolist(), bearings[use].tolist(), strict=True):
             self._graph.add(gtsam.BearingRangeFactor2D(xk, L(j), gtsam.Rot2(b), r, self._meas_noise))
-            if j not in self._lm_known:
-                self._lm_known.add(j)
+            if j not in self._lm_index:
+                self._lm_index[j] = len(self._lm_ids)
                 self._lm_ids.append(j)
                 self._values.insert(L(j), gtsam.Point2(*sensing.inverse(pose, r, b)))
                 new = True
-        if self._graph.size() == 0:
-            return  # a stop without readings: nothing new
         self._solve()
         self._pose = self.isam.calculateEstimatePose2(xk)
         self._lm_xy = np.array([self.isam.calculateEstimatePoint2(L(j)) for j in self._lm_ids]).reshape(-1, 2)
@@ -216,6 +276,29 @@ class GraphSlam(Filter):
             self._lm_cov = 0.5 * (self._lm_cov + self._lm_cov.transpose(0, 2, 1))
         if refresh or self.pose_marginal == "every":
             self._pose_cov = world_pose_cov(self._pose.theta(), self.isam.marginalCovariance(xk))
+
+    def _screen(self, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> np.ndarray:
+        """Mask of the readings that pass the outlier gate (:mod:`~lmsim_zenoh.filters.gating`): the innovation
+        against the predicted pose and the landmark's estimate, S = Hx P_pose Hx^T + Hl P_l Hl^T + W with the
+        current marginals (their correlation left out). A landmark's first reading is not tested; a
+        re-admitted reading is simply added (the robust noise model bounds its pull, and the graph needs no
+        covariance inflation to come back: it re-solves with all the data)."""
+        if ids.size == 0:
+            return np.zeros(0, dtype=bool)
+        use = np.ones(ids.size, dtype=bool)
+        if not math.isfinite(self.outliers.gate):
+            return use
+        k = np.array([self._lm_index.get(j, -1) for j in ids.tolist()], dtype=np.int64)
+        seen = np.flatnonzero(k >= 0)
+        if seen.size == 0:
+            return use
+        pose = np.array([self._pose.x(), self._pose.y(), self._pose.theta()])
+        zhat, Hx, Hl = sensing.observation_jacobians_many(pose, self._lm_xy[k[seen]])
+        S = Hx @ self._pose_cov @ Hx.transpose(0, 2, 1) + Hl @ self._lm_cov[k[seen]] @ Hl.transpose(0, 2, 1) + self.W
+        nu = np.stack([ranges[seen] - zhat[:, 0], wrap_angle(bearings[seen] - zhat[:, 1])], axis=1)
+        ok, _ = self.outliers.screen(ids[seen], mahalanobis2(nu, S))
+        use[seen] = ok
+        return use
 
     def _solve(self) -> None:
         graph, values = self._graph, self._values
@@ -235,10 +318,13 @@ class GraphSlam(Filter):
                 self.isam.update()  # a few more Gauss-Newton steps from the dead-reckoned guesses
 
     def estimate(self) -> Estimate:
-        order = np.argsort(np.array(self._lm_ids, dtype=np.int64), kind="stable")
+        if len(self._order[1]) != len(self._lm_ids):  # landmarks were added: their id order moved
+            ids = np.array(self._lm_ids, dtype=np.int64)
+            order = np.argsort(ids, kind="stable")
+            self._order = (order, ids[order])
+        order, ids = self._order
         return Estimate(np.array([self._pose.x(), self._pose.y(), self._pose.theta()]), self._pose_cov.copy(),
-                        np.array(self._lm_ids, dtype=np.int64)[order], self._lm_xy[order].copy(),
-                        self._lm_cov[order].copy(), "truth")
+                        ids.copy(), self._lm_xy[order], self._lm_cov[order], "truth", self.outliers.stats())
 
     # ------------------------------------------------------------------ smoothing
 
@@ -250,14 +336,23 @@ class GraphSlam(Filter):
         """
         if not self._step_pose:
             return np.zeros((0, 3))
+        if self._graph.size():  # factors not yet in iSAM2
+            self._solve()
         est = self.isam.calculateEstimate()
         if refine:
-            est = gtsam.LevenbergMarquardtOptimizer(self._factors, est).optimize()
-        poses = {}
+            params = gtsam.LevenbergMarquardtParams()
+            params.setRelativeErrorTol(1e-9)  # converged, not stopped early: the answer must not depend on the start
+            est = gtsam.LevenbergMarquardtOptimizer(self._factors, est, params).optimize()
+        keys = [est.atPose2(X(k)) for k in range(self._k + 1)]
+        # Between keyframes a and b the steps are the odometry from a, with the mismatch at b,
+        # d = Log((K_a T_ab)^-1 K_b), spread over them in proportion to their steps: K_a T_ai Exp((i / n_ab) d).
+        fix = [gtsam.Pose2.Logmap(keys[a].compose(T).between(keys[a + 1])) for a, (T, _) in enumerate(self._key_motion)]
         out = np.empty((len(self._step_pose), 3))
-        for s, k in enumerate(self._step_pose):
-            if k not in poses:
-                p = est.atPose2(X(k)) if est.exists(X(k)) else self._values.atPose2(X(k))  # pending pose
-                poses[k] = (p.x(), p.y(), p.theta())
-            out[s] = poses[k]
+        for s, (a, T, i) in enumerate(self._step_pose):
+            p = keys[a]
+            if i:
+                p = p.compose(T)
+                if a < len(fix):
+                    p = p.compose(gtsam.Pose2.Expmap(fix[a] * (i / self._key_motion[a][1])))
+            out[s] = (p.x(), p.y(), p.theta())
         return out

@@ -19,6 +19,10 @@ update, readings with an id not in the true map are skipped, and with hidden ids
 ``gate`` (mutually exclusive, :func:`~lmsim_zenoh.filters.association.greedy_assign`),
 here with the unscented innovation covariance of each candidate. Until the map
 is set, ``update`` does nothing (the filter dead-reckons).
+
+Outliers: a reading whose innovation fails the chi-square ``outlier_gate`` (its unscented
+predicted reading and S_i = P_zz,i + W) is not used; a landmark's ``readmit``-th gated sighting in a
+row is used after all, with P inflated to fit it (:mod:`~lmsim_zenoh.filters.gating`).
 """
 
 from __future__ import annotations
@@ -32,6 +36,15 @@ from lmsim_zenoh.core import motion
 from lmsim_zenoh.core.geometry import wrap, wrap_angle
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings, empty_landmarks
+from lmsim_zenoh.filters.gating import (
+    GATE_HELP,
+    OUTLIER_GATE,
+    READMIT,
+    READMIT_HELP,
+    OutlierGate,
+    inflation,
+    mahalanobis2,
+)
 from lmsim_zenoh.filters.ukf_slam import SIGMA_HELP, move_points
 from lmsim_zenoh.filters.unscented import marginal_update, unscented_transform
 
@@ -62,6 +75,8 @@ class UkfLoc(Filter):
         gate: float = field(default=CHI2_2DOF_99, metadata={"help": "hidden ids: chi-square gate (2 DOF)"})
         prefilter_margin: float = field(default=2.0, metadata={
             "help": "hidden ids: only true landmarks within max range + this (m) are candidates"})
+        outlier_gate: float = field(default=OUTLIER_GATE, metadata={"help": GATE_HELP})
+        readmit: int = field(default=READMIT, metadata={"help": READMIT_HELP})
 
     def __init__(self, init_pose, V, W, options: UkfLoc.Options | None = None, *, P0=None, **given: Any) -> None:
         super().__init__(init_pose, V, W, options, **given)
@@ -72,6 +87,7 @@ class UkfLoc(Filter):
         self.iterations = int(o.iterations)
         self.gate = float(o.gate)
         self.prefilter_margin = float(o.prefilter_margin)
+        self.outliers = OutlierGate(float(o.outlier_gate), int(o.readmit))
         self.x = self.init_pose.copy()
         self.x[2] = wrap(self.x[2])
         self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)
@@ -126,10 +142,32 @@ class UkfLoc(Filter):
         m = use.size
         if m == 0:
             return
+        use = self._screen(use, idx, ranges, bearings)
+        m = use.size
+        if m == 0:
+            return
         xy = self._map_xy[idx[use]]
         z = np.stack([ranges[use], bearings[use]], axis=1).ravel()
         marginal_update(self.x, self.P, np.arange(3), lambda X: observe_map(X, xy), z, np.kron(np.eye(m), self.W),
                         *self._sigma, angles_z=np.arange(1, 2 * m, 2), angles_x=(2,), iterations=self.iterations)
 
+    def _screen(self, use: np.ndarray, idx: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> np.ndarray:
+        """The readings ``use`` that pass the outlier gate (:mod:`~lmsim_zenoh.filters.gating`), with the
+        unscented predicted readings; a re-admitted one first inflates P to fit it."""
+        if not np.isfinite(self.outliers.gate):
+            return use
+        m = use.size
+        t = unscented_transform(lambda X: observe_map(X, self._map_xy[idx[use]]), self.x, self.P, *self._sigma,
+                                angles_out=np.arange(1, 2 * m, 2))
+        k = np.arange(m)
+        Sx = t.cov.reshape(m, 2, m, 2)[k, :, k, :]
+        nu = np.stack([ranges[use], bearings[use]], axis=1) - t.mean.reshape(m, 2)
+        nu[:, 1] = wrap_angle(nu[:, 1])
+        ok, back = self.outliers.screen(self._map_ids[idx[use]], mahalanobis2(nu, Sx + self.W))
+        if back.any():  # a lost filter: widen P until the re-admitted sightings fit the gate
+            self.P = self.P * max(inflation(nu[j], Sx[j] + self.W, Sx[j], self.outliers.gate)
+                                  for j in np.flatnonzero(back))
+        return use[ok]
+
     def estimate(self) -> Estimate:
-        return Estimate(self.x.copy(), self.P.copy(), *empty_landmarks())
+        return Estimate(self.x.copy(), self.P.copy(), *empty_landmarks(), stats=self.outliers.stats())

@@ -73,6 +73,7 @@ from lmsim_zenoh.filters.association import (
     SlamAssociation,
 )
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
+from lmsim_zenoh.filters.gating import GATE_HELP, OUTLIER_GATE, READMIT, READMIT_HELP, OutlierGate
 from lmsim_zenoh.filters.unscented import (
     marginal_update,
     merwe_weights,
@@ -136,6 +137,8 @@ class UkfSlam(SlamAssociation, Filter):
             "help": "nearest: drop a match with a rival less than this farther (squared Mahalanobis)"})
         prefilter_margin: float = field(default=2.0, metadata={
             "help": "nearest: only landmarks within max range + this (m) are candidates"})
+        outlier_gate: float = field(default=OUTLIER_GATE, metadata={"help": GATE_HELP})
+        readmit: int = field(default=READMIT, metadata={"help": READMIT_HELP})
 
     def __init__(self, init_pose, V, W, options: UkfSlam.Options | None = None, *, P0=None, **given: Any) -> None:
         super().__init__(init_pose, V, W, options, **given)
@@ -158,6 +161,7 @@ class UkfSlam(SlamAssociation, Filter):
         self.candidate_ttl = int(o.candidate_ttl)
         self.ambiguity = float(o.ambiguity)
         self.prefilter_margin = float(o.prefilter_margin)
+        self.outliers = OutlierGate(float(o.outlier_gate), int(o.readmit))
         self.x = self.init_pose.copy()
         self.x[2] = wrap(self.x[2])
         self.P = np.zeros((3, 3))
@@ -235,6 +239,9 @@ class UkfSlam(SlamAssociation, Filter):
             self._update_known(ids, ranges, bearings)
         else:
             self._update_nearest(ranges, bearings)
+
+    def _pose_block(self) -> np.ndarray:
+        return self.P[:3, :3]
 
     def _pose_and_landmarks(self) -> tuple[np.ndarray, np.ndarray]:
         return self.x[:3], self.x[3:].reshape(-1, 2)
@@ -341,4 +348,4 @@ class UkfSlam(SlamAssociation, Filter):
         Pxx = P[:3, :3]
         return Estimate(self.x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots].copy(),
                         self.x[3:].reshape(-1, 2)[slots].copy(), lcov,
-                        "filter" if self.association == "nearest" else "truth")
+                        "filter" if self.association == "nearest" else "truth", self.outliers.stats())

@@ -204,6 +204,22 @@ def _run(d: dict) -> str | None:
     return r
 
 
+MAX_STATS = 16  # counters a filter state may carry in its optional "stats"
+
+
+def _stats(d: dict) -> dict[str, int] | None:
+    """A filter state's optional ``stats``: up to MAX_STATS counters, named as filters are, in [0, 2^53)."""
+    s = d.get("stats")
+    if s is None:
+        return None
+    if not isinstance(s, dict) or len(s) > MAX_STATS:
+        raise DecodeError(f"'stats' must be a map of at most {MAX_STATS} counters")
+    for k, v in s.items():
+        if not isinstance(k, str) or not valid_name(k) or type(v) is not int or not 0 <= v < 2**53:
+            raise DecodeError("'stats' must map names to integers in [0, 2^53)")
+    return dict(s)
+
+
 def _with_run(d: dict, run: str | None) -> dict:
     if run is not None:
         d["run"] = run
@@ -450,6 +466,8 @@ class FilterState:
     ``lost`` (optional, default false): the filter missed steps it could not recover (the history
     did not cover them), so this estimate is not the filter's answer to the whole run; from the
     first lost step on every state says so. ``run`` (optional): the run the filter follows.
+    ``stats`` (optional): the filter's counters of the run so far, by name (``gated``, ``readmitted``: the
+    readings its outlier gate dropped and re-admitted, :mod:`lmsim_zenoh.filters.gating`).
     """
 
     step: int
@@ -463,6 +481,7 @@ class FilterState:
     id_source: str = "truth"
     lost: bool = False
     run: str | None = None
+    stats: dict[str, int] | None = None
 
     def to_wire(self) -> dict:
         d = {"v": VERSION, "step": int(self.step), "t": float(self.t), "filter": self.filter,
@@ -474,6 +493,8 @@ class FilterState:
             d["id_source"] = self.id_source
         if self.lost:
             d["lost"] = True
+        if self.stats:
+            d["stats"] = {str(k): int(v) for k, v in self.stats.items()}
         return _with_run(d, self.run)
 
     @classmethod
@@ -490,7 +511,7 @@ class FilterState:
             raise DecodeError("'lost' must be a boolean")
         return cls(_int(d, "step"), _num(d, "t"), _name(d, "filter"), _pose(_req(d, "pose"), bounded=True),
                    _floats(_req(d, "pose_cov"), "pose_cov", 9).reshape(3, 3), ids, lms,
-                   lcov.reshape(-1, 2, 2), src, lost, _run(d))
+                   lcov.reshape(-1, 2, 2), src, lost, _run(d), _stats(d))
 
 
 @dataclass(frozen=True)
