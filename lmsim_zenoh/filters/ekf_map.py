@@ -17,6 +17,11 @@ the chi-square ``gate`` (mutually exclusive); an unmatched reading farther than
 ``new_gate`` from every landmark becomes a candidate, promoted on its
 ``confirm``-th sighting, as in :class:`~lmsim_zenoh.filters.ekf_slam.EkfSlam`;
 the filter then publishes its own ids 0, 1, 2, ...
+
+Outliers (known ids): a reading of a mapped landmark whose innovation fails the chi-square
+``outlier_gate`` is not used; the ``readmit``-th gated reading in a row, of two landmarks or more, is
+used after all, with that landmark's covariance inflated to fit it (the pose is the truth here, so the
+landmark is what is wrong; :mod:`~lmsim_zenoh.filters.gating`).
 """
 
 from __future__ import annotations
@@ -31,6 +36,15 @@ from lmsim_zenoh.core.geometry import wrap
 from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.filters.association import CHI2_2DOF_99, CandidateTracker, gated_nearest, in_reach
 from lmsim_zenoh.filters.base import Estimate, Filter, as_readings
+from lmsim_zenoh.filters.gating import (
+    GATE_HELP,
+    OUTLIER_GATE,
+    READMIT,
+    READMIT_HELP,
+    OutlierGate,
+    inflation,
+    mahalanobis2,
+)
 
 
 class EkfMap(Filter):
@@ -47,6 +61,8 @@ class EkfMap(Filter):
         confirm: int = opt(3, "hidden ids: sightings before a candidate becomes a landmark")
         candidate_ttl: int = opt(10, "hidden ids: steps a candidate survives unseen")
         prefilter_margin: float = opt(2.0, "hidden ids: landmarks within max(range) + this (m) are tested")
+        outlier_gate: float = opt(OUTLIER_GATE, GATE_HELP)
+        readmit: int = opt(READMIT, READMIT_HELP)
 
     def __init__(self, init_pose, V, W, options: EkfMap.Options | None = None, *, capacity: int = 16,
                  **given: Any) -> None:
@@ -57,6 +73,7 @@ class EkfMap(Filter):
         self.gate = float(o.gate)
         self.new_gate = float(o.new_gate) if o.new_gate is not None else 4.0 * self.gate
         self.prefilter_margin = float(o.prefilter_margin)
+        self.outliers = OutlierGate(float(o.outlier_gate), int(o.readmit))
         self.candidates = CandidateTracker(self.gate, int(o.confirm), int(o.candidate_ttl))
         self._n = 0
         self._l = np.zeros((capacity, 2))
@@ -87,12 +104,20 @@ class EkfMap(Filter):
         self._slot[int(lid)] = k
         self._n += 1
 
-    def _correct(self, k: int, r: float, b: float) -> None:
+    def _correct(self, k: int, r: float, b: float, gated: bool = False) -> None:
         zhat, _, Hl = sensing.observation_jacobians(self.pose, self._l[k])
         nu = np.array([r - zhat[0], wrap(b - zhat[1])])
         P = self._P[k]
         PHt = P @ Hl.T
         S = Hl @ PHt + self.W
+        if gated:
+            use, back = self.outliers.screen(self._ids[k : k + 1], mahalanobis2(nu[None], S[None]))
+            if not use[0]:
+                return
+            if back[0]:  # the landmark, not the true pose, is wrong: widen it until the reading fits the gate
+                P = P * inflation(nu, S, S - self.W, self.outliers.gate)
+                PHt = P @ Hl.T
+                S = Hl @ PHt + self.W
         K = np.linalg.solve(S, PHt.T).T
         self._l[k] = self._l[k] + K @ nu
         IKH = np.eye(2) - K @ Hl
@@ -110,7 +135,7 @@ class EkfMap(Filter):
             if k is None:
                 self._insert(i, r, b)
             else:
-                self._correct(k, r, b)
+                self._correct(k, r, b, gated=True)
 
     def _update_nearest(self, ranges: np.ndarray, bearings: np.ndarray) -> None:
         m = ranges.size
@@ -142,4 +167,4 @@ class EkfMap(Filter):
     def estimate(self) -> Estimate:
         n = self._n
         return Estimate(self.pose.copy(), np.zeros((3, 3)), self._ids[:n].copy(), self._l[:n].copy(),
-                        self._P[:n].copy())
+                        self._P[:n].copy(), stats=self.outliers.stats())

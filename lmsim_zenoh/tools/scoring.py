@@ -37,6 +37,7 @@ TRUTH_EXACT = 4096  # newest true poses also kept in float64 (scoring); a filter
 RESERVED = ("truth", "summary")  # names of a run's own outputs, never a filter's (nor any "<name>_smoothed")
 NAMED_IGNORED = 10  # ignored filter names warned of one by one; then one warning for all further names
 MAX_FILTERS = 64  # filters a recorder without the run plan's list records (then the others are ignored)
+STATS = ("gated", "readmitted")  # counters of a filter's state (its optional stats) that summary.json reports
 
 log = logging.getLogger("lmsim.recorder")
 
@@ -542,6 +543,29 @@ class Recorder:
             wall = (self.last_time - self.first_time) if self.first_time and self.last_time else 0.0
         return n, wall, (n / wall if wall > 0 else None)
 
+    def _filter_summary(self, name: str, tr: _Track, n_truth: int, steps: int) -> dict[str, Any]:
+        """One filter's summary.json entry (the caller holds the lock)."""
+        e = tr.errors
+        m: dict[str, Any] = {"steps": e.n, **e.summary(),
+                             "late_steps": tr.late, "missing_steps": n_truth - e.n,
+                             "lost": tr.lost_from is not None, "lost_steps": tr.lost_steps,
+                             "lost_from_step": tr.lost_from,
+                             # forgery under the filter's name is detected, not prevented (docs/security.md)
+                             "conflicting_states": tr.conflicting,
+                             # states of steps the sim never executed (forged ahead of it, within MAX_AHEAD)
+                             "states_without_truth": len(tr.waiting)}
+        last = tr.last
+        m["landmarks_seen"] = int(len(last.ids)) if last is not None else 0
+        m["landmark_rmse"] = None
+        if last is not None and self.landmarks is not None and len(last.ids):
+            m["landmark_rmse"] = metrics.landmark_rmse(self.landmarks.ids, self.landmarks.xy, last.ids,
+                                                       last.landmarks, by_id=last.id_source == "truth")
+        if last is not None and last.stats:  # the filter's own counters, as its last state gives them
+            m.update({k: last.stats[k] for k in STATS if k in last.stats})
+        if name in self.smoothed or name in self.expect_smoothed:
+            m.update(self._smoothed_summary(name, steps))
+        return m
+
     def summary(self, steps: int, seed: int | None, extra: dict | None = None) -> dict:
         n, wall, rate = self.rate(steps)
         with self._lock:
@@ -550,24 +574,7 @@ class Recorder:
                                    "steps_per_s": round(rate, 1) if rate is not None else None,
                                    "filters": {}}
             for name, tr in sorted(self.filters.items()):
-                e = tr.errors
-                m: dict[str, Any] = {"steps": e.n, **e.summary(),
-                                     "late_steps": tr.late, "missing_steps": n_truth - e.n,
-                                     "lost": tr.lost_from is not None, "lost_steps": tr.lost_steps,
-                                     "lost_from_step": tr.lost_from,
-                                     # forgery under the filter's name is detected, not prevented (docs/security.md)
-                                     "conflicting_states": tr.conflicting,
-                                     # states of steps the sim never executed (forged ahead of it, within MAX_AHEAD)
-                                     "states_without_truth": len(tr.waiting)}
-                last = tr.last
-                m["landmarks_seen"] = int(len(last.ids)) if last is not None else 0
-                m["landmark_rmse"] = None
-                if last is not None and self.landmarks is not None and len(last.ids):
-                    m["landmark_rmse"] = metrics.landmark_rmse(self.landmarks.ids, self.landmarks.xy, last.ids,
-                                                               last.landmarks, by_id=last.id_source == "truth")
-                if name in self.smoothed or name in self.expect_smoothed:
-                    m.update(self._smoothed_summary(name, steps))
-                out["filters"][name] = m
+                out["filters"][name] = self._filter_summary(name, tr, n_truth, steps)
             for name in self.expect_smoothed:  # a smoother that never sent a state either
                 out["filters"].setdefault(name, self._smoothed_summary(name, steps))
         out["true_landmarks"] = int(len(self.landmarks.ids)) if self.landmarks is not None else None

@@ -1,0 +1,138 @@
+"""Every built-in filter over robots of a UTIAS MRCLAM dataset, in-process (no bus): the Dataset-6 table.
+
+    python benchmarks/mrclam_filters.py DIR [--robots 1 2 3 4 5] [--filters ...] [--dt 0.02]
+                                           [--noise-scale 1.0] [--steps N] [--json OUT]
+
+Each robot's log is parsed onto fixed steps (lmsim_zenoh.core.mrclam.load_mrclam), its noise calibrated
+from the ground truth (lmsim_zenoh.core.calibration.calibrate: odometry over ~1 s windows, range and
+bearing as robust MAD sigmas; ``--noise-scale`` multiplies all four), and every filter is fed the steps as
+the filter node would: predict(cmd * dt), set_true_pose (mapping), update(sightings), estimate(). Scored
+with lmsim_zenoh.core.metrics against the Vicon pose at each step's end: position ATE (RMSE), the mean
+and median 3-DOF pose NEES (steps with a singular covariance left out), the landmark RMSE of the last
+estimate (by id), graph_slam's smoothed ATE, the outlier gate's counts and the filter's steps/s (its own
+predict/update/estimate calls). Prints one markdown table per robot and the medians over the robots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lmsim_zenoh.core import metrics
+from lmsim_zenoh.core.calibration import calibrate
+from lmsim_zenoh.core.mrclam import MrclamRun, load_mrclam
+from lmsim_zenoh.filters import FILTERS, noise_covariances
+from lmsim_zenoh.filters.registry import BUILTIN
+
+log = logging.getLogger("mrclam_filters")
+
+
+def run_filter(kind: str, run: MrclamRun, V: np.ndarray, W: np.ndarray, steps: int) -> dict:
+    """One filter over the first ``steps`` steps of ``run``; its scores."""
+    f = FILTERS[kind](run.init_pose, V, W)
+    if f.needs_truth_landmarks:
+        f.set_true_landmarks(run.landmark_ids, run.landmark_xy)
+    poses, covs = np.zeros((steps, 3)), np.zeros((steps, 3, 3))
+    move = run.cmd[:steps] * run.dt
+    empty = np.zeros((0, 3))
+    t = time.perf_counter()
+    est = None
+    for k in range(steps):
+        f.predict(float(move[k, 0]), float(move[k, 1]))
+        if f.needs_truth_pose:
+            f.set_true_pose(run.truth[k])
+        s = run.sightings[k] if run.sightings[k].size else empty
+        f.update(s[:, 0].astype(np.int64), s[:, 1], s[:, 2])
+        est = f.estimate()
+        poses[k], covs[k] = est.pose, est.pose_cov
+    smoothed = f.smoothed_trajectory() if f.smooths else None
+    wall = time.perf_counter() - t
+    truth = run.truth[:steps]
+    pos, _ = metrics.pose_errors(truth, poses)
+    nees = metrics.nees(truth, poses, covs)
+    out: dict = {"filter": kind, "robot": run.robot, "steps": steps,
+                 "ate": float(np.sqrt(np.mean(pos**2))),
+                 "nees_mean": float(np.nanmean(nees)) if np.isfinite(nees).any() else None,
+                 "nees_median": float(np.nanmedian(nees)) if np.isfinite(nees).any() else None,
+                 "landmark_rmse": None, "smoothed_ate": None, "steps_per_s": steps / wall,
+                 **(dict(est.stats) if est is not None and est.stats else {})}
+    if est is not None and len(est.ids):
+        out["landmark_rmse"] = metrics.landmark_rmse(run.landmark_ids, run.landmark_xy, est.ids, est.landmarks)
+    if smoothed is not None:
+        sp, _ = metrics.pose_errors(truth, smoothed)
+        out["smoothed_ate"] = float(np.sqrt(np.mean(sp**2)))
+    return out
+
+
+def _f(x: float | None, digits: int = 3) -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| robot | filter | ATE (m) | smoothed ATE (m) | mean NEES | median NEES | landmark RMSE (m) | gated | "
+            "readmitted | steps/s |\n|---|---|---|---|---|---|---|---|---|---|\n")
+    return head + "".join(
+        f"| {r['robot']} | {r['filter']} | {_f(r['ate'])} | {_f(r['smoothed_ate'])} | {_f(r['nees_mean'], 2)} | "
+        f"{_f(r['nees_median'], 2)} | {_f(r['landmark_rmse'])} | {r.get('gated', '–')} | {r.get('readmitted', '–')} | "
+        f"{r['steps_per_s']:.0f} |\n" for r in rows)
+
+
+def medians(rows: list[dict]) -> str:
+    kinds = sorted({r["filter"] for r in rows})
+    out = "| filter | robots | ATE median | ATE max | smoothed ATE median | smoothed ATE max | median NEES range |\n"
+    out += "|---|---|---|---|---|---|---|\n"
+    for k in kinds:
+        rs = [r for r in rows if r["filter"] == k]
+        ate = [r["ate"] for r in rs]
+        sm = [r["smoothed_ate"] for r in rs if r["smoothed_ate"] is not None]
+        nm = [r["nees_median"] for r in rs if r["nees_median"] is not None]
+        out += (f"| {k} | {len(rs)} | {_f(float(np.median(ate)))} | {_f(max(ate))} | "
+                f"{_f(float(np.median(sm)) if sm else None)} | {_f(max(sm) if sm else None)} | "
+                f"{_f(min(nm) if nm else None, 2)}–{_f(max(nm) if nm else None, 2)} |\n")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dir", type=Path, help="the dataset directory (Barcodes.dat, RobotN_*.dat, ...)")
+    ap.add_argument("--robots", type=int, nargs="+", default=[1, 2, 3, 4, 5])
+    ap.add_argument("--filters", nargs="+", default=[c.name for c in BUILTIN], choices=sorted(FILTERS))
+    ap.add_argument("--dt", type=float, default=0.02)
+    ap.add_argument("--noise-scale", type=float, default=1.0, help="multiplies the four calibrated sigmas")
+    ap.add_argument("--steps", type=int, default=None, help="only the first N steps of each robot")
+    ap.add_argument("--json", type=Path, default=None, help="also write every row to this file")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    rows = []
+    try:
+        for robot in a.robots:
+            run = load_mrclam(a.dir, robot, a.dt)
+            noise = calibrate(run).profile()
+            V, W = noise_covariances(noise)
+            V, W = V * a.noise_scale**2, W * a.noise_scale**2
+            steps = run.steps if a.steps is None else min(a.steps, run.steps)
+            log.info("robot %d: %d steps, sigmas fwd %.5f ang %.5f range %.4f bearing %.5f (x %g)", robot, steps,
+                     noise.sigma_fwd, noise.sigma_ang, noise.sigma_range, noise.sigma_bearing, a.noise_scale)
+            for kind in a.filters:
+                r = run_filter(kind, run, V, W, steps)
+                log.info("  %s", json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}))
+                rows.append(r)
+    except (OSError, ValueError) as e:
+        print(f"mrclam_filters: {e}", file=sys.stderr)
+        return 2
+    if a.json is not None:
+        a.json.write_text(json.dumps(rows, indent=1) + "\n")
+    print(table(rows))
+    print(medians(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
