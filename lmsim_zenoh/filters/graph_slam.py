@@ -1,25 +1,35 @@
 """Graph SLAM on gtsam: a pose graph with landmarks, solved incrementally by iSAM2.
 
-Variables: one Pose2 x_k per executed (non-stop) command, x_0 the initial pose;
-one Point2 l_j per landmark id. Factors:
+Variables: Pose2 keyframes x_0 (the initial pose), x_1, ...: one for each step with readings after a
+motion (a step's readings are what ties a pose to the map); one Point2 l_j per landmark id. Factors:
 
     prior     x_0 ~ N(init_pose, diag(prior_sigmas)^2)            tight: the map frame is the initial pose
-    odometry  between(x_k, x_k+1) = T(u) Exp(v_T),  T(u) = Pose2(fwd, 0, ang)
-              motion.move is x' = x (+) Pose2(fwd + v_fwd, 0, ang + v_ang) exactly, so the noise in the
-              Pose2 tangent space at T(u) is v_T = J v,  J = d Log(T(u)^-1 T(u + v)) / dv at v = 0
+    odometry  between(x_a, x_b) = T_1 ... T_n Exp(e),  the steps' motions T_i = Pose2(fwd, 0, ang) since x_a
+              motion.move is x' = x (+) Pose2(fwd + v_fwd, 0, ang + v_ang) exactly, so one step's noise in the
+              Pose2 tangent space at T is v_T = J v,  J = d Log(T(u)^-1 T(u + v)) / dv at v = 0
                 = [[cos ang, 0], [-sin ang, 0], [0, 1]],
-              Sigma = J V J^T + diag(odom_floor^2): the floor makes it positive definite (J V J^T has
-              rank 2: the vehicle cannot move sideways)
-    reading   BearingRangeFactor2D(x_k, l_j): (beta, r) = (bearing, range) of l_j from x_k + w,  w ~ N(0, W)
+              Sigma_T = J V J^T + diag(odom_floor^2) (the floor makes it positive definite: J V J^T has rank 2,
+              the vehicle cannot move sideways); composed, e = sum_i Ad(T_i+1 ... T_n)^-1 v_i, its covariance
+              accumulated step by step as C <- Ad(T^-1) C Ad(T^-1)^T + Sigma_T (the same Gaussian the
+              per-step chain of factors gives, to first order)
+    reading   BearingRangeFactor2D(x_k, l_j): (beta, r) = (bearing, range) of l_j from x_k + w,  w ~ N(0, W),
+              with a robust noise model (``robust``: gtsam's Huber or Cauchy M-estimator, threshold
+              ``robust_k`` sigmas): a reading far from the graph's answer pulls linearly, not quadratically
 
-A stop command (:func:`~lmsim_zenoh.core.motion.is_stop`) adds no pose: the
-vehicle stood still, so the step's readings attach to the previous pose. New
-poses are initialised by composing the last estimate with T(u), new landmarks
-by the inverse observation from that prediction. Each step is one
-``ISAM2.update`` (with ``relinearize_threshold`` / ``relinearize_skip``). With
-``factorization="auto"`` iSAM2 runs Cholesky and, if it ever reports an
-indeterminant system (a sparse early graph), is rebuilt once from all factors
-with QR and stays on QR.
+Why keyframes: odometry alone adds no information the composition does not have, and one pose per step
+made the graph of a 740 s MRCLAM log 40,000 poses long (347 s for 38,000 steps; 2 ms a step with readings
+now). Between keyframes the newest pose is the composed prediction and its covariance the EKF-propagated
+one; a stop command (:func:`~lmsim_zenoh.core.motion.is_stop`) moves nothing, and the readings of a step
+with no motion since the last keyframe attach to it.
+
+Outliers: before its factor is added, a reading of a known landmark passes the chi-square
+``outlier_gate`` (:mod:`~lmsim_zenoh.filters.gating`) with S = Hx P_pose Hx^T + Hl P_l Hl^T + W from the
+current marginals; the ``readmit``-th gated reading in a row (two landmarks or more) is added after all.
+
+New keyframes are initialised with the composed motion, new landmarks by the inverse observation from
+that prediction. Each step with readings is one ``ISAM2.update`` (with ``relinearize_threshold`` /
+``relinearize_skip``). With ``factorization="auto"`` iSAM2 runs Cholesky and, if it ever reports an
+indeterminant system (a sparse early graph), is rebuilt once from all factors with QR and stays on QR.
 
 Estimate per step: the current pose and landmark means (MAP given all data so
 far) and their marginal covariances, in the world frame like
@@ -27,18 +37,19 @@ far) and their marginal covariances, in the world frame like
 the body frame (retract x Exp(d)), so it is rotated, Sigma_w = A Sigma A^T,
 A = blockdiag(R(theta), 1). Landmark marginals are recomputed every
 ``marginals_every`` steps (and whenever a landmark is new); between recomputes
-the last ones are published. The pose marginal is computed every step (it is
+the last ones are published. The pose marginal is computed every keyframe (it is
 cheap: the newest pose sits at the root of the Bayes tree), so NEES stays
 meaningful; with ``pose_marginal="propagate"`` it is computed with the landmark
 marginals only, and in between propagated from the last one with the EKF
 prediction P' = F P F^T + G V G^T through the executed commands (conservative:
 it ignores the readings since).
 
-:meth:`smoothed_trajectory` returns the smoothed poses of all steps so far: the
-batch MAP solution (Levenberg-Marquardt on all factors, started from iSAM2's
-estimate, which is only relinearised where a variable moved more than
-``relinearize_threshold``). Association: known ids only (a -1 id raises
-``ValueError``; use ukf_slam or ekf_slam with association="nearest").
+:meth:`smoothed_trajectory` returns the smoothed poses of all steps so far: the batch MAP solution of
+the keyframes (Levenberg-Marquardt on all factors, started from iSAM2's estimate, which is only
+relinearised where a variable moved more than ``relinearize_threshold``), and between keyframes a and b
+the steps' composed motion from x_a with the mismatch at x_b, d = Log((x_a T_ab)^-1 x_b), spread over them
+in proportion to their steps. Association: known ids only (a -1 id raises ``ValueError``; use ukf_slam or
+ekf_slam with association="nearest").
 
 Cost: iSAM2 updates only the cliques touched by the new factors (amortised
 near-constant per step on exploration, more on loop closures); the marginals
@@ -268,6 +279,16 @@ class GraphSlam(Filter):
                 self._values.insert(L(j), gtsam.Point2(*sensing.inverse(pose, r, b)))
                 new = True
         self._solve()
+        try:
+            self._read_back(xk, new)
+        except RuntimeError:  # Cholesky may fail in the marginals' queries too: same remedy as in _solve
+            if not self._auto or self._qr:
+                raise
+            self._rebuild_qr()
+            self._read_back(xk, new)
+
+    def _read_back(self, xk: int, new: bool) -> None:
+        """The newest pose, the landmarks and (when due) their marginal covariances from iSAM2."""
         self._pose = self.isam.calculateEstimatePose2(xk)
         self._lm_xy = np.array([self.isam.calculateEstimatePoint2(L(j)) for j in self._lm_ids]).reshape(-1, 2)
         refresh = new or self._steps % self.marginals_every == 0
@@ -310,12 +331,15 @@ class GraphSlam(Filter):
         except RuntimeError:
             if not self._auto or self._qr:
                 raise
-            # Cholesky found the system indeterminant: rebuild on QR from all factors and initial guesses.
-            self._qr = True
-            self.isam = self._new_isam()
-            self.isam.update(self._factors, self._init)
-            for _ in range(3):
-                self.isam.update()  # a few more Gauss-Newton steps from the dead-reckoned guesses
+            self._rebuild_qr()
+
+    def _rebuild_qr(self) -> None:
+        """Cholesky found the system indeterminant: rebuild on QR from all factors and initial guesses."""
+        self._qr = True
+        self.isam = self._new_isam()
+        self.isam.update(self._factors, self._init)
+        for _ in range(3):
+            self.isam.update()  # a few more Gauss-Newton steps from the dead-reckoned guesses
 
     def estimate(self) -> Estimate:
         if len(self._order[1]) != len(self._lm_ids):  # landmarks were added: their id order moved
