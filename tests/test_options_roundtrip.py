@@ -23,7 +23,10 @@ from lmsim_zenoh.runtime import registry
 from lmsim_zenoh.runtime.node import NodeDef, Tool
 
 COMMANDS = [c for c in registry.commands() if isinstance(registry.definition(c), NodeDef | Tool)]
-SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# filter_too_much: a command with many checked options (the filter node builds its kinds with them; the dataset
+# node) rejects most random draws; the examples that pass are what the round trip is about
+SETTINGS = settings(max_examples=40, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 
 TEXT = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=8).filter(
     lambda w: w != "--")
