@@ -157,3 +157,22 @@ def test_real_data_stretch_beats_dead_reckoning(kind):
         pos, _ = metrics.pose_errors(run.truth[lo:hi], poses)
         errs[k] = float(np.sqrt(np.mean(pos**2)))
     assert errs[kind] < 0.35 and errs[kind] < 0.5 * errs["naive"], errs
+
+
+def test_stats_travel_on_the_wire_and_bad_ones_are_rejected():
+    import jsonschema
+    import msgpack
+    from conftest import schema_for
+
+    from lmsim_zenoh.wire import protocol as P
+
+    run = simulate(seed=3, steps=200)
+    meas, _ = _with_outlier(run, 150)
+    est = run_filter(make_filter("ekf_slam", run.poses[0], run.V, run.W), run, meas).final
+    payload = P.encode(est.to_filter_state(200, 10.0, "ekf_slam"))
+    jsonschema.validate(P.to_json_compatible(msgpack.unpackb(payload, raw=False)), schema_for("filter/state/x"))
+    assert P.decode("filter/state/ekf_slam", payload).stats == {"gated": 1, "readmitted": 0}
+    d = msgpack.unpackb(payload, raw=False)
+    for bad in ({"gated": -1}, {"gated": 1.5}, {"no/slash": 1}, {f"k{i}": 1 for i in range(P.MAX_STATS + 1)}, [1]):
+        with pytest.raises(P.DecodeError):
+            P.decode("filter/state/ekf_slam", msgpack.packb({**d, "stats": bad}))
