@@ -17,10 +17,15 @@ motion (a step's readings are what ties a pose to the map); one Point2 l_j per l
               ``robust_k`` sigmas): a reading far from the graph's answer pulls linearly, not quadratically
 
 Why keyframes: odometry alone adds no information the composition does not have, and one pose per step
-made the graph of a 740 s MRCLAM log 40,000 poses long (347 s for 38,000 steps; 2 ms a step with readings
-now). Between keyframes the newest pose is the composed prediction and its covariance the EKF-propagated
-one; a stop command (:func:`~lmsim_zenoh.core.motion.is_stop`) moves nothing, and the readings of a step
-with no motion since the last keyframe attach to it.
+made the graph of a 740 s MRCLAM log 40,000 poses long (347 s for 38,000 steps). It also broke Cholesky:
+each step's factor holds the pose sideways with the sigma ``odom_floor`` (1e-4 m, information 1e8), and
+thousands of such nearly rigid 1-2 mm steps in a row made iSAM2's system numerically indeterminate
+(MRCLAM Dataset 6, robot 3: "Indeterminate linear system ... near x10053" with factorization cholesky; the
+same chain factorised with a floor of 1e-3 m). A composed factor's sideways sigma grows with the heading
+noise over its steps, so the system stays well conditioned (robot 3 runs on Cholesky throughout).
+Between keyframes the newest pose is the composed prediction and its covariance the EKF-propagated one;
+a stop command (:func:`~lmsim_zenoh.core.motion.is_stop`) moves nothing, and the readings of a step with
+no motion since the last keyframe attach to it.
 
 Outliers: before its factor is added, a reading of a known landmark passes the chi-square
 ``outlier_gate`` (:mod:`~lmsim_zenoh.filters.gating`) with S = Hx P_pose Hx^T + Hl P_l Hl^T + W from the
