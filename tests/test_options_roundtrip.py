@@ -23,7 +23,8 @@ from lmsim_zenoh.runtime import registry
 from lmsim_zenoh.runtime.node import NodeDef, Tool
 
 COMMANDS = [c for c in registry.commands() if isinstance(registry.definition(c), NodeDef | Tool)]
-# filter_too_much: a command with many checked options (lmsim dataset) rejects most random combinations
+# filter_too_much: a command with many checked options (the filter node builds its kinds with them; the dataset
+# node) rejects most random draws; the examples that pass are what the round trip is about
 SETTINGS = settings(max_examples=40, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 
