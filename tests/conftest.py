@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+# MRCLAM Dataset 6, next to the project (../shared/datasets), or where LMSIM_MRCLAM6 says; tests skip without it.
+DATASET6 = Path(os.environ.get("LMSIM_MRCLAM6") or ROOT.parent / "shared" / "datasets" / "mrclam6")
 SCHEMAS = ROOT / "schemas"
 # The demos of a test advertise their router in a run directory of the test session's own, so a tool a test
 # starts without --connect never finds a demo someone else runs on this machine (lmsim_zenoh.runtime.runfile).

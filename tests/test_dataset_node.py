@@ -14,7 +14,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from conftest import raw_session, wait_for
+from conftest import DATASET6, raw_session, wait_for
 from mrclam_files import write_dataset
 from test_faults import kill_at
 
@@ -27,8 +27,6 @@ from lmsim_zenoh.sweeps.engines import execute
 from lmsim_zenoh.sweeps.sweep import RunSpec, load_sweep
 from lmsim_zenoh.wire import protocol as P
 from lmsim_zenoh.wire.plausibility import meas_problem
-
-DATASET6 = Path("/work/shared/datasets/mrclam6")
 
 
 @pytest.fixture(scope="module")

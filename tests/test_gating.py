@@ -4,10 +4,10 @@ steps, and the filters on a stretch of real data (UTIAS MRCLAM Dataset 6, skippe
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DATASET6
 from filter_sim import run_filter, simulate
 
 from lmsim_zenoh.core import metrics
@@ -16,7 +16,7 @@ from lmsim_zenoh.filters import FILTERS, make_filter, noise_covariances
 from lmsim_zenoh.filters.gating import OutlierGate, inflation, mahalanobis2
 
 GATED = ("ekf_loc", "ukf_loc", "ekf_map", "ekf_slam", "ukf_slam", "graph_slam")
-MRCLAM6 = Path(__file__).resolve().parents[1].parent.parent / "shared" / "datasets" / "mrclam6"
+MRCLAM6 = DATASET6
 
 
 def _with_outlier(run, step: int) -> tuple[list, int]:

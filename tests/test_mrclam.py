@@ -8,13 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DATASET6
 from mrclam_files import LANDMARKS, MISREAD, T_BASE, truth_at, write, write_dataset, write_maps
 
 from lmsim_zenoh.core.mrclam import integrate_hold, load_mrclam
-
-DATASET6 = Path(__file__).resolve().parents[1].parent.parent / "shared" / "datasets" / "mrclam6"
-if not DATASET6.is_dir():
-    DATASET6 = Path("/work/shared/datasets/mrclam6")
 
 
 def hand_dataset(d: Path) -> Path:
