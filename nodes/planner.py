@@ -16,6 +16,7 @@ planner starts afresh from the newest state, with the goals of its command line.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 import os
@@ -37,6 +38,9 @@ from lmsim_zenoh.wire import protocol as P
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
 EARLY_MAX = P.DEFAULT_HISTORY  # states kept until the planner is built (a restart's replay: all of them)
 RESEND_S = 0.5  # no filter state for the last command this long: send it again (lost in a fault)
+# The first command came from a state of a step past 0 and was sent this many times with no answer: that state
+# was not the sim's (forged ahead of it), so the run starts again from the initial pose.
+FIRST_RESENDS = 3
 PER_SENDER = 100  # goals of one sender (the prefix of its tokens) queued at most: no sender fills the queue
 FLOOD = "goals of this sender are queued already"
 ANSWERS_KEPT = 10_000  # goal tokens remembered (a sender repeating a goal gets the first answer again)
@@ -103,6 +107,9 @@ class PlannerLogic(LogicBase):
         self.t_cmd = 0.0  # when the last command went out (or was last re-sent)
         self.t_answer = 0.0  # when a filter state last answered a command
         self.resent = 0
+        self.resends_of_cmd = 0  # of the last command
+        self.first_step: int | None = None  # the step of the state the first command came from
+        self.core_before: Planner | None = None  # the planning core before its first command
         self.ignored_states = 0  # states of the followed filter for a step this planner did not command
         # States before the planner could be built, without their maps: a planner restarted with its filter (one
         # process) gets the filter's replay of the whole run before the grid comes, and must answer each step.
@@ -236,6 +243,8 @@ class PlannerLogic(LogicBase):
             if self.journal is not None:
                 self.journal.follow(self.follow)
         if msg.filter == self.follow and self.planner is not None and self._answers(msg) and not self.held:
+            if self.sent == 0:
+                self.first_step = msg.step
             return self._command(msg.step, msg.pose, now)
         return []
 
@@ -264,7 +273,10 @@ class PlannerLogic(LogicBase):
             # No state for the last command: the command or the state was lost (a sim, filter or router
             # restart). The sim drops a command it already executed, so sending it again is safe.
             self.t_cmd = now
+            if self.sent == 1 and self.first_step and self.resends_of_cmd >= FIRST_RESENDS:
+                return self._restart_from_init(now)
             self.resent += 1
+            self.resends_of_cmd += 1
             self.ctx.warn("resend", f"no filter state for step {self.last_cmd.step} after {RESEND_S:.1f} s: "
                           "sending its command again")
             return [(P.CMD, self.last_cmd)]
@@ -282,12 +294,27 @@ class PlannerLogic(LogicBase):
     def deadline(self) -> float:
         return self.deadline_for(self.sent) if self.held else math.inf
 
+    def _restart_from_init(self, now: float) -> list[Out]:
+        """The first state this planner believed (any step is believed first: a planner restarted without its
+        journal resumes from the newest) was never answered: the sim is not at that step, so the state was
+        forged. Start from the initial pose, as when the filter's step-0 state came before we subscribed."""
+        self.ignored_states += 1
+        self.ctx.log.warning("the first filter state (step %d) got no answer to %d commands: not the sim's (forged); "
+                             "starting from the initial pose", self.first_step, self.resends_of_cmd + 1)
+        self.sent, self.last_cmd, self.last_cmd_step, self.first_step = 0, None, 0, None
+        self.planner = self.core_before
+        if self.planner is not None and self.init is not None:
+            return self._command(0, self.init.pose, now)
+        return []
+
     def _command(self, step: int, pose: np.ndarray, now: float) -> list[Out]:
         if self.o.steps and self.sent >= self.o.steps:
             self.finished = True
             return []
         if self.journal is not None and not self.quiet:  # before anyone sees the command
             self.journal.state(step, float(pose[0]), float(pose[1]), float(pose[2]))
+        if self.sent == 0:  # the core as before any command: a first state found forged starts again from it
+            self.core_before = copy.deepcopy(self.planner)
         fwd, ang, changed = self.planner.step(pose)
         if self._goals_done():  # the run ends at this step: no command for the next one
             self.finished = True
@@ -295,6 +322,7 @@ class PlannerLogic(LogicBase):
                               self.planner.goals_reached)
             return [(P.PLAN_PATH, self._path_msg(step))]
         self.last_cmd = P.Cmd(fwd, ang, step + 1, self.init.run)
+        self.resends_of_cmd = 0
         self.t_cmd = self.t_answer = now
         out: list[Out] = [(P.CMD, self.last_cmd)]
         self.last_cmd_step = step + 1

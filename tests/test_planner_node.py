@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import wait_for
 
@@ -246,3 +247,31 @@ def closed_loop_logic(journals: Path | None = None):
     planner.handle(P.GRID, outs[P.GRID], 0.0)
     assert planner.planner is not None
     return planner
+
+
+def _state(planner, step: int, pose) -> P.FilterState:
+    return P.FilterState(step, step * 0.05, "ekf_slam", np.asarray(pose, dtype=float), np.eye(3) * 1e-4,
+                         np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2, 2)), run=planner.init.run)
+
+
+def test_a_forged_first_state_ahead_of_the_sim_delays_the_planner_never_stops_it():
+    """The first state is believed whatever its step (a planner restarted without its journal resumes from the
+    newest); one forged ahead of the sim is never answered: after FIRST_RESENDS re-sends the planner starts
+    again from the initial pose, with the core as it was, so its command is a clean planner's."""
+    from lmsim_zenoh.nodes.planner import FIRST_RESENDS, RESEND_S
+
+    clean = closed_loop_logic()
+    (key, want), *_ = [o for o in clean.handle(f"{P.FILTER_STATE}/ekf_slam", _state(clean, 0, clean.init.pose), 1.0)
+                       if o[0] == P.CMD]
+    p = closed_loop_logic()
+    out = p.handle(f"{P.FILTER_STATE}/ekf_slam", _state(p, 500, [1.0, 1.0, 0.3]), 1.0)
+    assert [o[1].step for o in out if o[0] == P.CMD] == [501]
+    now, sent = 1.0, []
+    for _ in range(FIRST_RESENDS + 1):
+        now += RESEND_S + 0.01
+        sent += [o[1] for o in p.tick(now) if o[0] == P.CMD]
+    assert [c.step for c in sent] == [501] * FIRST_RESENDS + [1]
+    assert (sent[-1].fwd, sent[-1].ang) == (want.fwd, want.ang)  # bit for bit a clean planner's first command
+    # and it goes on: the state of step 1 is answered with the command of step 2
+    assert [o[1].step for o in p.handle(f"{P.FILTER_STATE}/ekf_slam", _state(p, 1, p.init.pose), now)
+            if o[0] == P.CMD] == [2]
