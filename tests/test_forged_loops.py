@@ -124,6 +124,24 @@ def test_commands_the_tour_did_not_send_never_stop_it(tmp_path):
         same_tum(run(tmp_path, "clean", "ekf_demo.toml", steps), d, ("truth", "ekf_slam", "naive"))
 
 
+def meas_behind(seen: dict) -> list[tuple[str, dict]]:
+    """Measurements of the 30 steps before k (the newest seen) with another, plausible executed command: each reaches
+    the filters before or after the sim's own of that step, never in its place unseen."""
+    return [(P.MEAS, {**seen, "step": s, "t": s * 0.05, "cmd": [seen["cmd"][0] * 0.99, seen["cmd"][1]]})
+            for s in range(seen["step"] - 30, seen["step"])]
+
+
+def test_measurements_forged_for_steps_the_sim_executed_are_counted_in_the_summary(tmp_path):
+    """A filter takes the first measurement of a step and cannot tell a forged one from the sim's (docs/security.md):
+    a second measurement of a step with other contents means one of the two is forged. The filter process counts
+    them in its states' stats and the summary reports them (conflicting_meas), where a clean run has none."""
+    d = run(tmp_path, "forged", "ekf_demo.toml", 3000, meas_behind, key=P.MEAS, at=1000)
+    f = d.summary()["filters"]
+    assert f["ekf_slam"].get("conflicting_meas") == f["naive"].get("conflicting_meas") == 30, f
+    assert "one of the two is forged" in d.text(), d.text()[-3000:]
+    assert len((d.out / "truth.tum").read_bytes().splitlines()) == 3000
+
+
 def test_forged_goal_answers_and_a_goal_flood_during_a_real_run(procs, router, zsession):
     """(d): a raw session answers every goal it sees with "taken" and floods plan/goal with 1,100 goals under
     one sender's token prefix. ``lmsim goal 50 50`` (off the map) is not reported as taken, and a real goal

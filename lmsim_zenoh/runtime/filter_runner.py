@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections import Counter, deque
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,8 @@ from lmsim_zenoh.runtime.node import LogicBase, Out
 from lmsim_zenoh.wire import protocol as P
 from lmsim_zenoh.wire.plausibility import meas_problem, pose_problem
 from lmsim_zenoh.wire.protocol import MAX_AHEAD  # a measurement this far ahead of the next step is held aside
+
+CONTENT_WINDOW = 4096  # steps whose measurement contents are kept to tell a forged repeat from a genuine one
 
 REORDER_WINDOW = 64  # measurements held while waiting for a missing step
 REORDER_WAIT_S = 1.0
@@ -59,6 +62,11 @@ class FilterRunner:
         self.missed = 0  # steps skipped over
         self.lost_at: int | None = None  # first step processed after steps were lost
         self.dropped: Counter[str] = Counter()
+        # What each recent step's measurement said: a second one of a step with other contents is forged (the sim
+        # repeats a step bit for bit after a restart, a history replays it as published), counted as
+        # conflicting_meas in every state's stats. Only the newest CONTENT_WINDOW steps are kept.
+        self.contents: dict[int, int] = {}
+        self.conflicting = 0
         self.requests: list[P.Fetch] = []  # history queries to send (take_requests)
         self.fetching: set[str] = set()  # keys with a query in flight
         self.unfetchable: tuple[int, int, float] | None = None  # (step, tries, when): the history lacked it
@@ -74,7 +82,19 @@ class FilterRunner:
         return self.lost_at is not None
 
     def states(self, step: int, t: float) -> list[tuple[str, P.FilterState]]:
-        return [(name, f.estimate().to_filter_state(step, t, name, self.lost, self.run)) for name, f in self.filters]
+        out = [(name, f.estimate().to_filter_state(step, t, name, self.lost, self.run)) for name, f in self.filters]
+        if self.conflicting:  # what this filter process could not refuse: the summary reports it
+            out = [(n, replace(st, stats={**(st.stats or {}), "conflicting_meas": self.conflicting}))
+                   for n, st in out]
+        return out
+
+    def _content_seen(self, m: P.Meas) -> bool:
+        """Whether ``m``'s step was had with other contents (and so one of the two is forged); notes its own."""
+        digest = hash((m.step, *m.cmd, m.ids.tobytes(), m.ranges.tobytes(), m.bearings.tobytes()))
+        before = self.contents.setdefault(m.step, digest)
+        while len(self.contents) > CONTENT_WINDOW:  # the first noted go first (steps come mostly in order)
+            del self.contents[next(iter(self.contents))]
+        return before != digest
 
     def smoothed(self, step: int, t: float) -> list[tuple[str, P.FilterSmoothed]]:
         """The smoothed trajectories (steps up to ``step``) of the filters that smooth."""
@@ -102,6 +122,10 @@ class FilterRunner:
         if self._other_run(m.run):
             return "other-run", f"dropped sim/meas of run {m.run}: following run {self.run}"
         if m.step < self.next_step or m.step in self.pending:
+            if self._content_seen(m):
+                self.conflicting += 1
+                return "conflicting", (f"dropped sim/meas for step {m.step}: that step came before with other "
+                                       f"contents, so one of the two is forged ({self.conflicting} so far)")
             return "duplicate", f"dropped sim/meas for step {m.step}: already processed (next is {self.next_step})"
         why = meas_problem(m, self.init, self.map_ids)
         if why is not None:
@@ -114,6 +138,7 @@ class FilterRunner:
                 self.ahead[m.step] = m
             return "far-ahead", f"held sim/meas for step {m.step} aside: next is {self.next_step}"
         self.pending[m.step] = m
+        self._content_seen(m)
         return None
 
     def add_truth_pose(self, m: P.TruthPose) -> tuple[str, str] | None:

@@ -37,7 +37,7 @@ RESERVED = ("truth", "summary")  # names of a run's own outputs, never a filter'
 NAMED_IGNORED = 10  # ignored filter names warned of one by one; then one warning for all further names
 QUIET_S = 1.0  # a stream that brought nothing new this long is asked for the steps beyond its newest too
 MAX_FILTERS = 64  # filters a recorder without the run plan's list records (then the others are ignored)
-STATS = ("gated", "readmitted")  # counters of a filter's state (its optional stats) that summary.json reports
+STATS = ("gated", "readmitted", "conflicting_meas")  # counters of a filter's state (its stats) in summary.json
 
 log = logging.getLogger("lmsim.recorder")
 
