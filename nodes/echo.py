@@ -23,8 +23,8 @@ import msgpack
 import zenoh
 
 from lmsim_zenoh.core.options import opt
-from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
-from lmsim_zenoh.runtime.keys import check_protocol_key
+from lmsim_zenoh.runtime.bus import Bus, BusConfig
+from lmsim_zenoh.runtime.keys import check_key
 from lmsim_zenoh.runtime.node import Tool
 from lmsim_zenoh.wire import protocol as P
 
@@ -96,13 +96,7 @@ class _Printer:
 
 
 def run(args: EchoOptions, bc: BusConfig) -> int:
-    if args.any_key or args.raw:
-        try:
-            zenoh.KeyExpr(args.key)
-        except Exception:
-            raise UsageError(f"bad key expression {args.key!r}") from None
-    else:
-        check_protocol_key(args.key)
+    check_key(args.key, args.any_key or args.raw)
     on_payload = _Printer(args)
     with Bus(bc, "echo", log) as bus:
         latched = _latched_keys(args.key)

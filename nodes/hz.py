@@ -14,11 +14,9 @@ import threading
 import time
 from dataclasses import dataclass
 
-import zenoh
-
 from lmsim_zenoh.core.options import opt
-from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
-from lmsim_zenoh.runtime.keys import check_protocol_key
+from lmsim_zenoh.runtime.bus import Bus, BusConfig
+from lmsim_zenoh.runtime.keys import check_key
 from lmsim_zenoh.runtime.node import Tool
 from lmsim_zenoh.tools.rates import RateWindow
 from lmsim_zenoh.wire import protocol as P
@@ -46,13 +44,7 @@ class HzOptions:
 
 
 def run(o: HzOptions, bc: BusConfig) -> int:
-    if o.any_key:
-        try:
-            zenoh.KeyExpr(o.key)
-        except Exception:
-            raise UsageError(f"bad key expression {o.key!r}") from None
-    else:
-        check_protocol_key(o.key)
+    check_key(o.key, o.any_key)
     windows: dict[str, RateWindow] = {}
     lock = threading.Lock()
 

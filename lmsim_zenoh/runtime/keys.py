@@ -16,6 +16,17 @@ PROTOCOL_PATTERNS: tuple[str, ...] = tuple(f"{k}/*" if k in P.PER_FILTER else k 
     f"{P.NODES}/**", f"{P.HISTORY}/**")
 
 
+def check_key(pattern: str, any_key: bool) -> None:
+    """What echo and hz check of their KEY: a key expression, and with ``any_key`` false, one of the protocol."""
+    if not any_key:
+        check_protocol_key(pattern)
+        return
+    try:
+        zenoh.KeyExpr(pattern)
+    except Exception:
+        raise UsageError(f"bad key expression {pattern!r}") from None
+
+
 def check_protocol_key(pattern: str, option: str = "--any-key") -> None:
     """UsageError for a bad key expression, or one that matches no protocol key (with the closest keys)."""
     try:
