@@ -229,7 +229,7 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
 
         sup = Supervisor(specs, lambda s: _argv_for(s, child_bus + cfg_flags[s.name]), ready=alive.ready, env=env_for)
         try:
-            rc = _supervise(sup, rec, o, plan, catch, alive)
+            rc, stopped = _supervise(sup, rec, o, plan, catch, alive)
         finally:
             if catch is not None:
                 catch.stop()
@@ -246,7 +246,9 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
                                               if k.startswith(tuple(f"{x}/" for x in P.PER_FILTER))))
             summary = write_outputs(rec, plan, sup.restarts())
             _log_written(out_dir, summary)
-            rc = _completeness(summary, catch, o.best_effort)
+            # Stopped by a signal, the outputs end where the run was stopped (states in flight then are not
+            # missing data): the completeness verdict is for runs that ended by themselves.
+            rc = 0 if stopped else _completeness(summary, catch, o.best_effort)
     if mcap is not None and mcap.left_out:
         log.warning("%s: %s", o.mcap, mcap.left_out_status())
     return rc
@@ -343,7 +345,7 @@ def _log_written(out_dir: Path, summary: dict) -> None:
 
 
 def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, plan: RunPlan, catch: CatchUp | None = None,
-               alive: AliveNodes | None = None) -> int:
+               alive: AliveNodes | None = None) -> tuple[int, bool]:
     """Poll the supervisor until the run ends: headless when every step is in (or the step of the last goal,
     with --after-goals stop), live on Ctrl-C."""
     rc = 0
@@ -356,7 +358,7 @@ def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, plan: RunPlan, ca
             fatal = sup.poll()
             if fatal:
                 log.error("%s; stopping", fatal)
-                return 1
+                return 1, False
             now = time.monotonic()
             top, fs = rec.progress()
             if not o.headless:
@@ -365,13 +367,13 @@ def _supervise(sup: Supervisor, rec: Recorder, o: DemoOptions, plan: RunPlan, ca
             if got != watch.last_got:  # a step came, live or from a history: slow, not stalled
                 watch.last_top, watch.last_got, watch.last_progress = top, got, now
             if o.headless and (end := watch.poll(now, top, fs)) is not None:
-                return end
+                return end, False
             time.sleep(0.02)
     except (KeyboardInterrupt, Shutdown):
         log.info("stopping all nodes")
     finally:
         sup.stop()
-    return rc
+    return rc, True
 
 
 @dataclass

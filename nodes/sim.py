@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import secrets
 import time
 from collections import Counter
@@ -11,6 +12,7 @@ from lmsim_zenoh.core.config import NOISE_PROFILES, ConfigError, SimConfig, load
 from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.core.simulator import Simulator
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
+from lmsim_zenoh.runtime.bus import host_chunk
 from lmsim_zenoh.runtime.journal import Journal, config_digest
 from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
 from lmsim_zenoh.wire import protocol as P
@@ -60,6 +62,7 @@ def load_grid(cfg: SimConfig) -> OccupancyGrid | None:
 
 
 CMD_WINDOW = 64  # commands held while an earlier step's command is still on its way
+MAX_TOKENS = 256  # node tokens kept (anyone may declare them)
 
 
 class SimLogic(LogicBase):
@@ -86,6 +89,10 @@ class SimLogic(LogicBase):
             self.run = self.journal.run
         self.held: dict[int, P.Cmd] = {}
         self.started = time.time()  # announced in sim/truth/init: of two sims in a namespace the later gives way
+        # Node tokens alive, (name, host, pid): another sim must also be alive under this sim's own name before
+        # this one gives way to its sim/truth/init (one message alone, forged on an open bus, must not stop it).
+        self.tokens: set[tuple[str, str, str]] = set()
+        self.other_init: P.TruthInit | None = None  # another run's init, not yet corroborated
         self.dropped: Counter[str] = Counter()
         self._rate = (time.monotonic(), 0)
 
@@ -111,6 +118,9 @@ class SimLogic(LogicBase):
     def handle(self, key: str, cmd: P.Cmd, now: float) -> list[Out]:
         if key == P.TRUTH_INIT:
             return self._other_sim(cmd, now)
+        if key.startswith(P.NODES + "/"):
+            self._on_token(key, bool(cmd))
+            return self._other_sim(self.other_init, now) if self.other_init is not None else []
         count = self.sim.step_count
         if cmd.run is not None and cmd.run != self.run:
             return self._drop("other-run", f"dropped sim/cmd for run {cmd.run}: this is run {self.run}")
@@ -135,6 +145,13 @@ class SimLogic(LogicBase):
         its first run."""
         if init.run == self.run or init.run is None:
             return []
+        if not self._another_sim_alive():
+            if self.other_init is None:
+                self.ctx.warn("uncorroborated-init", f"sim/truth/init of another run ({P.printable(init.run)}) but no "
+                              "other simulator of this name is alive: not believed yet (forged?)")
+            self.other_init = init  # decided when a token comes
+            return []
+        self.other_init = None
         later = (self.started, self.run) > (init.started, init.run) if init.started is not None else \
             self.sim.step_count == 0
         if later:
@@ -146,6 +163,21 @@ class SimLogic(LogicBase):
             self.ctx.warn("second-sim", f"a second simulator (run {P.printable(init.run)}) appeared in this "
                           f"namespace; this one goes on with run {self.run} and every node follows its first run")
         return []
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        parts = key.split(P.NODES + "/", 1)[-1].split("/")
+        if len(parts) >= 3:
+            (self.tokens.add if alive else self.tokens.discard)((parts[0], parts[1], parts[2]))
+        if len(self.tokens) > MAX_TOKENS:  # anyone may declare tokens: keep this process's and a bounded rest
+            me = str(os.getpid())
+            self.tokens = {t for t in self.tokens if t[2] == me} | set(sorted(self.tokens)[:MAX_TOKENS // 2])
+
+    def _another_sim_alive(self) -> bool:
+        """A node token under one of this process's node names (its own tokens: this host and pid) from
+        another process: a second simulator, as its launch file names it."""
+        me = (host_chunk(), str(os.getpid()))
+        mine = {n for n, h, p in self.tokens if (h, p) == me}
+        return any(n in mine and (h, p) != me for n, h, p in self.tokens)
 
     def _drop(self, why: str, msg: str) -> list[Out]:
         self.dropped[why] += 1
@@ -179,7 +211,8 @@ class SimLogic(LogicBase):
 
 NODE = NodeDef(
     command="sim", summary="run the simulator", options=SimOptions,
-    inputs=lambda o: (Port(P.CMD), Port(P.TRUTH_INIT)),  # sim/truth/init: another sim in the namespace
+    # sim/truth/init: another sim in the namespace; the node tokens: whether it is alive
+    inputs=lambda o: (Port(P.CMD), Port(P.TRUTH_INIT), Port(f"{P.NODES}/**")),
     outputs=lambda o: (Port(P.TRUTH_INIT), Port(P.TRUTH_LANDMARKS), Port(P.GRID), Port(P.MEAS, cache=o.history),
                        Port(P.TRUTH_POSE, cache=o.history)),
     make=SimLogic)

@@ -3,6 +3,7 @@ running, the final estimates equal a clean run's bit for bit, and a step's cost 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 import time
@@ -79,12 +80,21 @@ def _run(procs, router, zsession, forge: bool) -> tuple[dict[str, bytes], str]:
     finals = {}
     for n in FILTERS:
         key = f"filter/state/{n}"
-        finals[n] = next(without_run(p, key) for p in reversed(cap.by_key(key)) if P.decode(key, p).step == STEPS)
+        last = next(p for p in reversed(cap.by_key(key)) if P.decode(key, p).step == STEPS)
+        finals[n] = estimate_of(last, key)
     logs = procs.log(filt) + procs.log(sim)
     for p in (traj, sim, filt):
         procs.stop(p)
     cap.close()
     return finals, logs + procs.log(filt) + procs.log(sim)
+
+
+def estimate_of(payload: bytes, key: str) -> bytes:
+    """A final state without its run id and without conflicting_meas: the forgeries of an executed step are
+    counted there (a count of what was dropped, not part of the estimate)."""
+    st = P.decode(key, without_run(payload, key))
+    stats = {k: v for k, v in (st.stats or {}).items() if k != "conflicting_meas"} or None
+    return P.encode(dataclasses.replace(st, stats=stats))
 
 
 def test_forged_payloads_change_nothing(procs, router, zsession):
@@ -97,12 +107,14 @@ def test_forged_payloads_change_nothing(procs, router, zsession):
                    "ignoring sim/truth/init of run fedcba9876543210", "dropped sim/cmd for run 0123456789abcdef",
                    "dropped sim/cmd for step 1000000000000000", "commands dropped: far-ahead 3, other-run 3"):
         assert needle in logs, f"{needle!r} not in the logs:\n{logs[-6000:]}"
-    counts = {k: int(n) for k, n in re.findall(r"(duplicate|far-ahead|implausible|other-run) (\d+)", logs.split(
-        f"processed {STEPS} steps")[-1].splitlines()[0])}
+    last_line = logs.split(f"processed {STEPS} steps")[-1].splitlines()[0]
+    counts = {k: int(n) for k, n in re.findall(r"(duplicate|conflicting|far-ahead|implausible|other-run) (\d+)",
+                                                 last_line)}
     # 3 rounds: 2 far-ahead, 1 of another run, 4 implausible for a coming step (a duplicate instead when the
     # pipeline got there first: dropped either way).
     assert counts["far-ahead"] == 6 and counts["other-run"] == 3, logs[-6000:]
-    assert counts["implausible"] >= 4 and counts["implausible"] + counts.get("duplicate", 0) >= 12, logs[-6000:]
+    assert counts["implausible"] >= 4 and counts["implausible"] + counts.get("duplicate", 0) + \
+        counts.get("conflicting", 0) >= 12, logs[-6000:]
 
 
 def test_a_forged_step_costs_no_more_than_a_genuine_one():

@@ -389,7 +389,7 @@ class Bus:
         """Declare the liveliness token (one per name of a composed process: each node is listed, and
         awaited, by its own name); call it once the node's subscribers are in place."""
         for name in names or [self.name]:
-            key = self.key(f"{protocol.NODES}/{name}/{_chunk(socket.gethostname())}/{os.getpid()}")
+            key = self.key(f"{protocol.NODES}/{name}/{host_chunk()}/{os.getpid()}")
             self._tokens.append(self.session.liveliness().declare_token(key))
 
     def close(self) -> None:
@@ -709,6 +709,11 @@ def _reasons(why: dict[str, str | None]) -> str:
 
 def _chunk(s: str) -> str:
     return re.sub(r"[^A-Za-z0-9_\-.]", "_", s) or "host"
+
+
+def host_chunk() -> str:
+    """This host's name as node tokens carry it (``lmsim/nodes/<name>/<host>/<pid>``)."""
+    return _chunk(socket.gethostname())
 
 
 def _latched_publisher(session: zenoh.Session, key: str) -> Any:
