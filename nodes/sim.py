@@ -12,9 +12,8 @@ from lmsim_zenoh.core.config import NOISE_PROFILES, ConfigError, SimConfig, load
 from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.core.simulator import Simulator
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
-from lmsim_zenoh.runtime.bus import host_chunk
 from lmsim_zenoh.runtime.journal import Journal, config_digest
-from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port, host_chunk
 from lmsim_zenoh.wire import protocol as P
 
 

@@ -51,7 +51,7 @@ from lmsim_zenoh.core.options import UsageError
 from lmsim_zenoh.runtime import runfile
 from lmsim_zenoh.runtime.endpoints import endpoint_list, split_endpoint, tcp_address
 from lmsim_zenoh.runtime.history import StepHistory
-from lmsim_zenoh.runtime.node import RateLimitedLog
+from lmsim_zenoh.runtime.node import RateLimitedLog, host_chunk
 from lmsim_zenoh.runtime.session import DEFAULT_CONNECT_TIMEOUT, SessionError, close_with_deadline, open_session
 from lmsim_zenoh.runtime.trace import Tracer, tracer
 from lmsim_zenoh.wire import protocol
@@ -709,11 +709,6 @@ def _reasons(why: dict[str, str | None]) -> str:
 
 def _chunk(s: str) -> str:
     return re.sub(r"[^A-Za-z0-9_\-.]", "_", s) or "host"
-
-
-def host_chunk() -> str:
-    """This host's name as node tokens carry it (``lmsim/nodes/<name>/<host>/<pid>``)."""
-    return _chunk(socket.gethostname())
 
 
 def _latched_publisher(session: zenoh.Session, key: str) -> Any:

@@ -36,6 +36,8 @@ from __future__ import annotations
 
 import logging
 import math
+import re
+import socket
 import threading
 import time
 from collections import Counter, deque
@@ -48,6 +50,11 @@ from lmsim_zenoh.core.options import OptionError, UsageError
 from lmsim_zenoh.wire import protocol as P
 
 Out = tuple[str, Any]
+
+
+def host_chunk() -> str:
+    """This host's name as node tokens carry it (``lmsim/nodes/<name>/<host>/<pid>``)."""
+    return re.sub(r"[^A-Za-z0-9_\-.]", "_", socket.gethostname()) or "host"
 
 
 @dataclass(frozen=True)
