@@ -45,12 +45,18 @@ def test_ranges_split_at_holes_and_at_max_fetch():
     assert ranges(np.zeros(0, np.int64)) == []
 
 
-def test_a_recorder_that_lost_states_gets_them_all_from_the_history():
-    steps = 2500
+def recorder_with_truth(steps: int) -> Recorder:
+    """A recorder of filter ``ekf`` that has the run's init and every true pose up to ``steps``."""
     rec = Recorder(None, steps, filters=("ekf",))
     rec.on_message(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.1, run=RUN))
     for s in range(1, steps + 1):
         rec.on_message(P.TRUTH_POSE, _truth(s))
+    return rec
+
+
+def test_a_recorder_that_lost_states_gets_them_all_from_the_history():
+    steps = 2500
+    rec = recorder_with_truth(steps)
     for s in [*range(1, 100), *range(700, 1200)]:  # live: a hole, and nothing after step 1199
         rec.on_message("filter/state/ekf", _state(s))
     held = {"filter/state/ekf": {s: _state(s) for s in range(1, steps + 1)}}
@@ -69,10 +75,7 @@ def test_a_recorder_that_lost_states_gets_them_all_from_the_history():
 
 def test_what_the_history_went_past_is_given_up_as_unavailable_and_the_rest_is_asked_again_with_back_off():
     steps = 300
-    rec = Recorder(None, steps, filters=("ekf",))
-    rec.on_message(P.TRUTH_INIT, P.TruthInit(np.zeros(3), 0.1, run=RUN))
-    for s in range(1, steps + 1):
-        rec.on_message(P.TRUTH_POSE, _truth(s))
+    rec = recorder_with_truth(steps)
     rec.on_message("filter/state/ekf", _state(1))
     # The filter skipped 50..59 (lost) and has computed up to 200 so far: 201.. are not there yet.
     held = {"filter/state/ekf": {s: _state(s) for s in range(1, 201) if not 50 <= s < 60}}
