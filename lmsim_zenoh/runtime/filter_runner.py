@@ -244,6 +244,7 @@ class FilterRunner:
             m = self.ahead.pop(k)
             if k >= self.next_step:
                 self.pending[k] = m
+                self._content_seen(m)  # its contents, as for one queued at once (add_meas)
 
     def _skip_gap(self, now: float, log_gap) -> bool:
         """The next step is missing: True when the gap is skipped (then go on), False to wait (the history was
