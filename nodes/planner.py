@@ -181,11 +181,9 @@ class PlannerLogic(LogicBase):
         ok, reason = self._queue_goal(g)
         if ok and self.journal is not None and not self.quiet:  # a rejected goal changed nothing to replay
             self.journal.goal(g.x, g.y, g.token)
-        if self.quiet:
-            pass
-        elif reason.endswith(FLOOD):  # one warning a period for a flood, not one line per goal
+        if not self.quiet and reason.endswith(FLOOD):  # one warning a period for a flood, not one line per goal
             self.ctx.warn("goal-flood", f"goal ({g.x:.2f}, {g.y:.2f}) rejected: {reason}")
-        else:
+        elif not self.quiet:
             (self.ctx.log.info if ok else self.ctx.log.warning)(
                 "goal (%.2f, %.2f) %s", g.x, g.y, reason if ok else f"rejected: {reason}")
         answer = P.PlanGoalAck(g.x, g.y, ok, reason, g.id, g.token, self.id)
