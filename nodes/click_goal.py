@@ -69,7 +69,7 @@ class ClickGoalLogic(GoalLogic):
         return out
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
-        if key == P.PLAN_GOAL_ACK:
+        if key == P.PLAN_GOAL_ACK or key.startswith(P.NODES + "/"):
             return super().handle(key, msg, now)
         if key == P.TRUTH_INIT:
             self.init = msg
@@ -136,5 +136,6 @@ class ClickGoalLogic(GoalLogic):
 
 
 NODE = NodeDef(command="click-goal", summary="clicks in Rerun's notebook viewer -> plan/goal",
-               options=ClickGoalOptions, inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.GRID), Port(P.PLAN_GOAL_ACK)),
+               options=ClickGoalOptions, inputs=lambda o: (Port(P.TRUTH_INIT), Port(P.GRID), Port(P.PLAN_GOAL_ACK),
+                                                                Port(f"{P.NODES}/**")),
                outputs=lambda o: (Port(P.PLAN_GOAL),), make=ClickGoalLogic)

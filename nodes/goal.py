@@ -20,6 +20,7 @@ from lmsim_zenoh.wire import protocol as P
 POLL_S = 0.01
 RESEND_S = 0.5  # no answer this long after a goal went out: send it again (then after twice as long, ...)
 SETTLE_S = 0.3  # after a goal's first answer: further answers this long are compared with it (a forged one)
+MAX_PLANNERS = 64  # planner processes kept from node tokens (anyone may declare them)
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,12 @@ class GoalLogic(LogicBase):
     timeout: what matched plan/goal first may not have been the planner (Zenoh peers on one machine link
     up one by one, and a router does not relay between them). lmsim's planner takes a token once and
     answers a repeat with its first answer; a planner of your own that does not answer sees the goal up to
-    four times in the default 5 s."""
+    four times in the default 5 s.
+
+    The outcome waits SETTLE_S after the first answer, and further for the answer of every planner process
+    alive (a node token ``lmsim/nodes/planner*/<host>/<pid>``; lmsim's planner names its process in its
+    answer) until the timeout: on an open bus a forger answers at once, while the planner of a busy machine
+    answers later, and its answer must still be compared with the forged one."""
 
     def __init__(self, o: GoalOptions, once: bool = True) -> None:
         self.o = o
@@ -68,6 +74,7 @@ class GoalLogic(LogicBase):
         self.next_poll = math.inf
         self._prefix = secrets.token_hex(4)  # tokens <prefix>-<n>: this sender's, unlike any other's
         self._n = 0
+        self.planners: set[tuple[str, str]] = set()  # (host, pid) of each planner process with a node token
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -82,6 +89,9 @@ class GoalLogic(LogicBase):
         self.next_poll = now
 
     def handle(self, key: str, msg, now: float) -> list[Out]:
+        if key.startswith(P.NODES + "/"):
+            self._on_token(key, bool(msg))
+            return []
         if key != P.PLAN_GOAL_ACK:
             return []
         p = next((p for p in self.pending if p.sent and msg.token is not None and p.goal.token == msg.token), None)
@@ -90,9 +100,24 @@ class GoalLogic(LogicBase):
         if not p.answers:
             p.settle_at, p.resend_at = now + SETTLE_S, math.inf
             self.next_poll = min(self.next_poll, p.settle_at)
-        if len(p.answers) < 16:  # a planner answers a repeat alike: a few answers are plenty to compare
+        # A planner answers a repeat alike: a few answers are plenty to compare, but a live planner's first
+        # answer is always kept (else a forger's 16 answers first would leave it waited for, unheard)
+        if len(p.answers) < 16 or (msg.host, str(msg.pid)) in self._unanswered(p):
             p.answers.append(msg)
         return []
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        parts = key.split(P.NODES + "/", 1)[-1].split("/")
+        if len(parts) != 3 or not parts[0].startswith("planner"):
+            return
+        if not alive:
+            self.planners.discard((parts[1], parts[2]))
+        elif len(self.planners) < MAX_PLANNERS:
+            self.planners.add((parts[1], parts[2]))
+
+    def _unanswered(self, p: _Pending) -> set[tuple[str, str]]:
+        """The live planner processes that have not answered goal ``p`` yet."""
+        return self.planners - {(a.host, str(a.pid)) for a in p.answers if a.host is not None}
 
     def _settled(self, p: _Pending) -> list[Out]:
         """The outcome of a goal SETTLE_S after its first answer. Anyone on an open bus can answer with the
@@ -131,7 +156,7 @@ class GoalLogic(LogicBase):
             return []
         self.next_poll = now + POLL_S
         out: list[Out] = []
-        for p in [p for p in self.pending if now >= p.settle_at]:
+        for p in [p for p in self.pending if now >= p.settle_at and (now > p.give_up or not self._unanswered(p))]:
             out += self._settled(p)
             if self.finished:
                 return out
@@ -166,5 +191,5 @@ class GoalLogic(LogicBase):
 
 
 NODE = NodeDef(command="goal", summary="send a goal point to the planner (plan/goal) and wait for its answer",
-               options=GoalOptions, inputs=lambda o: (Port(P.PLAN_GOAL_ACK),),
+               options=GoalOptions, inputs=lambda o: (Port(P.PLAN_GOAL_ACK), Port(f"{P.NODES}/**")),
                outputs=lambda o: (Port(P.PLAN_GOAL),), make=GoalLogic, one_shot=True)

@@ -32,7 +32,7 @@ from lmsim_zenoh.core.options import PAIRS, opt
 from lmsim_zenoh.planning.goal_planner import MAX_QUEUED_GOALS, MODES, Planner, PlannerParams
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
 from lmsim_zenoh.runtime.journal import PlannerJournal, config_digest
-from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port, host_chunk
 from lmsim_zenoh.wire import protocol as P
 
 KICKOFF_S = 1.0  # no filter state this long after start: begin from the initial pose
@@ -186,7 +186,7 @@ class PlannerLogic(LogicBase):
         elif not self.quiet:
             (self.ctx.log.info if ok else self.ctx.log.warning)(
                 "goal (%.2f, %.2f) %s", g.x, g.y, reason if ok else f"rejected: {reason}")
-        answer = P.PlanGoalAck(g.x, g.y, ok, reason, g.id, g.token, self.id)
+        answer = P.PlanGoalAck(g.x, g.y, ok, reason, g.id, g.token, self.id, host_chunk(), os.getpid())
         if g.token is not None:
             self.answered[g.token] = answer
             if len(self.answered) > ANSWERS_KEPT:

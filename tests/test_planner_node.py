@@ -199,6 +199,49 @@ def test_a_forged_answer_beside_the_planners_is_not_believed():
     assert g.finished and g.exit_code == 1 and not g.answers
 
 
+def test_a_forged_answer_first_waits_for_every_live_planners_answer():
+    """A forger answers at once; the planner of a busy machine answers later than SETTLE_S. While a planner
+    process holds a node token, its answer is awaited (up to the timeout) and compared with the forged one;
+    16 forged answers first do not crowd it out. Without an answer from it the outcome waits for the timeout."""
+    from lmsim_zenoh.nodes.goal import SETTLE_S, GoalLogic, GoalOptions
+
+    def forged(goal, n=16):
+        return [P.PlanGoalAck(50.0, 50.0, True, "accepted", token=goal.token, planner=f"forger{i}",
+                              host="evil", pid=i) for i in range(n)]
+
+    g = GoalLogic(GoalOptions(50.0, 50.0, timeout=5.0))
+    g.start(_Ctx(), 0.0)
+    g.handle(f"{P.NODES}/planner/labpc/4242", True, 0.0)
+    g.handle(f"{P.NODES}/filters/labpc/4243", True, 0.0)  # not a planner: not waited for
+    ((_, goal),) = g.tick(0.0)
+    for a in forged(goal):
+        g.handle(P.PLAN_GOAL_ACK, a, 0.01)
+    assert g.tick(0.01 + SETTLE_S + 0.5) == [] and not g.finished  # the live planner has not answered
+    g.handle(P.PLAN_GOAL_ACK, P.PlanGoalAck(50.0, 50.0, False, "off the map", token=goal.token, planner="p1",
+                                            host="labpc", pid=4242), 2.0)
+    g.tick(2.01)
+    assert g.finished and g.exit_code == 1 and not g.answers  # they disagree: none believed
+
+    g = GoalLogic(GoalOptions(50.0, 50.0, timeout=5.0))  # the planner never answers: the timeout decides
+    g.start(_Ctx(), 0.0)
+    g.handle(f"{P.NODES}/planner/labpc/4242", True, 0.0)
+    ((_, goal),) = g.tick(0.0)
+    g.handle(P.PLAN_GOAL_ACK, forged(goal, 1)[0], 0.01)
+    assert g.tick(4.9) == [] and not g.finished
+    g.tick(5.1)
+    assert g.finished
+
+    g = GoalLogic(GoalOptions(50.0, 50.0, timeout=5.0))  # a planner that left is not waited for
+    g.start(_Ctx(), 0.0)
+    g.handle(f"{P.NODES}/planner/labpc/4242", True, 0.0)
+    g.handle(f"{P.NODES}/planner/labpc/4242", False, 0.0)
+    ((_, goal),) = g.tick(0.0)
+    g.handle(P.PLAN_GOAL_ACK, P.PlanGoalAck(50.0, 50.0, False, "off the map", token=goal.token, planner="p2",
+                                            host="labpc", pid=5000), 0.01)
+    g.tick(0.01 + SETTLE_S + 0.01)
+    assert g.finished and g.exit_code == 1
+
+
 def test_one_sender_cannot_fill_the_planners_goal_queue():
     from lmsim_zenoh.nodes.planner import PER_SENDER
 

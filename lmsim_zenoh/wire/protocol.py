@@ -700,7 +700,9 @@ class PlanGoalAck:
     (``accepted``; ``reason`` "accepted", or "queued" behind the current goal) or rejected (``reason`` why).
     ``x``, ``y``, ``id`` and ``token`` are the goal's. ``planner`` (optional): the answering planner's id, a
     random word per planner process: a sender that gets two answers to one token from different planners
-    (one forged) believes neither."""
+    (one forged) believes neither. ``host`` and ``pid`` (optional): the answering process, as its node token
+    ``lmsim/nodes/<name>/<host>/<pid>`` names it, so a sender waits for the answer of each planner it sees
+    alive, not only for the first answer (a forger answers at once, a planner on a busy machine later)."""
 
     x: float
     y: float
@@ -709,12 +711,16 @@ class PlanGoalAck:
     id: int | None = None
     token: str | None = None
     planner: str | None = None
+    host: str | None = None
+    pid: int | None = None
 
     def to_wire(self) -> dict:
         d = _with_goal_refs({"v": VERSION, "x": float(self.x), "y": float(self.y), "accepted": bool(self.accepted),
                              "reason": self.reason[:MAX_REASON]}, self.id, self.token)
         if self.planner is not None:
             d["planner"] = self.planner
+        if self.host is not None and self.pid is not None:
+            d["host"], d["pid"] = self.host, int(self.pid)
         return d
 
     @classmethod
@@ -726,7 +732,7 @@ class PlanGoalAck:
         if len(reason) > MAX_REASON:
             raise DecodeError(f"'reason' longer than {MAX_REASON} characters")
         return cls(_num(d, "x"), _num(d, "y"), ok, reason, _int(d, "id", default=None), _token(d),
-                   _token(d, "planner"))
+                   _token(d, "planner"), _token(d, "host"), _int(d, "pid", default=None))
 
 
 @dataclass(frozen=True)
