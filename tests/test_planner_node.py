@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +17,7 @@ from conftest import wait_for
 from lmsim_zenoh.core.config import ConfigError
 from lmsim_zenoh.core.options import from_table
 from lmsim_zenoh.runtime.journal import PlannerJournal
-from lmsim_zenoh.runtime.node import LocalBus, Port
+from lmsim_zenoh.runtime.node import LocalBus, Port, host_chunk
 from lmsim_zenoh.runtime.registry import definition
 from lmsim_zenoh.wire import protocol as P
 
@@ -258,7 +259,9 @@ def test_the_planner_takes_a_token_once_and_answers_a_repeat_alike():
     goal = P.PlanGoal(3.0, -7.0, id=4, token="abc-1")
     first = planner.handle(P.PLAN_GOAL, goal, 1.0)
     again = planner.handle(P.PLAN_GOAL, goal, 1.5)
-    assert first == again == [(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", 4, "abc-1", planner.id))]
+    # the answer names this process as its node token does (host, pid): senders wait for each live planner
+    assert first == again == [(P.PLAN_GOAL_ACK, P.PlanGoalAck(3.0, -7.0, True, "accepted", 4, "abc-1", planner.id,
+                                                              host_chunk(), os.getpid()))]
     assert list(planner.planner.queue) == [(3.0, -7.0)]
     other = planner.handle(P.PLAN_GOAL, P.PlanGoal(50.0, 0.0, token="abc-2"), 2.0)
     assert other[0][1].accepted is False and "off the map" in other[0][1].reason
