@@ -40,6 +40,7 @@ from typing import Any
 
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, Publisher
 from lmsim_zenoh.runtime.node import USER_ERRORS, LogicHooks, NodeDef, Out, Port, logic_failed, matches
+from lmsim_zenoh.runtime.retry import fetch_answer
 from lmsim_zenoh.wire import protocol as P
 
 TICK_MAX_S = 0.2  # the logics are ticked at least this often
@@ -448,14 +449,10 @@ class NodeRuntime:
         inputs interleave), then ``on_fetched`` says how many came."""
         while (item := self._fetches.get()) is not None:
             u, f = item
-            try:
-                msgs = self.bus.fetch(f)
-            except Exception as e:  # the session is closing, or no route: the logic sees an empty answer
-                self.log.debug("history query for %s %d..%d failed: %s", f.key, f.lo, f.hi, e)
-                msgs = []
+            msgs, res = fetch_answer(self.bus, f, self.log)
             for m in msgs:
                 self._on_message(u, f.key, m)
-            self._on_history(u, "on_fetched", f.key, P.Fetched(f.lo, f.hi, len(msgs)))
+            self._on_history(u, "on_fetched", f.key, res)
 
 
 def _drain_rings(units: list[_Unit], take: Callable[[_Unit, str, Any], Any]) -> int:

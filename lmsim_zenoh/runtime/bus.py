@@ -358,6 +358,7 @@ class Bus:
         self._session: zenoh.Session | None = None
         self._decls: list[Any] = []
         self._stores: list[StepHistory] = []
+        self._queriers: dict[str, Any] = {}  # per history key: whether its queryable is reachable (history_alive)
         self._tokens: list[Any] = []
         self._zid = ""  # this session's id: a composed process drops its own samples coming back from history
         self._watch: ReachWatch | None = None
@@ -404,6 +405,7 @@ class Bus:
             except Exception:
                 pass
         self._decls.clear()
+        self._queriers.clear()
         for store in self._stores:
             store.close()
         self._stores.clear()
@@ -472,8 +474,12 @@ class Bus:
                 query.reply_err(str(e))
                 return
             try:
-                for _, payload in store.read(lo, hi, max_count=protocol.MAX_FETCH):
+                got, none = store.answer(lo, hi, max_count=protocol.MAX_FETCH)
+                for _, payload in got:
                     query.reply(qkey, payload)
+                # Last, the end-of-answer marker: what of lo..hi is not kept, so a consumer can tell "gone for
+                # good" from "no answer" (an error reply: an old consumer skips it).
+                query.reply_err(protocol.history_end_payload(none, store.last))
             except Exception as e:  # the querier left, or the session is closing
                 self._errlog.warning(qkey, f"history reply on {qkey} failed: {e}")
 
@@ -483,11 +489,21 @@ class Bus:
     def fetch(self, f: protocol.Fetch, timeout: float = 10.0) -> list[Any]:
         """The decoded messages of steps ``f.lo``..``f.hi`` from ``f.key``'s history, in step order
         (what no history keeps is simply absent; malformed replies are counted and dropped)."""
+        return self.fetch_answer(f, timeout)[0]
+
+    def fetch_answer(self, f: protocol.Fetch, timeout: float = 10.0) -> tuple[list[Any], protocol.Fetched]:
+        """:meth:`fetch`, and how the histories answered (:class:`~lmsim_zenoh.wire.protocol.Fetched`): a step
+        is *not kept* only when every history that ended its answer said so (two may answer: a composed
+        process, a replay); no end-of-answer marker at all is *no answer*."""
         got: dict[int, Any] = {}
+        nones: list[list[tuple[int, int]]] = []
         replies = self.session.get(self.key(f"{protocol.HISTORY}/{f.key}"), payload=f.query_payload(),
                                    consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
         for reply in replies:
             if reply.ok is None:
+                end = protocol.decode_history_end(reply.err.payload.to_bytes()) if reply.err is not None else None
+                if end is not None:
+                    nones.append(end[0])
                 continue
             msg = self.decode(f.key, reply.ok.payload.to_bytes())
             step = getattr(msg, "step", None)
@@ -497,9 +513,23 @@ class Bus:
                 continue
             if msg is not None and isinstance(step, int) and f.lo <= step <= f.hi:
                 got.setdefault(step, msg)
-        return [got[s] for s in sorted(got)]
+        none = _common_ranges(nones, f.lo, f.hi, set(got)) if nones else ()
+        answered = bool(nones)  # data without the marker: an answer cut short (the rest is asked again)
+        return [got[s] for s in sorted(got)], protocol.Fetched(f.lo, f.hi, len(got), none, answered,
+                                                                 answered or self.history_alive(f.key))
 
-    # -- subscribing
+    def history_alive(self, rel: str) -> bool:
+        """Whether a history of ``rel`` is reachable now (its producer's ``history/<rel>`` queryable is declared
+        and routed here): a consumer keeps asking a live producer that does not answer (slow is not dead)."""
+        q = self._queriers.get(rel)
+        try:
+            if q is None:
+                q = self._queriers[rel] = self.session.declare_querier(self.key(f"{protocol.HISTORY}/{rel}"))
+                self._decls.append(q)
+            return bool(q.matching_status.matching)
+        except Exception:  # a session closing, or a version without matching: not known, so not gone
+            return True
+
     def subscribe(self, rel: str, handler: Handler, *, latched: bool = False, history: str = "",
                   on_miss: Callable[[str, int], None] | None = None, remote_only: bool = False) -> None:
         """Call ``handler(rel_key, message)`` for each valid payload on ``rel`` (may be a wildcard).
@@ -747,6 +777,23 @@ def _history_subscriber(session: zenoh.Session, key: str, cb: Callable, last_onl
         zx.HistoryConfig(detect_late_publishers=True)
     return zx.declare_advanced_subscriber(session, key, cb, history=hist, recovery=zx.RecoveryConfig(heartbeat=True),
                                           subscriber_detection=True, **origin)
+
+
+def _common_ranges(nones: list[list[tuple[int, int]]], lo: int, hi: int, got: set[int]) -> tuple[tuple[int, int], ...]:
+    """The steps of lo..hi that every list of ranges holds and that did not come anyway, as ranges (interval
+    arithmetic: a range can span a whole run)."""
+    common = [(lo, hi)]
+    for ranges in nones:
+        common = [(max(a, c), min(b, d)) for a, b in common for c, d in sorted(ranges) if max(a, c) <= min(b, d)]
+    out: list[tuple[int, int]] = []
+    for a, b in common:
+        for s in sorted(x for x in got if a <= x <= b):  # a step that came anyway splits its range
+            if a < s:
+                out.append((a, s - 1))
+            a = s + 1
+        if a <= b:
+            out.append((a, b))
+    return tuple(out)
 
 
 def _from_session(sample: zenoh.Sample, zid: str) -> bool:

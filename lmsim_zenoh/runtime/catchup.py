@@ -4,10 +4,14 @@ publishers' on-disk histories (``history/<key>``) for the steps of per-step keys
 :class:`CatchUp` runs on its own thread. Every ``period`` it asks ``lacking(now)`` which steps of which keys
 are still missing and fetches them, ``MAX_FETCH`` at a time, handing each message to ``deliver(key, msg)`` as
 if it had come live. A key whose history answered nothing is asked again with back-off (``BACKOFF_MIN_S``
-doubling to ``BACKOFF_MAX_S``): slow is not dead, so it never stops asking while it runs. A step a history
-went past ``PASSED_TRIES`` times (it answered later steps, not this one: the producer skipped it, or its
-bounded history no longer keeps it) truly cannot be had: it is *unavailable*, no longer asked for, and what
-the consumer reports missing. No Zenoh import: the bus is anything with ``fetch(Fetch, timeout)``.
+doubling to ``BACKOFF_MAX_S``): slow is not dead, so it never stops asking while it runs. A step truly cannot
+be had, and is *unavailable* (no longer asked for, and what the consumer reports missing), once its history
+said it does not keep it (the end-of-answer marker, docs/protocol.md), or went past it ``PASSED_TRIES`` times
+(it answered later steps, not this one: a history without the marker). A key none of whose queries was
+answered at all while its producer stayed unreachable for :data:`~lmsim_zenoh.runtime.retry.GONE_S` is
+*gone* (:class:`~lmsim_zenoh.runtime.retry.Backoff`): what it lacks no longer holds the consumer up, and
+the status line says so; it is asked again all the same, and is no longer gone once it answers. No Zenoh
+import: the bus is anything with ``fetch(Fetch, timeout)`` (and perhaps ``fetch_answer``, ``history_alive``).
 """
 
 from __future__ import annotations
@@ -22,11 +26,12 @@ from typing import Any
 
 import numpy as np
 
+from lmsim_zenoh.runtime.retry import MAX_S, MIN_S, Backoff, fetch_answer
 from lmsim_zenoh.wire import protocol as P
 
 PERIOD_S = 0.25
-BACKOFF_MIN_S = 0.25
-BACKOFF_MAX_S = 4.0
+BACKOFF_MIN_S = MIN_S
+BACKOFF_MAX_S = MAX_S
 PASSED_TRIES = 3  # answers that went past a step before it counts as unavailable
 FETCH_TIMEOUT_S = 10.0
 RANGES_PER_ROUND = 16  # queries per key per round (then the others' turn)
@@ -41,6 +46,7 @@ class _Key:
     unavailable: set[int] = field(default_factory=set)
     fetched: int = 0
     outstanding: int = 0  # steps lacking at the last round (unavailable ones excepted)
+    retry: Backoff = field(default_factory=Backoff)  # queries nothing answered: is the producer gone?
 
 
 def ranges(steps: np.ndarray, limit: int = P.MAX_FETCH) -> list[tuple[int, int]]:
@@ -105,23 +111,28 @@ class CatchUp:
             # Each hole whole (a history answers the first MAX_FETCH steps it keeps of a range), and one step past
             # it: a history that has that step but not the hole went past the hole (the producer skipped those
             # steps, or no longer keeps them); one that has neither may just be behind.
-            got = sum(self._fetch(key, st, lo, hi) for lo, hi in ranges(steps, limit=OPEN)[:RANGES_PER_ROUND])
+            answers = [self._fetch(key, st, lo, hi) for lo, hi in ranges(steps, limit=OPEN)[:RANGES_PER_ROUND]]
+            got = sum(n for n, _ in answers)
             with self._lock:
                 st.backoff = 0.0 if got else min(max(2 * st.backoff, BACKOFF_MIN_S), BACKOFF_MAX_S)
                 st.next_try = time.monotonic() + st.backoff
+                if got or any(res.answered for _, res in answers):
+                    st.retry.answered()
+                else:
+                    st.retry.no_answer(now, any(res.alive for _, res in answers))
 
-    def _fetch(self, key: str, st: _Key, lo: int, hi: int) -> int:
-        """Ask for lo..hi (and hi + 1, see round); returns how many of lo..hi came."""
-        try:
-            msgs = self.bus.fetch(P.Fetch(key, lo, hi + 1, self.run_id()), timeout=FETCH_TIMEOUT_S)
-        except Exception as e:  # no route yet, or the session is closing: asked again after the back-off
+    def _fetch(self, key: str, st: _Key, lo: int, hi: int) -> tuple[int, P.Fetched]:
+        """Ask for lo..hi (and hi + 1, see round); returns how many of lo..hi came, and the answer."""
+        msgs, res = fetch_answer(self.bus, P.Fetch(key, lo, hi + 1, self.run_id()), self.log, FETCH_TIMEOUT_S)
+        if not res.answered and not msgs:  # no route yet, too slow, or the session closing: asked again
             self.failures += 1
-            self.log.debug("history query %s %d..%d failed: %s", key, lo, hi, e)
-            return 0
         got = {int(m.step) for m in msgs}
         for m in msgs:
             self.deliver(key, m)
         new = sum(1 for s in got if s <= hi)
+        if res.none:  # the history said so: these never come from it
+            with self._lock:
+                st.unavailable.update(s for a, b in res.none for s in range(max(a, lo), min(b, hi) + 1))
         if got:
             with self._lock:
                 st.fetched += new
@@ -131,7 +142,7 @@ class CatchUp:
                         if st.passed[s] >= PASSED_TRIES:
                             st.unavailable.add(s)
                             del st.passed[s]
-        return new
+        return new, res
 
     # -- what the consumer reports
     def unavailable(self) -> dict[str, int]:
@@ -148,14 +159,21 @@ class CatchUp:
         with self._lock:
             return {k: s.outstanding for k, s in self._keys.items() if s.outstanding}
 
+    def gone(self, now: float) -> list[str]:
+        """The keys whose producer is gone (see the module docstring)."""
+        with self._lock:
+            return sorted(k for k, s in self._keys.items() if s.retry.gone(now))
+
     def settled(self, now: float, counts: Callable[[str], bool] = lambda key: True) -> bool:
-        """Whether nothing of the keys ``counts`` accepts is lacking any more but what is unavailable (asks
-        ``lacking`` afresh)."""
+        """Whether nothing of the keys ``counts`` accepts is lacking any more but what is unavailable or what
+        a gone producer's history had (asks ``lacking`` afresh)."""
         for key, steps in self.lacking(now).items():
             if not counts(key):
                 continue
             with self._lock:
                 st = self._keys.get(key)
+                if st is not None and st.retry.gone(now):
+                    continue
                 left = steps.size if st is None else int((~np.isin(steps, list(st.unavailable))).sum())
             if left:
                 return False
@@ -163,11 +181,13 @@ class CatchUp:
 
     def status(self) -> str:
         """The status line's part: what is being caught up, or ''."""
+        now = time.monotonic()
         with self._lock:
             asking = [(k, s) for k, s in sorted(self._keys.items()) if s.outstanding]
             if not asking:
                 return ""
             return "catching up " + ", ".join(
-                f"{k} {s.outstanding} step(s)" + (f" (asking again every {s.backoff:.1f} s)" if s.backoff else "")
+                f"{k} {s.outstanding} step(s)" + (f" ({s.retry.describe(k, now)})" if s.retry.waiting() else
+                                                  f" (asking again every {s.backoff:.1f} s)" if s.backoff else "")
                 for k, s in asking) + f"; {sum(s.fetched for s in self._keys.values())} fetched" + \
                 (f", {self.failures} queries failed" if self.failures else "")

@@ -10,6 +10,7 @@ lost from then on. :class:`FilterLogic` is the logic of ``lmsim filter`` and of 
 from __future__ import annotations
 
 import math
+import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import replace
@@ -19,6 +20,7 @@ import numpy as np
 
 from lmsim_zenoh.filters.base import Filter
 from lmsim_zenoh.runtime.node import LogicBase, Out
+from lmsim_zenoh.runtime.retry import Backoff
 from lmsim_zenoh.wire import protocol as P
 from lmsim_zenoh.wire.plausibility import meas_problem, pose_problem
 from lmsim_zenoh.wire.protocol import MAX_AHEAD  # a measurement this far ahead of the next step is held aside
@@ -27,7 +29,7 @@ CONTENT_WINDOW = 4096  # steps whose measurement contents are kept to tell a for
 
 REORDER_WINDOW = 64  # measurements held while waiting for a missing step
 REORDER_WAIT_S = 1.0
-FETCH_TRIES = 3  # history queries for a missing step before it counts as lost
+FETCH_TRIES = 3  # answers without a missing step before it counts as lost (no answer at all: see retry.Backoff)
 OPEN_END = 2**62  # the "to" of a history query for whatever the history keeps from a step on
 JUMP_MIN = 4  # consecutive far-ahead steps, while nothing else comes, that make a jump (the history did not
 # cover what was missed; under load it may deliver only its last few samples): one forged step never does
@@ -72,6 +74,9 @@ class FilterRunner:
         self.unfetchable: tuple[int, int, float] | None = None  # (step, tries, when): the history lacked it
         self.pose_wait_since: float | None = None
         self.fetched = 0  # steps recovered from the history
+        # sim/meas queries nothing answered (not even the history's end-of-answer marker): asked again with
+        # back-off for as long as the sim is alive; they count as tries only once it is gone.
+        self.retry = Backoff()
         # Ask the history for the next steps at once: after a full answer, after an empty one (asked again,
         # open-ended), or when nothing came for REORDER_WAIT_S since the start (see ready()).
         self.more_history = False
@@ -172,6 +177,19 @@ class FilterRunner:
         """A history query answered: ``res.count`` of its steps came (as ordinary inputs, before this)."""
         self.fetching.discard(key)
         if key == P.MEAS:
+            if not res.answered and res.count:  # cut short (no end marker): the rest is asked for at once
+                self.retry.answered()
+                self.fetched += res.count
+                self.more_history = True
+                return
+            if not res.answered:
+                if self.retry.no_answer(now, res.alive):
+                    self.more_history = True  # slow is not dead: ask again once the back-off has passed
+                elif self.next_step == res.lo:  # the sim is gone (with its history): the gap is given up now
+                    self.unfetchable = (res.lo, FETCH_TRIES, now)
+                return
+            if res.answered:
+                self.retry.answered()
             self.fetched += res.count
             self.more_history = res.count == res.hi - res.lo + 1  # a full answer: the history may go on
             if self.next_step == res.lo:  # the history did not have the step that was asked for
@@ -183,7 +201,7 @@ class FilterRunner:
     def _ask_history(self, now: float) -> bool:
         """Ask for the missing steps from ``next_step``; False when the history was asked
         ``FETCH_TRIES`` times and had none of them (then the gap is skipped, or the stream jumps)."""
-        if P.MEAS in self.fetching:
+        if P.MEAS in self.fetching or not self.retry.due(now):
             return True
         u = self.unfetchable
         if u is not None and u[0] == self.next_step:
@@ -352,7 +370,8 @@ class FilterLogic(LogicBase):
         return (f"processed {self.processed} steps (next {r.next_step}), {r.gaps} gap(s)"
                 + (f", {r.fetched} step(s) from the history" if r.fetched else "")
                 + (f", {r.missed} step(s) missed, LOST since step {r.lost_at}" if r.lost else "")
-                + (f", dropped: {dropped}" if dropped else ""))
+                + (f", dropped: {dropped}" if dropped else "")
+                + (f"; {r.retry.describe(P.MEAS, time.monotonic())}" if r.retry.waiting() else ""))
 
     def _start(self, init: P.TruthInit, now: float) -> list[Out]:
         self.runner = FilterRunner(init, self.build(init))

@@ -99,11 +99,20 @@ class StepHistory:
              max_count: int | None = None) -> list[tuple[int, bytes]]:
         """The kept payloads of steps ``lo``..``hi`` (inclusive), in step order: the first ``max_count`` of them,
         up to ``max_bytes``."""
+        return self.answer(lo, hi, max_bytes, max_count)[0]
+
+    def answer(self, lo: int, hi: int, max_bytes: int = 8 << 20,
+               max_count: int | None = None) -> tuple[list[tuple[int, bytes]], list[tuple[int, int]]]:
+        """What :meth:`read` returns, and the ranges of steps among those it answers for that this history
+        will never serve (older than it keeps, or a hole): all of ``lo``..``hi`` up to its newest step, or up
+        to the last step returned when a limit cut the answer short. Steps after the newest one are not
+        among them: those may still come. One lock, so a step appended meanwhile is in neither or in both."""
         out: list[tuple[int, bytes]] = []
         total = 0
+        full = False
         with self._lock:
             if self._last is None:
-                return out
+                return out, []
             oldest = self._last - self.size + 1
             for seg, step in self._steps(max(lo, oldest, 1), min(hi, self._last)):
                 p = seg.get(step)
@@ -111,9 +120,11 @@ class StepHistory:
                     continue
                 total += len(p)
                 if out and (total > max_bytes or len(out) == max_count):
+                    full = True
                     break
                 out.append((step, p))
-        return out
+            end = out[-1][0] if full else min(hi, self._last)
+        return out, _holes(lo, end, [s for s, _ in out])
 
     def _steps(self, lo: int, hi: int) -> Iterator[tuple[_Segment, int]]:
         """(segment, step) for the steps lo..hi the segments hold, in order (over a hole at once)."""
@@ -130,3 +141,14 @@ class StepHistory:
         with self._lock:
             self._drop_all()
             self._last = None
+
+
+def _holes(lo: int, end: int, steps: list[int]) -> list[tuple[int, int]]:
+    """The ranges of lo..end not among ``steps`` (sorted)."""
+    out: list[tuple[int, int]] = []
+    nxt = lo
+    for step in steps + [end + 1]:
+        if step > nxt and nxt <= end:
+            out.append((nxt, min(step - 1, end)))
+        nxt = max(nxt, step + 1)
+    return out

@@ -888,11 +888,48 @@ class Fetch:
 
 @dataclass(frozen=True)
 class Fetched:
-    """The end of a :class:`Fetch`: how many of its steps arrived."""
+    """The end of a :class:`Fetch`: how many of its steps arrived; ``none``, the ranges of its steps the
+    history said it does not keep (they will never come from it); ``answered``, whether the history ended its
+    answer (its end-of-answer marker came; False: unreachable, too slow, or cut short: ``count`` says what came
+    all the same); ``alive``, whether a history of the key was reachable then (its producer's queryable declared
+    and routed)."""
 
     lo: int
     hi: int
     count: int
+    none: tuple[tuple[int, int], ...] = ()
+    answered: bool = True
+    alive: bool = True
+
+
+MAX_NONE_RANGES = 64  # ranges in one end-of-answer marker (a history has a handful: before it, and its holes)
+
+
+def history_end_payload(none: list[tuple[int, int]], last: int | None) -> bytes:
+    """The end-of-answer marker of a history query, sent as an *error* reply (an old consumer skips errors):
+    ``{"v": 1, "none": [[a, b], ...], "last": L}``, the asked-for steps it does not keep and its newest step
+    (0: none yet)."""
+    return _pack({"v": VERSION, "none": [[int(a), int(b)] for a, b in none[:MAX_NONE_RANGES]],
+                  "last": int(last or 0)})
+
+
+def decode_history_end(payload: bytes) -> tuple[list[tuple[int, int]], int] | None:
+    """``(none ranges, last)`` of an end-of-answer marker, or None when the error reply is anything else (the
+    queryable refusing a malformed query says why in plain text)."""
+    try:
+        d = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_array_len=MAX_NONE_RANGES * 2)
+    except Exception:  # any text that is not msgpack: not a marker
+        return None
+    if not isinstance(d, dict) or d.get("v") != VERSION or not isinstance(d.get("none"), list):
+        return None
+    last = d.get("last", 0)
+    out = []
+    for r in d["none"][:MAX_NONE_RANGES]:
+        if (isinstance(r, list) and len(r) == 2 and all(type(x) is int for x in r) and 1 <= r[0] <= r[1]):
+            out.append((r[0], r[1]))
+        else:
+            return None
+    return (out, last) if type(last) is int and last >= 0 else None
 
 
 def decode_history_query(payload: bytes | None) -> tuple[int, int]:
