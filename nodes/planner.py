@@ -108,6 +108,8 @@ class PlannerLogic(LogicBase):
         self.t_answer = 0.0  # when a filter state last answered a command
         self.resent = 0
         self.resends_of_cmd = 0  # of the last command
+        self.fetching = False  # a history query for the state of the last command is in flight
+        self.fetched = 0  # states that came from the followed filter's history (lost live)
         self.first_step: int | None = None  # the step of the state the first command came from
         self.core_before: Planner | None = None  # the planning core before its first command
         self.ignored_states = 0  # states of the followed filter for a step this planner did not command
@@ -276,8 +278,8 @@ class PlannerLogic(LogicBase):
             self.resent += 1
             self.resends_of_cmd += 1
             self.ctx.warn("resend", f"no filter state for step {self.last_cmd.step} after {RESEND_S:.1f} s: "
-                          "sending its command again")
-            return [(P.CMD, self.last_cmd)]
+                          "sending its command again, and asking the filter's history for the state")
+            return [(P.CMD, self.last_cmd), *self._fetch_answer()]
         if self.planner is None and self.init is None and now - self.t_started > self.o.wait:
             return list(self.fail(f"no sim/truth/init after {self.o.wait:.0f} s: is the simulator running?"))
         if self.planner is None and self.init is not None and self.ready_since is not None \
@@ -287,6 +289,23 @@ class PlannerLogic(LogicBase):
                 and self.ctx.matched(P.CMD):
             # The filter's step-0 state may have gone out before we subscribed: start from the initial pose.
             return self._command(0, self.init.pose, now)
+        return []
+
+    def _fetch_answer(self) -> list[Out]:
+        """The state of the commanded step may be what was lost (a link closed under load, a sample Zenoh's
+        cache no longer held): the followed filter keeps its states behind ``history/filter/state/<name>``, so
+        ask it, once at a time (the sim drops the re-sent command if it executed it, and nothing else would
+        bring that state again). It comes back as an ordinary input, and is answered as if it came live."""
+        if self.follow is None or self.fetching or self.init is None:
+            return []
+        self.fetching = True
+        step = max(1, self.last_cmd_step)
+        return [(P.FETCH, P.Fetch(f"{P.FILTER_STATE}/{self.follow}", step, step, self.init.run))]
+
+    def on_fetched(self, key: str, fetched: P.Fetched, now: float) -> list[Out]:
+        self.fetching = False
+        if fetched.count and fetched.lo == self.last_cmd_step - 1:  # it came, and the next command went out
+            self.fetched += fetched.count
         return []
 
     def deadline(self) -> float:
@@ -365,7 +384,8 @@ class PlannerLogic(LogicBase):
         reached = self.planner.goals_reached if self.planner else 0
         resent = f", {self.resent} re-sent" if self.resent else ""
         ignored = f", {self.ignored_states} states for uncommanded steps ignored" if self.ignored_states else ""
-        return f"sent {self.sent} commands; goals reached {reached}{resent}{ignored}"
+        fetched = f", {self.fetched} state(s) from the filter's history" if self.fetched else ""
+        return f"sent {self.sent} commands; goals reached {reached}{resent}{fetched}{ignored}"
 
 
 NODE = NodeDef(

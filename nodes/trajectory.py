@@ -19,12 +19,17 @@ tour: no other publisher of ``filter/state`` can hold it). A filter whose state 
 ``FOLLOW_S`` (cut off, killed) stops pacing the run, so it cannot stall it; when it advances
 again (catching up from the history), or joins late, it paces from where it is: the tour never
 lets it fall further behind than it was then, and goes on at half its pace until it is within the
-lead again.
+lead again. Silence is not taken at its word: a followed filter silent for ``ASK_S`` while commands are
+ahead of it is asked, through its history (``history/filter/state/<name>``), how far it is (its states may
+be what was lost, on a link closed under load, not its progress): the answer's newest step paces the tour
+from there, and a live filter that does not answer (too busy) keeps pacing it; only a filter whose history
+answers and has not advanced, or is unreachable (killed, cut off), stops pacing after ``FOLLOW_S``.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,13 +38,15 @@ from lmsim_zenoh.core.motion import Constraints
 from lmsim_zenoh.core.options import comma_list, opt
 from lmsim_zenoh.core.tour import Tour, TourConfig
 from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
-from lmsim_zenoh.runtime.pacing import FOLLOW_S, Follower, FollowPacing  # noqa: F401 (FOLLOW_S: its rule, in the doc)
+from lmsim_zenoh.runtime.pacing import FOLLOW_S, Follower, FollowPacing
+from lmsim_zenoh.runtime.retry import Backoff
 from lmsim_zenoh.wire import protocol as P
 
 DRAIN_S = 10.0  # after the last command: wait this long at most for its measurement
 STALL_WARN_S = 5.0
 RESEND_S = 0.5  # no new sim/meas for this long: send the unanswered commands again (lost in a fault)
 MAX_RUNS_AHEAD = 8  # runs whose newest measurement beyond the tour is kept (one is this tour's)
+ASK_S = 0.5  # a followed filter silent this long, with commands ahead of it, is asked its history how far it is
 
 
 @dataclass(frozen=True)
@@ -88,6 +95,11 @@ class TrajectoryLogic(LogicBase):
         self.caught_up = 0  # times the tour skipped to where the sim already was
         self.foreign = 0  # steps the sim executed with another command than this tour's (forged, another source)
         self.jumped_from: int | None = None  # the last step answered before such a skip, until the sim answers
+        self.asking: set[str] = set()  # followed filters whose history is being asked how far they are
+        # Per followed filter, the back-off of those queries when they go unanswered: capped below FOLLOW_S, so a
+        # live filter too busy to answer is asked again (and kept pacing) before its silence would end it.
+        self.asks: dict[str, Backoff] = {}
+        self.from_history = 0  # times a followed filter's history said it was further on than its states showed
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -215,7 +227,37 @@ class TrajectoryLogic(LogicBase):
         return self.pacing.paced(step, now)
 
     def tick(self, now: float) -> list[Out]:
-        return self._pump(now) + self._resend(now)
+        return self._pump(now) + self._resend(now) + self._ask_progress(now)
+
+    def _ask_progress(self, now: float) -> list[Out]:
+        """Ask the history of each followed filter silent for ASK_S (see the module docstring) for its newest
+        state: one step, the one the tour has (its answer's end marker says the newest the filter keeps)."""
+        out: list[Out] = []
+        for name, f in self.followers.items():
+            ask = self.asks.setdefault(name, Backoff(max_s=FOLLOW_S / 2))
+            if name in self.asking or not f.pacing or self.sent <= f.step or now - f.t < ASK_S or not ask.due(now):
+                continue
+            self.asking.add(name)
+            step = max(1, f.step)
+            out.append((P.FETCH, P.Fetch(f"{P.FILTER_STATE}/{name}", step, step, self.init.run)))
+        return out
+
+    def on_fetched(self, key: str, fetched: P.Fetched, now: float) -> list[Out]:
+        name = key[len(P.FILTER_STATE) + 1:]
+        self.asking.discard(name)
+        f, ask = self.followers.get(name), self.asks.get(name)
+        if f is None or ask is None:
+            return []
+        if fetched.answered:
+            ask.answered()
+            if fetched.last is not None and f.step < fetched.last <= self.sent:  # further on than its states said
+                self.from_history += 1
+                self._follow(name, fetched.last, now)
+        elif ask.no_answer(now, fetched.alive) and fetched.alive and f.pacing:
+            # Reachable but not answering (too busy): slow is not dead, it keeps pacing. Unreachable (killed, cut
+            # off): its silence ends its pacing after FOLLOW_S as before, not holding the run up meanwhile.
+            f.t = now
+        return self._pump(now)
 
     def _resend(self, now: float) -> list[Out]:
         """Commands lost in flight (a sim restart, a router restart) are sent again, not waited for; unless the
@@ -298,7 +340,10 @@ class TrajectoryLogic(LogicBase):
         return (f"sent {self.sent}/{self.o.steps} commands, last sim/meas step {self.last_meas}"
                 + (f", {self.resent} re-sent" if self.resent else "")
                 + (f", caught up with the sim {self.caught_up} time(s)" if self.caught_up else "")
-                + (f", {self.foreign} step(s) executed with another command" if self.foreign else ""))
+                + (f", {self.foreign} step(s) executed with another command" if self.foreign else "")
+                + (f", filter progress read from a history {self.from_history} time(s)" if self.from_history else "")
+                + "".join(f"; {ask.describe(f'{P.FILTER_STATE}/{n}', time.monotonic())}"
+                          for n, ask in sorted(self.asks.items()) if ask.waiting()))
 
 
 NODE = NodeDef(

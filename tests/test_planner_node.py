@@ -318,3 +318,25 @@ def test_a_forged_first_state_ahead_of_the_sim_delays_the_planner_never_stops_it
     # and it goes on: the state of step 1 is answered with the command of step 2
     assert [o[1].step for o in p.handle(f"{P.FILTER_STATE}/ekf_slam", _state(p, 1, p.init.pose), now)
             if o[0] == P.CMD] == [2]
+
+
+def test_a_lost_state_is_fetched_from_the_filters_history_not_waited_for_for_ever():
+    """The state answering the last command was lost (a link closed under load): re-sending the command does
+    not bring it (the sim drops a step it executed), so the planner asks the filter's history for that state,
+    once at a time, and answers it as if it had come live, bit for bit as a planner that got it."""
+    from lmsim_zenoh.nodes.planner import RESEND_S
+
+    live, p = closed_loop_logic(), closed_loop_logic()
+    key = f"{P.FILTER_STATE}/ekf_slam"
+    pose1 = [p.init.pose[0] + 0.01, p.init.pose[1], p.init.pose[2]]
+    s0, s1 = _state(p, 0, p.init.pose), _state(p, 1, pose1)
+    assert [o[1].step for o in live.handle(key, _state(live, 0, p.init.pose), 1.0) if o[0] == P.CMD] == [1]
+    (want,) = [o[1] for o in live.handle(key, _state(live, 1, pose1), 1.1) if o[0] == P.CMD]
+    assert [o[1].step for o in p.handle(key, s0, 1.0) if o[0] == P.CMD] == [1]
+    out = p.tick(1.0 + RESEND_S + 0.01)  # state 1 never came
+    assert [o[1].step for o in out if o[0] == P.CMD] == [1]
+    assert [o[1] for o in out if o[0] == P.FETCH] == [P.Fetch(key, 1, 1, p.init.run)]
+    assert not [o for o in p.tick(1.0 + 2 * RESEND_S + 0.02) if o[0] == P.FETCH]  # one query at a time
+    (got,) = [o[1] for o in p.handle(key, s1, 1.6) if o[0] == P.CMD]  # the history's answer, as an input
+    assert p.on_fetched(key, P.Fetched(1, 1, 1), 1.6) == [] and "1 state(s) from the filter's history" in p.status()
+    assert (got.step, got.fwd, got.ang) == (want.step, want.fwd, want.ang)

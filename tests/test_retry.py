@@ -79,7 +79,7 @@ def test_a_bus_history_says_not_kept_with_a_marker_old_consumers_skip(router):
         wait_for(lambda: cons.history_alive(key), 10, "the producer's history to be reachable")
         msgs, res = cons.fetch_answer(P.Fetch(key, 1, 20, RUN))
         assert [m.step for m in msgs] == list(range(6, 11)) and res.answered and res.alive
-        assert res.none == ((1, 5),) and res.count == 5  # 11..20 may still come: not in "none"
+        assert res.none == ((1, 5),) and res.count == 5 and res.last == 10  # 11..20 may come: not in "none"
         # An old consumer (ok replies only) sees exactly the payloads, the marker being an error reply.
         replies = cons.session.get(cons.key(f"{P.HISTORY}/{key}"), payload=P.Fetch(key, 1, 20).query_payload(),
                                    consolidation=zenoh.ConsolidationMode.NONE, timeout=10)

@@ -70,9 +70,11 @@ def test_lead_behind_the_slowest_filter():
 def test_a_silent_filter_stops_pacing_and_paces_again_from_where_it_is():
     t, cmds = _tour(lead=20, window=100, steps=5000, follow="a")
     assert _run_until_paced(t, cmds, 0.0) == 20
-    assert t.tick(FOLLOW_S / 2) == []  # not silent for long enough yet
+    # Silent for ASK_S: its history is asked how far it is; it answers, and has not advanced.
+    assert t.tick(FOLLOW_S / 2) == [(P.FETCH, P.Fetch(f"{P.FILTER_STATE}/a", 1, 1, RUN))]
+    assert t.on_fetched(f"{P.FILTER_STATE}/a", P.Fetched(1, 1, 0, last=0), FOLLOW_S / 2) == []
     now = FOLLOW_S + 0.01
-    resumed = [m for _, m in t.tick(now)]  # silent for FOLLOW_S: no longer waited for
+    resumed = [m for k, m in t.tick(now) if k == P.CMD]  # silent for FOLLOW_S: no longer waited for
     assert {c.step for c in resumed} == set(range(21, 121))  # the window (and re-sent: no measurement for long)
     assert not t.followers["a"].pacing
     more = _sim(t, resumed, now)
@@ -189,3 +191,35 @@ def test_a_followed_state_past_the_commands_sent_does_not_end_the_pacing():
     assert _run_until_paced(t, cmds, 0.0) == 20  # still held by the real filter, at step 0
     more = [m for _, m in t.handle(f"{P.FILTER_STATE}/a", _state("a", 5), 0.1)]
     assert [c.step for c in more] == list(range(21, 26))
+
+
+def test_a_filter_whose_states_are_lost_paces_the_tour_by_what_its_history_says():
+    """Its states stop coming (a link closed under load) while it goes on: the tour asks its history, whose
+    end-of-answer marker says the newest step it keeps, and paces from there instead of dropping it after
+    FOLLOW_S (and letting the sim run away from it)."""
+    t, cmds = _tour(lead=20, window=100, steps=5000, follow="a")
+    assert _run_until_paced(t, cmds, 0.0) == 20
+    ((_, ask),) = t.tick(0.6)
+    assert ask == P.Fetch(f"{P.FILTER_STATE}/a", 1, 1, RUN) and t.tick(0.7) == []  # one query at a time
+    more = [m for k, m in t.on_fetched(ask.key, P.Fetched(1, 1, 1, last=15), 0.7) if k == P.CMD]
+    assert t.followers["a"].step == 15 and [c.step for c in more] == list(range(21, 36))
+    assert "filter progress read from a history 1 time(s)" in t.status()
+
+
+def test_a_live_filter_too_busy_to_answer_keeps_pacing_and_an_unreachable_one_stops():
+    t, cmds = _tour(lead=20, window=100, steps=5000, follow="a")
+    assert _run_until_paced(t, cmds, 0.0) == 20
+    now = 0.0
+    while now < 5 * FOLLOW_S:  # no answer, its history reachable: slow is not dead
+        now += 0.05
+        for k, m in t.tick(now):
+            assert k == P.FETCH
+            t.on_fetched(m.key, P.Fetched(m.lo, m.hi, 0, (), answered=False, alive=True), now)
+    assert t.followers["a"].pacing and t.sent == 20 and "producer alive" in t.status()
+    end = now + 2 * FOLLOW_S
+    while now < end and t.followers["a"].pacing:  # then unreachable (killed, cut off): it stops pacing
+        now += 0.05
+        for k, m in t.tick(now):
+            if k == P.FETCH:
+                t.on_fetched(m.key, P.Fetched(m.lo, m.hi, 0, (), answered=False, alive=False), now)
+    assert not t.followers["a"].pacing and t.sent > 20 and now - t.followers["a"].t < FOLLOW_S + 0.1

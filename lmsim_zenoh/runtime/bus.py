@@ -497,6 +497,7 @@ class Bus:
         process, a replay); no end-of-answer marker at all is *no answer*."""
         got: dict[int, Any] = {}
         nones: list[list[tuple[int, int]]] = []
+        last: int | None = None
         replies = self.session.get(self.key(f"{protocol.HISTORY}/{f.key}"), payload=f.query_payload(),
                                    consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
         for reply in replies:
@@ -504,6 +505,7 @@ class Bus:
                 end = protocol.decode_history_end(reply.err.payload.to_bytes()) if reply.err is not None else None
                 if end is not None:
                     nones.append(end[0])
+                    last = max(last or 0, end[1])
                 continue
             msg = self.decode(f.key, reply.ok.payload.to_bytes())
             step = getattr(msg, "step", None)
@@ -516,7 +518,7 @@ class Bus:
         none = _common_ranges(nones, f.lo, f.hi, set(got)) if nones else ()
         answered = bool(nones)  # data without the marker: an answer cut short (the rest is asked again)
         return [got[s] for s in sorted(got)], protocol.Fetched(f.lo, f.hi, len(got), none, answered,
-                                                                 answered or self.history_alive(f.key))
+                                                                 answered or self.history_alive(f.key), last)
 
     def history_alive(self, rel: str) -> bool:
         """Whether a history of ``rel`` is reachable now (its producer's ``history/<rel>`` queryable is declared

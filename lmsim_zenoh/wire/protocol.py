@@ -892,7 +892,7 @@ class Fetched:
     history said it does not keep (they will never come from it); ``answered``, whether the history ended its
     answer (its end-of-answer marker came; False: unreachable, too slow, or cut short: ``count`` says what came
     all the same); ``alive``, whether a history of the key was reachable then (its producer's queryable declared
-    and routed)."""
+    and routed); ``last``, the newest step a history said it keeps (its producer's progress; None: not said)."""
 
     lo: int
     hi: int
@@ -900,6 +900,7 @@ class Fetched:
     none: tuple[tuple[int, int], ...] = ()
     answered: bool = True
     alive: bool = True
+    last: int | None = None
 
 
 MAX_NONE_RANGES = 64  # ranges in one end-of-answer marker (a history has a handful: before it, and its holes)
