@@ -37,6 +37,7 @@ from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
 from lmsim_zenoh.core.options import UsageError, opt
+from lmsim_zenoh.runtime.catchup import GapFetch
 from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
 from lmsim_zenoh.wire import protocol as P
 
@@ -187,6 +188,10 @@ class ViewerLogic(LogicBase):
         self.next_frame = 0.0
         self.t_report = 0.0
         self.last_skipped = 0
+        # --rrd: the recording catches up, asking the histories for the true poses and filter states its
+        # subscriptions missed (a live view only skips them).
+        self.run: str | None = None
+        self.gaps = GapFetch(lambda: self.run) if o.save else None
 
     def start(self, ctx, now: float) -> list[Out]:
         super().start(ctx, now)
@@ -203,7 +208,17 @@ class ViewerLogic(LogicBase):
             node = P.printable(key.split(P.NODES + "/", 1)[-1])  # anyone can declare a token: any text
             self.viewer.event(f"node {'joined' if msg else 'left'}: {node}", "INFO" if msg else "WARN")
         else:
+            if key == P.TRUTH_INIT:
+                self.run = msg.run
+            elif self.gaps is not None and (key == P.TRUTH_POSE or key.startswith(P.FILTER_STATE + "/")) \
+                    and msg.run in (None, self.run):
+                self.gaps.note(key, msg.step)
             self.viewer.push(key, msg)
+        return []
+
+    def on_fetched(self, key: str, fetched: P.Fetched, now: float) -> list[Out]:
+        if self.gaps is not None:
+            self.gaps.on_fetched(key, fetched, now)
         return []
 
     def tick(self, now: float) -> list[Out]:
@@ -216,13 +231,16 @@ class ViewerLogic(LogicBase):
                 self.ctx.log.info("skipped %d frame(s) in the last %.0f s to keep up (%s)",
                                   v.skipped - self.last_skipped, now - self.t_report, v.summary())
             self.last_skipped, self.t_report = v.skipped, now
-        return []
+        return self.gaps.requests(now) if self.gaps is not None else []
 
     def deadline(self) -> float:
         return self.next_frame
 
     def status(self) -> str:
-        return self.viewer.summary() if self.viewer is not None else ""
+        if self.viewer is None:
+            return ""
+        caught = self.gaps.status(time.monotonic()) if self.gaps is not None else ""
+        return self.viewer.summary() + (f"; {caught}" if caught else "")
 
     def _start_server(self) -> str:
         """Rerun's own server (gRPC proxy + web viewer) bound to --serve-host; returns the URL to log to.

@@ -3,9 +3,14 @@
 
 from __future__ import annotations
 
+import os
+import re
+import signal
+import threading
 import time
 
 import numpy as np
+from conftest import wait_for
 
 from lmsim_zenoh.runtime.catchup import PASSED_TRIES, CatchUp, ranges
 from lmsim_zenoh.tools.scoring import QUIET_S, Recorder
@@ -93,3 +98,64 @@ def test_what_the_history_went_past_is_given_up_as_unavailable_and_the_rest_is_a
     c._keys["filter/state/ekf"].next_try = 0
     c.round(now)
     assert c.settled(now) and rec.summary(steps, 0)["filters"]["ekf"]["missing_steps"] == 10
+
+
+def test_gap_fetch_asks_for_the_holes_between_what_a_logic_had_and_gives_up_what_is_not_kept():
+    from lmsim_zenoh.runtime.catchup import GapFetch
+    from lmsim_zenoh.runtime.retry import MIN_S
+
+    g, key = GapFetch(lambda: RUN), "filter/state/ekf"
+    for s in [5, 6, *range(10, 2000), 10**12]:  # holes 7..9 and 2000..10**12-1 (a forged step: one range)
+        g.note(key, s)
+    ((_, f),) = g.requests(0.0)
+    assert f == P.Fetch(key, 7, 9, RUN) and g.requests(0.0) == []  # one query per key at a time
+    g.note(key, 8)  # the history's answer, as inputs
+    g.on_fetched(key, P.Fetched(7, 9, 1, ((7, 7), (9, 9))), 0.0)  # 7 and 9 are not kept: given up
+    ((_, f),) = g.requests(0.0)
+    assert (f.lo, f.hi) == (2000, 2000 + P.MAX_FETCH - 1)
+    g.on_fetched(key, P.Fetched(f.lo, f.hi, 0, (), answered=False, alive=True), 0.0)  # no answer: back-off
+    assert g.requests(0.0) == [] and len(g.requests(MIN_S)) == 1
+    assert "1 caught up from the history" in g.status(0.0) and "2 not kept" in g.status(0.0)
+
+
+def test_a_viewer_recording_paused_for_10_s_mid_run_ends_with_every_step(tmp_path, procs, router):
+    """``lmsim viewer --rrd`` gets SIGSTOP at step 100 of a real-time run and SIGCONT 10 s later: its recording
+    catches up from the histories and has every step's true pose and both filters' estimates."""
+    import pytest
+
+    pytest.importorskip("rerun")
+    from test_faults import StepWatch
+    from test_viewer import read_rrd, temporal_steps
+
+    steps = 600  # 30 s of real time (dt 0.05 s): the pause is mid-run
+    rrd = tmp_path / "run.rrd"
+    procs.start("sim", "--connect", router, "--seed", "4")
+    procs.start("filter", "--connect", router, "--type", "ekf_slam,naive")
+    viewer = procs.start("viewer", "--rrd", str(rrd), "--connect", router)
+    wait_for(lambda: "recording to" in procs.log(viewer), 30, "the viewer to start")
+    w = StepWatch(router, "sim/meas", 100, lambda: os.kill(viewer.pid, signal.SIGSTOP))
+    try:
+        traj = procs.start("trajectory", "--connect", router, "--steps", str(steps), "--seed", "4")
+        wait_for(w.fired.is_set, 60, "step 100")
+        threading.Event().wait(10)  # the pause itself (what this test is about), not a wait for an event
+        os.kill(viewer.pid, signal.SIGCONT)
+    finally:
+        w.close()
+    assert traj.wait(120) == 0, procs.log(traj)
+
+    def caught_up() -> bool:  # the viewer's last status line: every step logged, nothing asked for any more
+        lines = [ln for ln in procs.log(viewer).splitlines() if "true poses, filter states" in ln]
+        if not lines:
+            return False
+        m = re.search(r"logged (\d+) true poses, filter states ekf_slam=(\d+), naive=(\d+)", lines[-1])
+        asked = [int(n) for n in re.findall(r"(\d+) asked for", lines[-1])]
+        return bool(m) and min(int(x) for x in m.groups()) >= steps and not any(asked)
+
+    wait_for(caught_up, 120, "the viewer to have logged every step")
+    assert "caught up from the history" in procs.log(viewer)  # it was behind, and caught up
+    assert procs.stop(viewer, timeout=30) == 0, procs.log(viewer)
+    by = read_rrd(rrd)
+    want = set(range(1, steps + 1))
+    for entity in ("/world/truth/pose", "/world/filters/ekf_slam/pose", "/world/filters/naive/pose"):
+        got = set(temporal_steps(by[entity]).tolist())
+        assert want <= got, (entity, len(want - got), sorted(want - got)[:10])

@@ -191,3 +191,91 @@ class CatchUp:
                                                   f" (asking again every {s.backoff:.1f} s)" if s.backoff else "")
                 for k, s in asking) + f"; {sum(s.fetched for s in self._keys.values())} fetched" + \
                 (f", {self.failures} queries failed" if self.failures else "")
+
+
+@dataclass
+class _Holes:
+    top: int  # the newest step had
+    holes: list[list[int]] = field(default_factory=list)  # [lo, hi] ranges below top not had, in order
+    retry: Backoff = field(default_factory=Backoff)
+    asking: bool = False
+    fetched: int = 0
+    unavailable: int = 0  # steps the history said it does not keep: given up
+
+    def take(self, step: int) -> bool:
+        """Note ``step`` as had; True when it filled (part of) a hole."""
+        if step > self.top:
+            if step > self.top + 1:
+                self.holes.append([self.top + 1, step - 1])
+            self.top = step
+            return False
+        for i, (lo, hi) in enumerate(self.holes):
+            if lo <= step <= hi:
+                self.holes[i:i + 1] = [r for r in ([lo, step - 1], [step + 1, hi]) if r[0] <= r[1]]
+                return True
+        return False
+
+    def drop(self, lo: int, hi: int) -> int:
+        """Remove lo..hi from the holes; returns how many steps were removed."""
+        out, n = [], 0
+        for a, b in self.holes:
+            if b < lo or a > hi:
+                out.append([a, b])
+                continue
+            n += min(b, hi) - max(a, lo) + 1
+            out += [r for r in ([a, lo - 1], [hi + 1, b]) if r[0] <= r[1]]
+        self.holes = out
+        return n
+
+    def missing(self) -> int:
+        return sum(b - a + 1 for a, b in self.holes)
+
+
+class GapFetch:
+    """Catching up for a logic (it has no bus of its own: it asks with ``(FETCH, Fetch)`` outputs, answered as
+    inputs then ``on_fetched``): the holes between the first and the newest step it had of each key are asked
+    of the key's history, ``MAX_FETCH`` steps and one query per key at a time, again with back-off
+    (:class:`~lmsim_zenoh.runtime.retry.Backoff`) when a query brings nothing; the steps a history says it does
+    not keep are given up and counted. Used by the viewer's ``--rrd`` recording. Holes are ranges, so a forged
+    step far ahead costs one range, not memory."""
+
+    def __init__(self, run: Callable[[], str | None] = lambda: None) -> None:
+        self.run = run
+        self.keys: dict[str, _Holes] = {}
+
+    def note(self, key: str, step: int) -> None:
+        h = self.keys.get(key)
+        if h is None:
+            self.keys[key] = _Holes(step)
+        elif h.take(step) and h.asking:
+            h.fetched += 1
+
+    def requests(self, now: float) -> list[tuple[str, P.Fetch]]:
+        out = []
+        for key, h in self.keys.items():
+            if h.holes and not h.asking and h.retry.due(now):
+                lo = h.holes[0][0]
+                h.asking = True
+                out.append((P.FETCH, P.Fetch(key, lo, min(h.holes[0][1], lo + P.MAX_FETCH - 1), self.run())))
+        return out
+
+    def on_fetched(self, key: str, res: P.Fetched, now: float) -> None:
+        h = self.keys.get(key)
+        if h is None:
+            return
+        h.asking = False
+        for lo, hi in res.none:
+            h.unavailable += h.drop(lo, hi)
+        if res.count or res.none:
+            h.retry.answered()
+        else:  # nothing came (no answer, or none of this run): asked again after the back-off
+            h.retry.no_answer(now, res.alive or res.answered)
+
+    def status(self, now: float) -> str:
+        parts = []
+        for key, h in sorted(self.keys.items()):
+            if h.holes or h.fetched or h.unavailable:
+                parts.append(f"{key}: {h.fetched} caught up from the history, {h.missing()} asked for"
+                             + (f", {h.unavailable} not kept" if h.unavailable else "")
+                             + (f" ({h.retry.describe(key, now)})" if h.holes and h.retry.waiting() else ""))
+        return "; ".join(parts)

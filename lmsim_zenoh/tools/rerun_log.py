@@ -193,6 +193,7 @@ class SimViewer:
         self.grid: P.Grid | None = None
         self.frames = 0
         self.skipped = 0
+        self.late = 0  # true poses and states drawn after newer ones (caught up from a history)
         self.truth_poses = 0
         self._rate_t: float | None = None
         self._rate_step = 0
@@ -408,6 +409,12 @@ class SimViewer:
 
     def _on_truth(self, batch: list[P.TruthPose]) -> None:
         batch.sort(key=lambda m: m.step)
+        if self.truth_top is not None and batch[0].step < self.truth_top and batch[0].step != 1:
+            late = [m for m in batch if m.step < self.truth_top]
+            self._late_truth(late)
+            batch = batch[len(late):]
+            if not batch:
+                return
         if self.truth_top is not None:
             first = batch[0].step
             if first > self.truth_top + 1:
@@ -430,6 +437,20 @@ class SimViewer:
         if len(self.truth) > TRUTH_KEEP:
             for s in sorted(self.truth)[: len(self.truth) - TRUTH_KEEP]:
                 del self.truth[s]
+
+    def _late_truth(self, batch: list[P.TruthPose]) -> None:
+        """True poses of steps before the newest drawn: a hole caught up from the history (``--rrd`` of a viewer
+        whose subscription missed them). Drawn at their own steps, as their own stretch of path, leaving the
+        newest pose and path where they are."""
+        steps = np.array([m.step for m in batch], dtype=np.int64)
+        ts = np.array([m.t for m in batch], dtype=float)
+        poses = np.array([m.pose for m in batch], dtype=float).reshape(-1, 3)
+        self._rows("world/truth/pose", _arrows).add(steps, ts, poses[:, :2], _heading_vectors(poses))
+        self._rows("world/truth/path", _strips).add(steps, ts, _segments(None, poses[:, :2]))
+        for m in batch:
+            self.truth[m.step] = m.pose
+        self.truth_poses += len(batch)
+        self.late += len(batch)
 
     def _on_meas(self, batch: list[P.Meas]) -> None:
         """The rays of the every-th steps, from their true pose (which may come in a later batch)."""
@@ -470,6 +491,12 @@ class SimViewer:
     def _on_states(self, name: str, batch: list[P.FilterState], st: DrainStats) -> None:
         tr = self._track(name)
         batch.sort(key=lambda m: m.step)
+        if tr.last_step is not None and batch[0].step < tr.last_step:  # caught up from the history: see _late_truth
+            late = [m for m in batch if m.step < tr.last_step]
+            self._late_states(tr, late, st)
+            batch = batch[len(late):]
+            if not batch:
+                return
         if tr.last_step is not None and batch[0].step > tr.last_step + 1:
             self.event(f"step gap in filter/state/{name}: {tr.last_step} -> {batch[0].step} "
                        f"({batch[0].step - tr.last_step - 1} missing)", "WARN")
@@ -485,6 +512,22 @@ class SimViewer:
         tr.last_step = int(steps[-1])
         tr.poses += len(batch)
         tr.pending.extend(batch)
+        for m in batch:
+            if m.step % self.opt.every == 0:
+                self._frame(tr, m)
+                st.frames += 1
+
+    def _late_states(self, tr: _Track, batch: list[P.FilterState], st: DrainStats) -> None:
+        steps = np.array([m.step for m in batch], dtype=np.int64)
+        ts = np.array([m.t for m in batch], dtype=float)
+        poses = np.array([m.pose for m in batch], dtype=float).reshape(-1, 3)
+        base = f"world/filters/{tr.name}"
+        self._rows(f"{base}/pose", _arrows).add(steps, ts, poses[:, :2], _heading_vectors(poses))
+        self._rows(f"{base}/path", _strips).add(steps, ts, _segments(None, poses[:, :2]))
+        self._rows(f"errors/landmarks/{tr.name}", _scalars).add(steps, ts, np.array([len(m.ids) for m in batch], float))
+        tr.poses += len(batch)
+        tr.pending.extend(batch)
+        self.late += len(batch)
         for m in batch:
             if m.step % self.opt.every == 0:
                 self._frame(tr, m)
