@@ -179,3 +179,47 @@ def test_catch_up_asks_a_silent_live_producer_for_ever_and_gives_up_only_once_it
     bus.held = {s: _state(s) for s in range(1, steps + 1)}  # it comes back: no longer gone, and all is had
     c.round(now)
     assert not c.gone(now) and rec.summary(steps, 0)["filters"]["ekf"]["missing_steps"] == 0
+
+
+def test_a_filter_whose_sim_history_does_not_answer_keeps_asking_and_ends_with_every_step(procs, router, zsession):
+    """The flapping-link stall, in a process: the sim's history gives no answer to the filter's first queries
+    (an error reply that is no end-of-answer marker, as a query cut off on a dying link ends), then answers.
+    A filter used to count 3 such answers as "not in the history", skip steps 1..5 and mark every state lost;
+    it now asks again with back-off while the sim's queryable is there, and gets every step."""
+    from test_nodes import Capture
+
+    refusals, steps, gap = 4, 20, 5  # more refusals than the 3 tries of before
+    init = P.TruthInit(np.zeros(3), 0.1, run=RUN)
+    payloads = {s: P.encode(_meas(s)) for s in range(1, steps + 1)}
+    asked: list[int] = []
+
+    def on_query(query) -> None:  # the sim's history/sim/meas: no answer at first, then the steps it has
+        lo, hi = P.decode_history_query(query.payload.to_bytes())
+        asked.append(lo)
+        if len(asked) <= refusals:
+            query.reply_err(b"link closing")
+            return
+        for s in range(lo, min(hi, steps) + 1):
+            query.reply(f"{P.HISTORY}/{P.MEAS}", payloads[s])
+        query.reply_err(P.history_end_payload([], steps))
+
+    cap = Capture(zsession, "filter/state/**")
+    queryable = zsession.declare_queryable(f"{P.HISTORY}/{P.MEAS}", on_query)
+    filt = procs.start("filter", "--connect", router, "--type", "ekf_slam", "--name", "late")
+    wait_for(lambda: "waiting for sim/truth/init" in procs.log(filt), 30, "the filter to start")
+    with Bus(BusConfig(connect=(router,), mode="client"), "sim") as sim:
+        sim.publisher(P.TRUTH_INIT, latched=True).put(init)
+        wait_for(lambda: 0 in cap.steps("filter/state/late"), 30, "the filter's initial state")
+        live = sim.publisher(P.MEAS)
+        wait_for(live.matched, 30, "the filter's subscription")
+        for s in range(gap + 1, steps + 1):  # live from step 6: 1..5 were missed
+            live.put(_meas(s))
+        wait_for(lambda: steps in cap.steps("filter/state/late"), 60, "the filter to reach the last step")
+    states = [P.decode("filter/state/late", p) for p in cap.by_key("filter/state/late")]
+    assert sorted(s.step for s in states) == list(range(0, steps + 1)) and not any(s.lost for s in states)
+    assert asked[:refusals + 1] == [1] * (refusals + 1)  # asked again for step 1 until it came
+    assert procs.stop(filt) == 0
+    log = procs.log(filt)
+    assert "step gap" not in log and "5 step(s) from the history" in log, log[-2000:]
+    queryable.undeclare()
+    cap.close()
