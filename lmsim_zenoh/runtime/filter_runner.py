@@ -44,7 +44,10 @@ class FilterRunner:
     a late start, a restart, a partition), it asks the sim's history for them, ``MAX_FETCH`` at a
     time (:meth:`take_requests`). Steps that neither the live stream nor the history delivered
     within ``REORDER_WAIT_S`` are skipped and the filter is *lost* from then on (every state says
-    so), instead of publishing a confident estimate.
+    so), instead of publishing a confident estimate. Only an *answer* counts here (steps, or the
+    history's end-of-answer marker): a query nothing answered is asked again with back-off for as
+    long as the sim's history is reachable (:mod:`lmsim_zenoh.runtime.retry`), and its steps are
+    given up without an answer only once the sim is gone.
     """
 
     def __init__(self, init: P.TruthInit, filters: list[tuple[str, Filter]]) -> None:
@@ -188,8 +191,7 @@ class FilterRunner:
                 elif self.next_step == res.lo:  # the sim is gone (with its history): the gap is given up now
                     self.unfetchable = (res.lo, FETCH_TRIES, now)
                 return
-            if res.answered:
-                self.retry.answered()
+            self.retry.answered()
             self.fetched += res.count
             self.more_history = res.count == res.hi - res.lo + 1  # a full answer: the history may go on
             if self.next_step == res.lo:  # the history did not have the step that was asked for
