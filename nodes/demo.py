@@ -328,11 +328,13 @@ def _completeness(summary: dict, catch: CatchUp | None, best_effort: bool) -> in
     if not short and not smoothed:
         return 0
     gone = catch.unavailable() if catch is not None else {}
+    dead = catch.gone(time.monotonic()) if catch is not None else []  # unreachable for GONE_S: not asked to the end
     what = ", ".join([*(f"{n} misses {k} step(s)" for n, k in sorted(short.items())),
                       *(f"no smoothed trajectory from {n}" for n in smoothed)])
     (log.warning if best_effort else log.error)(
-        "incomplete outputs: %s (summary.json's missing_steps; no history had them%s)%s", what,
+        "incomplete outputs: %s (summary.json's missing_steps; no history had them%s%s)%s", what,
         f": {', '.join(f'{k} {v}' for k, v in sorted(gone.items()))}" if gone else "",
+        f"; the history of {', '.join(dead)} is gone (unreachable)" if dead else "",
         "" if best_effort else f"; exit status {INCOMPLETE} (--best-effort: 0)")
     return 0 if best_effort else INCOMPLETE
 

@@ -223,3 +223,22 @@ def test_a_filter_whose_sim_history_does_not_answer_keeps_asking_and_ends_with_e
     assert "step gap" not in log and "5 step(s) from the history" in log, log[-2000:]
     queryable.undeclare()
     cap.close()
+
+
+def test_the_demo_says_which_history_is_gone_when_its_outputs_are_incomplete(caplog):
+    from lmsim_zenoh.nodes.demo import INCOMPLETE, _completeness
+
+    bus = SilentBus()
+    bus.alive = False
+    lacking = {"filter/state/ekf": np.arange(1, 11)}
+    c = CatchUp(bus, lambda now: lacking, lambda key, msg: None)
+    now = time.monotonic() - 2 * GONE_S  # unreachable at every query since then: gone by now
+    while now < time.monotonic():
+        c.round(now)
+        c._keys["filter/state/ekf"].next_try = 0
+        now += 1.0
+    assert c.gone(time.monotonic()) == ["filter/state/ekf"] and c.settled(time.monotonic())
+    summary = {"filters": {"ekf": {"missing_steps": 10}}}
+    with caplog.at_level("ERROR"):
+        assert _completeness(summary, c, best_effort=False) == INCOMPLETE
+    assert "the history of filter/state/ekf is gone (unreachable)" in caplog.text
