@@ -498,6 +498,7 @@ class Bus:
         got: dict[int, Any] = {}
         nones: list[list[tuple[int, int]]] = []
         last: int | None = None
+        self.history_alive(f.key)  # its querier first: the matching status is known by the end of the answer
         replies = self.session.get(self.key(f"{protocol.HISTORY}/{f.key}"), payload=f.query_payload(),
                                    consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
         for reply in replies:
