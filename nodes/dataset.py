@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lmsim_zenoh.core.calibration import NoiseEstimate, calibrate
+from lmsim_zenoh.core.calibration import WINDOW_S, NoiseEstimate, calibrate
 from lmsim_zenoh.core.config import DEFAULT_NOISE, NOISE_PROFILES, ConfigError, NoiseProfile
 from lmsim_zenoh.core.geometry import wrap_angle
 from lmsim_zenoh.core.motion import Constraints
@@ -66,7 +66,7 @@ class DatasetOptions:
     sigma_ang: float | None = opt(None, "odometry sigma per step on the turn (rad; wins over --noise)")
     sigma_range: float | None = opt(None, "range sigma (m; wins over --noise)")
     sigma_bearing: float | None = opt(None, "bearing sigma (rad; wins over --noise)")
-    window: float = opt(1.0, "--noise calibrate: odometry window (s)")
+    window: float = opt(WINDOW_S, "--noise calibrate: odometry window (s)")
     journal: str | None = opt(None, "record the published steps in FILE; a node started on an existing journal "
                               "publishes them again and continues the run", metavar="FILE", run="journal")
     history: int = opt(P.DEFAULT_HISTORY, "steps of sim/meas and sim/truth/pose kept for late or restarted filters")

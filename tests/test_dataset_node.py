@@ -208,7 +208,8 @@ def test_dataset6_robot1_first_2000_steps(tmp_path):
     assert res.ok, res.error
     s = json.loads(res.files["summary.json"])
     assert s["steps"] == 2000 and s["source"]["t0"] == pytest.approx(1248444187.156)
-    assert 0.05 < s["noise"]["sigma_range"] < 0.2 and 0.004 < s["noise"]["sigma_bearing"] < 0.02
+    # the whole log's sigmas, the readings' correlation over 5 s windows counted (docs/datasets.md)
+    assert 0.15 < s["noise"]["sigma_range"] < 0.4 and 0.02 < s["noise"]["sigma_bearing"] < 0.06
     assert s["filters"]["ekf_slam"]["missing_steps"] == 0
     assert len(res.files["truth.tum"].splitlines()) == 2000
 
