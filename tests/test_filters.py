@@ -108,7 +108,7 @@ class DenseSlam:
 def test_one_predict_one_update_by_hand():
     x0 = np.array([0.1, -0.2, 0.3])
     P0 = np.diag([1e-3, 2e-3, 5e-4])
-    f = EkfSlam(x0, V, W, P0=P0)
+    f = EkfSlam(x0, V, W, P0=P0, observability="standard")  # the plain EKF, by hand
     # Step 1: a new landmark (id 7) is inserted from r=2, beta=0.4.
     f.update(np.array([7]), np.array([2.0]), np.array([0.4]))
     a = 0.3 + 0.4
@@ -152,7 +152,8 @@ def _correlated_filter(n_lm: int = 5, seed: int = 3) -> EkfSlam:
     """An EkfSlam whose P has real cross-covariances (a few predict/update cycles). Its readings are random,
     not drawn from the model, so the outlier gate is off: these tests check the update's algebra."""
     rng = np.random.default_rng(seed)
-    f = EkfSlam([0, 0, 0.2], V * 100, W * 10, P0=np.diag([1e-3, 1e-3, 1e-4]), capacity=2, outlier_gate=math.inf)
+    f = EkfSlam([0, 0, 0.2], V * 100, W * 10, P0=np.diag([1e-3, 1e-3, 1e-4]), capacity=2, outlier_gate=math.inf,
+                observability="standard")
     ids = np.arange(n_lm)
     f.update(ids, rng.uniform(1, 3, n_lm), rng.uniform(-1, 1, n_lm))
     for _ in range(3):
@@ -210,9 +211,9 @@ def test_batched_update_equals_dense_and_sequential():
 
 
 def test_matches_dense_reference_through_capacity_growth():
-    """100 steps of a seeded run vs the dense textbook EKF; capacity 1 forces regrowth and re-layout."""
+    """100 steps of a seeded run vs the dense textbook EKF (the plain one); capacity 1 forces regrowth and re-layout."""
     run = simulate(seed=5, steps=100)
-    f = EkfSlam(run.poses[0], V, W, capacity=1)
+    f = EkfSlam(run.poses[0], V, W, capacity=1, observability="standard")
     ref = DenseSlam(run.poses[0])
     for cmd, (ids, r, b) in zip(run.cmds, run.meas, strict=True):
         f.predict(*cmd)

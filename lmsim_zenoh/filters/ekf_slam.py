@@ -10,6 +10,22 @@ Model (see :mod:`lmsim_zenoh.core.motion` and :mod:`lmsim_zenoh.core.sensing`):
     update    S = H P H^T + W,  K = P H^T S^-1,  mean += K nu,  P -= K S K^T
     insert    l = g(x, z),  P_ll = Gx P_xx Gx^T + Gz W Gz^T,  P_l: = Gx P_x:  (sensing.inverse_jacobians)
 
+Consistency (``observability="constrained"``, the default): the observability-constrained EKF (OC-EKF,
+Huang, Mourikis, Roumeliotis, IJRR 2010), as ukf_slam's. Range and bearing cannot see a global translation and
+rotation of the pose and the whole map, N = [[I2, J p], [0, 1], [I2, J l_j] ...] (J the 90-degree rotation),
+but the plain EKF's Jacobians, each at its newest estimate, make its linearised system observable along the
+rotation: the heading gains information no reading carries and the covariance becomes overconfident. On MRCLAM
+Dataset 6 (docs/results.md) that took robots 4 and 5, which see the first landmarks from 5 m with a heading
+already 0.05 rad off and then go for tens of seconds unseen, to median NEES 18-20 and 0.72-0.78 m (232-268 and
+1.02-1.15 m with the former calibration), against 4-7 and 0.41-0.50 m constrained; on the simulator's high noise
+profile the mean NEES of 10 tours went from a median 4.3 (max 15.7) to 2.9 (max 5.5). The constrained filter
+predicts with Phi = [[1, 0, -(y'_k+1 - y'_k)], [0, 1, x'_k+1 - x'_k], [0, 0, 1]] in place of F (x'_k the prior
+- predicted - poses, so that Phi N_k = N_k+1) and projects each reading's Jacobian block onto H* N = 0
+(H* = H (I - N (N^T N)^-1 N^T), the nearest such Jacobian) with N at the step's prior pose and the landmark's
+first estimate, kept from its insertion. At the linearisation point itself H N = 0 already, so a reading of a
+landmark that has not moved since its insertion, from a pose no update has moved, is unchanged. The outlier
+gate and the association test the plain linearisation's S. ``"standard"``: the plain EKF.
+
 Per step, all observations of landmarks already in the state are fused in one
 batched update; new landmarks are inserted afterwards, from the updated pose
 (a second batched update fuses any further readings of a just-inserted id in
@@ -84,6 +100,9 @@ class EkfSlam(SlamAssociation, Filter):
         prefilter_margin: float = opt(2.0, "nearest: landmarks within max(range) + this (m) are tested")
         outlier_gate: float = opt(OUTLIER_GATE, GATE_HELP)
         readmit: int = opt(READMIT, READMIT_HELP)
+        observability: str = opt("constrained", "constrained: the Jacobians keep the global translation and rotation "
+                                 "unobservable (OC-EKF, a consistent covariance); standard: the plain EKF",
+                                 choices=("constrained", "standard"))
 
     def __init__(self, init_pose, V, W, options: EkfSlam.Options | None = None, *, P0=None, capacity: int = 16,
                  symmetrize_every: int = 100, **given: Any) -> None:
@@ -93,6 +112,9 @@ class EkfSlam(SlamAssociation, Filter):
             raise ValueError(f"association must be 'known' or 'nearest', got {o.association!r}")
         if o.gate <= 0 or o.confirm < 1 or o.candidate_ttl < 0 or capacity < 1:
             raise ValueError("gate must be > 0, confirm >= 1, candidate_ttl >= 0, capacity >= 1")
+        if o.observability not in ("constrained", "standard"):
+            raise ValueError(f"observability must be 'constrained' or 'standard', got {o.observability!r}")
+        self.constrained = o.observability == "constrained"
         self.association = o.association
         self.gate = float(o.gate)
         self.new_gate = float(o.new_gate) if o.new_gate is not None else 4.0 * self.gate
@@ -110,6 +132,7 @@ class EkfSlam(SlamAssociation, Filter):
         self._ids = np.zeros(self._cap, dtype=np.int64)  # -1 while tentative ("nearest" mode)
         self._hits = np.zeros(self._cap, dtype=np.int64)  # sightings per slot
         self._last_seen = np.zeros(self._cap, dtype=np.int64)  # update() count at the last sighting
+        self._first = np.zeros((self._cap, 2))  # per slot: the landmark's first estimate (the constrained nullspace)
         self._slot: dict[int, int] = {}  # landmark id -> slot k (state rows 3+2k, 4+2k)
         self._next_id = 0  # own ids in "nearest" mode
         self._steps = 0  # update() calls, for candidate ages and periodic symmetrization
@@ -119,6 +142,7 @@ class EkfSlam(SlamAssociation, Filter):
         self._order: tuple[np.ndarray, np.ndarray, np.ndarray] = ()  # type: ignore[assignment]
         self._x[:3] = self.init_pose
         self._x[2] = wrap(self._x[2])
+        self._prior = self._x[:3].tolist()  # the prior (predicted) pose of the current step (constrained)
         if P0 is not None:
             P0 = np.array(P0, dtype=float)
             if P0.shape != (3, 3):
@@ -155,13 +179,23 @@ class EkfSlam(SlamAssociation, Filter):
         x, P = self._x, self.cov
         x0, y0, th = x[:3].tolist()
         c, s = math.cos(th), math.sin(th)
-        P[:3, :3] = motion.pose_cov_step(P[:3, :3], self.V, fwd, c, s)
-        if self._n:  # P_xm <- F P_xm: rows 0 and 1 gain -fwd s and fwd c times row 2 (F's only off-diagonals)
+        x1, y1 = x0 + fwd * c, y0 + fwd * s
+        a, b = -fwd * s, fwd * c  # F's only off-diagonals, F[0, 2] and F[1, 2]
+        if self.constrained:
+            # Phi from the prior estimates, Phi[0, 2] = -(y'_k+1 - y'_k), Phi[1, 2] = x'_k+1 - x'_k, so that
+            # Phi N_k = N_k+1: the linearised motion keeps the global rotation unobservable (with F it is
+            # the same except by the last update's correction of the position).
+            a, b = -(y1 - self._prior[1]), x1 - self._prior[0]
+            P[:3, :3] = _phi_cov(P[:3, :3], self.V, a, b, c, s)
+        else:
+            P[:3, :3] = motion.pose_cov_step(P[:3, :3], self.V, fwd, c, s)
+        if self._n:  # P_xm <- F P_xm: rows 0 and 1 gain a and b times row 2
             Pxm = P[:3, 3:]
-            Pxm[0] += (-fwd * s) * Pxm[2]
-            Pxm[1] += (fwd * c) * Pxm[2]
+            Pxm[0] += a * Pxm[2]
+            Pxm[1] += b * Pxm[2]
             P[3:, :3] = Pxm.T
-        x[:3] = (x0 + fwd * c, y0 + fwd * s, wrap(th + ang))
+        x[:3] = (x1, y1, wrap(th + ang))
+        self._prior = [x1, y1, float(x[2])]
 
     # ------------------------------------------------------------------ update
 
@@ -207,9 +241,9 @@ class EkfSlam(SlamAssociation, Filter):
         keep = np.concatenate([np.ones(3, bool), np.repeat(keep_slot, 2)])
         x_new = self._x[: self.dim][keep]
         P_new = self.cov[np.ix_(keep, keep)]
-        for arr in (self._ids, self._hits, self._last_seen):
+        for arr in (self._ids, self._hits, self._last_seen, self._first):
             kept = arr[:n][keep_slot]
-            arr[: kept.size] = kept
+            arr[: kept.shape[0]] = kept
         self._n = int(keep_slot.sum())
         self._layout += 1
         self._x[: self.dim] = x_new
@@ -260,6 +294,8 @@ class EkfSlam(SlamAssociation, Filter):
             hb[0], hb[1], hb[2], hb[c], hb[c + 1] = dy / q, -dx / q, -1.0, -dy / q, dx / q
             nu[2 * i] = r - rq
             nu[2 * i + 1] = wrap(b - wrap(math.atan2(dy, dx) - th))
+        if self.constrained:
+            _constrain(Hs, self._prior, self._first[slots_l])
         PHt = P[:, cols] @ Hs.T  # (N x 2m)
         S = Hs @ PHt[cols]  # Cholesky reads its lower triangle only: no symmetrisation needed
         S += self._noise_blocks(m)
@@ -300,12 +336,12 @@ class EkfSlam(SlamAssociation, Filter):
             buf = np.zeros(dim * dim)
             buf[: N_new * N_new].reshape(N_new, N_new)[:N_old, :N_old] = self.cov
             grown = []
-            for arr in (self._ids, self._hits, self._last_seen):
-                a = np.zeros(cap, dtype=np.int64)
+            for arr in (self._ids, self._hits, self._last_seen, self._first):
+                a = np.zeros((cap, *arr.shape[1:]), dtype=arr.dtype)
                 a[:n_old] = arr[:n_old]
                 grown.append(a)
             self._x, self._pbuf, self._cap = x, buf, cap
-            self._ids, self._hits, self._last_seen = grown
+            self._ids, self._hits, self._last_seen, self._first = grown
         else:
             buf = self._pbuf
             # Move rows to stride N_new, last rows first: a chunk's destination never covers a
@@ -343,6 +379,7 @@ class EkfSlam(SlamAssociation, Filter):
             P[j : j + 2, j : j + 2] = 0.5 * (Pll + Pll.T)
             x[j : j + 2] = l
             slot = (j - 3) // 2
+            self._first[slot] = l
             self._ids[slot] = ids[i]
             self._hits[slot] = 0
             if ids[i] >= 0:
@@ -373,3 +410,33 @@ class EkfSlam(SlamAssociation, Filter):
         return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots], self._x.take(xy),
                         lcov.reshape(-1, 2, 2), "filter" if self.association == "nearest" else "truth",
                         self.outliers.stats())
+
+
+def _phi_cov(P: np.ndarray, V: np.ndarray, a: float, b: float, c: float, s: float) -> np.ndarray:
+    """Phi P Phi^T + G V G^T, Phi = [[1, 0, a], [0, 1, b], [0, 0, 1]], G = [[c, 0], [s, 0], [0, 1]], symmetrised."""
+    Phi = np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]])
+    G = np.array([[c, 0.0], [s, 0.0], [0.0, 1.0]])
+    out = Phi @ P @ Phi.T + G @ V @ G.T
+    return 0.5 * (out + out.T)
+
+
+def _constrain(Hs: np.ndarray, prior: list[float], first: np.ndarray) -> None:
+    """Project each reading's Jacobian block onto H* N = 0, in place (the OC-EKF's nearest such Jacobian in the
+    Frobenius norm, Huang, Mourikis, Roumeliotis, IJRR 2010): H* = H (I - N (N^T N)^-1 N^T).
+
+    Reading i's block is over (pose, its landmark), rows 2i and 2i + 1 of ``Hs``, columns 0-2 and 3 + 2i, 4 + 2i;
+    its N = [[I2, J p], [0, 1], [I2, J l]] spans the global translation and rotation at the step's prior pose p
+    and the landmark's first estimate l (J the 90-degree rotation: J (x, y) = (-y, x))."""
+    m = first.shape[0]
+    i = np.arange(m)
+    cols = np.concatenate([np.broadcast_to(np.arange(3), (m, 3)), 3 + 2 * i[:, None] + np.arange(2)], axis=1)
+    rows = 2 * i[:, None] + np.arange(2)
+    H = Hs[rows[:, :, None], cols[:, None, :]]  # (m, 2, 5)
+    N = np.zeros((m, 5, 3))
+    N[:, 0, 0] = N[:, 1, 1] = N[:, 2, 2] = N[:, 3, 0] = N[:, 4, 1] = 1.0
+    N[:, 0, 2], N[:, 1, 2] = -prior[1], prior[0]
+    N[:, 3, 2], N[:, 4, 2] = -first[:, 1], first[:, 0]
+    Nt = N.transpose(0, 2, 1)
+    HN = H @ N
+    H -= HN @ np.linalg.solve(Nt @ N, Nt)
+    Hs[rows[:, :, None], cols[:, None, :]] = H
