@@ -133,13 +133,19 @@ def test_ukf_loc_with_tiny_noise_equals_ekf_loc_on_one_step():
     np.testing.assert_allclose(eu.pose_cov, ee.pose_cov, rtol=1e-4, atol=1e-16)
 
 
-def test_ukf_slam_with_tiny_noise_equals_ekf_slam():
+@pytest.mark.parametrize("observability", ["standard", "constrained"])
+def test_ukf_slam_with_tiny_noise_equals_ekf_slam(observability):
+    """The plain filters on the run; the constrained ones on its one reading per step: ukf_slam projects a
+    step's readings jointly onto the nullspace and ekf_slam each reading's Jacobian block on its own, which
+    agree for one reading (to 1e-10 here) and differ by up to 7e-4 m in the landmarks with several."""
     run = simulate(seed=4, steps=60)
     V, W = _tiny()
     # the tiny noise is not the simulation's: every innovation would fail the outlier gate, so it is off
-    e = EkfSlam(run.poses[0], V, W, outlier_gate=math.inf)
-    u = UkfSlam(run.poses[0], V, W, observability="standard", outlier_gate=math.inf)
-    for cmd, m in zip(run.cmds, run.meas, strict=True):
+    e = EkfSlam(run.poses[0], V, W, outlier_gate=math.inf, observability=observability)
+    u = UkfSlam(run.poses[0], V, W, observability=observability, outlier_gate=math.inf)
+    for k, (cmd, m) in enumerate(zip(run.cmds, run.meas, strict=True)):
+        if observability == "constrained":  # one reading, a different one each step
+            m = tuple(a[k % max(1, a.size) :][:1] for a in m)
         for f in (e, u):
             f.predict(*cmd)
             f.update(*m)

@@ -176,3 +176,23 @@ def test_stats_travel_on_the_wire_and_bad_ones_are_rejected():
     for bad in ({"gated": -1}, {"gated": 1.5}, {"no/slash": 1}, {f"k{i}": 1 for i in range(P.MAX_STATS + 1)}, [1]):
         with pytest.raises(P.DecodeError):
             P.decode("filter/state/ekf_slam", msgpack.packb({**d, "stats": bad}))
+
+
+@pytest.mark.skipif(not MRCLAM6.is_dir(), reason=f"the MRCLAM Dataset 6 copy is not at {MRCLAM6}")
+def test_real_data_smoothed_blind_stretches():
+    """Robot 4 of Dataset 6, the whole log (it goes up to 80 s without a sighting): between keyframes the
+    smoothed steps follow the odometry's random walk bridged to the next keyframe (0.314 m measured; spreading
+    the mismatch in proportion to the steps gave 0.401 m)."""
+    from lmsim_zenoh.core.calibration import calibrate
+    from lmsim_zenoh.core.mrclam import load_mrclam
+
+    run = load_mrclam(MRCLAM6, 4)
+    V, W = noise_covariances(calibrate(run).profile())
+    f = make_filter("graph_slam", run.init_pose, V, W)
+    move = run.cmd * run.dt
+    for k in range(run.steps):
+        f.predict(float(move[k, 0]), float(move[k, 1]))
+        z = run.sightings[k].reshape(-1, 3)
+        f.update(z[:, 0].astype(np.int64), z[:, 1], z[:, 2])
+    pos, _ = metrics.pose_errors(run.truth, f.smoothed_trajectory())
+    assert float(np.sqrt(np.mean(pos**2))) < 0.36

@@ -52,9 +52,13 @@ it ignores the readings since).
 :meth:`smoothed_trajectory` returns the smoothed poses of all steps so far: the batch MAP solution of
 the keyframes (Levenberg-Marquardt on all factors, started from iSAM2's estimate, which is only
 relinearised where a variable moved more than ``relinearize_threshold``), and between keyframes a and b
-the steps' composed motion from x_a with the mismatch at x_b, d = Log((x_a T_ab)^-1 x_b), spread over them
-in proportion to their steps. Association: known ids only (a -1 id raises ``ValueError``; use ukf_slam or
-ekf_slam with association="nearest").
+the steps' composed motion from x_a corrected by the mismatch at x_b, d = Log((x_a T_ab)^-1 x_b), as the
+odometry's random walk distributes it: step i gets E[e_i | e_b = d] = C_i Ad(T_ib^-1)^T C_b^-1 d (C_i the
+covariance accumulated to step i, the one ``predict`` builds; a Gaussian bridge, 0 at x_a and d at x_b).
+Real data goes tens of seconds between sightings (MRCLAM Dataset 6 robot 4: 0.401 m smoothed ATE with the
+mismatch spread in proportion to the steps, 0.314 m bridged); on the simulator's tours, which see landmarks
+nearly every step, the two differ by less than 2 mm. Association: known ids only (a -1 id raises
+``ValueError``; use ukf_slam or ekf_slam with association="nearest").
 
 Cost: iSAM2 updates only the cliques touched by the new factors (amortised
 near-constant per step on exploration, more on loop closures); the marginals
@@ -189,9 +193,10 @@ class GraphSlam(Filter):
         self._graph.add(gtsam.PriorFactorPose2(X(0), self._pose, gtsam.noiseModel.Diagonal.Sigmas(
             np.array(prior_sigmas))))
         self._values.insert(X(0), self._pose)
-        # per step (update() call): (keyframe index, the motion since that keyframe, steps since it)
-        self._step_pose: list[tuple[int, Any, int]] = []
-        self._key_motion: list[tuple[Any, int]] = []  # per keyframe k >= 1: (motion from k - 1, its steps)
+        # per step (update() call): (keyframe index, the motion since that keyframe, steps since it, the covariance
+        # of that motion's tangent-space noise)
+        self._step_pose: list[tuple[int, Any, int, tuple]] = []
+        self._key_motion: list[tuple[Any, int, tuple]] = []  # per keyframe k >= 1: (motion from k - 1, steps, cov)
         self._acc = gtsam.Pose2()  # the motion since the newest keyframe,
         self._acc_cov = ZERO3  # the covariance of its tangent-space noise (rows of floats),
         self._V_fl = (float(self.V[0, 0]), float(self.V[0, 1]), float(self.V[1, 1]))
@@ -256,7 +261,7 @@ class GraphSlam(Filter):
         self._graph.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), self._acc,
                                                  gtsam.noiseModel.Gaussian.Covariance(np.array(self._acc_cov))))
         self._values.insert(X(k + 1), self._pose)
-        self._key_motion.append((self._acc, self._acc_steps))
+        self._key_motion.append((self._acc, self._acc_steps, self._acc_cov))
         self._k = k + 1
         self._acc, self._acc_cov, self._acc_steps = gtsam.Pose2(), ZERO3, 0
 
@@ -269,10 +274,10 @@ class GraphSlam(Filter):
         if not use.any():
             # Odometry alone tells the graph nothing the prediction does not: the newest pose is the composed one
             # and its covariance the propagated one (predict); the motion goes in with the next readings.
-            self._step_pose.append((self._k, self._acc, self._acc_steps))
+            self._step_pose.append((self._k, self._acc, self._acc_steps, self._acc_cov))
             return
         self._keyframe()
-        self._step_pose.append((self._k, gtsam.Pose2(), 0))
+        self._step_pose.append((self._k, gtsam.Pose2(), 0, ZERO3))
         xk = X(self._k)
         pose = np.array([self._pose.x(), self._pose.y(), self._pose.theta()])
         new = False
@@ -373,15 +378,21 @@ class GraphSlam(Filter):
             params.setRelativeErrorTol(1e-9)  # converged, not stopped early: the answer must not depend on the start
             est = gtsam.LevenbergMarquardtOptimizer(self._factors, est, params).optimize()
         keys = [est.atPose2(X(k)) for k in range(self._k + 1)]
-        # Between keyframes a and b the steps are the odometry from a, with the mismatch at b,
-        # d = Log((K_a T_ab)^-1 K_b), spread over them in proportion to their steps: K_a T_ai Exp((i / n_ab) d).
-        fix = [gtsam.Pose2.Logmap(keys[a].compose(T).between(keys[a + 1])) for a, (T, _) in enumerate(self._key_motion)]
+        # Between keyframes a and b the steps are the odometry from a, corrected by the mismatch at b,
+        # d = Log((K_a T_ab)^-1 K_b), as the odometry's random walk says: step i's error e_i (covariance C_i) and
+        # the end's, e_b = Ad(T_ib^-1) e_i + (the later steps' noise), are jointly Gaussian, so given e_b = d
+        # step i's is E[e_i | d] = C_i Ad(T_ib^-1)^T C_b^-1 d (a Gaussian bridge: 0 at a, d at b; a heading
+        # error early in a long stretch moves the positions after it, where a spread in proportion to the
+        # steps would not), and the pose K_a T_ai Exp(E[e_i | d]).
+        gain = [np.linalg.solve(np.array(C), gtsam.Pose2.Logmap(keys[a].compose(T).between(keys[a + 1])))
+                for a, (T, _, C) in enumerate(self._key_motion)]  # C_b^-1 d
         out = np.empty((len(self._step_pose), 3))
-        for s, (a, T, i) in enumerate(self._step_pose):
+        for s, (a, T, i, C) in enumerate(self._step_pose):
             p = keys[a]
             if i:
                 p = p.compose(T)
-                if a < len(fix):
-                    p = p.compose(gtsam.Pose2.Expmap(fix[a] * (i / self._key_motion[a][1])))
+                if a < len(gain):
+                    ad = T.inverse().compose(self._key_motion[a][0]).inverse().AdjointMap()  # Ad(T_ib^-1)
+                    p = p.compose(gtsam.Pose2.Expmap(np.array(C) @ (ad.T @ gain[a])))
             out[s] = (p.x(), p.y(), p.theta())
         return out
