@@ -4,13 +4,14 @@
                                            [--noise-scale 1.0] [--steps N] [--json OUT]
 
 Each robot's log is parsed onto fixed steps (lmsim_zenoh.core.mrclam.load_mrclam), its noise calibrated
-from the ground truth (lmsim_zenoh.core.calibration.calibrate: odometry over ~1 s windows, range and
-bearing as robust MAD sigmas; ``--noise-scale`` multiplies all four), and every filter is fed the steps as
-the filter node would: predict(cmd * dt), set_true_pose (mapping), update(sightings), estimate(). Scored
-with lmsim_zenoh.core.metrics against the Vicon pose at each step's end: position ATE (RMSE), the mean
-and median 3-DOF pose NEES (steps with a singular covariance left out), the landmark RMSE of the last
-estimate (by id), graph_slam's smoothed ATE, the outlier gate's counts and the filter's steps/s (its own
-predict/update/estimate calls). Prints one markdown table per robot and the medians over the robots.
+from the ground truth (lmsim_zenoh.core.calibration.calibrate: the per-step variance of 5 s odometry windows, the
+gated readings' RMS counted with their correlation over those windows; ``--noise-scale`` multiplies all four),
+and every filter is fed the steps as the filter node would: predict(cmd * dt), set_true_pose (mapping),
+update(sightings), estimate(). Scored with lmsim_zenoh.core.metrics against the Vicon pose at each step's
+end: position ATE (RMSE), the mean and median 3-DOF pose NEES (steps with a singular covariance left out),
+the landmark RMSE of the last estimate (by id), graph_slam's smoothed ATE, the outlier gate's counts and the
+filter's steps/s (its own predict/update/estimate calls). Prints one markdown table per robot and the
+medians over the robots.
 """
 
 from __future__ import annotations

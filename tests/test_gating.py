@@ -180,7 +180,7 @@ def test_stats_travel_on_the_wire_and_bad_ones_are_rejected():
 
 @pytest.mark.skipif(not MRCLAM6.is_dir(), reason=f"the MRCLAM Dataset 6 copy is not at {MRCLAM6}")
 def test_real_data_smoothed_blind_stretches():
-    """Robot 4 of Dataset 6, the whole log (it goes up to 80 s without a sighting): between keyframes the
+    """Robot 4 of Dataset 6, the whole log (it goes up to 78 s without a sighting): between keyframes the
     smoothed steps follow the odometry's random walk bridged to the next keyframe (0.314 m measured; spreading
     the mismatch in proportion to the steps gave 0.401 m)."""
     from lmsim_zenoh.core.calibration import calibrate

@@ -55,7 +55,7 @@ relinearised where a variable moved more than ``relinearize_threshold``), and be
 the steps' composed motion from x_a corrected by the mismatch at x_b, d = Log((x_a T_ab)^-1 x_b), as the
 odometry's random walk distributes it: step i gets E[e_i | e_b = d] = C_i Ad(T_ib^-1)^T C_b^-1 d (C_i the
 covariance accumulated to step i, the one ``predict`` builds; a Gaussian bridge, 0 at x_a and d at x_b).
-Real data goes tens of seconds between sightings (MRCLAM Dataset 6 robot 4: 0.401 m smoothed ATE with the
+Real data goes tens of seconds between sightings (MRCLAM Dataset 6 robot 4, up to 78 s: 0.401 m smoothed ATE with the
 mismatch spread in proportion to the steps, 0.314 m bridged); on the simulator's tours, which see landmarks
 nearly every step, the two differ by less than 2 mm. Association: known ids only (a -1 id raises
 ``ValueError``; use ukf_slam or ekf_slam with association="nearest").
