@@ -116,3 +116,19 @@ def test_dataset6_robots_the_plain_ekf_lost(robot):
     ate = float(np.sqrt(np.mean(pos**2)))
     nees = float(np.nanmedian(metrics.nees(run.truth, poses, covs)))
     assert ate < 0.6 and 1.0 < nees < 8.0, (ate, nees)
+
+
+def test_phi_covariance_is_the_dense_product():
+    from lmsim_zenoh.core import motion
+    from lmsim_zenoh.filters.ekf_slam import _phi_cov
+
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(3, 3))
+    P, V = A @ A.T, np.diag([1e-3, 2e-3])
+    c, s = math.cos(0.7), math.sin(0.7)
+    a, b = 0.03, -0.02
+    Phi, G = np.array([[1, 0, a], [0, 1, b], [0, 0, 1.0]]), np.array([[c, 0], [s, 0], [0, 1.0]])
+    np.testing.assert_allclose(_phi_cov(P, V, a, b, c, s), Phi @ P @ Phi.T + G @ V @ G.T, rtol=0, atol=1e-15)
+    # with F's own off-diagonals it is the plain prediction
+    np.testing.assert_allclose(_phi_cov(P, V, -0.1 * s, 0.1 * c, c, s), motion.pose_cov_step(P, V, 0.1, c, s),
+                               rtol=0, atol=1e-15)

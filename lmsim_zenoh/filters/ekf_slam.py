@@ -413,11 +413,17 @@ class EkfSlam(SlamAssociation, Filter):
 
 
 def _phi_cov(P: np.ndarray, V: np.ndarray, a: float, b: float, c: float, s: float) -> np.ndarray:
-    """Phi P Phi^T + G V G^T, Phi = [[1, 0, a], [0, 1, b], [0, 0, 1]], G = [[c, 0], [s, 0], [0, 1]], symmetrised."""
-    Phi = np.array([[1.0, 0.0, a], [0.0, 1.0, b], [0.0, 0.0, 1.0]])
-    G = np.array([[c, 0.0], [s, 0.0], [0.0, 1.0]])
-    out = Phi @ P @ Phi.T + G @ V @ G.T
-    return 0.5 * (out + out.T)
+    """Phi P Phi^T + G V G^T, Phi = [[1, 0, a], [0, 1, b], [0, 0, 1]], G = [[c, 0], [s, 0], [0, 1]], symmetrised:
+    :func:`~lmsim_zenoh.core.motion.pose_cov_step` with Phi's off-diagonals given (in Python floats, as there)."""
+    (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = P.tolist()
+    v00, v01, v10, v11 = V.reshape(4).tolist()
+    q00, q01, q02 = p00 + a * p20, p01 + a * p21, p02 + a * p22  # Phi P
+    q10, q11, q12 = p10 + b * p20, p11 + b * p21, p12 + b * p22
+    r00, r01, r02 = q00 + a * q02 + c * c * v00, q01 + b * q02 + c * s * v00, q02 + c * v01  # (Phi P) Phi^T + G V G^T
+    r10, r11, r12 = q10 + a * q12 + s * c * v00, q11 + b * q12 + s * s * v00, q12 + s * v01
+    r20, r21, r22 = p20 + a * p22 + c * v10, p21 + b * p22 + s * v10, p22 + v11
+    o01, o02, o12 = 0.5 * (r01 + r10), 0.5 * (r02 + r20), 0.5 * (r12 + r21)
+    return np.array([[r00, o01, o02], [o01, r11, o12], [o02, o12, r22]])
 
 
 def _constrain(Hs: np.ndarray, prior: list[float], first: np.ndarray) -> None:
