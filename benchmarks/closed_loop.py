@@ -1,25 +1,24 @@
-"""Closed-loop throughput: sim, filter and planner as separate processes vs the same loop in one process.
+"""The closed loop against the yardstick a user would pick: dora-rs's three-node Python ring (issue 28).
 
-    python benchmarks/closed_loop.py                 # track and goal demos, 3 runs each
-    python benchmarks/closed_loop.py --repeats 5 --steps 3000
+    pip install -e '.[bench]'                              # dora-rs 1.1.0 (benchmark only)
+    python benchmarks/closed_loop.py                       # 5 interleaved repeats, 3000 demo steps a run
+    python benchmarks/closed_loop.py --repeats 7 --steps 5000 --rev main   # ours also from revision main
 
-Each run is `lmsim demo --headless` (the command for step k+1 is computed from the
-filter's state at step k), with the launch file's nodes in five arrangements
-(trace_step.launch_variant): separate processes (every step crosses the bus three times),
-the filter and the planner composed with the sim alone (twice), the launch file as
-shipped (sim, filter and planner in one process: no hop on the loop, every key still
-published), and the first two again with the loop's processes on one CPU (``cpus``: a
-hop then wakes no other CPU; the recorder keeps the rest). The baseline, measured in the
-same run, is the identical loop of core objects in this process with no bus: the ratio is
-what distribution costs.
+One repeat runs every contender once, in turn, so that each sees the same machine load: the dora-rs ring
+(dora_ring.py: sim -> filter -> planner -> sim, msgpack ~60/400/60 bytes decoded and encoded by each
+member, ``--loops`` loops), the bare Zenoh rings of the same messages (ring.py: peer links, and clients
+through a router), and our loops, `lmsim demo --headless` of track_demo and goal_demo in three
+arrangements (trace_step.launch_variant): ``separate`` every node its own process (the loop crosses the
+bus three times a step), ``composed`` the filter and the planner in one process and the sim alone,
+``shipped`` the launch file as it is (sim, filter and planner in one process). A step of ours is one
+loop. With ``--rev``, our loops and the open loop also run from that git revision (a temporary worktree),
+next to this tree's, for a before/after in the same run.
 
-In the same run (issue 14's figures side by side): the bare three-process ring (peer links
-and through the router, free and on one CPU) as the transport's limit; per case, traced
-runs (LMSIM_TRACE, see trace_step.py) separate, composed and separate on one CPU for the
-pipeline's per-hop latency p50/p99 against the ring's per-hop time (the free ring's, and
-for the pinned run also the pinned ring's; for context, the ring whose members each read
-4 MB before a put, as a node's step leaves the caches cold for its next hop); and the open
-loop, `lmsim demo --headless --steps 1000` over ``--open-seeds``. Ends with issue 14's acceptance checks.
+After the repeats: per contender the median [min-max] and each of ours as a ratio to the dora ring's
+median; the step time (cmd k put -> cmd k+1 put) p50/p99 of track separate from one traced run per
+repeat (LMSIM_TRACE, trace_step.py); the open loop, `lmsim demo --headless --steps 1000` of ekf_demo over
+``--open-seeds``; then issue 28's acceptance checks. Without dora-rs the ring is skipped (one line) and
+there are no ratios.
 """
 
 from __future__ import annotations
@@ -31,139 +30,137 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
+from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from dora_ring import dora_available, dora_ring_stats
+from headless_seeds import seeds
+from ring import ring_stats
+from trace_step import launch_variant, pct, traced_run
 
-from lmsim_zenoh.core.config import load_sim_config
-from lmsim_zenoh.core.simulator import Simulator
-from lmsim_zenoh.filters import make_filter, noise_covariances
-from lmsim_zenoh.planning.goal_planner import Planner, PlannerParams
-from lmsim_zenoh.planning.occupancy import OccupancyGrid
-
-TOUCH_MB = 4.0  # the loaded ring's members read this much memory before each put
-
-CASES = {  # launch file, scenario, planner mode, goal, goal tolerance
-    "track": ("track_demo.toml", "scenarios/track.toml", "local", None, None),
-    "goal": ("goal_demo.toml", "scenarios/building.toml", "goal", (8.0, -8.0), 0.05),
-}
+ROOT = Path(__file__).resolve().parent.parent
+DORA = "dora-rs ring, 3 Python nodes"
+CASES = {"track": ("track_demo.toml", None), "goal": ("goal_demo.toml", (8.0, -8.0))}  # launch file, goal
+ARRANGEMENTS = ("separate", "composed", "shipped")
+TARGETS = {"separate": 1.0, "composed": 1.5, "shipped": 2.0}  # issue 28: x the dora ring's loops/s
 
 
-def in_process(scenario: str, mode: str, goal, tol, steps: int, seed: int) -> float:
-    """Steps/s of sim -> filter -> planner in one process, no bus (same models and parameters)."""
-    cfg = load_sim_config(scenario, seed=seed)
-    w = cfg.world
-    grid = OccupancyGrid.from_image(w.occ_map, bound=w.bound, size=w.occ_map_size, threshold=w.occ_threshold,
-                                    balloon=w.occ_map_balloon_amt)
-    sim = Simulator(cfg, occupied=lambda x, y: grid.is_occupied(x, y, inflated=False))
-    f = make_filter("ekf_slam", sim.pose, *noise_covariances(cfg.noise))
-    params = PlannerParams(goal_tolerance=tol) if tol else PlannerParams()
-    planner = Planner(grid, cfg.constraints, mode, np.random.default_rng(seed), params)
-    if goal:
-        planner.add_goal(*goal)
-    pose = sim.pose.copy()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        fwd, ang, _ = planner.step(pose)
-        r = sim.step(fwd, ang)
-        f.predict(*r.cmd)
-        f.update(r.ids, r.ranges, r.bearings)
-        pose = f.estimate().pose
-    return steps / (time.perf_counter() - t0)
-
-
-def distributed(launch: str, goal, steps: int, seed: int, out: Path) -> dict:
+def demo(tree: Path, launch: str, goal, steps: int, seed: int, out: Path) -> float:
+    """Steps/s of one `lmsim demo --headless` run from ``tree`` (its packages first on the path)."""
     cmd = [sys.executable, "-m", "lmsim_zenoh", "demo", "--config", launch, "--headless", "--steps", str(steps),
            "--seed", str(seed), "--out", str(out)]
     if goal:
         cmd += ["--goal", str(goal[0]), str(goal[1])]
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=tree, env={**os.environ, "PYTHONPATH": str(tree)},
+                       timeout=900)
     if r.returncode != 0:
-        raise SystemExit(f"{launch} failed:\n{r.stderr[-2000:]}")
-    return json.loads((out / "summary.json").read_text())
+        raise SystemExit(f"{tree}: {launch} seed {seed} failed:\n{r.stderr[-2000:]}")
+    return float(json.loads((out / "summary.json").read_text())["steps_per_s"])
+
+
+def checkout(rev: str, tmp: Path) -> Path:
+    """``rev`` in a temporary worktree under ``tmp``, importable as headless_vs_rev.py makes it."""
+    base = tmp / "rev"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(base), rev], check=True)
+    # The editable install maps lmsim_zenoh.nodes to this tree's nodes/: give the revision its own.
+    if (base / "nodes").is_dir() and not (base / "lmsim_zenoh" / "nodes").exists():
+        (base / "lmsim_zenoh" / "nodes").symlink_to("../nodes", target_is_directory=True)
+    return base
+
+
+def contenders(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> dict[str, Callable[[int], float]]:
+    """Name -> one run's loops (or steps) per second, given the repeat's index (our runs' seed)."""
+    out: dict[str, Callable[[int], float]] = {}
+    if why := dora_available():
+        print(why, flush=True)
+    else:
+        out[DORA] = lambda k: dora_ring_stats(a.loops)["loops_per_s"]
+    out["zenoh-python ring, peer links"] = lambda k: ring_stats(False, a.loops, sized=True)["loops_per_s"]
+    out["zenoh-python ring, clients through a router"] = lambda k: ring_stats(True, a.loops, sized=True)["loops_per_s"]
+    for tag, tree in trees.items():
+        for case, (launch, goal) in CASES.items():
+            for arr in ARRANGEMENTS:
+                # The revision's launch file, in the same arrangement.
+                f = launch_variant(str(tree / "configs" / launch), arr, tmp / f"variants{tag}")
+                name = f"lmsim {case}_demo {arr}{tag and f' @{tag}'}"
+                out[name] = (lambda k, tree=tree, f=f, goal=goal, name=name:
+                             demo(tree, f, goal, a.steps, k, tmp / f"{name.replace(' ', '_')}_{k}"))
+    return out
+
+
+def summary_line(name: str, xs: list[float], ref: float | None) -> str:
+    m = statistics.median(xs)
+    ratio = f"  {m / ref:.2f}x" if ref and name != DORA and name.startswith("lmsim") else ""
+    return f"  {name:48s} {m:7.0f} [{min(xs):.0f}-{max(xs):.0f}]{ratio}"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=3000)
-    ap.add_argument("--cases", default="track,goal")
-    ap.add_argument("--open-seeds", default="0-9", help="seeds of the open-loop runs (1000 steps each)")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats (every contender once each)")
+    ap.add_argument("--loops", type=int, default=5000, help="loops of a ring run")
+    ap.add_argument("--steps", type=int, default=3000, help="steps of one of our runs")
+    ap.add_argument("--trace-steps", type=int, default=2000, help="steps of the traced track separate run")
+    ap.add_argument("--open-seeds", default="0-9", help="seeds of the open-loop runs (ekf_demo, 1000 steps)")
+    ap.add_argument("--rev", default=None, help="also run ours and the open loop from this git revision")
     a = ap.parse_args()
+    if a.repeats < 1 or a.loops < 1 or a.steps < 1:
+        print("closed_loop.py: --repeats, --loops and --steps must be at least 1", file=sys.stderr)
+        return 2
     tmp = Path(tempfile.mkdtemp(prefix="lmsim-loop-"))
-    sys.path.insert(0, str(Path(__file__).parent))
-    from headless_seeds import seeds
-    from ring import loops_per_s, ring_stats
-    from trace_step import launch_variant, pct, traced_run
+    trees = {"": ROOT} | ({a.rev: checkout(a.rev, tmp)} if a.rev else {})
+    for tag in trees:  # the launch variants' directories
+        for d in (tmp / f"variants{tag}", tmp / f"trace{tag}"):
+            d.mkdir(parents=True, exist_ok=True)
+    try:
+        return report(a, tmp, trees)
+    finally:
+        if a.rev:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees[a.rev])], check=False)
 
-    cpu = max(os.sched_getaffinity(0))  # the loop's CPU in the pinned arrangements (the launch file's cpus)
-    ring = {(r, c): loops_per_s(r, cpu=c) for c in (None, cpu) for r in (False, True)}
-    for (r, c), lps in ring.items():
-        print(f"bare 3-process ring, {'through the router' if r else 'peer links'}"
-              f"{'' if c is None else f', members on CPU {c}'}: {lps:.0f} loops/s, {1e6 / lps / 3:.0f} us per hop",
-              flush=True)
-    hop_ring, hop_ring_pinned = 1e6 / ring[False, None] / 3, 1e6 / ring[False, cpu] / 3
-    # Context, not the issue's measure: the same ring whose members read TOUCH_MB before each put, as a
-    # node's step evicts the caches its next hop runs in; its hop latency (put -> decoded) p50.
-    loaded = {c: ring_stats(False, cpu=c, touch_mb=TOUCH_MB)["hop_us"] for c in (None, cpu)}
-    for c, h in loaded.items():
-        print(f"the ring, peer links{'' if c is None else f', members on CPU {c}'}, each member reading "
-              f"{TOUCH_MB:g} MB before each put: hop (put -> decoded) p50 {h:.0f} us", flush=True)
-    checks: list[tuple[str, float, float, bool]] = []  # (label, value, limit, the value must not exceed it)
-    arrangements = {"separate": ("separate", None), "composed": ("composed", None), "shipped": ("shipped", None),
-                    "separate, one CPU": ("separate", cpu), "composed, one CPU": ("composed", cpu)}
-    for name in a.cases.split(","):
-        launch, scenario, mode, goal, tol = CASES[name]
-        rates: dict[str, list[float]] = {k: [] for k in arrangements}
-        files = {k: launch_variant(launch, v, tmp, c) for k, (v, c) in arrangements.items()}
-        local = []
-        for k in range(a.repeats):
-            for arr in arrangements:
-                rates[arr].append(distributed(files[arr], goal, a.steps, k, tmp / f"{name}{k}{arr}")["steps_per_s"])
-            local.append(in_process(scenario, mode, goal, tol, a.steps, k))
-            print(f"{name} run {k}: " + ", ".join(f"{arr} {r[-1]:.0f}" for arr, r in rates.items())
-                  + f", core objects in one process {local[-1]:.0f} steps/s", flush=True)
-        med = {arr: statistics.median(r) for arr, r in rates.items()}
-        ml = statistics.median(local)
-        print(f"{name}: median steps/s " + ", ".join(f"{arr} {m:.0f} ({m / ml:.2f})" for arr, m in med.items())
-              + f", core in one process {ml:.0f} (in brackets: the ratio to it)")
-        for where in ("", ", one CPU"):
-            checks.append((f"{name} separate{where} >= 700 steps/s", med["separate" + where], 700.0, False))
-            checks.append((f"{name} composed{where} >= 1000 steps/s", med["composed" + where], 1000.0, False))
-        for arr in ("separate", "composed", "separate, one CPU"):
-            res = traced_run(files[arr], min(a.steps, 2000), 0, goal, tmp / f"{name}-trace-{arr}")
-            hops = [(k, res[k]["hop"]) for k in ("sim/cmd", "sim/meas", "filter/state/ekf_slam") if res[k]["hop"]]
-            if not res["step"]["step"] or len(hops) < 3:
-                traces = sorted(p.name for p in (tmp / f"{name}-trace-{arr}" / "trace").glob("*"))
-                print(f"{name} {arr}, traced: the traces ({', '.join(traces) or 'none'}) lack a hop's marks; "
-                      "no figures from this run", flush=True)
-                checks.append((f"{name} {arr}: traced", 0.0, 1.0, False))
-                continue
-            ref = hop_ring_pinned if "CPU" in arr else hop_ring
-            busy = loaded[cpu if "CPU" in arr else None]
-            print(f"{name} {arr}, traced: step p50 {statistics.median(res['step']['step']):.0f} us; per hop p50 / "
-                  f"p99 (us; x the ring's peer hop{', members on one CPU' if 'CPU' in arr else ''}, x the "
-                  f"{TOUCH_MB:g} MB ring's hop): " + ", ".join(
-                      f"{k} {statistics.median(h):.0f} / {pct(h, 0.99):.0f} ({statistics.median(h) / ref:.2f}x, "
-                      f"{statistics.median(h) / busy:.2f}x)" for k, h in hops), flush=True)
-            if arr.startswith("separate"):
-                worst = max(statistics.median(h) for _, h in hops)
-                checks.append((f"{name} {arr}: slowest hop p50 <= 1.5 x the ring's ({hop_ring:.0f} us)",
-                               worst, 1.5 * hop_ring, True))
-                if "CPU" in arr:
-                    checks.append((f"{name} {arr}: slowest hop p50 <= 1.5 x the ring's on one CPU "
-                                   f"({hop_ring_pinned:.0f} us)", worst, 1.5 * hop_ring_pinned, True))
-    open_rates = [distributed("ekf_demo.toml", None, 1000, sd, tmp / f"open{sd}")["steps_per_s"]
-                  for sd in seeds(a.open_seeds)]
-    mo = statistics.median(open_rates)
-    print(f"open loop (ekf_demo, 1000 steps, seeds {a.open_seeds}): median {mo:.0f} steps/s "
-          f"(min {min(open_rates):.0f}, max {max(open_rates):.0f})")
-    checks.append(("open loop median >= 2500 steps/s", mo, 2500.0, False))
-    print("\nacceptance (issue 14)")
-    for label, v, lim, at_most in checks:
-        ok = v <= lim if at_most else v >= lim
-        print(f"  {'PASS' if ok else 'FAIL'}  {label}: {v:.0f} vs {lim:.0f}")
+
+def report(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> int:
+    runs = contenders(a, tmp, trees)
+    rates: dict[str, list[float]] = {n: [] for n in runs}
+    steps_us: dict[str, list[tuple[float, float]]] = {t: [] for t in trees}  # (p50, p99) per traced run
+    for k in range(a.repeats):
+        for name, run in runs.items():
+            rates[name].append(run(k))
+        for tag, tree in trees.items():
+            f = launch_variant(str(tree / "configs" / "track_demo.toml"), "separate", tmp / f"trace{tag}")
+            st = traced_run(f, a.trace_steps, k, None, tmp / f"trace{tag}_{k}", tree)["step"]["step"]
+            steps_us[tag].append((statistics.median(st), pct(st, 0.99)) if st else (float("nan"),) * 2)
+        print(f"repeat {k}: " + ", ".join(f"{n} {r[-1]:.0f}" for n, r in rates.items()), flush=True)
+    open_rates = {tag: [] for tag in trees}
+    for i, sd in enumerate(seeds(a.open_seeds)):
+        for tag, tree in (list(trees.items()) if i % 2 == 0 else list(trees.items())[::-1]):
+            open_rates[tag].append(demo(tree, "ekf_demo.toml", None, 1000, sd, tmp / f"open{tag}{sd}"))
+    ref = statistics.median(rates[DORA]) if DORA in rates else None
+    print(f"\nmedian [min-max] of {a.repeats} interleaved runs, loops (rings) or steps (ours) per second"
+          + (", ours x the dora-rs ring's median" if ref else ""))
+    for name, xs in rates.items():
+        print(summary_line(name, xs, ref))
+    for tag, pp in steps_us.items():
+        p50, p99 = statistics.median(p for p, _ in pp), statistics.median(q for _, q in pp)
+        print(f"  track_demo separate{tag and f' @{tag}'}, traced: step p50 {p50:.0f} us, p99 {p99:.0f} us "
+              f"(p99/p50 {p99 / p50:.1f}; medians of {len(pp)} runs)")
+    for tag, xs in open_rates.items():
+        print(summary_line(f"open loop ekf_demo 1000 steps, seeds {a.open_seeds}{tag and f' @{tag}'}", xs, None))
+    print("\nacceptance (issue 28)")
+    checks: list[tuple[str, bool]] = []
+    for case in CASES:
+        for arr, target in TARGETS.items():
+            m = statistics.median(rates[f"lmsim {case}_demo {arr}"])
+            checks.append((f"{case}_demo {arr} >= {target}x the dora ring: "
+                           + (f"{m / ref:.2f}x" if ref else "no dora ring"), bool(ref) and m >= target * ref))
+    p50, p99 = (statistics.median(x[i] for x in steps_us[""]) for i in (0, 1))
+    checks.append((f"track separate step p99 <= 5x p50: {p99 / p50:.1f}x", p99 <= 5 * p50))
+    if a.rev:
+        here, then = statistics.median(open_rates[""]), statistics.median(open_rates[a.rev])
+        checks.append((f"open loop not slower than {a.rev}: {here:.0f} vs {then:.0f} steps/s "
+                       f"({here / then:.2f}x)", here >= then))
+    for label, ok in checks:
+        print(f"  {'PASS' if ok else 'FAIL'}  {label}")
     return 0
 
 

@@ -69,14 +69,15 @@ def launch_variant(config: str, variant: str, tmp: Path, cpu: int | None = None)
     return str(path)
 
 
-def traced_run(config: str, steps: int, seed: int, goal, out: Path) -> dict:
+def traced_run(config: str, steps: int, seed: int, goal, out: Path, tree: Path | None = None) -> dict:
+    """The loop's breakdown (loop_breakdown) of one traced run; with ``tree``, lmsim from that source tree."""
     trace_dir = out / "trace"
-    env = {**os.environ, "LMSIM_TRACE": str(trace_dir)}
+    env = {**os.environ, "LMSIM_TRACE": str(trace_dir), **({"PYTHONPATH": str(tree)} if tree else {})}
     cmd = [sys.executable, "-m", "lmsim_zenoh", "demo", "--config", config, "--headless", "--steps", str(steps),
            "--seed", str(seed), "--out", str(out)]
     if goal:
         cmd += ["--goal", *map(str, goal)]
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tree)
     if r.returncode != 0:
         raise SystemExit(f"{config} failed:\n{r.stderr[-2000:]}")
     return loop_breakdown(read_traces(trace_dir), "filter/state/ekf_slam")
