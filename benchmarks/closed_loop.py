@@ -11,7 +11,9 @@ through a router), and our loops, `lmsim demo --headless` of track_demo and goal
 arrangements (trace_step.launch_variant): ``separate`` every node its own process (the loop crosses the
 bus three times a step), ``composed`` the filter and the planner in one process and the sim alone,
 ``shipped`` the launch file as it is (sim, filter and planner in one process). A step of ours is one
-loop. With ``--rev``, our loops and the open loop also run from that git revision (a temporary worktree),
+loop. The ceiling, measured in the same repeat: the same loop of core objects (Simulator, EkfSlam, Planner)
+in this process with no bus, no validation, no history and no recorder (``in_process``). With ``--rev``,
+our loops and the open loop also run from that git revision (a temporary worktree),
 next to this tree's, for a before/after in the same run.
 
 After the repeats: per contender the median [min-max] and each of ours as a ratio to the dora ring's
@@ -30,8 +32,17 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
+
+import numpy as np
+
+from lmsim_zenoh.core.config import load_sim_config, resolve_path
+from lmsim_zenoh.core.simulator import Simulator
+from lmsim_zenoh.filters import make_filter, noise_covariances
+from lmsim_zenoh.planning.goal_planner import Planner, PlannerParams
+from lmsim_zenoh.planning.occupancy import OccupancyGrid
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dora_ring import dora_available, dora_ring_stats
@@ -42,8 +53,39 @@ from trace_step import launch_variant, pct, traced_run
 ROOT = Path(__file__).resolve().parent.parent
 DORA = "dora-rs ring, 3 Python nodes"
 CASES = {"track": ("track_demo.toml", None), "goal": ("goal_demo.toml", (8.0, -8.0))}  # launch file, goal
+CORE = {"track": ("scenarios/track.toml", "local", None), "goal": ("scenarios/building.toml", "goal", 0.05)}
 ARRANGEMENTS = ("separate", "composed", "shipped")
 TARGETS = {"separate": 1.0, "composed": 1.5, "shipped": 2.0}  # issue 28: x the dora ring's loops/s
+
+
+def in_process(case: str, steps: int, seed: int) -> float:
+    """Steps/s of sim -> filter -> planner as core objects in this process, no bus (the launch files' models
+    and parameters: CORE); the goal case stops at its goal, as the headless demo does."""
+    scenario, mode, tol = CORE[case]
+    goal = CASES[case][1]
+    cfg = load_sim_config(str(resolve_path(scenario)), seed=seed)
+    w = cfg.world
+    grid = OccupancyGrid.from_image(w.occ_map, bound=w.bound, size=w.occ_map_size, threshold=w.occ_threshold,
+                                    balloon=w.occ_map_balloon_amt)
+    sim = Simulator(cfg, occupied=lambda x, y: grid.is_occupied(x, y, inflated=False))
+    f = make_filter("ekf_slam", sim.pose, *noise_covariances(cfg.noise))
+    params = PlannerParams(goal_tolerance=tol) if tol else PlannerParams()
+    planner = Planner(grid, cfg.constraints, mode, np.random.default_rng(seed), params)
+    if goal:
+        planner.add_goal(*goal)
+    pose = sim.pose.copy()
+    t0 = time.perf_counter()
+    n = 0
+    while n < steps:
+        n += 1
+        fwd, ang, _ = planner.step(pose)
+        r = sim.step(fwd, ang)
+        f.predict(*r.cmd)
+        f.update(r.ids, r.ranges, r.bearings)
+        pose = f.estimate().pose
+        if goal and planner.goals_reached:
+            break
+    return n / (time.perf_counter() - t0)
 
 
 def demo(tree: Path, launch: str, goal, steps: int, seed: int, out: Path) -> float:
@@ -78,6 +120,8 @@ def contenders(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> dict
         out[DORA] = lambda k: dora_ring_stats(a.loops)["loops_per_s"]
     out["zenoh-python ring, peer links"] = lambda k: ring_stats(False, a.loops, sized=True)["loops_per_s"]
     out["zenoh-python ring, clients through a router"] = lambda k: ring_stats(True, a.loops, sized=True)["loops_per_s"]
+    for case in CASES:
+        out[f"core objects in one process, {case} (no bus)"] = lambda k, case=case: in_process(case, a.steps, k)
     for tag, tree in trees.items():
         for case, (launch, goal) in CASES.items():
             for arr in ARRANGEMENTS:
@@ -89,10 +133,12 @@ def contenders(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> dict
     return out
 
 
-def summary_line(name: str, xs: list[float], ref: float | None) -> str:
+def summary_line(name: str, xs: list[float], ref: float | None, core: float | None = None) -> str:
+    """Median [min-max]; for ours, x the dora ring's median (``ref``) and x the core loop's (``core``)."""
     m = statistics.median(xs)
-    ratio = f"  {m / ref:.2f}x" if ref and name != DORA and name.startswith("lmsim") else ""
-    return f"  {name:48s} {m:7.0f} [{min(xs):.0f}-{max(xs):.0f}]{ratio}"
+    ratio = f"  {m / ref:.2f}x" if ref and name.startswith(("lmsim", "core")) else ""
+    of_core = f"  ({m / core:.2f} of core)" if core else ""
+    return f"  {name:48s} {m:7.0f} [{min(xs):.0f}-{max(xs):.0f}]{ratio}{of_core}"
 
 
 def main() -> int:
@@ -137,9 +183,11 @@ def report(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> int:
             open_rates[tag].append(demo(tree, "ekf_demo.toml", None, 1000, sd, tmp / f"open{tag}{sd}"))
     ref = statistics.median(rates[DORA]) if DORA in rates else None
     print(f"\nmedian [min-max] of {a.repeats} interleaved runs, loops (rings) or steps (ours) per second"
-          + (", ours x the dora-rs ring's median" if ref else ""))
+          + (", ours x the dora-rs ring's median" if ref else "") + "; (of core): x the core loop's median")
     for name, xs in rates.items():
-        print(summary_line(name, xs, ref))
+        case = next((c for c in CASES if name.startswith(f"lmsim {c}_demo")), None)
+        core = statistics.median(rates[f"core objects in one process, {case} (no bus)"]) if case else None
+        print(summary_line(name, xs, ref, core))
     for tag, pp in steps_us.items():
         p50, p99 = statistics.median(p for p, _ in pp), statistics.median(q for _, q in pp)
         print(f"  track_demo separate{tag and f' @{tag}'}, traced: step p50 {p50:.0f} us, p99 {p99:.0f} us "
