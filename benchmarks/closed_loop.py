@@ -26,8 +26,10 @@ there are no ratios.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -88,16 +90,56 @@ def in_process(case: str, steps: int, seed: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def demo(tree: Path, launch: str, goal, steps: int, seed: int, out: Path) -> float:
-    """Steps/s of one `lmsim demo --headless` run from ``tree`` (its packages first on the path)."""
+TICK_MS = 1000.0 / os.sysconf("SC_CLK_TCK")
+PROGRESS = re.compile(r"^step (\d+)/")  # the demo's progress line
+
+
+def _tree_cpu(pid: int) -> dict[int, tuple[str, float]]:
+    """pid -> (role, CPU ms so far: user + system) of the demo ``pid`` and its children (the nodes' processes,
+    named by their last --node-name); processes that ended meanwhile are left out."""
+    out: dict[int, tuple[str, float]] = {}
+    kids = [pid]
+    for t in Path(f"/proc/{pid}/task").glob("*"):
+        with contextlib.suppress(OSError, ValueError):
+            kids += [int(c) for c in (t / "children").read_text().split()]
+    for p in kids:
+        try:
+            stat = Path(f"/proc/{p}/stat").read_text().rpartition(")")[2].split()
+            argv = Path(f"/proc/{p}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        names = [argv[i + 1].decode() for i, x in enumerate(argv[:-1]) if x == b"--node-name"]
+        out[p] = ("demo" if p == pid else names[-1] if names else "other",
+                  (int(stat[11]) + int(stat[12])) * TICK_MS)
+    return out
+
+
+def demo(tree: Path, launch: str, goal, steps: int, seed: int, out: Path,
+         cpu: dict[str, float] | None = None) -> float:
+    """Steps/s of one `lmsim demo --headless` run from ``tree`` (its packages first on the path). With ``cpu``,
+    fills it with each process's CPU microseconds per step (the demo's and each node process's, by name)
+    between the run's first and last progress lines: start-up and the final writing left out."""
     cmd = [sys.executable, "-m", "lmsim_zenoh", "demo", "--config", launch, "--headless", "--steps", str(steps),
            "--seed", str(seed), "--out", str(out)]
     if goal:
         cmd += ["--goal", str(goal[0]), str(goal[1])]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=tree, env={**os.environ, "PYTHONPATH": str(tree)},
-                       timeout=900)
-    if r.returncode != 0:
-        raise SystemExit(f"{tree}: {launch} seed {seed} failed:\n{r.stderr[-2000:]}")
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tree,
+                         env={**os.environ, "PYTHONPATH": str(tree)})
+    marks: list[tuple[int, dict[int, tuple[str, float]]]] = []  # (step, CPU) at each progress line
+    tail: list[str] = []
+    assert p.stdout is not None
+    for line in p.stdout:
+        tail = (tail + [line])[-40:]
+        m = PROGRESS.match(line)
+        if m and int(m.group(1)) > 0:
+            marks.append((int(m.group(1)), _tree_cpu(p.pid)))
+    if p.wait(900) != 0:
+        raise SystemExit(f"{tree}: {launch} seed {seed} failed:\n{''.join(tail)}")
+    if cpu is not None and len(marks) >= 2 and marks[-1][0] > marks[0][0]:
+        (s0, c0), (s1, c1) = marks[0], marks[-1]
+        for pid, (role, ms) in c1.items():
+            if pid in c0:
+                cpu[role] = cpu.get(role, 0.0) + (ms - c0[pid][1]) * 1e3 / (s1 - s0)
     return float(json.loads((out / "summary.json").read_text())["steps_per_s"])
 
 
@@ -111,8 +153,10 @@ def checkout(rev: str, tmp: Path) -> Path:
     return base
 
 
-def contenders(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> dict[str, Callable[[int], float]]:
-    """Name -> one run's loops (or steps) per second, given the repeat's index (our runs' seed)."""
+def contenders(a: argparse.Namespace, tmp: Path, trees: dict[str, Path],
+               cpu: dict[str, list[dict[str, float]]]) -> dict[str, Callable[[int], float]]:
+    """Name -> one run's loops (or steps) per second, given the repeat's index (our runs' seed); each of our
+    runs also appends its processes' CPU per step (demo's ``cpu``) to ``cpu[name]``."""
     out: dict[str, Callable[[int], float]] = {}
     if why := dora_available():
         print(why, flush=True)
@@ -128,9 +172,24 @@ def contenders(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> dict
                 # The revision's launch file, in the same arrangement.
                 f = launch_variant(str(tree / "configs" / launch), arr, tmp / f"variants{tag}")
                 name = f"lmsim {case}_demo {arr}{tag and f' @{tag}'}"
+                cpu[name] = []
                 out[name] = (lambda k, tree=tree, f=f, goal=goal, name=name:
-                             demo(tree, f, goal, a.steps, k, tmp / f"{name.replace(' ', '_')}_{k}"))
+                             demo(tree, f, goal, a.steps, k, tmp / f"{name.replace(' ', '_')}_{k}",
+                                  _new(cpu[name])))
     return out
+
+
+def _new(runs: list[dict[str, float]]) -> dict[str, float]:
+    runs.append({})
+    return runs[-1]
+
+
+def cpu_line(name: str, runs: list[dict[str, float]]) -> str:
+    """The median over runs of each process's CPU microseconds per step, and of their sum."""
+    roles = sorted({r for run in runs for r in run}, key=lambda r: (r == "demo", r))
+    med = {r: statistics.median(run.get(r, 0.0) for run in runs) for r in roles}
+    total = statistics.median(sum(run.values()) for run in runs)
+    return f"  {name:48s} " + ", ".join(f"{r} {v:.0f}" for r, v in med.items()) + f"; all {total:.0f}"
 
 
 def summary_line(name: str, xs: list[float], ref: float | None, core: float | None = None) -> str:
@@ -166,7 +225,8 @@ def main() -> int:
 
 
 def report(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> int:
-    runs = contenders(a, tmp, trees)
+    cpu: dict[str, list[dict[str, float]]] = {}
+    runs = contenders(a, tmp, trees, cpu)
     rates: dict[str, list[float]] = {n: [] for n in runs}
     steps_us: dict[str, list[tuple[float, float]]] = {t: [] for t in trees}  # (p50, p99) per traced run
     for k in range(a.repeats):
@@ -188,6 +248,10 @@ def report(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> int:
         case = next((c for c in CASES if name.startswith(f"lmsim {c}_demo")), None)
         core = statistics.median(rates[f"core objects in one process, {case} (no bus)"]) if case else None
         print(summary_line(name, xs, ref, core))
+    print("CPU per step (us, user + system, median of the runs; demo: the embedded router and the recorder)")
+    for name, cruns in cpu.items():
+        if any(cruns):
+            print(cpu_line(name, [c for c in cruns if c]))
     for tag, pp in steps_us.items():
         p50, p99 = statistics.median(p for p, _ in pp), statistics.median(q for _, q in pp)
         print(f"  track_demo separate{tag and f' @{tag}'}, traced: step p50 {p50:.0f} us, p99 {p99:.0f} us "
