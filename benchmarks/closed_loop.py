@@ -45,6 +45,7 @@ from lmsim_zenoh.core.simulator import Simulator
 from lmsim_zenoh.filters import make_filter, noise_covariances
 from lmsim_zenoh.planning.goal_planner import Planner, PlannerParams
 from lmsim_zenoh.planning.occupancy import OccupancyGrid
+from lmsim_zenoh.runtime.bus import free_tcp_port
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dora_ring import dora_available, dora_ring_stats
@@ -119,8 +120,9 @@ def demo(tree: Path, launch: str, goal, steps: int, seed: int, out: Path,
     """Steps/s of one `lmsim demo --headless` run from ``tree`` (its packages first on the path). With ``cpu``,
     fills it with each process's CPU microseconds per step (the demo's and each node process's, by name)
     between the run's first and last progress lines: start-up and the final writing left out."""
+    # A port of its own: the default (7447, when free) is what every other demo on the machine takes too.
     cmd = [sys.executable, "-m", "lmsim_zenoh", "demo", "--config", launch, "--headless", "--steps", str(steps),
-           "--seed", str(seed), "--out", str(out)]
+           "--seed", str(seed), "--out", str(out), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"]
     if goal:
         cmd += ["--goal", str(goal[0]), str(goal[1])]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tree,

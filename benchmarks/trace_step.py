@@ -29,6 +29,7 @@ import tempfile
 from pathlib import Path
 
 from lmsim_zenoh.core.config import resolve_path
+from lmsim_zenoh.runtime.bus import free_tcp_port
 from lmsim_zenoh.runtime.trace import STAGES, loop_breakdown, read_traces
 
 
@@ -73,8 +74,9 @@ def traced_run(config: str, steps: int, seed: int, goal, out: Path, tree: Path |
     """The loop's breakdown (loop_breakdown) of one traced run; with ``tree``, lmsim from that source tree."""
     trace_dir = out / "trace"
     env = {**os.environ, "LMSIM_TRACE": str(trace_dir), **({"PYTHONPATH": str(tree)} if tree else {})}
+    # A port of its own: the default (7447, when free) is what every other demo on the machine takes too.
     cmd = [sys.executable, "-m", "lmsim_zenoh", "demo", "--config", config, "--headless", "--steps", str(steps),
-           "--seed", str(seed), "--out", str(out)]
+           "--seed", str(seed), "--out", str(out), "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"]
     if goal:
         cmd += ["--goal", *map(str, goal)]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tree)
