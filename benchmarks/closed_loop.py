@@ -190,6 +190,7 @@ def cpu_line(name: str, runs: list[dict[str, float]]) -> str:
     """The median over runs of each process's CPU microseconds per step, and of their sum."""
     roles = sorted({r for run in runs for r in run}, key=lambda r: (r == "demo", r))
     med = {r: statistics.median(run.get(r, 0.0) for run in runs) for r in roles}
+    med = {r: v for r, v in med.items() if v >= 1.0}  # a helper process that did nothing on the loop
     total = statistics.median(sum(run.values()) for run in runs)
     return f"  {name:48s} " + ", ".join(f"{r} {v:.0f}" for r, v in med.items()) + f"; all {total:.0f}"
 
