@@ -261,7 +261,9 @@ def report(a: argparse.Namespace, tmp: Path, trees: dict[str, Path]) -> int:
               f"(p99/p50 {p99 / p50:.1f}; medians of {len(pp)} runs)")
     for tag, xs in open_rates.items():
         print(summary_line(f"open loop ekf_demo 1000 steps, seeds {a.open_seeds}{tag and f' @{tag}'}", xs, None))
-    print("\nacceptance (issue 28)")
+    short = a.repeats < 5 or a.loops < 5000 or a.steps < 3000
+    print("\nacceptance (issue 28)" + (": fewer than 5 repeats or shorter runs than its 5,000 loops (and 3000"
+                                       " steps), start-up weighs: not its figures" if short else ""))
     checks: list[tuple[str, bool]] = []
     for case in CASES:
         for arr, target in TARGETS.items():
