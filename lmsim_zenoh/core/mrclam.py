@@ -210,3 +210,91 @@ def load_mrclam(directory: Path, robot: int, dt: float = 0.02) -> MrclamRun:
     t0_abs = (base_us + round(t0 * 1e6)) / 1e6  # the dataset clock, to the microsecond
     return MrclamRun(robot=robot, dt=float(dt), t0=t0_abs, init_pose=init, landmark_ids=ids, landmark_xy=xy,
                      cmd=cmd, truth=truth, sightings=sightings, counts=counts, landmark_sd=sd)
+
+
+@dataclass(frozen=True)
+class MrclamFleet:
+    """Several robots of an MRCLAM dataset on one clock: steps of ``dt`` from the first instant every robot has
+    odometry and truth to the last such instant (:func:`load_mrclam_fleet`)."""
+
+    dt: float
+    t0: float  # the common start (s, dataset clock)
+    robots: tuple[int, ...]  # subjects, ascending
+    runs: dict[int, MrclamRun]  # each robot's log on the common steps, resampled as load_mrclam does
+    robot_sightings: dict[int, list[np.ndarray]]  # robot -> N arrays (k, 3): sighted robot's subject, range, bearing
+    counts: dict[str, int]
+
+    @property
+    def steps(self) -> int:
+        return int(next(iter(self.runs.values())).steps)
+
+
+def robot_subjects(barcodes: dict[int, int], landmark_ids: np.ndarray) -> tuple[int, ...]:
+    """The subjects of Barcodes.dat that are not surveyed landmarks: the robots (1-5 in MRCLAM)."""
+    return tuple(sorted(set(barcodes.values()) - set(landmark_ids.tolist())))
+
+
+def _robot_sightings(meas: np.ndarray, barcodes: dict[int, int], fleet: tuple[int, ...], robot: int,
+                     t0: float, dt: float, n: int) -> tuple[list[np.ndarray], dict[str, int]]:
+    """Per step, ``robot``'s sightings of the other robots of ``fleet`` (subject, range, bearing), and counts."""
+    subject = np.array([barcodes.get(b, -1) for b in meas[:, 1].astype(np.int64).tolist()], dtype=np.int64)
+    mates = np.isin(subject, [r for r in fleet if r != robot])
+    step = np.floor((meas[:, 0] - t0) / dt + STAMP_TOL).astype(np.int64)
+    in_steps = (step >= 0) & (step < n)
+    keep = mates & in_steps
+    rows = np.column_stack([subject[keep].astype(float), meas[keep, 2], meas[keep, 3]])
+    bounds = np.searchsorted(step[keep], np.arange(n + 1), side="left")  # step[keep] is sorted
+    counts = {"robot_sightings_used": int(keep.sum()), "robot_sightings_outside_steps": int((mates & ~in_steps).sum()),
+              "robot_sightings_of_itself": int((subject == robot).sum())}
+    return [rows[bounds[k]:bounds[k + 1]] for k in range(n)], counts
+
+
+def load_mrclam_fleet(directory: Path, robots: tuple[int, ...] | None = None, dt: float = 0.02) -> MrclamFleet:
+    """Robots ``robots`` (default: every robot subject) of the MRCLAM dataset in ``directory`` on one clock of
+    fixed ``dt`` steps, with their sightings of each other (barcodes of robot subjects -> robot ids).
+
+    Each robot's commands, truth and landmark sightings are resampled exactly as :func:`load_mrclam` does,
+    on the common steps (the stamps of all the robots rebased on one microsecond): a fleet of one robot is
+    that robot's ``load_mrclam`` run. ``counts`` sums the robots' counts, plus the robot sightings used
+    and those outside the steps."""
+    directory = Path(directory)
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+    if not directory.is_dir():
+        raise ValueError(f"{directory}: not a directory")
+    barcodes = read_barcodes(directory)
+    ids, xy, sd = read_landmarks(directory)
+    known = robot_subjects(barcodes, ids)
+    fleet = known if robots is None else tuple(sorted(set(robots)))
+    if not fleet or any(r not in known for r in fleet):
+        raise ValueError(f"{directory / BARCODES}: robots {list(fleet)} are not robot subjects of this dataset "
+                         f"(those are {list(known)})")
+    tables: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for r in fleet:
+        stem = directory / f"Robot{r}"
+        tables[r] = (_timed(stem.with_name(stem.name + "_Groundtruth.dat"), 4, 2),
+                     _timed(stem.with_name(stem.name + "_Odometry.dat"), 3, 1),
+                     _timed(stem.with_name(stem.name + "_Measurement.dat"), 4, 0, integers=(1,)))
+    base_us = _rebase(tuple(a for t in tables.values() for a in t))
+    t0 = float(max(max(gt[0, 0], odo[0, 0]) for gt, odo, _ in tables.values()))
+    t_end = float(min(min(gt[-1, 0], odo[-1, 0]) for gt, odo, _ in tables.values()))
+    n = int(math.floor((t_end - t0) / dt + STAMP_TOL))
+    if n < 1:
+        raise ValueError(f"{directory}: the robots' odometry and ground truth overlap for less than one step of {dt} s")
+    edges = t0 + dt * np.arange(n + 1)
+    t0_abs = (base_us + round(t0 * 1e6)) / 1e6
+    runs: dict[int, MrclamRun] = {}
+    mates: dict[int, list[np.ndarray]] = {}
+    total: dict[str, int] = {}
+    for r, (gt, odo, meas) in tables.items():
+        cmd = integrate_hold(odo[:, 0], odo[:, 1:3], edges) / dt
+        sightings, counts = _sightings(meas, barcodes, ids, t0, dt, n)
+        mates[r], more = _robot_sightings(meas, barcodes, fleet, r, t0, dt, n)
+        counts.update({"steps": n, "steps_without_motion": int(np.count_nonzero(np.all(cmd == 0.0, axis=1))),
+                       "odometry_rows": int(odo.shape[0]), "groundtruth_rows": int(gt.shape[0]), **more})
+        runs[r] = MrclamRun(robot=r, dt=float(dt), t0=t0_abs, init_pose=interpolate_pose(gt, np.array([t0]))[0],
+                            landmark_ids=ids, landmark_xy=xy, cmd=cmd, truth=interpolate_pose(gt, edges[1:]),
+                            sightings=sightings, counts=counts, landmark_sd=sd)
+        for k, v in counts.items():
+            total[k] = total.get(k, 0) + v if k != "steps" else n
+    return MrclamFleet(dt=float(dt), t0=t0_abs, robots=fleet, runs=runs, robot_sightings=mates, counts=total)

@@ -1,0 +1,207 @@
+"""Cooperative localization: one EKF over the joint pose of N robots on the true map, fused with the robots'
+sightings of each other.
+
+State: the poses x = (x_0, ..., x_{N-1}), x_k = (x, y, theta), and the 3N x 3N covariance P.
+
+    predict k   x_k' = move(x_k, u_k); rows and columns of block k by F_k, block (k, k) + G_k V_k G_k^T
+                (the cross-covariances move with the robot: P_kj' = F_k P_kj)
+    landmarks   robot k's readings as ekf_loc fuses them (one batched update, the same outlier gate and
+                re-admission, :mod:`~lmsim_zenoh.filters.gating`), H non-zero in block k only
+    robots      robot k's sighting of robot j: z = h(x_k, (x_j, y_j)) + w, the landmark model with robot
+                j's position as the landmark, H = [Hx in block k, Hl in block j's x, y]
+
+A robot sighting is used only if its innovation passes the chi-square ``robot_gate`` with its own
+S = H P H^T + W_robot (2 DOF, as :func:`~lmsim_zenoh.filters.gating.mahalanobis2`); it is never
+re-admitted: a robot sighting that does not fit says nothing about which of the two robots is lost,
+and the landmarks re-admit a lost robot's pose already. Gated ones are counted.
+
+Without robot sightings P stays block-diagonal and every robot's estimate is the one ekf_loc gives
+it alone (to rounding). Cooperation moves information between the robots only through the sightings
+and the cross-covariances they create. Pure numpy; no bus.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from lmsim_zenoh.core import motion, sensing
+from lmsim_zenoh.core.geometry import wrap
+from lmsim_zenoh.filters.gating import OUTLIER_GATE, READMIT, OutlierGate, inflation, mahalanobis2
+
+
+@dataclass(frozen=True)
+class CoopOptions:
+    outlier_gate: float = OUTLIER_GATE  # landmark readings, as ekf_loc's
+    readmit: int = READMIT  # landmark readings, as ekf_loc's
+    robot_gate: float = OUTLIER_GATE  # robot sightings: chi-square 2 DOF, never re-admitted
+    use_robots: bool = True  # False: the robot sightings are ignored (N independent ekf_loc, jointly)
+
+
+def _covs(M, n: int, what: str) -> np.ndarray:
+    """One 2x2 covariance per robot, from one shared (2, 2) or per-robot (n, 2, 2) array."""
+    M = np.asarray(M, dtype=float)
+    if M.shape == (2, 2):
+        M = np.broadcast_to(M, (n, 2, 2))
+    if M.shape != (n, 2, 2) or not np.all(np.isfinite(M)):
+        raise ValueError(f"{what} must be one 2x2 covariance or one per robot ({n}), got shape {M.shape}")
+    return np.array(M)
+
+
+class CoopEkf:
+    """The joint EKF of :mod:`this module <lmsim_zenoh.filters.coop_ekf>`. Robots are indices 0..N-1."""
+
+    name = "coop_ekf"
+
+    def __init__(self, init_poses, V, W, W_robot=None, options: CoopOptions | None = None, *, P0=None) -> None:
+        x0 = np.asarray(init_poses, dtype=float).reshape(-1, 3)
+        self.n = int(x0.shape[0])
+        if self.n < 1 or not np.all(np.isfinite(x0)):
+            raise ValueError("need the finite start poses of one robot or more, (N, 3)")
+        self.options = options or CoopOptions()
+        self.V = _covs(V, self.n, "V")
+        self.W = _covs(W, self.n, "W")
+        self.W_robot = self.W.copy() if W_robot is None else _covs(W_robot, self.n, "W_robot")
+        self.x = x0.reshape(-1).copy()
+        self.x[2::3] = [wrap(a) for a in self.x[2::3]]
+        self.P = np.zeros((3 * self.n, 3 * self.n)) if P0 is None else np.array(P0, dtype=float).reshape(
+            3 * self.n, 3 * self.n)
+        self.gates = [OutlierGate(float(self.options.outlier_gate), int(self.options.readmit)) for _ in range(self.n)]
+        self.robot_used = 0
+        self.robot_gated = 0
+        self._map_ids = np.zeros(0, dtype=np.int64)
+        self._map_xy = np.zeros((0, 2))
+        self._index: dict[int, int] = {}
+
+    def set_true_landmarks(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        self._map_ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
+        self._map_xy = np.asarray(xy, dtype=float).reshape(-1, 2).copy()
+        self._index = {int(i): k for k, i in enumerate(self._map_ids)}
+
+    def _block(self, k: int) -> slice:
+        if not 0 <= k < self.n:
+            raise ValueError(f"robot index {k} not in [0, {self.n})")
+        return slice(3 * k, 3 * k + 3)
+
+    def predict(self, k: int, fwd: float, ang: float) -> None:
+        """Robot ``k``'s odometry step (a stop leaves the state as it is, as motion.propagate does)."""
+        b = self._block(k)
+        if motion.is_stop(fwd, ang):
+            return
+        F, G = motion.jacobians(self.x[b], fwd)
+        self.x[b] = motion.move(self.x[b], fwd, ang)
+        P = self.P
+        P[b, :] = F @ P[b, :]
+        P[:, b] = P[:, b] @ F.T
+        P[b, b] += G @ self.V[k] @ G.T
+        self.P = 0.5 * (P + P.T)
+
+    def _fuse(self, H: np.ndarray, nu: np.ndarray, R: np.ndarray) -> None:
+        """x += K nu, Joseph-form P, for the stacked rows H (2m x 3N) and their noise R (2m x 2m)."""
+        PHt = self.P @ H.T
+        S = H @ PHt
+        S = 0.5 * (S + S.T) + R
+        K = np.linalg.solve(S, PHt.T).T
+        self.x = self.x + K @ nu
+        self.x[2::3] = (self.x[2::3] + np.pi) % (2.0 * np.pi) - np.pi
+        IKH = np.eye(self.x.size) - K @ H
+        P = IKH @ self.P @ IKH.T + K @ R @ K.T
+        self.P = 0.5 * (P + P.T)
+
+    def update_landmarks(self, k: int, ids, ranges, bearings) -> None:
+        """Robot ``k``'s landmark readings (ids of the true map; unknown ids, and hidden ones, are skipped)."""
+        b = self._block(k)
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        ranges, bearings = np.asarray(ranges, float).reshape(-1), np.asarray(bearings, float).reshape(-1)
+        idx = np.array([self._index.get(int(i), -1) for i in ids.tolist()], dtype=np.int64)
+        use = np.flatnonzero(idx >= 0)
+        m = use.size
+        if m == 0:
+            return
+        zhat, Hk, _ = sensing.observation_jacobians_many(self.x[b], self._map_xy[idx[use]])
+        nuk = np.column_stack([ranges[use] - zhat[:, 0],
+                               (bearings[use] - zhat[:, 1] + np.pi) % (2.0 * np.pi) - np.pi])
+        Pkk = self.P[b, b]
+        Sx = Hk @ Pkk @ Hk.transpose(0, 2, 1)
+        W = self.W[k]
+        ok, back = self.gates[k].screen(self._map_ids[idx[use]], mahalanobis2(nuk, Sx + W))
+        if back.any():  # a lost robot: widen its own pose block until the re-admitted sightings fit the gate
+            alpha = max(inflation(nuk[j], Sx[j] + W, Sx[j], self.gates[k].gate) for j in np.flatnonzero(back))
+            self.P[b, b] = self.P[b, b] + (alpha - 1.0) * Pkk
+        if not ok.any():
+            return
+        Hk, nuk = Hk[ok], nuk[ok]
+        m = Hk.shape[0]
+        H = np.zeros((2 * m, 3 * self.n))
+        H[:, b] = Hk.reshape(2 * m, 3)
+        self._fuse(H, nuk.reshape(-1), np.kron(np.eye(m), W))
+
+    def update_robots(self, k: int, others, ranges, bearings) -> None:
+        """Robot ``k``'s sightings of the robots ``others`` (indices; itself and unknown ones are skipped)."""
+        if not self.options.use_robots:
+            return
+        b = self._block(k)
+        others = np.asarray(others, dtype=np.int64).reshape(-1)
+        ranges, bearings = np.asarray(ranges, float).reshape(-1), np.asarray(bearings, float).reshape(-1)
+        rows, nus = [], []
+        R = self.W_robot[k]
+        for j, r, be in zip(others.tolist(), ranges.tolist(), bearings.tolist(), strict=True):
+            if not 0 <= j < self.n or j == k:
+                continue
+            zhat, Hx, Hl = sensing.observation_jacobians(self.x[b], self.x[3 * j:3 * j + 2])
+            if not np.all(np.isfinite(Hx)):  # the two estimates coincide: no bearing to linearise
+                self.robot_gated += 1
+                continue
+            H = np.zeros((2, 3 * self.n))
+            H[:, b], H[:, 3 * j:3 * j + 2] = Hx, Hl
+            nu = np.array([r - zhat[0], wrap(be - zhat[1])])
+            S = H @ self.P @ H.T + R
+            if mahalanobis2(nu[None], S[None])[0] > self.options.robot_gate:
+                self.robot_gated += 1
+                continue
+            rows.append(H)
+            nus.append(nu)
+        if rows:
+            self.robot_used += len(rows)
+            self._fuse(np.vstack(rows), np.concatenate(nus), np.kron(np.eye(len(rows)), R))
+
+    def pose(self, k: int) -> np.ndarray:
+        return self.x[self._block(k)].copy()
+
+    def pose_cov(self, k: int) -> np.ndarray:
+        b = self._block(k)
+        return self.P[b, b].copy()
+
+    def poses(self) -> np.ndarray:
+        return self.x.reshape(-1, 3).copy()
+
+    def stats(self) -> dict[str, int]:
+        return {"gated": sum(g.gated for g in self.gates), "readmitted": sum(g.readmitted for g in self.gates),
+                "robot_used": self.robot_used, "robot_gated": self.robot_gated}
+
+
+def run_fleet(f: CoopEkf, cmds: np.ndarray, landmark_readings: Sequence[Sequence[np.ndarray]],
+              robot_readings: Sequence[Sequence[np.ndarray]]) -> np.ndarray:
+    """Feed ``f`` a whole run and return the pose estimates (steps, N, 3) after each step.
+
+    ``cmds`` (steps, N, 2) are the per-step motions (fwd, ang); ``landmark_readings[t][k]`` is robot k's
+    (m, 3) array of (id, range, bearing) at step t, ``robot_readings[t][k]`` its (m, 3) robot sightings
+    (robot index, range, bearing). Per step: every robot predicts, then each robot in index order fuses
+    its landmarks, then its robot sightings."""
+    cmds = np.asarray(cmds, dtype=float)
+    steps = cmds.shape[0]
+    out = np.zeros((steps, f.n, 3))
+    for t in range(steps):
+        for k in range(f.n):
+            f.predict(k, float(cmds[t, k, 0]), float(cmds[t, k, 1]))
+        for k in range(f.n):
+            lm = landmark_readings[t][k]
+            if lm.size:
+                f.update_landmarks(k, lm[:, 0].astype(np.int64), lm[:, 1], lm[:, 2])
+            rb = robot_readings[t][k]
+            if rb.size:
+                f.update_robots(k, rb[:, 0].astype(np.int64), rb[:, 1], rb[:, 2])
+        out[t] = f.x.reshape(-1, 3)
+    return out
