@@ -204,6 +204,19 @@ def _run(d: dict) -> str | None:
     return r
 
 
+def _robots(d: dict) -> np.ndarray | None:
+    """sim/meas's optional ``robots``: rows [id, range, bearing], the id an integer in [0, 2^53), the range >= 0."""
+    x = d.get("robots")
+    if x is None:
+        return None
+    rows = _rows(x, "robots", 3)
+    if rows.size and (not {type(r[0]) for r in x} <= {int} or rows[:, 0].min() < 0 or rows[:, 0].max() >= 2**53):
+        raise DecodeError("'robots' ids must be integers in [0, 2^53)")
+    if rows.size and rows[:, 1].min() < 0:
+        raise DecodeError("'robots' ranges must be >= 0")
+    return rows
+
+
 MAX_STATS = 16  # counters a filter state may carry in its optional "stats"
 
 
@@ -330,6 +343,9 @@ class Meas:
     """``sim/meas``: executed (clipped, noise-free) command and detections at one step.
 
     ``run`` (optional): the id of the simulator's run (see :class:`TruthInit`).
+    ``robots`` (optional, a fleet's robots, :mod:`lmsim_zenoh.core.fleet`): the other robots sighted at this
+    step, (k, 3) rows of (robot id, range, bearing), the id an integer >= 0; ``None`` (not on the wire) when
+    the source sights no robots, so a single robot's payload is what it always was.
     """
 
     step: int
@@ -339,11 +355,16 @@ class Meas:
     ranges: np.ndarray
     bearings: np.ndarray
     run: str | None = None
+    robots: np.ndarray | None = None
 
     def to_wire(self) -> dict:
-        return _with_run({"v": VERSION, "step": int(self.step), "t": float(self.t), "cmd": _fl(self.cmd),
-                          "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "ranges": _fl(self.ranges),
-                          "bearings": _fl(self.bearings)}, self.run)
+        d = _with_run({"v": VERSION, "step": int(self.step), "t": float(self.t), "cmd": _fl(self.cmd),
+                       "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "ranges": _fl(self.ranges),
+                       "bearings": _fl(self.bearings)}, self.run)
+        if self.robots is not None:  # after run: a payload without sightings keeps today's bytes
+            rows = np.asarray(self.robots, dtype=float).reshape(-1, 3)
+            d["robots"] = [[int(i), float(r), float(b)] for i, r, b in rows.tolist()]
+        return d
 
     @classmethod
     def from_wire(cls, d: dict) -> Meas:
@@ -357,7 +378,7 @@ class Meas:
                     and (not ids or (min(ids) >= -1 and max(ids) < 2**53 and min(ranges) >= 0))):
                 return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])),
                            np.array(ids, dtype=np.int64), np.array(ranges, dtype=float),
-                           np.array(bearings, dtype=float), _run(d))
+                           np.array(bearings, dtype=float), _run(d), _robots(d))
         return cls._checked(d)
 
     @classmethod
@@ -369,7 +390,8 @@ class Meas:
         _same_len(ids=ids, ranges=ranges, bearings=bearings)
         if ranges.size and ranges.min() < 0:
             raise DecodeError("'ranges' must be >= 0")
-        return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])), ids, ranges, bearings, _run(d))
+        return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])), ids, ranges, bearings, _run(d),
+                   _robots(d))
 
 
 @dataclass(frozen=True)
