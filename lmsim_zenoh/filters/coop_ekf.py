@@ -13,7 +13,8 @@ State: the poses x = (x_0, ..., x_{N-1}), x_k = (x, y, theta), and the 3N x 3N c
 A robot sighting is used only if its innovation passes the chi-square ``robot_gate`` with its own
 S = H P H^T + W_robot (2 DOF, as :func:`~lmsim_zenoh.filters.gating.mahalanobis2`); it is never
 re-admitted: a robot sighting that does not fit says nothing about which of the two robots is lost,
-and the landmarks re-admit a lost robot's pose already. Gated ones are counted.
+and the landmarks re-admit a lost robot's pose already. Gated ones are counted, as are the sightings
+of a robot whose estimate coincides with the sighting robot's (no bearing to linearise about).
 
 Without robot sightings P stays block-diagonal and every robot's estimate is the one ekf_loc gives
 it alone (to rounding). Cooperation moves information between the robots only through the sightings
@@ -22,6 +23,7 @@ and the cross-covariances they create. Pure numpy; no bus.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -30,6 +32,8 @@ import numpy as np
 from lmsim_zenoh.core import motion, sensing
 from lmsim_zenoh.core.geometry import wrap
 from lmsim_zenoh.filters.gating import OUTLIER_GATE, READMIT, OutlierGate, inflation, mahalanobis2
+
+MIN_SEPARATION = 1e-6  # m: a sighting of a robot whose estimate is on the sighting robot's is not linearised
 
 
 @dataclass(frozen=True)
@@ -150,10 +154,11 @@ class CoopEkf:
         for j, r, be in zip(others.tolist(), ranges.tolist(), bearings.tolist(), strict=True):
             if not 0 <= j < self.n or j == k:
                 continue
-            zhat, Hx, Hl = sensing.observation_jacobians(self.x[b], self.x[3 * j:3 * j + 2])
-            if not np.all(np.isfinite(Hx)):  # the two estimates coincide: no bearing to linearise
+            xk, xj = self.x[b], self.x[3 * j:3 * j + 2]
+            if math.hypot(xj[0] - xk[0], xj[1] - xk[1]) < MIN_SEPARATION:  # no bearing to linearise about
                 self.robot_gated += 1
                 continue
+            zhat, Hx, Hl = sensing.observation_jacobians(xk, xj)
             H = np.zeros((2, 3 * self.n))
             H[:, b], H[:, 3 * j:3 * j + 2] = Hx, Hl
             nu = np.array([r - zhat[0], wrap(be - zhat[1])])
