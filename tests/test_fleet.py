@@ -120,6 +120,8 @@ def test_robot_table() -> None:
             robot_specs(cfg, bad)
     with pytest.raises(ValueError, match="one command per robot"):
         Fleet(cfg, 2).step([(0.1, 0.0)])
+    with pytest.raises(ValueError, match="ids 0, 1"):
+        Fleet(cfg, [replace(count[1], id=1)])
 
 
 def test_meas_robots_field() -> None:

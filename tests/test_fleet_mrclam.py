@@ -3,7 +3,10 @@ the test writes, and on Dataset 6 when it is present."""
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -82,3 +85,20 @@ def test_dataset6_five_robots() -> None:
     assert fleet.counts["robot_sightings_used"] == sum(seen.values())
     assert (fleet.counts["robot_sightings_used"] + fleet.counts["robot_sightings_outside_steps"]
             == fleet.counts["robot_sightings"])
+
+
+def test_the_benchmark_runs_on_written_files(tmp_path: Path) -> None:
+    """benchmarks/mrclam_coop.py prints a row per robot and filter; a wrong directory is one line and status 2."""
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "mrclam_coop.py"
+    d = write_dataset(tmp_path / "ds")
+    out = subprocess.run([sys.executable, str(bench), str(d), "--json", str(tmp_path / "rows.json")],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = json.loads((tmp_path / "rows.json").read_text())["rows"]
+    assert {(r["robot"], r["filter"]) for r in rows} == {(r, f) for r in ROBOTS
+                                                          for f in ("coop_ekf", "coop_ekf W=lm", "ekf_loc")}
+    assert all(r["ate"] < 0.5 for r in rows)
+    assert "| 1 | coop_ekf |" in out.stdout and "| 2 | ekf_loc |" in out.stdout
+    bad = subprocess.run([sys.executable, str(bench), str(tmp_path / "missing")], capture_output=True, text=True,
+                         timeout=300)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "not a directory" in bad.stderr

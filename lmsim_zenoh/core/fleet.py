@@ -156,6 +156,8 @@ class Fleet:
                  occupied: Callable[[float, float], bool] | None = None) -> None:
         specs = (tuple(robots) if not isinstance(robots, int) and robots and isinstance(robots[0], RobotSpec)
                  else robot_specs(cfg, robots))  # type: ignore[arg-type]
+        if [getattr(s, "id", None) for s in specs] != list(range(len(specs))):
+            raise ValueError("a fleet's robots are RobotSpecs with ids 0, 1, ... in order")
         self.cfg = cfg
         self.specs: tuple[RobotSpec, ...] = specs
         # Robot 0 is a single-robot Simulator (its stream draws the map first); the others share its map.
