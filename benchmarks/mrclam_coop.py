@@ -12,7 +12,9 @@ robot's tube, not at its centre). Filters, all on the same steps and the true la
 * ``ekf_loc``: five independent runs, one per robot (landmark sightings only);
 * ``coop_ekf``: the joint EKF over all robots, the landmark sightings plus the robot sightings;
 * ``coop_ekf W=lm``: the same with the robot sightings given the landmark sigmas (a wrong noise model);
-* ``ekf_slam`` (``--slam``): five independent SLAM runs, no map given.
+* ``ekf_slam`` (``--slam``): five independent SLAM runs, no map given;
+* ``coop_slam`` (``--slam``): the joint SLAM of all robots, one shared map (known ids), plus the robot
+  sightings; ``coop_slam map only``: the shared map without the robot sightings.
 
 Per robot: position ATE (RMSE against the Vicon pose at each step's end), the ATE over the steps at
 which the robot has seen no landmark for ``--blind-s`` seconds ("blind") and over the others, the
@@ -35,7 +37,7 @@ from lmsim_zenoh.core.calibration import MAD_SCALE, calibrate
 from lmsim_zenoh.core.geometry import wrap_angle
 from lmsim_zenoh.core.mrclam import MrclamFleet, load_mrclam_fleet
 from lmsim_zenoh.filters import FILTERS, noise_covariances
-from lmsim_zenoh.filters.coop_ekf import CoopEkf, run_fleet
+from lmsim_zenoh.filters.coop_ekf import CoopEkf, CoopOptions, CoopSlam, run_fleet
 
 log = logging.getLogger("mrclam_coop")
 
@@ -110,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", type=int, nargs="+", default=None, help="robot subjects (default: all)")
     ap.add_argument("--dt", type=float, default=0.02)
     ap.add_argument("--steps", type=int, default=None, help="only the first N steps")
-    ap.add_argument("--slam", action="store_true", help="also five independent ekf_slam runs")
+    ap.add_argument("--slam", action="store_true", help="also five independent ekf_slam runs and coop_slam")
     ap.add_argument("--blind-s", type=float, default=5.0, help="'blind': no landmark seen for this many seconds")
     ap.add_argument("--json", type=Path, default=None, help="also write every row to this file")
     a = ap.parse_args(argv)
@@ -138,9 +140,13 @@ def main(argv: list[str] | None = None) -> int:
     est: dict[str, np.ndarray] = {}
     stats: dict[str, dict] = {}
     wall: dict[str, float] = {}
-    for name, Wr in (("coop_ekf", np.diag(sig**2)), ("coop_ekf W=lm", None)):
-        f = CoopEkf(init, V, W, Wr)
-        f.set_true_landmarks(fleet.runs[rs[0]].landmark_ids, fleet.runs[rs[0]].landmark_xy)
+    variants = [("coop_ekf", CoopEkf, np.diag(sig**2), True), ("coop_ekf W=lm", CoopEkf, None, True)]
+    if a.slam:
+        variants += [("coop_slam", CoopSlam, np.diag(sig**2), True), ("coop_slam map only", CoopSlam, None, False)]
+    for name, cls, Wr, use in variants:
+        f = cls(init, V, W, Wr, CoopOptions(use_robots=use))
+        if cls is CoopEkf:
+            f.set_true_landmarks(fleet.runs[rs[0]].landmark_ids, fleet.runs[rs[0]].landmark_xy)
         t0 = time.perf_counter()
         est[name] = run_fleet(f, cmds, lm, rb)
         wall[name], stats[name] = time.perf_counter() - t0, f.stats()

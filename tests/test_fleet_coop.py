@@ -11,8 +11,8 @@ import pytest
 from lmsim_zenoh.core.config import NOISE_PROFILES, SimConfig, WorldConfig
 from lmsim_zenoh.core.fleet import Fleet, robot_tours, tour_commands
 from lmsim_zenoh.core.tour import TourConfig
-from lmsim_zenoh.filters import EkfLoc, noise_covariances
-from lmsim_zenoh.filters.coop_ekf import CoopEkf, CoopOptions, run_fleet
+from lmsim_zenoh.filters import EkfLoc, EkfSlam, noise_covariances
+from lmsim_zenoh.filters.coop_ekf import CoopEkf, CoopOptions, CoopSlam, run_fleet
 
 ALL_ROUND = {"fov_min": -math.pi, "fov_max": math.pi}
 
@@ -91,3 +91,48 @@ def test_bad_arguments() -> None:
     f.update_robots(0, [1], [1.0], [0.0])  # both estimates at the origin: nothing to linearise about
     assert f.stats()["robot_used"] == 0 and f.stats()["robot_gated"] == 1
     assert np.array_equal(f.poses(), np.zeros((2, 3)))
+
+
+def test_coop_slam_of_one_robot_is_ekf_slam() -> None:
+    """One robot: the joint SLAM is ekf_slam with known ids (to rounding), landmarks entered at first sight."""
+    cfg = SimConfig(seed=2, noise=NOISE_PROFILES["high"])
+    fleet = Fleet(cfg, 1)
+    tours = robot_tours(fleet, TourConfig(num_iterations=600), seed=2)
+    V, W = noise_covariances(cfg.noise)
+    coop, alone = CoopSlam([fleet.specs[0].init_pose], V, W), EkfSlam(fleet.specs[0].init_pose, V, W)
+    for _ in range(600):
+        r = fleet.step(tour_commands(tours))[0].result
+        coop.predict(0, *r.cmd)
+        alone.predict(*r.cmd)
+        coop.update_landmarks(0, r.ids, r.ranges, r.bearings)
+        alone.update(r.ids, r.ranges, r.bearings)
+        assert np.allclose(coop.pose(0), alone.estimate().pose, rtol=0, atol=1e-9)
+    est = alone.estimate()
+    ids, xy = coop.landmarks()
+    assert len(ids) >= 10 and np.array_equal(ids, np.sort(est.ids))
+    assert np.allclose(xy, est.landmarks[np.argsort(est.ids)], rtol=0, atol=1e-9)
+    assert np.allclose(coop.pose_cov(0), est.pose_cov, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="no true map"):
+        coop.set_true_landmarks(fleet.landmarks.ids, fleet.landmarks.xy)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_coop_slam_shares_the_map(seed: int) -> None:
+    """Three robots on their own tours: the joint SLAM (one shared map, with or without the robot sightings)
+    localizes every robot better than a SLAM of its own (a one-robot CoopSlam: ekf_slam, as tested above; measured
+    on these seeds 0.13-0.26 m against 0.30-1.73 m, benchmarks/fleet_coop_sim.py --slam)."""
+    cfg = SimConfig(seed=seed, noise=NOISE_PROFILES["high"])
+    fleet = Fleet(cfg, 3)
+    tours = robot_tours(fleet, TourConfig(num_iterations=1500), seed=seed)
+    cmds, lm, rb, truth = _record(fleet, lambda t: tour_commands(tours), 1500)
+    V, W = noise_covariances(cfg.noise)
+    ates = {}
+    for name, use in (("sightings", True), ("map", False)):
+        f = CoopSlam([s.init_pose for s in fleet.specs], V, W, options=CoopOptions(use_robots=use))
+        ates[name] = _ate(run_fleet(f, cmds, lm, rb), truth)
+    none = [[np.zeros((0, 3))] for _ in lm]
+    ates["alone"] = np.array([_ate(run_fleet(CoopSlam([s.init_pose], V, W), cmds[:, k:k + 1],
+                                             [[row[k]] for row in lm], none), truth[:, k:k + 1])[0]
+                              for k, s in enumerate(fleet.specs)])
+    assert np.all(ates["sightings"] < ates["alone"]) and np.all(ates["map"] < ates["alone"]), ates
+    assert np.all(ates["sightings"] < 0.3) and np.all(ates["map"] < 0.3), ates

@@ -103,13 +103,14 @@ class CoopEkf:
         self.P = 0.5 * (P + P.T)
 
     def _fuse(self, H: np.ndarray, nu: np.ndarray, R: np.ndarray) -> None:
-        """x += K nu, Joseph-form P, for the stacked rows H (2m x 3N) and their noise R (2m x 2m)."""
+        """x += K nu, Joseph-form P, for the stacked rows H (2m x state size) and their noise R (2m x 2m)."""
         PHt = self.P @ H.T
         S = H @ PHt
         S = 0.5 * (S + S.T) + R
         K = np.linalg.solve(S, PHt.T).T
         self.x = self.x + K @ nu
-        self.x[2::3] = (self.x[2::3] + np.pi) % (2.0 * np.pi) - np.pi
+        th = self.x[2:3 * self.n:3]
+        self.x[2:3 * self.n:3] = (th + np.pi) % (2.0 * np.pi) - np.pi
         IKH = np.eye(self.x.size) - K @ H
         P = IKH @ self.P @ IKH.T + K @ R @ K.T
         self.P = 0.5 * (P + P.T)
@@ -138,7 +139,7 @@ class CoopEkf:
             return
         Hk, nuk = Hk[ok], nuk[ok]
         m = Hk.shape[0]
-        H = np.zeros((2 * m, 3 * self.n))
+        H = np.zeros((2 * m, self.x.size))
         H[:, b] = Hk.reshape(2 * m, 3)
         self._fuse(H, nuk.reshape(-1), np.kron(np.eye(m), W))
 
@@ -159,7 +160,7 @@ class CoopEkf:
                 self.robot_gated += 1
                 continue
             zhat, Hx, Hl = sensing.observation_jacobians(xk, xj)
-            H = np.zeros((2, 3 * self.n))
+            H = np.zeros((2, self.x.size))
             H[:, b], H[:, 3 * j:3 * j + 2] = Hx, Hl
             nu = np.array([r - zhat[0], wrap(be - zhat[1])])
             S = H @ self.P @ H.T + R
@@ -180,11 +181,87 @@ class CoopEkf:
         return self.P[b, b].copy()
 
     def poses(self) -> np.ndarray:
-        return self.x.reshape(-1, 3).copy()
+        return self.x[:3 * self.n].reshape(-1, 3).copy()
 
     def stats(self) -> dict[str, int]:
         return {"gated": sum(g.gated for g in self.gates), "readmitted": sum(g.readmitted for g in self.gates),
                 "robot_used": self.robot_used, "robot_gated": self.robot_gated}
+
+
+class CoopSlam(CoopEkf):
+    """Cooperative EKF-SLAM: the joint state of the robots' poses and the landmarks they have seen, known ids.
+
+    State [x_0 .. x_{N-1}, l_a, l_b, ...]: a landmark enters at its first reading by any robot, from that
+    robot's updated pose, as ekf_slam inserts one (P_ll = Gx P_kk Gx^T + Gz W_k Gz^T, its cross-covariances
+    Gx P_k:); the further readings of a new id in the same step are not used. Readings of landmarks in
+    the state are fused in one batched update per robot, gated with their full S (the landmark's
+    uncertainty included) and re-admitted as ekf_slam does, inflating the reading robot's pose block.
+    Readings with a negative (hidden) id are skipped. The map is shared, so the robots cooperate through
+    it even with ``use_robots`` off; the robot sightings are fused as in :class:`CoopEkf`.
+    """
+
+    name = "coop_slam"
+
+    def __init__(self, init_poses, V, W, W_robot=None, options: CoopOptions | None = None, *, P0=None) -> None:
+        super().__init__(init_poses, V, W, W_robot, options, P0=P0)
+        self._slot: dict[int, int] = {}  # landmark id -> the state index of its x
+
+    def set_true_landmarks(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        raise ValueError("coop_slam maps the landmarks itself: it takes no true map")
+
+    def update_landmarks(self, k: int, ids, ranges, bearings) -> None:
+        b = self._block(k)
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        ranges, bearings = np.asarray(ranges, float).reshape(-1), np.asarray(bearings, float).reshape(-1)
+        known = [i for i, lid in enumerate(ids.tolist()) if lid in self._slot]
+        new: dict[int, int] = {}
+        for i, lid in enumerate(ids.tolist()):
+            if lid >= 0 and lid not in self._slot:
+                new.setdefault(lid, i)
+        if known:
+            self._update_known(k, b, ids[known], ranges[known], bearings[known])
+        for lid, i in new.items():
+            self._insert(k, b, lid, float(ranges[i]), float(bearings[i]))
+
+    def _update_known(self, k: int, b: slice, ids: np.ndarray, ranges: np.ndarray, bearings: np.ndarray) -> None:
+        offs = [self._slot[i] for i in ids.tolist()]
+        zhat, Hx, Hl = sensing.observation_jacobians_many(self.x[b], np.array([self.x[o:o + 2] for o in offs]))
+        nuk = np.column_stack([ranges - zhat[:, 0], (bearings - zhat[:, 1] + np.pi) % (2.0 * np.pi) - np.pi])
+        m = len(offs)
+        H = np.zeros((m, 2, self.x.size))
+        H[:, :, b] = Hx
+        for j, o in enumerate(offs):
+            H[j, :, o:o + 2] = Hl[j]
+        S = np.einsum("mik,kl,mjl->mij", H, self.P, H)
+        Pkk = self.P[b, b]
+        Sx = Hx @ Pkk @ Hx.transpose(0, 2, 1)
+        W = self.W[k]
+        ok, back = self.gates[k].screen(ids, mahalanobis2(nuk, S + W))
+        if back.any():
+            alpha = max(inflation(nuk[j], S[j] + W, Sx[j], self.gates[k].gate) for j in np.flatnonzero(back))
+            self.P[b, b] = self.P[b, b] + (alpha - 1.0) * Pkk
+        if ok.any():
+            m = int(ok.sum())
+            self._fuse(H[ok].reshape(2 * m, -1), nuk[ok].reshape(-1), np.kron(np.eye(m), W))
+
+    def _insert(self, k: int, b: slice, lid: int, r: float, beta: float) -> None:
+        pose = self.x[b].copy()
+        Gx, Gz = sensing.inverse_jacobians(pose, r, beta)
+        n0 = self.x.size
+        P = np.zeros((n0 + 2, n0 + 2))
+        P[:n0, :n0] = self.P
+        Plx = Gx @ self.P[b, :]
+        P[n0:, :n0], P[:n0, n0:] = Plx, Plx.T
+        Pll = Gx @ self.P[b, b] @ Gx.T + Gz @ self.W[k] @ Gz.T
+        P[n0:, n0:] = 0.5 * (Pll + Pll.T)
+        self.P = P
+        self.x = np.concatenate([self.x, sensing.inverse(pose, r, beta)])
+        self._slot[lid] = n0
+
+    def landmarks(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ids ascending, xy (n, 2)) of the mapped landmarks."""
+        ids = np.array(sorted(self._slot), dtype=np.int64)
+        return ids, np.array([self.x[self._slot[i]:self._slot[i] + 2] for i in ids.tolist()]).reshape(-1, 2)
 
 
 def run_fleet(f: CoopEkf, cmds: np.ndarray, landmark_readings: Sequence[Sequence[np.ndarray]],
@@ -208,5 +285,5 @@ def run_fleet(f: CoopEkf, cmds: np.ndarray, landmark_readings: Sequence[Sequence
             rb = robot_readings[t][k]
             if rb.size:
                 f.update_robots(k, rb[:, 0].astype(np.int64), rb[:, 1], rb[:, 2])
-        out[t] = f.x.reshape(-1, 3)
+        out[t] = f.x[:3 * f.n].reshape(-1, 3)
     return out
