@@ -112,10 +112,17 @@ def test_robot_table() -> None:
     assert rows[1].sensor.range_max == 5.0 and rows[1].sensor.fov_min == cfg.sensor.fov_min
     assert rows[1].constraints.d_max == 0.2
     assert rows[2].noise == replace(cfg.noise, sigma_range=0.3)
+    toured = robot_specs(cfg, [{}, {"tour": {"num_iterations": 7, "visitation_threshold": 1}}])
+    assert toured[0].tour is None and toured[1].tour == TourConfig(0.2, 1.0, 7)
+    tours = robot_tours(Fleet(cfg, toured), TourConfig(num_iterations=3), seed=0)
+    assert [len(list(t)) for t in tours] == [3, 7]  # a robot's own tour settings replace the fleet's
     for bad, says in [(0, "count"), (True, "count or a list"), ([{"colour": 1}], r"robots\[0\]: unknown key"),
                       ([{}, {"init_pose": [0, 0]}], r"robots\[1\]: init_pose"), ([{"noise": "loud"}], "unknown noise"),
                       ([{"sensor": {"range_max": -1}}], r"robots\[0\]\.sensor: range_max"),
-                      ([{"noise": {"sigma_fwd": "x"}}], "must be numbers"), (["x"], "expected a table")]:
+                      ([{"noise": {"sigma_fwd": "x"}}], "must be numbers"), (["x"], "expected a table"),
+                      ([{"tour": {"num_iterations": -1}}], "num_iterations"),
+                      ([{"tour": {"speed": 1}}], "tour: unknown"),
+                      ([{"tour": {"landmark_noise": "a"}}], "landmark_noise")]:
         with pytest.raises(ConfigError, match=says):
             robot_specs(cfg, bad)
     with pytest.raises(ValueError, match="one command per robot"):

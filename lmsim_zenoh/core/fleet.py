@@ -46,13 +46,15 @@ TOUR_STREAM = 2  # ... and of its tour's stream (the noisy copy of the map it pl
 
 @dataclass(frozen=True)
 class RobotSpec:
-    """One robot of a fleet: its id (its index in the fleet), start pose, command limits, noise and sensor."""
+    """One robot of a fleet: its id (its index in the fleet), start pose, command limits, noise and sensor, and
+    its tour's settings (None: the fleet's, see :func:`robot_tours`)."""
 
     id: int
     init_pose: tuple[float, float, float]
     constraints: Constraints
     noise: NoiseProfile
     sensor: SensorLimits
+    tour: TourConfig | None = None
 
 
 def robot_stream(seed: int, robot: int, stream: int | None = None) -> np.random.Generator:
@@ -101,7 +103,25 @@ def _noise(v: Any, base: NoiseProfile, where: str) -> NoiseProfile:
     return _section(NoiseProfile, base, v, where)
 
 
-ROBOT_KEYS = ("init_pose", "noise", "sensor", "constraints")
+def _tour(v: Any, where: str) -> TourConfig:
+    if not isinstance(v, Mapping):
+        raise ConfigError(f"{where}: expected a table, got {v!r}")
+    unknown = set(v) - {f.name for f in fields(TourConfig)}
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+    n = v.get("num_iterations", TourConfig.num_iterations)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ConfigError(f"{where}: num_iterations must be an integer >= 0, got {n!r}")
+    out = {}
+    for k in ("landmark_noise", "visitation_threshold"):
+        x = v.get(k, getattr(TourConfig, k))
+        if isinstance(x, bool) or not isinstance(x, int | float) or not 0 <= x <= MAX_COORD:
+            raise ConfigError(f"{where}: {k} must be a number in [0, {MAX_COORD:g}] m, got {x!r}")
+        out[k] = float(x)
+    return TourConfig(num_iterations=n, **out)
+
+
+ROBOT_KEYS = ("init_pose", "noise", "sensor", "constraints", "tour")
 
 
 def robot_specs(cfg: SimConfig, robots: int | Sequence[Mapping[str, Any]] = 1) -> tuple[RobotSpec, ...]:
@@ -109,8 +129,9 @@ def robot_specs(cfg: SimConfig, robots: int | Sequence[Mapping[str, Any]] = 1) -
 
     A count gives every robot the scenario's constraints, noise and sensor, robot 0 at ``cfg.init_pose``
     and robot k ``k * SPACING`` metres to its left, same heading. A table row may set ``init_pose``,
-    ``noise`` (a profile name or a table of sigmas), ``sensor`` and ``constraints`` (tables of their
-    fields); what it leaves out is the scenario's. Raises ConfigError naming the robot and key."""
+    ``noise`` (a profile name or a table of sigmas), ``sensor``, ``constraints`` and ``tour`` (tables of
+    their fields, :class:`~lmsim_zenoh.core.tour.TourConfig`'s for the tour); what it leaves out is the
+    scenario's. Raises ConfigError naming the robot and key."""
     if isinstance(robots, bool) or not isinstance(robots, int | Sequence) or isinstance(robots, str):
         raise ConfigError(f"robots: expected a count or a list of robot tables, got {robots!r}")
     if isinstance(robots, int):
@@ -135,7 +156,8 @@ def robot_specs(cfg: SimConfig, robots: int | Sequence[Mapping[str, Any]] = 1) -
             _section(Constraints, cfg.constraints, row["constraints"], f"{where}.constraints")
             if "constraints" in row else cfg.constraints,
             _noise(row["noise"], cfg.noise, f"{where}.noise") if "noise" in row else cfg.noise,
-            _section(SensorLimits, cfg.sensor, row["sensor"], f"{where}.sensor") if "sensor" in row else cfg.sensor))
+            _section(SensorLimits, cfg.sensor, row["sensor"], f"{where}.sensor") if "sensor" in row else cfg.sensor,
+            _tour(row["tour"], f"{where}.tour") if "tour" in row else None))
     return tuple(out)
 
 
@@ -206,8 +228,9 @@ class Fleet:
 
 def robot_tours(fleet: Fleet, tour: TourConfig, seed: int) -> list[Tour]:
     """One open-loop tour per robot, each from its own start pose on its own noisy copy of the map (drawn from
-    ``spawn_key=(robot, TOUR_STREAM)``): the robots spread out instead of driving in convoy."""
-    return [Tour(fleet.landmarks.xy, np.array(s.init_pose), s.constraints, tour,
+    ``spawn_key=(robot, TOUR_STREAM)``): the robots spread out instead of driving in convoy. A robot's own
+    ``tour`` settings replace ``tour``."""
+    return [Tour(fleet.landmarks.xy, np.array(s.init_pose), s.constraints, s.tour or tour,
                  robot_stream(seed, s.id, TOUR_STREAM)) for s in fleet.specs]
 
 
