@@ -13,7 +13,7 @@ import pytest
 from lmsim_zenoh.core.config import NOISE_PROFILES, ConfigError, NoiseProfile, SimConfig, WorldConfig
 from lmsim_zenoh.core.fleet import Fleet, RobotSpec, robot_specs, robot_tours, tour_commands
 from lmsim_zenoh.core.motion import Constraints
-from lmsim_zenoh.core.sensing import SensorLimits
+from lmsim_zenoh.core.sensing import SensorLimits, range_bearing, range_bearing_many
 from lmsim_zenoh.core.simulator import Simulator
 from lmsim_zenoh.core.tour import Tour, TourConfig
 from lmsim_zenoh.wire import protocol as P
@@ -69,6 +69,17 @@ def test_same_seed_same_fleet_and_robots_independent_of_fleet_size() -> None:
     other = _run(Fleet(replace(cfg, seed=4), 5), 20)
     assert not np.array_equal(other[-1][1].result.pose, a[19][1].result.pose)
     assert sum(r.robots.shape[0] for s in a for r in s) > 50  # the robots did see each other
+    # the step's all-pairs geometry is bit for bit each robot's own range_bearing
+    fleet = Fleet(cfg, 5)
+    tours = robot_tours(fleet, TourConfig(num_iterations=100), seed=3)
+    for _ in range(100):
+        fleet.step(tour_commands(tours))
+    poses = fleet.poses
+    R, B = range_bearing_many(poses, poses[:, :2])
+    for k in range(5):
+        others = [j for j in range(5) if j != k]
+        r, b = range_bearing(poses[k], poses[others, :2])
+        assert np.array_equal(R[k, others], r) and np.array_equal(B[k, others], b)
 
 
 def test_robot_sighting_geometry() -> None:

@@ -33,7 +33,7 @@ import numpy as np
 from lmsim_zenoh.core.config import NOISE_PROFILES, ConfigError, NoiseProfile, SimConfig
 from lmsim_zenoh.core.geometry import MAX_COORD, wrap_angle
 from lmsim_zenoh.core.motion import Constraints, move
-from lmsim_zenoh.core.sensing import SensorLimits, range_bearing, visible
+from lmsim_zenoh.core.sensing import SensorLimits, range_bearing, range_bearing_many, visible
 from lmsim_zenoh.core.simulator import Simulator, StepResult
 from lmsim_zenoh.core.tour import Tour, TourConfig
 from lmsim_zenoh.core.world import LandmarkMap
@@ -203,12 +203,14 @@ class Fleet:
         """The true poses (N, 3), in id order."""
         return np.array([sim.pose for sim in self.sims], dtype=float).reshape(-1, 3)
 
-    def sightings_of_robots(self, k: int, poses: np.ndarray) -> np.ndarray:
-        """Robot ``k``'s noisy sightings of the other robots at ``poses`` (k, 3); draws from its sighting stream."""
+    def sightings_of_robots(self, k: int, poses: np.ndarray, exact: tuple[np.ndarray, np.ndarray] | None = None
+                            ) -> np.ndarray:
+        """Robot ``k``'s noisy sightings of the other robots at ``poses`` (N, 3); draws from its sighting stream.
+        ``exact``: the (range, bearing) rows from robot k to every robot, when the caller has them already."""
         others = np.array([j for j in range(len(self.specs)) if j != k], dtype=np.int64)
         if others.size == 0:
             return np.zeros((0, 3))
-        r, b = range_bearing(poses[k], poses[others, :2])
+        r, b = range_bearing(poses[k], poses[others, :2]) if exact is None else (exact[0][others], exact[1][others])
         mask = visible(r, b, self.specs[k].sensor)
         n = int(np.count_nonzero(mask))
         w = self._sight_rng[k].normal(0.0, 1.0, size=(n, 2)) * self._sigma_sight[k]
@@ -223,7 +225,10 @@ class Fleet:
             raise ValueError(f"need one command per robot ({len(self.specs)}), got {cmds.shape[0]}")
         results = [sim.step(float(c[0]), float(c[1])) for sim, c in zip(self.sims, cmds.tolist(), strict=True)]
         poses = self.poses
-        return [FleetStep(res, self.sightings_of_robots(k, poses)) for k, res in enumerate(results)]
+        # Every pair at once (the same floating-point operations elementwise as one robot's range_bearing): the
+        # per-robot numpy calls were half of a 64-robot world's step.
+        R, B = range_bearing_many(poses, poses[:, :2])
+        return [FleetStep(res, self.sightings_of_robots(k, poses, (R[k], B[k]))) for k, res in enumerate(results)]
 
 
 def robot_tours(fleet: Fleet, tour: TourConfig, seed: int) -> list[Tour]:
