@@ -11,7 +11,8 @@ from __future__ import annotations
 
 # command -> module in this package, in the order `lmsim --help` lists them
 COMMANDS: dict[str, str] = {
-    "sim": "sim", "dataset": "dataset", "trajectory": "trajectory", "filter": "filter", "planner": "planner",
+    "sim": "sim", "fleet": "fleet_sim", "dataset": "dataset", "trajectory": "trajectory", "filter": "filter",
+    "planner": "planner",
     "goal": "goal", "viewer": "viewer", "demo": "demo", "batch": "batch", "router": "router", "echo": "echo",
     "hz": "hz", "record": "record", "replay": "replay", "foxglove": "foxglove", "nodes": "list_nodes",
     "configs": "configs",

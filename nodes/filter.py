@@ -23,7 +23,7 @@ from lmsim_zenoh.core.config import DEFAULT_NOISE, NOISE_PROFILES, SIGMA_MAX, No
 from lmsim_zenoh.core.options import OptionError, comma_list, opt
 from lmsim_zenoh.filters import FILTERS, Filter, make_filter, noise_covariances
 from lmsim_zenoh.runtime.filter_runner import FilterLogic
-from lmsim_zenoh.runtime.node import NodeDef, Port
+from lmsim_zenoh.runtime.node import NodeDef, Port, check_robot
 from lmsim_zenoh.wire import protocol as P
 
 DEFAULT_KIND = "ekf_slam"
@@ -45,6 +45,7 @@ class FilterOptions:
     sigma_bearing: float | None = opt(None, "std dev of the bearing noise in the model (rad)")
     steps: int | None = opt(None, "the run's last step: after it, filters that smooth (graph_slam) publish "
                             "filter/smoothed/<name>", run="steps")
+    robot: int = opt(0, "the fleet robot this filter follows: its keys robot/<id>/... (0: today's keys, robot 0)")
 
     def kinds(self) -> list[str]:
         return comma_list(self.type)
@@ -70,6 +71,7 @@ class FilterOptions:
                 raise ValueError(f"bad filter name {n!r}: use {P.NAME_CHARS}")
         if self.steps is not None and self.steps < 1:
             raise ValueError("--steps must be >= 1")
+        check_robot(self.robot)
         for s in SIGMAS:
             v = getattr(self, s)
             if v is not None and not 0 < v <= SIGMA_MAX:

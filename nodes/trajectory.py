@@ -29,10 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmsim_zenoh.core.fleet import TOUR_STREAM, robot_stream
 from lmsim_zenoh.core.motion import Constraints
 from lmsim_zenoh.core.options import comma_list, opt
 from lmsim_zenoh.core.tour import Tour, TourConfig
-from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port
+from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port, check_robot
 from lmsim_zenoh.runtime.pacing import FOLLOW_S, Follower, FollowPacing  # noqa: F401 (FOLLOW_S: its rule, in the doc)
 from lmsim_zenoh.wire import protocol as P
 
@@ -54,10 +55,13 @@ class TrajectoryOptions:
     landmark_noise: float = opt(0.2, "uniform +- noise on the map copy (m)")
     visitation_threshold: float = opt(3.0, "distance that counts as visited (m)")
     wait: float = opt(30.0, "seconds to wait for the simulator")
+    robot: int = opt(0, "the fleet robot this tour drives: its keys robot/<id>/..., its start pose and its own "
+                     "stream of the seed (0: today's keys and tour)")
 
     def check(self) -> None:
         if self.steps < 0 or self.window < 1 or self.lead < 1:
             raise ValueError("--steps must be >= 0, --window >= 1 and --lead >= 1")
+        check_robot(self.robot)
         if not all(P.valid_name(n) for n in self.followed()):
             raise ValueError(f"--follow {self.follow!r}: filter names are letters, digits, '_', '-', '.'")
 
@@ -238,7 +242,9 @@ class TrajectoryLogic(LogicBase):
     def _new_tour(self) -> Tour:
         o, init = self.o, self.init
         return Tour(self.landmarks.xy, init.pose, init.constraints or Constraints(),
-                    TourConfig(o.landmark_noise, o.visitation_threshold, o.steps), np.random.default_rng(o.seed))
+                    TourConfig(o.landmark_noise, o.visitation_threshold, o.steps),
+                    # robot k >= 1 of a fleet: its own stream, as core.fleet.robot_tours draws it
+                    robot_stream(o.seed, o.robot, TOUR_STREAM) if o.robot else np.random.default_rng(o.seed))
 
     def _build(self, now: float) -> None:
         o, init, lms = self.o, self.init, self.landmarks

@@ -83,8 +83,8 @@ class _Unit:
 
     @classmethod
     def make(cls, nd: NodeDef, opts: Any, name: str | None) -> _Unit:
-        logic = nd.make(opts)
-        return cls(nd, opts, name or nd.name(opts) or nd.command, logic, tuple(nd.inputs(opts)), LogicHooks(logic),
+        logic = nd.make_logic(opts)  # on the node's fleet robot's keys (robot/<k>/...) for a robot k >= 1
+        return cls(nd, opts, name or nd.default_name(opts), logic, nd.wire_inputs(opts), LogicHooks(logic),
                    logging.getLogger(f"lmsim.{nd.command}"))
 
     @property
@@ -143,7 +143,7 @@ class NodeRuntime:
         self._trace: Any = None
         self._local_q: deque[tuple[str, Any, Publisher, _Unit]] = deque()  # for co-located nodes, then the bus
         self._targets: dict[str, list[_Unit]] = {}  # key -> the co-located units whose inputs match it
-        self._out_keys = {p.key for u in self.units for p in u.nd.outputs(u.opts)} if self.composed else set()
+        self._out_keys = {p.key for u in self.units for p in u.nd.wire_outputs(u.opts)} if self.composed else set()
         self._observers = [u for u in self.units if any(p.observe for p in u.inputs)] if self.composed else []
         self._fetches: queue.SimpleQueue[tuple[_Unit, P.Fetch] | None] = queue.SimpleQueue()
         # Until the main thread has begun delivering start()'s outputs, an input only queues what it yields: the
@@ -197,7 +197,7 @@ class NodeRuntime:
     def _declare_publishers(self) -> None:
         shared: dict[str, Publisher] = {}
         for u in self.units:
-            for p in u.nd.outputs(u.opts):
+            for p in u.nd.wire_outputs(u.opts):
                 if p.key not in shared:
                     shared[p.key] = self.bus.publisher(p.key, latched=p.latched, history=p.history, cache=p.cache,
                                                        store=p.stored_steps)

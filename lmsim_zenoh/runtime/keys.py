@@ -12,8 +12,10 @@ from lmsim_zenoh.wire import protocol as P
 
 # Every key of the protocol as a key expression (a filter's keys with its name as one chunk), and the
 # keys of lmsim itself that a user may look at.
-PROTOCOL_PATTERNS: tuple[str, ...] = tuple(f"{k}/*" if k in P.PER_FILTER else k for k in P.KEYS) + (
-    f"{P.NODES}/**", f"{P.HISTORY}/**")
+_KEY_PATTERNS = tuple(f"{k}/*" if k in P.PER_FILTER else k for k in P.KEYS)
+# ... and a fleet robot's own keys, robot/<id>/<key> (protocol.PER_ROBOT)
+PROTOCOL_PATTERNS: tuple[str, ...] = _KEY_PATTERNS + tuple(
+    f"{P.ROBOT}/*/{k}" for k in _KEY_PATTERNS if P.is_per_robot(k)) + (f"{P.NODES}/**", f"{P.HISTORY}/**")
 
 
 def check_key(pattern: str, any_key: bool) -> None:

@@ -42,7 +42,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 from lmsim_zenoh.core.config import ConfigError
@@ -250,10 +250,97 @@ class RateLimitedLog:
         self._log.warning("%s%s", msg, f" (+{n} similar suppressed)" if n else "")
 
 
+def robot_option(opts: Any) -> int:
+    """The fleet robot a node's options say it serves (their ``robot`` field; 0 without one)."""
+    return int(getattr(opts, "robot", 0) or 0)
+
+
+def check_robot(robot: int) -> None:
+    """A node's ``--robot``: a fleet robot's id (ValueError, a usage error, otherwise)."""
+    if isinstance(robot, bool) or not isinstance(robot, int) or not 0 <= robot <= P.MAX_ROBOT:
+        raise ValueError(f"--robot must be an integer in [0, {P.MAX_ROBOT}], got {robot!r}")
+
+
+def robot_ports(ports: Iterable[Port], robot: int) -> tuple[Port, ...]:
+    """``ports`` on robot ``robot``'s keys (:func:`lmsim_zenoh.wire.protocol.robot_key`; robot 0: unchanged)."""
+    return tuple(ports) if not robot else tuple(replace(p, key=P.robot_key(p.key, robot)) for p in ports)
+
+
+class _RobotContext:
+    """A context as a robot's logic sees it: its keys without the robot prefix."""
+
+    def __init__(self, ctx: Any, logic: RobotLogic) -> None:
+        self._ctx, self._rl = ctx, logic
+        self.log = ctx.log
+
+    def matched(self, key: str) -> bool:
+        return self._ctx.matched(P.robot_key(key, self._rl.robot))
+
+    def warn(self, topic: str, msg: str) -> None:
+        self._ctx.warn(topic, msg)
+
+    def decode_errors(self) -> dict[str, int]:
+        return {self._rl.local_key(k): n for k, n in self._ctx.decode_errors().items()}
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._ctx, name)
+
+
+class RobotLogic:
+    """A node's logic serving fleet robot ``robot`` >= 1: the logic keeps speaking today's keys (``sim/meas``);
+    this maps its per-robot inputs, outputs and history fetches to and from ``robot/<id>/...`` (the protocol's
+    PER_ROBOT table), so no node needs to know about fleets. The runtimes wrap a logic in it when its
+    NodeDef's ``robot(options)`` is not 0 (:meth:`NodeDef.make_logic`)."""
+
+    def __init__(self, logic: Any, robot: int) -> None:
+        self.logic, self.robot = logic, robot
+        self._prefix = f"{P.ROBOT}/{robot}/"
+        self._h = LogicHooks(logic)
+
+    finished = property(lambda self: self._h.finished)
+    exit_code = property(lambda self: self._h.exit_code)
+    linger_s = property(lambda self: self._h.linger_s)
+    linger_quiet_s = property(lambda self: self._h.linger_quiet_s)
+
+    def local_key(self, key: str) -> str:
+        return key[len(self._prefix):] if key.startswith(self._prefix) else key
+
+    def _out(self, outs: Iterable[Out] | None) -> list[Out]:
+        r = self.robot
+        return [(k, replace(m, key=P.robot_key(m.key, r))) if k == P.FETCH else (P.robot_key(k, r), m)
+                for k, m in outs or ()]
+
+    def start(self, ctx: Any, now: float) -> list[Out]:
+        return self._out(self._h.start(_RobotContext(ctx, self), now))
+
+    def handle(self, key: str, msg: Any, now: float) -> list[Out]:
+        return self._out(self._h.handle(self.local_key(key), msg, now))
+
+    def tick(self, now: float) -> list[Out]:
+        return self._out(self._h.tick(now))
+
+    def deadline(self) -> float:
+        return self._h.deadline()
+
+    def status(self) -> str:
+        return self._h.status()
+
+    def close(self) -> None:
+        self._h.close()
+
+    def on_missed(self, key: str, n: int, now: float) -> list[Out]:
+        return self._out(self._h.on_missed(self.local_key(key), n, now))
+
+    def on_fetched(self, key: str, fetched: P.Fetched, now: float) -> list[Out]:
+        return self._out(self._h.on_fetched(self.local_key(key), fetched, now))
+
+
 @dataclass(frozen=True)
 class NodeDef:
     """Everything that defines a node kind. ``inputs``/``outputs`` may depend on the options
-    (the filter node's state keys are named by its options)."""
+    (the filter node's state keys are named by its options). ``robot``: the fleet robot the options say the
+    node serves (its ``robot`` option, 0 without one); for robot k >= 1 the runtimes put its per-robot ports on
+    ``robot/<k>/...`` (:meth:`wire_inputs`, :meth:`wire_outputs`, :meth:`make_logic`, :class:`RobotLogic`)."""
 
     command: str
     summary: str
@@ -264,9 +351,27 @@ class NodeDef:
     name: Callable[[Any], str] = field(default=lambda o: "")  # default liveliness name from the options
     options_for: Callable[[list[str] | dict[str, Any]], type] | None = None  # options type from argv / table
     one_shot: bool = False  # a command that asks once and ends (lmsim goal): see Tool.one_shot
+    robot: Callable[[Any], int] = field(default=robot_option)
 
     def options_type(self, given: list[str] | dict[str, Any] | None = None) -> type:
         return self.options_for(given or []) if self.options_for is not None else self.options
+
+    def wire_inputs(self, opts: Any) -> tuple[Port, ...]:
+        """The input ports on the bus: on the node's robot's keys."""
+        return robot_ports(self.inputs(opts), self.robot(opts))
+
+    def wire_outputs(self, opts: Any) -> tuple[Port, ...]:
+        return robot_ports(self.outputs(opts), self.robot(opts))
+
+    def make_logic(self, opts: Any) -> Any:
+        """The logic, speaking the node's robot's keys (:class:`RobotLogic` for a robot >= 1)."""
+        logic, robot = self.make(opts), self.robot(opts)
+        return RobotLogic(logic, robot) if robot else logic
+
+    def default_name(self, opts: Any) -> str:
+        """The liveliness name without a ``--name``: robot k's nodes are ``robot<k>.<name>``."""
+        name, robot = self.name(opts) or self.command, self.robot(opts)
+        return f"{P.ROBOT}{robot}.{name}" if robot else name
 
 
 @dataclass(frozen=True)
@@ -382,7 +487,7 @@ class LocalBus:
         return logic
 
     def add_node(self, nd: NodeDef, opts: Any) -> Any:
-        return self.add(nd.make(opts), nd.inputs(opts), nd.command)
+        return self.add(nd.make_logic(opts), nd.wire_inputs(opts), nd.default_name(opts))
 
     def _call(self, nd: _LocalNode, hook: str, key: str, *args: Any) -> None:
         """Call hook ``hook`` of ``nd`` (about input ``key``) and queue its outputs; an exception ends the node."""

@@ -843,9 +843,41 @@ LATCHED: tuple[str, ...] = tuple(k for k, spec in KEYS.items() if spec.latched)
 
 PER_FILTER = (FILTER_STATE, FILTER_SMOOTHED)  # keys with a "/<name>" chunk per filter
 
+# A fleet's robots (lmsim_zenoh.core.fleet): robot k >= 1 has its own copy of each of these keys under
+# robot/<k>/ (robot 0 keeps today's keys, so a single robot is a fleet of one). sim/truth/init is per robot
+# because it carries the robot's start pose, noise, constraints and sensor; the map, the grid and the node
+# tokens are the world's, shared. The one table of which keys are per robot (RobotKeys maps them).
+ROBOT = "robot"
+MAX_ROBOT = 1023  # the highest robot id (lmsim_zenoh.core.fleet.MAX_ROBOTS robots)
+PER_ROBOT = (CMD, MEAS, TRUTH_POSE, TRUTH_INIT, FILTER_STATE, FILTER_SMOOTHED, PLAN_GOAL, PLAN_GOAL_ACK, PLAN_PATH)
+
+
+def is_per_robot(rel_key: str) -> bool:
+    """Whether a relative key (or key pattern such as ``filter/state/*``) is one of a robot's own keys."""
+    return any(rel_key == k or rel_key.startswith(k + "/") for k in PER_ROBOT)
+
+
+def robot_key(rel_key: str, robot: int) -> str:
+    """The key of ``rel_key`` for fleet robot ``robot``: ``robot/<id>/<key>`` for a per-robot key and id >= 1,
+    else the key itself (robot 0's keys and the shared ones)."""
+    return f"{ROBOT}/{robot}/{rel_key}" if robot and is_per_robot(rel_key) else rel_key
+
+
+def split_robot(rel_key: str) -> tuple[int, str]:
+    """``(robot id, key)`` of a relative key: ``robot/3/sim/meas`` is (3, ``sim/meas``), any other key (0, itself).
+    A ``robot/...`` key that is not a robot's per-robot key is returned whole (it matches no codec)."""
+    if not rel_key.startswith(ROBOT + "/"):
+        return 0, rel_key
+    _, rid, rest = (rel_key.split("/", 2) + ["", ""])[:3]
+    if rid.isdigit() and rid == str(int(rid)) and 1 <= int(rid) <= MAX_ROBOT and is_per_robot(rest):
+        return int(rid), rest
+    return 0, rel_key
+
 
 def key_spec(rel_key: str) -> KeySpec:
-    """The spec of a relative key; ``filter/state/<name>`` is the filter-state key (so for filter/smoothed)."""
+    """The spec of a relative key; ``filter/state/<name>`` is the filter-state key (so for filter/smoothed);
+    a robot's key ``robot/<id>/<key>`` is ``<key>``'s."""
+    rel_key = split_robot(rel_key)[1]
     for k in PER_FILTER:
         if rel_key.startswith(k + "/"):
             return KEYS[k]
@@ -856,11 +888,13 @@ def key_spec(rel_key: str) -> KeySpec:
 
 
 def is_latched(rel_key: str) -> bool:
+    rel_key = split_robot(rel_key)[1]
     return rel_key in KEYS and KEYS[rel_key].latched
 
 
 def history_of(rel_key: str) -> str:
     """The history kind of a relative key or key pattern ("" for wildcards over several keys)."""
+    rel_key = split_robot(rel_key)[1]
     for k in PER_FILTER:
         if rel_key.startswith(k + "/"):
             return KEYS[k].history
@@ -869,6 +903,7 @@ def history_of(rel_key: str) -> str:
 
 def stored(rel_key: str) -> bool:
     """Whether a publisher of this key keeps every step on disk behind ``history/<key>`` (a wildcard: False)."""
+    rel_key = split_robot(rel_key)[1]
     for k in PER_FILTER:
         if rel_key.startswith(k + "/") and "*" not in rel_key:
             return KEYS[k].stored or KEYS[k].history == "full"
@@ -940,6 +975,7 @@ def decode(rel_key: str, payload: bytes):
     filter/state/naive that names another filter is forged, not a state of either."""
     spec = key_spec(rel_key)
     msg = CODECS[spec.key].decode(payload)
+    rel_key = split_robot(rel_key)[1]
     if spec.key in PER_FILTER and rel_key[len(spec.key) + 1:] != msg.filter:
         raise DecodeError(f"'filter' is not the key's last chunk (a {spec.key}/<name> payload names its own key)")
     return msg
