@@ -3,8 +3,11 @@ fleet of robots whose tours and filters are separate processes giving what the s
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -175,4 +178,53 @@ def test_a_fleet_over_the_bus_equals_the_fleet_in_process_and_a_late_robot_filte
     log = procs.log(late)
     assert "initialised at pose [0.0, 2.0, 0.0]" in log and f"processed {STEPS} steps" in log  # robot 2's start
     assert "3 robots" in procs.log(sim)
+    cap.close()
+
+
+def test_kill_9_of_one_robots_filter_holds_the_others_no_longer_than_its_tours_lead(procs, router, zsession):
+    """Robot 1's filter gets kill -9 at its step 300. Its tour stops following it (FOLLOW_S), so the world goes on:
+    robot 0's filter passes step 300 + lead + window while robot 1's is dead. Restarted, it catches up on robot 1's
+    keys, and every robot's states are bit for bit the uninterrupted in-process fleet's."""
+    n, steps, kill_step, lead = 3, 1200, 300, 50
+    want = _states_inproc(n, steps)
+    keys = [P.robot_key(f"{P.FILTER_STATE}/ekf_slam", k) for k in range(n)]
+    cap = Capture(zsession, "**/filter/state/*")
+    sim = procs.start("fleet", "--connect", router, "--robots", str(n), "--seed", str(SEED), name="fleet")
+    filters = [procs.start("filter", "--connect", router, "--type", "ekf_slam", "--robot", str(k), name=f"filter{k}")
+               for k in range(n)]
+    for k in range(n):
+        wait_for(lambda k=k: cap.steps(keys[k]), 60, f"robot {k}'s filter to start")
+    fired = threading.Event()
+
+    def kill_at(sample) -> None:
+        if not fired.is_set() and P.decode(keys[1], sample.payload.to_bytes()).step >= kill_step:
+            fired.set()
+            os.killpg(filters[1].pid, signal.SIGKILL)
+
+    watch = zsession.declare_subscriber(keys[1], kill_at)
+    tours = [procs.start("trajectory", "--connect", router, "--robot", str(k), "--steps", str(steps), "--fast",
+                         "--seed", str(SEED), "--follow", "ekf_slam", "--lead", str(lead), name=f"tour{k}")
+             for k in range(n)]
+    wait_for(fired.is_set, 120, "robot 1's filter to reach the kill step")
+    assert filters[1].wait(30) == -signal.SIGKILL
+    watch.undeclare()
+    passed = kill_step + lead + 8 + 50  # beyond anything robot 1's dead filter could allow through its tour's lead
+    wait_for(lambda: max(cap.steps(keys[0])) >= passed, 120, "robot 0 to go on while robot 1's filter is dead")
+    assert max(cap.steps(keys[1])) < passed  # (robot 1's filter was dead meanwhile)
+    again = procs.start("filter", "--connect", router, "--type", "ekf_slam", "--robot", "1", name="filter1-again")
+    for t in tours:
+        assert t.wait(300) == 0, procs.log(t)
+    for k in range(n):
+        wait_for(lambda k=k: steps in cap.steps(keys[k]), 180, f"robot {k}'s filter to reach step {steps}")
+    for k in range(n):
+        got: dict[int, list[P.FilterState]] = {}
+        for p in cap.by_key(keys[k]):
+            s = P.decode(keys[k], p)
+            got.setdefault(s.step, []).append(s)
+        assert sorted(got) == list(range(steps + 1)), k
+        assert all(_same(g, w) for w in want[k] for g in got[w.step]), f"robot {k} differs from the in-process fleet"
+        if k == 1:  # the restarted filter went through the whole run again, from robot 1's history
+            assert len(got[1]) == 2 and len(got[steps]) == 1
+    for p in (again, filters[0], filters[2], sim):
+        assert procs.stop(p) == 0, procs.log(p)
     cap.close()
