@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import secrets
 import time
+import tomllib
 from collections import Counter
 from dataclasses import dataclass, replace
 
-from lmsim_zenoh.core.config import NOISE_PROFILES, ConfigError
-from lmsim_zenoh.core.fleet import MAX_ROBOTS, Fleet
+from lmsim_zenoh.core.config import NOISE_PROFILES, ConfigError, resolve_path
+from lmsim_zenoh.core.fleet import MAX_ROBOTS, Fleet, robot_specs
 from lmsim_zenoh.core.options import opt
 from lmsim_zenoh.nodes.sim import CMD_WINDOW, SimLogic, load_grid, sim_config
 from lmsim_zenoh.runtime.node import NodeDef, Out, Port
@@ -28,8 +29,9 @@ from lmsim_zenoh.wire import protocol as P
 
 @dataclass(frozen=True)
 class FleetSimOptions:
-    robots: int = opt(2, "robots in the world: ids 0..N-1, robot k starting k m to the left of the scenario's start "
-                      "(robot 0 on today's keys, robot k on robot/<k>/...)",)
+    robots: int | None = opt(None, "robots in the world: ids 0..N-1, robot k starting k m to the left of the "
+                             "scenario's start (robot 0 on today's keys, robot k on robot/<k>/...); default: the "
+                             "scenario's robots (a count, or [[robots]] tables), else 2")
     scenario: str = opt("scenarios/default.toml", "scenario TOML (world, vehicle, sensor, noise, run)",
                         metavar="FILE", run="scenario")
     seed: int | None = opt(None, "seed of the world and all noise (default: the scenario's)", run="seed")
@@ -44,10 +46,31 @@ class FleetSimOptions:
                        "restarted filters")
 
     def check(self) -> None:
-        if not 1 <= self.robots <= MAX_ROBOTS:
+        if self.robots is not None and not 1 <= self.robots <= MAX_ROBOTS:
             raise ValueError(f"--robots must be in [1, {MAX_ROBOTS}]")
         if self.history < 1:
             raise ValueError("--history must be >= 1")
+
+
+DEFAULT_ROBOTS = 2
+
+
+def robot_table(o: FleetSimOptions) -> int | list:
+    """``--robots``, else the scenario's ``robots`` (a count or a list of robot tables, checked by
+    :func:`~lmsim_zenoh.core.fleet.robot_specs`), else ``DEFAULT_ROBOTS``."""
+    if o.robots is not None:
+        return o.robots
+    path = resolve_path(o.scenario)
+    try:
+        return tomllib.loads(path.read_text()).get("robots", DEFAULT_ROBOTS)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+def robot_count(o: FleetSimOptions) -> int:
+    """How many robots the options give (the ports depend on it); a malformed table counts as given."""
+    table = robot_table(o)
+    return min(len(table) if isinstance(table, list) else table if isinstance(table, int) else 1, MAX_ROBOTS)
 
 
 class FleetSimLogic(SimLogic):
@@ -57,12 +80,13 @@ class FleetSimLogic(SimLogic):
     def __init__(self, o: FleetSimOptions) -> None:
         cfg = sim_config(o)  # type: ignore[arg-type]  (the fields sim_config reads)
         self.grid = grid = load_grid(cfg)
+        specs = robot_specs(cfg, robot_table(o))  # a bad robot table: a ConfigError naming the robot and key
         try:
-            self.fleet = Fleet(cfg, o.robots,
+            self.fleet = Fleet(cfg, specs,
                                occupied=(lambda x, y: grid.is_occupied(x, y, inflated=False)) if grid else None)
         except (OSError, UnicodeDecodeError, ValueError) as e:  # a bad landmark file or an impossible world
             raise ConfigError(f"world: {e}") from None
-        self.n = o.robots
+        self.n = len(self.fleet)
         self.sim = self.fleet.sims[0]  # robot 0: its step count is the world's (what the inherited checks read)
         self.cfg = cfg
         self.journal = None  # not for fleets yet
@@ -151,7 +175,7 @@ class FleetSimLogic(SimLogic):
 
 def _outputs(o: FleetSimOptions) -> tuple[Port, ...]:
     shared = (Port(P.TRUTH_LANDMARKS), Port(P.GRID))
-    return shared + tuple(p for k in range(o.robots) for p in (
+    return shared + tuple(p for k in range(robot_count(o)) for p in (
         Port(P.robot_key(P.TRUTH_INIT, k)), Port(P.robot_key(P.MEAS, k), cache=o.history),
         Port(P.robot_key(P.TRUTH_POSE, k), cache=o.history)))
 
@@ -160,6 +184,6 @@ NODE = NodeDef(
     command="fleet", summary="run the simulator of a fleet of robots (robot k's keys under robot/<k>/)",
     options=FleetSimOptions,
     # the robots' commands; sim/truth/init: another sim in the namespace; the node tokens: whether it is alive
-    inputs=lambda o: tuple(Port(P.robot_key(P.CMD, k)) for k in range(o.robots))
+    inputs=lambda o: tuple(Port(P.robot_key(P.CMD, k)) for k in range(robot_count(o)))
     + (Port(P.TRUTH_INIT), Port(f"{P.NODES}/**")),
     outputs=_outputs, make=FleetSimLogic, name=lambda o: "sim")

@@ -14,6 +14,7 @@ import pytest
 from conftest import ROOT, wait_for
 from test_nodes import Capture
 
+from lmsim_zenoh.core.config import NOISE_PROFILES
 from lmsim_zenoh.core.options import UsageError, from_table
 from lmsim_zenoh.runtime.keys import check_key
 from lmsim_zenoh.runtime.node import LocalBus, LogicBase, Port, RobotLogic, robot_ports
@@ -228,3 +229,28 @@ def test_kill_9_of_one_robots_filter_holds_the_others_no_longer_than_its_tours_l
     for p in (again, filters[0], filters[2], sim):
         assert procs.stop(p) == 0, procs.log(p)
     cap.close()
+
+
+def test_the_scenarios_robot_table_gives_each_robot_its_start_noise_and_sensor(tmp_path):
+    scenario = tmp_path / "fleet.toml"
+    scenario.write_text('[[robots]]\n[[robots]]\ninit_pose = [2.0, -3.0, 0.5]\nnoise = "high"\n'
+                        '[[robots]]\nsensor = { range_max = 4.0 }\n')
+    bus = LocalBus()
+    seen: dict[str, object] = {}
+    bus.taps.append(lambda key, m: seen.setdefault(key, m))
+    bus.add_node(*_node("fleet", {"scenario": str(scenario), "seed": SEED}))
+    bus.add_node(*_node("filter", {"type": "ekf_loc", "robot": 1}))
+    bus.add_node(*_node("trajectory", {"steps": 5, "fast": True, "robot": 1}))
+    bus.add_node(*_node("trajectory", {"steps": 5, "fast": True, "robot": 0}))
+    bus.add_node(*_node("trajectory", {"steps": 5, "fast": True, "robot": 2}))
+    bus.run(until=lambda: "robot/1/filter/state/ekf_loc" in seen and P.robot_key(P.MEAS, 2) in seen)
+    init1, init2 = seen["robot/1/sim/truth/init"], seen["robot/2/sim/truth/init"]
+    assert init1.pose.tolist() == [2.0, -3.0, 0.5] and init1.noise.sigma_range == NOISE_PROFILES["high"].sigma_range
+    assert init2.sensor.range_max == 4.0 and seen[P.TRUTH_INIT].pose.tolist() != [2.0, -3.0, 0.5]
+    assert seen["robot/1/filter/state/ekf_loc"].pose.tolist() == [2.0, -3.0, 0.5]  # its filter starts there
+    assert "robot/3/sim/truth/init" not in seen  # three robots, as the table says
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[robots]]\n[[robots]]\ninit_pose = "here"\n')
+    r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "fleet", "--scenario", str(bad)], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2 and "robots[1]: init_pose" in r.stderr and len(r.stderr.strip().splitlines()) == 1

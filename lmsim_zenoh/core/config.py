@@ -145,7 +145,7 @@ def load_sim_config(path: str | Path | None = None, noise: str | None = None, se
         data = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: {e}") from None
-    known = {"world", "vehicle", "sensor", "noise", "run"}
+    known = {"world", "vehicle", "sensor", "noise", "run", "robots"}  # robots: a fleet's (core.fleet.robot_specs)
     if set(data) - known:
         raise ConfigError(f"{path}: unknown section(s) {', '.join(sorted(set(data) - known))}")
     world = _build(WorldConfig, dict(data.get("world", {})), "world")

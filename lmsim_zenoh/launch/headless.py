@@ -246,7 +246,7 @@ def run_inproc(plan: RunPlan, png: bool = True) -> dict:
             d = definition(s.command)
             if not isinstance(d, NodeDef):
                 raise ConfigError(f"{plan.launch.path.name}: node {s.name!r}: {s.command!r} is not a pipeline node")
-            bus.add(d.make(s.options), d.inputs(s.options), s.name)
+            bus.add(d.make_logic(s.options), d.wire_inputs(s.options), s.name)  # a fleet robot's keys: as on the bus
         required = {s.name for s in plan.specs if s.required}
         failed = lambda: [(n, rc) for n, rc in bus.failed() if n in required]  # noqa: E731
         # Checked before every message: the truth's top step first, a cheap test that rules out most. The
