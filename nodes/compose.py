@@ -51,7 +51,7 @@ def members(o: ComposeOptions) -> list[tuple[NodeDef, object, str | None]]:
             if not valid_name(name):
                 raise OptionError(f"compose: bad --node-name {name!r}: use {NAME_CHARS}")
         out.append((d, parse_argv(d.options_type(args), args, prog=words[0]), name))
-    names = [n or d.name(op) or d.command for d, op, n in out]
+    names = [n or d.default_name(op) for d, op, n in out]  # robot k's nodes: robot<k>.<name>
     if len(set(names)) != len(names):
         raise OptionError(f"compose: node names must be unique (got {', '.join(names)}); give --node-name")
     return out

@@ -254,3 +254,26 @@ def test_the_scenarios_robot_table_gives_each_robot_its_start_noise_and_sensor(t
     r = subprocess.run([sys.executable, "-m", "lmsim_zenoh", "fleet", "--scenario", str(bad)], capture_output=True,
                        text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2 and "robots[1]: init_pose" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_fleet_composed_in_one_process_equals_the_fleet_in_process(procs, router, zsession):
+    """The fleet sim, two robots' filters and tours in one `lmsim compose` process (direct calls between them,
+    every key still on the bus): each robot's states as the bus sees them are the in-process fleet's, and the
+    nodes keep apart by their robot names."""
+    n, steps = 2, 300
+    want = _states_inproc(n, steps)
+    cap = Capture(zsession, "**/filter/state/*")
+    words = [f"fleet --robots {n} --seed {SEED}"]
+    for k in range(n):
+        words += [f"filter --type ekf_slam --robot {k}",
+                  f"trajectory --robot {k} --steps {steps} --fast --seed {SEED} --follow ekf_slam"]
+    p = procs.start("compose", *words, "--connect", router, name="compose")
+    keys = [P.robot_key(f"{P.FILTER_STATE}/ekf_slam", k) for k in range(n)]
+    for k in range(n):
+        wait_for(lambda k=k: steps in cap.steps(keys[k]), 120, f"robot {k}'s filter to reach step {steps}")
+    for k in range(n):
+        got = {s.step: s for s in (P.decode(keys[k], b) for b in cap.by_key(keys[k]))}
+        assert sorted(got) == list(range(steps + 1)) and all(_same(got[w.step], w) for w in want[k]), k
+    assert procs.stop(p) == 0, procs.log(p)
+    assert "robot1.trajectory: sent 300/300 commands" in procs.log(p)
+    cap.close()
