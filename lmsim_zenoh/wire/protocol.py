@@ -204,6 +204,19 @@ def _run(d: dict) -> str | None:
     return r
 
 
+def _robots(d: dict) -> np.ndarray | None:
+    """sim/meas's optional ``robots``: rows [id, range, bearing], the id an integer in [0, 2^53), the range >= 0."""
+    x = d.get("robots")
+    if x is None:
+        return None
+    rows = _rows(x, "robots", 3)
+    if rows.size and (not {type(r[0]) for r in x} <= {int} or rows[:, 0].min() < 0 or rows[:, 0].max() >= 2**53):
+        raise DecodeError("'robots' ids must be integers in [0, 2^53)")
+    if rows.size and rows[:, 1].min() < 0:
+        raise DecodeError("'robots' ranges must be >= 0")
+    return rows
+
+
 MAX_STATS = 16  # counters a filter state may carry in its optional "stats"
 
 
@@ -330,6 +343,9 @@ class Meas:
     """``sim/meas``: executed (clipped, noise-free) command and detections at one step.
 
     ``run`` (optional): the id of the simulator's run (see :class:`TruthInit`).
+    ``robots`` (optional, a fleet's robots, :mod:`lmsim_zenoh.core.fleet`): the other robots sighted at this
+    step, (k, 3) rows of (robot id, range, bearing), the id an integer >= 0; ``None`` (not on the wire) when
+    the source sights no robots, so a single robot's payload is what it always was.
     """
 
     step: int
@@ -339,11 +355,16 @@ class Meas:
     ranges: np.ndarray
     bearings: np.ndarray
     run: str | None = None
+    robots: np.ndarray | None = None
 
     def to_wire(self) -> dict:
-        return _with_run({"v": VERSION, "step": int(self.step), "t": float(self.t), "cmd": _fl(self.cmd),
-                          "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "ranges": _fl(self.ranges),
-                          "bearings": _fl(self.bearings)}, self.run)
+        d = _with_run({"v": VERSION, "step": int(self.step), "t": float(self.t), "cmd": _fl(self.cmd),
+                       "ids": np.asarray(self.ids, dtype=np.int64).tolist(), "ranges": _fl(self.ranges),
+                       "bearings": _fl(self.bearings)}, self.run)
+        if self.robots is not None:  # after run: a payload without sightings keeps today's bytes
+            rows = np.asarray(self.robots, dtype=float).reshape(-1, 3)
+            d["robots"] = [[int(i), float(r), float(b)] for i, r, b in rows.tolist()]
+        return d
 
     @classmethod
     def from_wire(cls, d: dict) -> Meas:
@@ -357,7 +378,7 @@ class Meas:
                     and (not ids or (min(ids) >= -1 and max(ids) < 2**53 and min(ranges) >= 0))):
                 return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])),
                            np.array(ids, dtype=np.int64), np.array(ranges, dtype=float),
-                           np.array(bearings, dtype=float), _run(d))
+                           np.array(bearings, dtype=float), _run(d), _robots(d))
         return cls._checked(d)
 
     @classmethod
@@ -369,7 +390,8 @@ class Meas:
         _same_len(ids=ids, ranges=ranges, bearings=bearings)
         if ranges.size and ranges.min() < 0:
             raise DecodeError("'ranges' must be >= 0")
-        return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])), ids, ranges, bearings, _run(d))
+        return cls(_int(d, "step"), _num(d, "t"), (float(cmd[0]), float(cmd[1])), ids, ranges, bearings, _run(d),
+                   _robots(d))
 
 
 @dataclass(frozen=True)
@@ -821,9 +843,41 @@ LATCHED: tuple[str, ...] = tuple(k for k, spec in KEYS.items() if spec.latched)
 
 PER_FILTER = (FILTER_STATE, FILTER_SMOOTHED)  # keys with a "/<name>" chunk per filter
 
+# A fleet's robots (lmsim_zenoh.core.fleet): robot k >= 1 has its own copy of each of these keys under
+# robot/<k>/ (robot 0 keeps today's keys, so a single robot is a fleet of one). sim/truth/init is per robot
+# because it carries the robot's start pose, noise, constraints and sensor; the map, the grid and the node
+# tokens are the world's, shared. The one table of which keys are per robot (RobotKeys maps them).
+ROBOT = "robot"
+MAX_ROBOT = 1023  # the highest robot id (lmsim_zenoh.core.fleet.MAX_ROBOTS robots)
+PER_ROBOT = (CMD, MEAS, TRUTH_POSE, TRUTH_INIT, FILTER_STATE, FILTER_SMOOTHED, PLAN_GOAL, PLAN_GOAL_ACK, PLAN_PATH)
+
+
+def is_per_robot(rel_key: str) -> bool:
+    """Whether a relative key (or key pattern such as ``filter/state/*``) is one of a robot's own keys."""
+    return any(rel_key == k or rel_key.startswith(k + "/") for k in PER_ROBOT)
+
+
+def robot_key(rel_key: str, robot: int) -> str:
+    """The key of ``rel_key`` for fleet robot ``robot``: ``robot/<id>/<key>`` for a per-robot key and id >= 1,
+    else the key itself (robot 0's keys and the shared ones)."""
+    return f"{ROBOT}/{robot}/{rel_key}" if robot and is_per_robot(rel_key) else rel_key
+
+
+def split_robot(rel_key: str) -> tuple[int, str]:
+    """``(robot id, key)`` of a relative key: ``robot/3/sim/meas`` is (3, ``sim/meas``), any other key (0, itself).
+    A ``robot/...`` key that is not a robot's per-robot key is returned whole (it matches no codec)."""
+    if not rel_key.startswith(ROBOT + "/"):
+        return 0, rel_key
+    _, rid, rest = (rel_key.split("/", 2) + ["", ""])[:3]
+    if rid.isdigit() and rid == str(int(rid)) and 1 <= int(rid) <= MAX_ROBOT and is_per_robot(rest):
+        return int(rid), rest
+    return 0, rel_key
+
 
 def key_spec(rel_key: str) -> KeySpec:
-    """The spec of a relative key; ``filter/state/<name>`` is the filter-state key (so for filter/smoothed)."""
+    """The spec of a relative key; ``filter/state/<name>`` is the filter-state key (so for filter/smoothed);
+    a robot's key ``robot/<id>/<key>`` is ``<key>``'s."""
+    rel_key = split_robot(rel_key)[1]
     for k in PER_FILTER:
         if rel_key.startswith(k + "/"):
             return KEYS[k]
@@ -834,11 +888,13 @@ def key_spec(rel_key: str) -> KeySpec:
 
 
 def is_latched(rel_key: str) -> bool:
+    rel_key = split_robot(rel_key)[1]
     return rel_key in KEYS and KEYS[rel_key].latched
 
 
 def history_of(rel_key: str) -> str:
     """The history kind of a relative key or key pattern ("" for wildcards over several keys)."""
+    rel_key = split_robot(rel_key)[1]
     for k in PER_FILTER:
         if rel_key.startswith(k + "/"):
             return KEYS[k].history
@@ -847,6 +903,7 @@ def history_of(rel_key: str) -> str:
 
 def stored(rel_key: str) -> bool:
     """Whether a publisher of this key keeps every step on disk behind ``history/<key>`` (a wildcard: False)."""
+    rel_key = split_robot(rel_key)[1]
     for k in PER_FILTER:
         if rel_key.startswith(k + "/") and "*" not in rel_key:
             return KEYS[k].stored or KEYS[k].history == "full"
@@ -956,6 +1013,7 @@ def decode(rel_key: str, payload: bytes):
     filter/state/naive that names another filter is forged, not a state of either."""
     spec = key_spec(rel_key)
     msg = CODECS[spec.key].decode(payload)
+    rel_key = split_robot(rel_key)[1]
     if spec.key in PER_FILTER and rel_key[len(spec.key) + 1:] != msg.filter:
         raise DecodeError(f"'filter' is not the key's last chunk (a {spec.key}/<name> payload names its own key)")
     return msg
