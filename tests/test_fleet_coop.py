@@ -94,12 +94,14 @@ def test_bad_arguments() -> None:
 
 
 def test_coop_slam_of_one_robot_is_ekf_slam() -> None:
-    """One robot: the joint SLAM is ekf_slam with known ids (to rounding), landmarks entered at first sight."""
+    """One robot: the joint SLAM is the plain ekf_slam with known ids (to rounding), landmarks entered at first
+    sight (CoopSlam has no observability constraint: ekf_slam's ``observability="standard"``)."""
     cfg = SimConfig(seed=2, noise=NOISE_PROFILES["high"])
     fleet = Fleet(cfg, 1)
     tours = robot_tours(fleet, TourConfig(num_iterations=600), seed=2)
     V, W = noise_covariances(cfg.noise)
-    coop, alone = CoopSlam([fleet.specs[0].init_pose], V, W), EkfSlam(fleet.specs[0].init_pose, V, W)
+    coop, alone = CoopSlam([fleet.specs[0].init_pose], V, W), EkfSlam(fleet.specs[0].init_pose, V, W,
+                                                                          observability="standard")
     for _ in range(600):
         r = fleet.step(tour_commands(tours))[0].result
         coop.predict(0, *r.cmd)
