@@ -60,7 +60,14 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"lmsim-zenoh {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     invoked = next((a for a in argv if not a.startswith("-")), None)
-    for command in registry.commands():
+    commands = registry.commands()
+    # Only the invoked command's module is imported (each imports its own libraries: Rerun, OpenCV, MCAP, dask);
+    # every command's module only for the list of commands (no command, a top-level --help, an unknown one).
+    listing = invoked not in commands or argv.index(invoked) > 0
+    for command in commands:
+        if not listing and command != invoked:
+            sub.add_parser(command)
+            continue
         d = registry.definition(command)
         sp = sub.add_parser(command, help=plain(d.summary), description=plain(registry.module_doc(command).strip()),
                             formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from lmsim_zenoh.cli import build_parser
+from lmsim_zenoh.cli import build_parser, plain
 from lmsim_zenoh.core.config import ConfigError, resolve_path
 from lmsim_zenoh.launch.headless import plan_run
 from lmsim_zenoh.launch.launchfile import RunRequest
@@ -31,6 +31,21 @@ def _help(command: str) -> str:
 def test_help_texts_have_no_rst_markup(command):
     text = _help(command)
     assert "``" not in text and ":mod:" not in text and ":func:" not in text, text
+
+
+def test_a_command_imports_only_its_own_node_module_and_the_list_has_every_command():
+    # Each node process would otherwise import every command's module (Rerun, OpenCV, MCAP, dask) at start.
+    code = ("import sys; from lmsim_zenoh.cli import build_parser; build_parser({argv!r}); "
+            "print(' '.join(sorted(m for m in sys.modules if m.startswith('lmsim_zenoh.nodes.'))))")
+    for argv, modules in ((["router", "--listen", "tcp/127.0.0.1:1"], "lmsim_zenoh.nodes.router"),
+                          (["echo", "--help"], "lmsim_zenoh.nodes.echo")):
+        r = subprocess.run([sys.executable, "-c", code.format(argv=argv)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and r.stdout.split() == modules.split(), (argv, r.stdout, r.stderr)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        build_parser(["--help", "sim"]).parse_args(["--help", "sim"])
+    for command in registry.commands():  # the top-level help lists every command with its summary
+        assert plain(registry.definition(command).summary).split()[0] in out.getvalue(), command
 
 
 def test_batch_does_not_list_zenoh_flags_it_does_not_use():
