@@ -76,14 +76,22 @@ def same_tum(a: Path, b: Path) -> None:
         assert len(x.splitlines()) == STEPS and x == y, (name, a, b)
 
 
+@pytest.fixture(scope="module")
+def track_separate_and_inproc(tmp_path_factory) -> tuple[Path, Path]:
+    """The track run with every node in its own process, and on LocalBus: what each arrangement must equal."""
+    tmp = tmp_path_factory.mktemp("track")
+    return (demo(tmp, "separate", str(separate_launch(tmp, "track_demo.toml"))),
+            inproc(tmp, "scenarios/track.toml", {"plan_mode": "local"}))
+
+
 @pytest.mark.parametrize("arrangement", ["all-three", "filter-and-planner"])
-def test_track_composed_equals_separate_and_inproc_and_delivers_once(tmp_path, arrangement):
+def test_track_composed_equals_separate_and_inproc_and_delivers_once(tmp_path, arrangement, track_separate_and_inproc):
     traces = tmp_path / "trace"
     launch = "track_demo.toml" if arrangement == "all-three" else str(filter_and_planner(tmp_path, "track_demo.toml"))
     composed = demo(tmp_path, "composed", launch, env={**os.environ, "LMSIM_TRACE": str(traces)})
-    separate = demo(tmp_path, "separate", str(separate_launch(tmp_path, "track_demo.toml")))
+    separate, in_process = track_separate_and_inproc
     same_tum(composed, separate)
-    same_tum(composed, inproc(tmp_path, "scenarios/track.toml", {"plan_mode": "local"}))
+    same_tum(composed, in_process)
     loop = [evs for name, evs in read_traces(traces).items() if name.startswith("loop-")]
     assert len(loop) == 1
     local = [STATE] + ([MEAS, CMD] if arrangement == "all-three" else [])  # handed over by direct calls
