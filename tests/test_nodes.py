@@ -67,7 +67,8 @@ def _garbage() -> list[bytes]:
 def test_every_emitted_payload_validates_and_late_filter_gets_latched_keys(procs, router, zsession):
     cap = Capture(zsession)
     sim = procs.start("sim", "--connect", router, "--seed", "3", "--node-name", "sim")
-    time.sleep(2.0)  # the filter joins 2 s after the simulator: it must still get init and the map
+    # The filter joins once the simulator has published init and the map: it must still get them.
+    wait_for(lambda: cap.by_key(P.TRUTH_INIT) and cap.by_key(P.TRUTH_LANDMARKS), 15, "the sim's latched keys")
     filt = procs.start("filter", "--connect", router, "--type", "ekf_slam,naive,ekf_loc")
     wait_for(lambda: len(cap.by_key("filter/state/ekf_loc")) >= 1, 15, "filters to initialise from latched keys")
     traj = procs.start("trajectory", "--connect", router, "--steps", "150", "--fast", "--seed", "3")
@@ -105,7 +106,9 @@ def _run_pipeline(procs, router, zsession, garbage: bool) -> tuple[bytes, str]:
         for payload in _garbage():
             for pub in pubs.values():
                 pub.put(payload)
-        time.sleep(0.5)
+        # The garbage is dropped before the run starts (not read as commands or measurements of its steps).
+        wait_for(lambda: all(f"dropped malformed payload on {k}" in procs.log(filt) + procs.log(sim) for k in
+                             (P.CMD, P.MEAS, P.TRUTH_INIT, P.TRUTH_LANDMARKS, P.TRUTH_POSE)), 15, "garbage dropped")
     traj = procs.start("trajectory", "--connect", router, "--steps", "120", "--fast", "--seed", "4")
     assert traj.wait(30) == 0, procs.log(traj)
     wait_for(lambda: 120 in cap.steps("filter/state/ekf_slam") and 120 in cap.steps("filter/state/ekf_map"), 15,

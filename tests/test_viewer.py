@@ -288,9 +288,18 @@ def test_headless_run_rrd_has_truth_estimates_errors_and_grid(tmp_path: Path) ->
     assert has_component(by["/world"], "Transform3D:scale", static=True)
 
 
-def test_late_viewer_gets_latched_landmarks_and_grid(procs: Procs, router: str, tmp_path: Path) -> None:
+def test_late_viewer_gets_latched_landmarks_and_grid(procs: Procs, router: str, zsession, tmp_path: Path) -> None:
+    import zenoh.ext as zx
+
+    published: set[str] = set()
+    subs = [zx.declare_advanced_subscriber(zsession, k, lambda s: published.add(str(s.key_expr)),
+                                           history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1))
+            for k in (P.TRUTH_LANDMARKS, P.GRID)]
     sim = procs.start("sim", "--map", str(write_map(tmp_path / "map.png")), "--connect", router, name="sim")
-    time.sleep(5.0)  # the viewer starts 5 s after the simulator published its latched keys
+    # The viewer starts after the simulator published its latched keys (seen here).
+    wait_for(lambda: published == {P.TRUTH_LANDMARKS, P.GRID} or sim.poll() is not None, 30, "the latched keys")
+    for sub in subs:
+        sub.undeclare()
     assert sim.poll() is None, procs.log(sim)
     rrd = tmp_path / "late.rrd"
     viewer = procs.start("viewer", "--save", str(rrd), "--connect", router, name="viewer")
