@@ -16,6 +16,11 @@ from pathlib import Path
 
 import pytest
 
+# One BLAS thread in the test process too, as in every lmsim process (see the module), before anything imports
+# numpy: the in-process filter tests work on small matrices, where OpenBLAS's worker threads only spin for work
+# (on 2 shared cores, 7.8 s -> 0.7 s for test_association's 240-state EKF).
+import lmsim_zenoh.runtime.blas_threads  # noqa: F401  (isort: skip)
+
 ROOT = Path(__file__).resolve().parent.parent
 # MRCLAM Dataset 6, next to the project (../shared/datasets), or where LMSIM_MRCLAM6 says; tests skip without it.
 DATASET6 = Path(os.environ.get("LMSIM_MRCLAM6") or ROOT.parent / "shared" / "datasets" / "mrclam6")
