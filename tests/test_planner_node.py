@@ -114,14 +114,19 @@ def closed_loop(tmp: Path, steps: int, stop_at: int | None = None) -> list[str]:
     return (tmp / "sim.journal").read_text().splitlines()[1:]
 
 
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> list[str]:
+    """The commands of the uninterrupted 600-step run, which every crash is compared with."""
+    return closed_loop(tmp_path_factory.mktemp("clean"), 600)
+
+
 @pytest.mark.parametrize("stop_at", [1, 149, 150, 400])
-def test_a_planner_restarted_on_its_journal_continues_the_same_run(tmp_path, stop_at):
+def test_a_planner_restarted_on_its_journal_continues_the_same_run(tmp_path, stop_at, uninterrupted):
     """The whole loop crashes after ``stop_at`` commands and starts again on its journals (sim and planner):
     the commands executed equal an uninterrupted run's, with the goal given at step 150 and the goal
     reached before it (not pursued twice)."""
-    (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    clean = closed_loop(tmp_path / "a", 600)
+    clean = uninterrupted
     closed_loop(tmp_path / "b", 600, stop_at=stop_at)
     resumed = closed_loop(tmp_path / "b", 600)
     assert len(clean) == 600 and resumed == clean
