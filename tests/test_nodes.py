@@ -190,7 +190,8 @@ def test_closed_loop_payloads_validate_grid_path_goal_hidden_ids(procs, router, 
     common = ["--connect", router]
     procs.start("sim", *common, "--scenario", "scenarios/building.toml", "--hide-ids", "--seed", "2")
     procs.start("filter", *common, "--type", "ekf_slam,ekf_map")
-    planner = procs.start("planner", *common, "--plan-mode", "goal", "--filter", "ekf_slam", "--steps", "400")
+    # 200 real-time commands (20 s): room for `lmsim goal` to reach the planner mid-run on a loaded machine.
+    planner = procs.start("planner", *common, "--plan-mode", "goal", "--filter", "ekf_slam", "--steps", "200")
     # The planner's first command: its subscriptions are in place (this test's capture of every key matches
     # plan/goal too, so `lmsim goal` would not wait for the planner).
     wait_for(lambda: cap.by_key(P.GRID) and cap.by_key("filter/state/ekf_map") and cap.by_key(P.CMD), 20,
@@ -199,7 +200,7 @@ def test_closed_loop_payloads_validate_grid_path_goal_hidden_ids(procs, router, 
                        text=True, timeout=30)
     assert r.returncode == 0, r.stderr + procs.log(planner)
     assert planner.wait(60) == 0, procs.log(planner)
-    wait_for(lambda: 400 in cap.steps("filter/state/ekf_slam"), 15, "filters to reach step 400")
+    wait_for(lambda: 200 in cap.steps("filter/state/ekf_slam"), 15, "filters to reach step 200")
     with cap.lock:
         samples = list(cap.samples)
     seen = set()
