@@ -27,7 +27,12 @@ DATASET6 = Path(os.environ.get("LMSIM_MRCLAM6") or ROOT.parent / "shared" / "dat
 SCHEMAS = ROOT / "schemas"
 # The demos of a test advertise their router in a run directory of the test session's own, so a tool a test
 # starts without --connect never finds a demo someone else runs on this machine (lmsim_zenoh.runtime.runfile).
+# Each pytest-xdist worker has one of its own: a tool of one worker's test must not find the other's demo.
 os.environ.setdefault("LMSIM_RUN_DIR", tempfile.mkdtemp(prefix="lmsim-test-run-"))
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.makedirs(os.environ["LMSIM_RUN_DIR"], mode=0o700, exist_ok=True)
+    os.environ["LMSIM_RUN_DIR"] = tempfile.mkdtemp(prefix=f"{os.environ['PYTEST_XDIST_WORKER']}-",
+                                                   dir=os.environ["LMSIM_RUN_DIR"])
 
 
 class LogicCtx:
