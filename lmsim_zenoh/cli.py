@@ -61,7 +61,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     invoked = next((a for a in argv if not a.startswith("-")), None)
     commands = registry.commands()
-    # Only the invoked command's module is imported (each imports its own libraries: Rerun, OpenCV, MCAP, dask);
+    # Only the invoked command's module is imported (the others and what they import: OpenCV, MCAP, ...);
     # every command's module only for the list of commands (no command, a top-level --help, an unknown one).
     listing = invoked not in commands or argv.index(invoked) > 0
     for command in commands:

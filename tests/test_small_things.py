@@ -34,7 +34,7 @@ def test_help_texts_have_no_rst_markup(command):
 
 
 def test_a_command_imports_only_its_own_node_module_and_the_list_has_every_command():
-    # Each node process would otherwise import every command's module (Rerun, OpenCV, MCAP, dask) at start.
+    # Each node process would otherwise import every command's module (and OpenCV, MCAP) at its start.
     code = ("import sys; from lmsim_zenoh.cli import build_parser; build_parser({argv!r}); "
             "print(' '.join(sorted(m for m in sys.modules if m.startswith('lmsim_zenoh.nodes.'))))")
     for argv, modules in ((["router", "--listen", "tcp/127.0.0.1:1"], "lmsim_zenoh.nodes.router"),
