@@ -16,13 +16,23 @@ from pathlib import Path
 
 import pytest
 
+# One BLAS thread in the test process too, as in every lmsim process (see the module), before anything imports
+# numpy: the in-process filter tests work on small matrices, where OpenBLAS's worker threads only spin for work
+# (on 2 shared cores, 7.8 s -> 0.7 s for test_association's 240-state EKF).
+import lmsim_zenoh.runtime.blas_threads  # noqa: F401  (isort: skip)
+
 ROOT = Path(__file__).resolve().parent.parent
 # MRCLAM Dataset 6, next to the project (../shared/datasets), or where LMSIM_MRCLAM6 says; tests skip without it.
 DATASET6 = Path(os.environ.get("LMSIM_MRCLAM6") or ROOT.parent / "shared" / "datasets" / "mrclam6")
 SCHEMAS = ROOT / "schemas"
 # The demos of a test advertise their router in a run directory of the test session's own, so a tool a test
 # starts without --connect never finds a demo someone else runs on this machine (lmsim_zenoh.runtime.runfile).
+# Each pytest-xdist worker has one of its own: a tool of one worker's test must not find the other's demo.
 os.environ.setdefault("LMSIM_RUN_DIR", tempfile.mkdtemp(prefix="lmsim-test-run-"))
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.makedirs(os.environ["LMSIM_RUN_DIR"], mode=0o700, exist_ok=True)
+    os.environ["LMSIM_RUN_DIR"] = tempfile.mkdtemp(prefix=f"{os.environ['PYTEST_XDIST_WORKER']}-",
+                                                   dir=os.environ["LMSIM_RUN_DIR"])
 
 
 class LogicCtx:
