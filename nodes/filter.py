@@ -23,7 +23,7 @@ from lmsim_zenoh.core.config import DEFAULT_NOISE, NOISE_PROFILES, SIGMA_MAX, No
 from lmsim_zenoh.core.options import OptionError, comma_list, opt
 from lmsim_zenoh.filters import FILTERS, Filter, make_filter, noise_covariances
 from lmsim_zenoh.runtime.filter_runner import FilterLogic
-from lmsim_zenoh.runtime.node import NodeDef, Port, check_robot
+from lmsim_zenoh.runtime.node import NodeDef, Port, check_robot, robot_option
 from lmsim_zenoh.wire import protocol as P
 
 DEFAULT_KIND = "ekf_slam"
@@ -202,4 +202,4 @@ NODE = NodeDef(
                        *(Port(f"{P.FILTER_SMOOTHED}/{name}") for kind, name in o.specs() if FILTERS[kind].smooths)),
     make=_make,
     name=lambda o: "filter-" + "-".join(n for _, n in o.specs()),
-    options_for=options_for)
+    options_for=options_for, robot=robot_option)

@@ -38,7 +38,7 @@ from lmsim_zenoh.core.fleet import TOUR_STREAM, robot_stream
 from lmsim_zenoh.core.motion import Constraints
 from lmsim_zenoh.core.options import comma_list, opt
 from lmsim_zenoh.core.tour import Tour, TourConfig
-from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port, check_robot
+from lmsim_zenoh.runtime.node import LogicBase, NodeDef, Out, Port, check_robot, robot_option
 from lmsim_zenoh.runtime.pacing import FOLLOW_S, Follower, FollowPacing
 from lmsim_zenoh.runtime.retry import Backoff
 from lmsim_zenoh.wire import protocol as P
@@ -361,4 +361,4 @@ NODE = NodeDef(
     + tuple(Port(f"{P.FILTER_STATE}/{n}", observe=True, keep=1024, newest=True)
             for n in (o.followed() if o.fast else ())),
     outputs=lambda o: (Port(P.CMD),),
-    make=TrajectoryLogic)
+    make=TrajectoryLogic, robot=robot_option)

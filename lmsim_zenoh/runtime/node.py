@@ -339,8 +339,10 @@ class RobotLogic:
 class NodeDef:
     """Everything that defines a node kind. ``inputs``/``outputs`` may depend on the options
     (the filter node's state keys are named by its options). ``robot``: the fleet robot the options say the
-    node serves (its ``robot`` option, 0 without one); for robot k >= 1 the runtimes put its per-robot ports on
-    ``robot/<k>/...`` (:meth:`wire_inputs`, :meth:`wire_outputs`, :meth:`make_logic`, :class:`RobotLogic`)."""
+    node serves, declared by the nodes that serve one (``robot=robot_option``: their ``--robot``); for robot
+    k >= 1 the runtimes put its per-robot ports on ``robot/<k>/...`` (:meth:`wire_inputs`,
+    :meth:`wire_outputs`, :meth:`make_logic`, :class:`RobotLogic`). Not derived from any option named
+    ``robot``: the dataset node's ``--robot`` is a subject of the recording, played under today's keys."""
 
     command: str
     summary: str
@@ -351,7 +353,7 @@ class NodeDef:
     name: Callable[[Any], str] = field(default=lambda o: "")  # default liveliness name from the options
     options_for: Callable[[list[str] | dict[str, Any]], type] | None = None  # options type from argv / table
     one_shot: bool = False  # a command that asks once and ends (lmsim goal): see Tool.one_shot
-    robot: Callable[[Any], int] = field(default=robot_option)
+    robot: Callable[[Any], int] = field(default=lambda o: 0)
 
     def options_type(self, given: list[str] | dict[str, Any] | None = None) -> type:
         return self.options_for(given or []) if self.options_for is not None else self.options
