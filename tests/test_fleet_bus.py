@@ -209,7 +209,10 @@ def test_kill_9_of_one_robots_filter_holds_the_others_no_longer_than_its_tours_l
     wait_for(fired.is_set, 120, "robot 1's filter to reach the kill step")
     assert filters[1].wait(30) == -signal.SIGKILL
     watch.undeclare()
-    passed = kill_step + lead + 8 + 50  # beyond anything robot 1's dead filter could allow through its tour's lead
+    # On a loaded machine the callback that kills may run well after the filter passed kill_step: measure from
+    # where it really died (its states still in flight arrive within the margin)
+    dead_at = max(cap.steps(keys[1]))
+    passed = dead_at + lead + 8 + 50  # beyond anything robot 1's dead filter could allow through its tour's lead
     wait_for(lambda: max(cap.steps(keys[0])) >= passed, 120, "robot 0 to go on while robot 1's filter is dead")
     assert max(cap.steps(keys[1])) < passed  # (robot 1's filter was dead meanwhile)
     again = procs.start("filter", "--connect", router, "--type", "ekf_slam", "--robot", "1", name="filter1-again")
