@@ -177,15 +177,19 @@ def _sightings(meas: np.ndarray, barcodes: dict[int, int], landmark_ids: np.ndar
     return per_step, counts
 
 
-def load_mrclam(directory: Path, robot: int, dt: float = 0.02) -> MrclamRun:
-    """Robot ``robot`` of the MRCLAM dataset in ``directory`` on fixed steps of ``dt`` seconds."""
+def _open(directory: Path, dt: float) -> tuple[Path, dict[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """A dataset directory's barcodes and surveyed landmarks, once ``dt`` and the directory are checked."""
     directory = Path(directory)
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
     if not directory.is_dir():
         raise ValueError(f"{directory}: not a directory")
-    barcodes = read_barcodes(directory)
-    ids, xy, sd = read_landmarks(directory)
+    return directory, read_barcodes(directory), read_landmarks(directory)
+
+
+def load_mrclam(directory: Path, robot: int, dt: float = 0.02) -> MrclamRun:
+    """Robot ``robot`` of the MRCLAM dataset in ``directory`` on fixed steps of ``dt`` seconds."""
+    directory, barcodes, (ids, xy, sd) = _open(directory, dt)
     if robot not in barcodes.values() or robot in set(ids.tolist()):
         raise ValueError(f"{directory / BARCODES}: robot {robot} is not a robot subject of this dataset")
     stem = directory / f"Robot{robot}"
@@ -257,13 +261,7 @@ def load_mrclam_fleet(directory: Path, robots: tuple[int, ...] | None = None, dt
     on the common steps (the stamps of all the robots rebased on one microsecond): a fleet of one robot is
     that robot's ``load_mrclam`` run. ``counts`` sums the robots' counts, plus the robot sightings used
     and those outside the steps."""
-    directory = Path(directory)
-    if not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
-    if not directory.is_dir():
-        raise ValueError(f"{directory}: not a directory")
-    barcodes = read_barcodes(directory)
-    ids, xy, sd = read_landmarks(directory)
+    directory, barcodes, (ids, xy, sd) = _open(directory, dt)
     known = robot_subjects(barcodes, ids)
     fleet = known if robots is None else tuple(sorted(set(robots)))
     if not fleet or any(r not in known for r in fleet):

@@ -31,6 +31,7 @@ import numpy as np
 
 from lmsim_zenoh.core import motion, sensing
 from lmsim_zenoh.core.geometry import wrap
+from lmsim_zenoh.filters.ekf_loc import KnownMap
 from lmsim_zenoh.filters.gating import OUTLIER_GATE, READMIT, OutlierGate, inflation, mahalanobis2
 
 MIN_SEPARATION = 1e-6  # m: a sighting of a robot whose estimate is on the sighting robot's is not linearised
@@ -54,7 +55,7 @@ def _covs(M, n: int, what: str) -> np.ndarray:
     return np.array(M)
 
 
-class CoopEkf:
+class CoopEkf(KnownMap):
     """The joint EKF of :mod:`this module <lmsim_zenoh.filters.coop_ekf>`. Robots are indices 0..N-1."""
 
     name = "coop_ekf"
@@ -75,14 +76,8 @@ class CoopEkf:
         self.gates = [OutlierGate(float(self.options.outlier_gate), int(self.options.readmit)) for _ in range(self.n)]
         self.robot_used = 0
         self.robot_gated = 0
-        self._map_ids = np.zeros(0, dtype=np.int64)
-        self._map_xy = np.zeros((0, 2))
-        self._index: dict[int, int] = {}
+        KnownMap.set_true_landmarks(self, np.zeros(0, dtype=np.int64), np.zeros((0, 2)))  # none yet
 
-    def set_true_landmarks(self, ids: np.ndarray, xy: np.ndarray) -> None:
-        self._map_ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
-        self._map_xy = np.asarray(xy, dtype=float).reshape(-1, 2).copy()
-        self._index = {int(i): k for k, i in enumerate(self._map_ids)}
 
     def _block(self, k: int) -> slice:
         if not 0 <= k < self.n:

@@ -41,7 +41,20 @@ from lmsim_zenoh.filters.gating import (
 )
 
 
-class EkfLoc(Filter):
+class KnownMap:
+    """The true landmark map a localization filter is given: ids, positions and each id's row."""
+
+    _map_ids: np.ndarray
+    _map_xy: np.ndarray
+    _index: dict[int, int]
+
+    def set_true_landmarks(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        self._map_ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
+        self._map_xy = np.asarray(xy, dtype=float).reshape(-1, 2).copy()
+        self._index = {int(i): k for k, i in enumerate(self._map_ids)}
+
+
+class EkfLoc(KnownMap, Filter):
     """Pose-only EKF using the true landmark positions."""
 
     name = "ekf_loc"
@@ -62,14 +75,8 @@ class EkfLoc(Filter):
         self.x = self.init_pose.copy()
         self.x[2] = wrap(self.x[2])
         self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)
-        self._map_ids = np.zeros(0, dtype=np.int64)
-        self._map_xy = np.zeros((0, 2))
-        self._index: dict[int, int] = {}
+        KnownMap.set_true_landmarks(self, np.zeros(0, dtype=np.int64), np.zeros((0, 2)))  # none yet
 
-    def set_true_landmarks(self, ids: np.ndarray, xy: np.ndarray) -> None:
-        self._map_ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
-        self._map_xy = np.asarray(xy, dtype=float).reshape(-1, 2).copy()
-        self._index = {int(i): k for k, i in enumerate(self._map_ids)}
 
     def predict(self, fwd: float, ang: float) -> None:
         self.x, self.P = motion.propagate(self.x, self.P, fwd, ang, self.V)
