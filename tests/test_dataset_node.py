@@ -34,6 +34,13 @@ def dataset(tmp_path_factory) -> Path:
     return write_dataset(tmp_path_factory.mktemp("mrclam") / "ds", duration=50.0)  # about 2,450 steps
 
 
+@pytest.fixture(scope="module")
+def long_dataset(tmp_path_factory) -> Path:
+    """About 9,800 steps: a node killed at step 1,200 is killed mid-run even when the kill lands late (a loaded
+    machine runs the test's callback a second or more after the step; the 2,450 steps are 0.6 s of a run)."""
+    return write_dataset(tmp_path_factory.mktemp("mrclam") / "long", duration=200.0)
+
+
 def _lmsim(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "lmsim_zenoh", *args], capture_output=True, text=True, cwd=cwd,
                           timeout=120)
@@ -92,9 +99,10 @@ def test_demo_through_the_bus_and_inproc_write_the_same_files(dataset):
 
 
 @pytest.mark.parametrize("node,key", [("filters", "filter/state/ekf_slam"), ("dataset", "sim/truth/pose")])
-def test_kill_9_mid_run_ends_bit_identical(tmp_path, dataset, node, key):
+def test_kill_9_mid_run_ends_bit_identical(tmp_path, long_dataset, node, key):
     """The dataset node keeps the sim's history (a filter restarted mid-run catches up) and journal (a dataset node
     restarted mid-run publishes its steps again and goes on): the same files as an uninterrupted run."""
+    dataset = long_dataset
     args = ("--dataset", f"mrclam:{dataset}", "--robot", "2")
     clean = execute(RunSpec("clean", "ekf_demo.toml", None, None, 0, None, dataset=f"mrclam:{dataset}", robot=2),
                     "inproc")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import time
@@ -335,16 +336,27 @@ def test_malformed_payloads_on_every_key_do_not_crash_it(procs: Procs, router: s
             P.PLAN_GOAL]
     with Bus(BusConfig(connect=(router,), mode="client"), "test") as bus:
         pubs = {k: bus.publisher(k) for k in keys}
-        raw = {k: bus.session.declare_publisher(k) for k in keys}  # bytes as they are, no encoding
+        import zenoh
+
+        # bytes as they are, no encoding; blocking, so a loaded machine's full queue does not drop them
+        raw = {k: bus.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in keys}
         for pub in pubs.values():
             pub.wait_matched(5.0)
         # The raw publishers too: a latched key's encoded publisher can match before a plain one does.
         wait_for(lambda: all(pub.matching_status.matching for pub in raw.values()), 10, "raw publishers matched")
-        for k, pub in raw.items():
-            for payload in _garbage_for(k):
-                pub.put(payload)
-        wait_for(lambda: all(f"malformed payload on {k}" in procs.log(viewer) for k in keys), 60,
-                 "the viewer to drop the garbage of every key")
+
+        sent = [-math.inf]
+
+        def dropped_all() -> bool:  # every 2 s, the garbage again for each key the viewer has not reported yet
+            missing = [k for k in keys if f"malformed payload on {k}" not in procs.log(viewer)]
+            if missing and time.monotonic() - sent[0] > 2.0:
+                sent[0] = time.monotonic()
+                for k in missing:
+                    for payload in _garbage_for(k):
+                        raw[k].put(payload)
+            return not missing
+
+        wait_for(dropped_all, 60, "the viewer to drop the garbage of every key")
         assert viewer.poll() is None, procs.log(viewer)
         # Valid data afterwards is still logged.
         pubs[P.TRUTH_LANDMARKS].put(P.TruthLandmarks(np.arange(3), np.array([[1.0, 1.0], [2, 2], [3, 3]])))
