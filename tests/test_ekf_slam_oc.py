@@ -120,7 +120,8 @@ def test_dataset6_robots_the_plain_ekf_lost(robot):
 
 def test_phi_covariance_is_the_dense_product():
     from lmsim_zenoh.core import motion
-    from lmsim_zenoh.filters.ekf_slam import _phi_cov
+
+    _phi_cov = motion.phi_cov_step
 
     rng = np.random.default_rng(2)
     A = rng.normal(size=(3, 3))

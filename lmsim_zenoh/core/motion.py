@@ -71,16 +71,24 @@ def jacobians(pose: np.ndarray, fwd: float) -> tuple[np.ndarray, np.ndarray]:
 def pose_cov_step(P: np.ndarray, V: np.ndarray, fwd: float, c: float, s: float) -> np.ndarray:
     """F P F^T + G V G^T, symmetrised, for the 3x3 pose covariance P and the heading's (cos, sin) = (c, s).
 
-    F = [[1, 0, -fwd s], [0, 1, fwd c], [0, 0, 1]] and G = [[c, 0], [s, 0], [0, 1]] (:func:`jacobians`),
-    multiplied out in Python floats: for 3x3 matrices numpy's per-call cost was the whole cost of a
+    F = [[1, 0, -fwd s], [0, 1, fwd c], [0, 0, 1]] and G = [[c, 0], [s, 0], [0, 1]] (:func:`jacobians`):
+    :func:`phi_cov_step` with F's off-diagonals.
+    """
+    return phi_cov_step(P, V, -fwd * s, fwd * c, c, s)
+
+
+def phi_cov_step(P: np.ndarray, V: np.ndarray, a: float, b: float, c: float, s: float) -> np.ndarray:
+    """Phi P Phi^T + G V G^T, symmetrised, Phi = [[1, 0, a], [0, 1, b], [0, 0, 1]], G = [[c, 0], [s, 0], [0, 1]]
+    (the EKF's F, or the observability-constrained EKF's Phi, whose off-diagonals differ).
+
+    Multiplied out in Python floats: for 3x3 matrices numpy's per-call cost was the whole cost of a
     prediction (the dead-reckoning filter's predict took 15 us, 6 us with this, in one benchmark run).
     """
-    a, b = -fwd * s, fwd * c
     (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = np.asarray(P, dtype=float).reshape(3, 3).tolist()
     v00, v01, v10, v11 = np.asarray(V, dtype=float).reshape(4).tolist()
-    q00, q01, q02 = p00 + a * p20, p01 + a * p21, p02 + a * p22  # F P
+    q00, q01, q02 = p00 + a * p20, p01 + a * p21, p02 + a * p22  # Phi P
     q10, q11, q12 = p10 + b * p20, p11 + b * p21, p12 + b * p22
-    r00, r01, r02 = q00 + a * q02 + c * c * v00, q01 + b * q02 + c * s * v00, q02 + c * v01  # (F P) F^T + G V G^T
+    r00, r01, r02 = q00 + a * q02 + c * c * v00, q01 + b * q02 + c * s * v00, q02 + c * v01  # (Phi P) Phi^T + G V G^T
     r10, r11, r12 = q10 + a * q12 + s * c * v00, q11 + b * q12 + s * s * v00, q12 + s * v01
     r20, r21, r22 = p20 + a * p22 + c * v10, p21 + b * p22 + s * v10, p22 + v11
     o01, o02, o12 = 0.5 * (r01 + r10), 0.5 * (r02 + r20), 0.5 * (r12 + r21)

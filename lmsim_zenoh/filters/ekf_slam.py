@@ -186,7 +186,7 @@ class EkfSlam(SlamAssociation, Filter):
             # Phi N_k = N_k+1: the linearised motion keeps the global rotation unobservable (with F it is
             # the same except by the last update's correction of the position).
             a, b = -(y1 - self._prior[1]), x1 - self._prior[0]
-            P[:3, :3] = _phi_cov(P[:3, :3], self.V, a, b, c, s)
+            P[:3, :3] = motion.phi_cov_step(P[:3, :3], self.V, a, b, c, s)
         else:
             P[:3, :3] = motion.pose_cov_step(P[:3, :3], self.V, fwd, c, s)
         if self._n:  # P_xm <- F P_xm: rows 0 and 1 gain a and b times row 2
@@ -410,20 +410,6 @@ class EkfSlam(SlamAssociation, Filter):
         return Estimate(self._x[:3].copy(), 0.5 * (Pxx + Pxx.T), self._ids[slots], self._x.take(xy),
                         lcov.reshape(-1, 2, 2), "filter" if self.association == "nearest" else "truth",
                         self.outliers.stats())
-
-
-def _phi_cov(P: np.ndarray, V: np.ndarray, a: float, b: float, c: float, s: float) -> np.ndarray:
-    """Phi P Phi^T + G V G^T, Phi = [[1, 0, a], [0, 1, b], [0, 0, 1]], G = [[c, 0], [s, 0], [0, 1]], symmetrised:
-    :func:`~lmsim_zenoh.core.motion.pose_cov_step` with Phi's off-diagonals given (in Python floats, as there)."""
-    (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = P.tolist()
-    v00, v01, v10, v11 = V.reshape(4).tolist()
-    q00, q01, q02 = p00 + a * p20, p01 + a * p21, p02 + a * p22  # Phi P
-    q10, q11, q12 = p10 + b * p20, p11 + b * p21, p12 + b * p22
-    r00, r01, r02 = q00 + a * q02 + c * c * v00, q01 + b * q02 + c * s * v00, q02 + c * v01  # (Phi P) Phi^T + G V G^T
-    r10, r11, r12 = q10 + a * q12 + s * c * v00, q11 + b * q12 + s * s * v00, q12 + s * v01
-    r20, r21, r22 = p20 + a * p22 + c * v10, p21 + b * p22 + s * v10, p22 + v11
-    o01, o02, o12 = 0.5 * (r01 + r10), 0.5 * (r02 + r20), 0.5 * (r12 + r21)
-    return np.array([[r00, o01, o02], [o01, r11, o12], [o02, o12, r22]])
 
 
 def _constrain(Hs: np.ndarray, prior: list[float], first: np.ndarray) -> None:
