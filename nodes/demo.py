@@ -207,7 +207,7 @@ def _run(o: DemoOptions, bc: BusConfig, plan: RunPlan) -> int:
         gaps = mcatch = None
         if mcap is not None:  # live: subscribed before the nodes start; what they miss is fetched as lmsim record does
             subscribe_recording(bus, mcap, ("**",), live=True)
-            gaps = RecordingGaps(mcap, lambda k: True)
+            gaps = RecordingGaps(mcap, lambda k: True, bus, run=lambda: rec.init.run if rec.init else None)
             mcatch = CatchUp(bus, gaps.lacking, gaps.deliver, run=lambda: rec.init.run if rec.init else None,
                              log=log).start()
         bus.announce()

@@ -26,6 +26,7 @@ from lmsim_zenoh.core.options import WORDS, opt
 from lmsim_zenoh.runtime.bus import Bus, BusConfig, UsageError
 from lmsim_zenoh.runtime.catchup import CatchUp
 from lmsim_zenoh.runtime.node import Tool
+from lmsim_zenoh.runtime.retry import fetch_answer
 from lmsim_zenoh.tools.mcap_io import CHUNK_SIZE, COMPRESSION, FLUSH_S, McapWriter, key_counts
 from lmsim_zenoh.wire import protocol as P
 
@@ -121,32 +122,58 @@ def subscribe_recording(bus: Bus, writer: McapWriter, patterns: tuple[str, ...],
 
 
 QUIET_S = 1.0  # a key that recorded no new step this long is asked for the steps up to the newest sim/meas
+PROBE_S = 2.0  # a quiet key's history is asked how far it is at most this often
+PROBE_TIMEOUT_S = 2.0
 
 
 class RecordingGaps:
     """What a recording lacks of the per-step keys with an on-disk history (``protocol.stored``): the holes
     below each key's newest step, and once a key has been quiet for QUIET_S, the steps up to the newest
-    ``sim/meas`` (the run's progress). Fed to :class:`~lmsim_zenoh.runtime.catchup.CatchUp`; what it fetches
-    is recorded like a live payload (a step already recorded is not written twice)."""
+    ``sim/meas`` (the run's progress) and up to the newest step its own history says it keeps (asked every
+    PROBE_S: a recorder whose live feed stopped altogether, after its links were closed, still learns that the
+    run went on). Fed to :class:`~lmsim_zenoh.runtime.catchup.CatchUp`; what it fetches is recorded like a live
+    payload (a step already recorded is not written twice)."""
 
-    def __init__(self, writer: McapWriter, accept: Callable[[str], bool]) -> None:
-        self.writer, self.accept = writer, accept
+    def __init__(self, writer: McapWriter, accept: Callable[[str], bool], bus: Any = None,
+                 run: Callable[[], str | None] = lambda: None) -> None:
+        self.writer, self.accept, self.bus, self.run = writer, accept, bus, run
+        self.heard: dict[str, int] = {}  # key -> the newest step its history said it keeps
+        self._probed: dict[str, float] = {}
 
     def lacking(self, now: float) -> dict[str, np.ndarray]:
         w = self.writer
         with w._lock:
             tops = {k: t for k, t in w.top_step.items() if P.stored(k) and not k.startswith(P.FILTER_SMOOTHED)
                     and self.accept(k)}
+            quiet = {k for k in tops if now - w.t_top.get(k, now) >= QUIET_S}
+        for k in sorted(quiet):
+            self._probe(k, tops[k])
+        with w._lock:
             run_top = w.top_step.get(P.MEAS, 0)
             out = {}
             for k, top in tops.items():
-                hi = max(top, run_top) if now - w.t_top.get(k, now) >= QUIET_S else top
+                top = w.top_step.get(k, top)
+                hi = max(top, run_top, self.heard.get(k, 0)) if k in quiet else top
                 have = w.steps.get(k, set())
                 miss = np.array([s for s in range(1, hi + 1) if s not in have], np.int64) if len(have) < hi else \
                     np.zeros(0, np.int64)
                 if miss.size:
                     out[k] = miss
         return out
+
+    def _probe(self, key: str, top: int) -> None:
+        """Ask ``key``'s history for the step after ``top`` (delivered if it has it) and how far it is; what it
+        says is taken at most MAX_AHEAD beyond ``top`` (a forged answer cannot make the recording lack
+        unbounded steps)."""
+        t = time.monotonic()  # not ``now``: a caller may ask with now = inf (everything counts as quiet)
+        if self.bus is None or t - self._probed.get(key, -PROBE_S) < PROBE_S:
+            return
+        self._probed[key] = t
+        msgs, res = fetch_answer(self.bus, P.Fetch(key, top + 1, top + 1, self.run()), log, PROBE_TIMEOUT_S)
+        for m in msgs:
+            self.deliver(key, m)
+        if res.last is not None and res.last > self.heard.get(key, 0):
+            self.heard[key] = min(res.last, top + P.MAX_AHEAD)
 
     def deliver(self, key: str, msg: Any) -> None:
         with self.writer._lock:
@@ -191,7 +218,7 @@ def run(o: RecordOptions, bc: BusConfig) -> int:
                 subscribe_recording(bus, writer, patterns, live=o.live)
                 bus.announce()
                 if not o.live:  # what the live subscriptions miss (paused, cut off) is fetched from the histories
-                    gaps = RecordingGaps(writer, lambda k: _intersects(patterns, k))
+                    gaps = RecordingGaps(writer, lambda k: _intersects(patterns, k), bus)
                     catch = CatchUp(bus, gaps.lacking, gaps.deliver, log=log).start()
                 log.info("recording %s to %s", " ".join(patterns), o.out)
                 last = time.monotonic()

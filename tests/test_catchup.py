@@ -12,7 +12,9 @@ import time
 import numpy as np
 from conftest import wait_for
 
+from lmsim_zenoh.nodes.record import RecordingGaps
 from lmsim_zenoh.runtime.catchup import PASSED_TRIES, CatchUp, ranges
+from lmsim_zenoh.tools.mcap_io import McapWriter
 from lmsim_zenoh.tools.scoring import QUIET_S, Recorder
 from lmsim_zenoh.wire import protocol as P
 
@@ -159,3 +161,49 @@ def test_a_viewer_recording_paused_for_10_s_mid_run_ends_with_every_step(tmp_pat
     for entity in ("/world/truth/pose", "/world/filters/ekf_slam/pose", "/world/filters/naive/pose"):
         got = set(temporal_steps(by[entity]).tolist())
         assert want <= got, (entity, len(want - got), sorted(want - got)[:10])
+
+
+class MarkerBus(HistoryBus):
+    """A history that ends each answer with its marker: ``last``, its newest step (``last_override``: a
+    forged one)."""
+
+    def __init__(self, held: dict[str, dict[int, object]], last_override: int | None = None) -> None:
+        super().__init__(held)
+        self.last_override = last_override
+
+    def fetch_answer(self, f: P.Fetch, timeout: float = 10.0) -> tuple[list, P.Fetched]:
+        msgs = self.fetch(f, timeout)
+        last = self.last_override or max(self.held.get(f.key, {0: None}))
+        return msgs, P.Fetched(f.lo, f.hi, len(msgs), (), True, True, last)
+
+
+def _meas(step: int) -> P.Meas:
+    return P.Meas(step, step * 0.1, np.array([1.0, 0.0]), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), run=RUN)
+
+
+def test_a_recording_whose_live_feed_stopped_learns_from_the_histories_that_the_run_went_on(tmp_path):
+    """``lmsim record`` after its links were closed and its subscriptions never delivered again: the quiet
+    keys' histories are asked how far they are, and every step is fetched; a forged 'newest step' is taken
+    at most MAX_AHEAD beyond what was recorded."""
+    steps, live = 600, 100
+    held = {P.MEAS: {s: _meas(s) for s in range(1, steps + 1)},
+            "filter/state/ekf": {s: _state(s) for s in range(1, steps + 1)}}
+    for forged, want in ((None, steps), (10**12, live + P.MAX_AHEAD)):
+        w = McapWriter(tmp_path / f"{forged}.mcap", flush_s=None)
+        for s in range(1, live + 1):
+            w.write(P.MEAS, P.encode(held[P.MEAS][s]))
+            w.write("filter/state/ekf", P.encode(held["filter/state/ekf"][s]))
+        assert RecordingGaps(w, lambda k: True).lacking(time.monotonic() + 5) == {}  # no bus: nothing to learn
+        gaps = RecordingGaps(w, lambda k: True, MarkerBus(held, forged))
+        lacking = gaps.lacking(time.monotonic() + 5)
+        assert {k: (int(v[0]), int(v[-1])) for k, v in lacking.items()} == \
+            {k: (live + 1, want) for k in held}
+        if forged is None:
+            c = CatchUp(gaps.bus, gaps.lacking, gaps.deliver)
+
+            def complete(c: CatchUp = c, w: McapWriter = w) -> bool:
+                c.round(time.monotonic() + 5)
+                return all(len(w.steps.get(k, ())) == steps for k in held)
+
+            wait_for(complete, 30, "every step fetched")
+        w.close()

@@ -79,7 +79,10 @@ def test_a_recorder_paused_for_10_s_mid_run_ends_with_every_step(tmp_path, procs
         return {k: int(n) for k, n in re.findall(r"([\w/]+) (\d+)", lines[-1].split(" messages: ")[1])} \
             if lines else {}
 
-    wait_for(lambda: all(recorded().get(k, 0) >= steps for k in keys), 60, "the recorder to have every step")
+    try:
+        wait_for(lambda: all(recorded().get(k, 0) >= steps for k in keys), 60, "the recorder to have every step")
+    except TimeoutError:
+        pytest.fail(f"the recorder lacks steps: {recorded()}\n--- record:\n{procs.log(rec)[-4000:]}")
     assert "caught up: every step of the per-step keys" in procs.log(rec)  # it was behind, and caught up
     assert procs.stop(rec, timeout=30) == 0, procs.log(rec)
     got: dict[str, set[int]] = {}
