@@ -2,6 +2,7 @@
 
     python benchmarks/mrclam_filters.py DIR [--robots 1 2 3 4 5] [--filters ...] [--dt 0.02]
                                            [--noise-scale 1.0] [--steps N] [--json OUT]
+                                           [--odometry-fit [SECONDS ...]] [--cmd-scale FWD ANG] [--truth-start]
 
 Each robot's log is parsed onto fixed steps (lmsim_zenoh.core.mrclam.load_mrclam), its noise calibrated
 from the ground truth (lmsim_zenoh.core.calibration.calibrate: the per-step variance of 5 s odometry windows, the
@@ -12,6 +13,14 @@ end: position ATE (RMSE), the mean and median 3-DOF pose NEES (steps with a sing
 the landmark RMSE of the last estimate (by id), graph_slam's smoothed ATE, the outlier gate's counts and the
 filter's steps/s (its own predict/update/estimate calls). Prints one markdown table per robot and the
 medians over the robots.
+
+Diagnosis of the odometry (these use the Vicon truth, which no filter may: they are what-ifs, not results):
+``--odometry-fit`` prints, per robot, the commands fitted to the truth over windows of the given lengths
+(forward speed scale; angular rate scale and bias) and the heading they give up to the first sighting against
+the truth's, and runs no filter; ``--cmd-scale FWD ANG`` multiplies every forward and angular command (a constant
+odometry calibration, e.g. a fitted one) before the noise calibration and the runs; ``--truth-start`` scales the
+commanded turns before the first sighting so that the heading there is the truth's (the one thing the global
+rotation of a SLAM solution with only the start pose known rests on).
 """
 
 from __future__ import annotations
@@ -22,6 +31,7 @@ import logging
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +82,46 @@ def run_filter(kind: str, run: MrclamRun, V: np.ndarray, W: np.ndarray, steps: i
     return out
 
 
+def fit_odometry(run: MrclamRun, window: int) -> dict:
+    """The commands against the Vicon truth over consecutive windows of ``window`` steps (diagnosis).
+
+    Per window: the true heading change against the commanded one and the window's length (least squares:
+    angular scale and bias, rad/s), and the true displacement along the window's mean heading against the
+    commanded distance (forward scale; the chord of a turn is shorter than its arc, by about turn^2 / 24).
+    A delay between command and motion moves part of a short turn into the next window, which biases the
+    angular scale low on short windows (MRCLAM's turns are 0.2-0.5 s pulses); the forward commands are near
+    constant, so their scale is not. Also the heading change up to the first sighting, commanded and true."""
+    if window < 1 or window > run.steps:
+        raise ValueError(f"a window of {window} steps does not fit a run of {run.steps}")
+    poses = np.vstack([run.init_pose, run.truth])
+    th = np.unwrap(poses[:, 2])
+    n = (run.steps // window) * window
+    ends = np.arange(0, n + 1, window)
+    dth = np.diff(th[ends])
+    d = np.diff(poses[ends, :2], axis=0)
+    mid = th[ends[:-1]] + 0.5 * dth
+    fwd = d[:, 0] * np.cos(mid) + d[:, 1] * np.sin(mid)
+    cmd = run.cmd[:n].reshape(-1, window, 2).sum(axis=1) * run.dt
+    (ang_scale, bias), *_ = np.linalg.lstsq(np.column_stack([cmd[:, 1], np.full(len(dth), window * run.dt)]),
+                                            dth, rcond=None)
+    first = next((k for k, s in enumerate(run.sightings) if s.size), run.steps)
+    fwd_scale = float(fwd @ cmd[:, 0] / (cmd[:, 0] @ cmd[:, 0]))
+    return {"robot": run.robot, "window_s": window * run.dt, "fwd_scale": fwd_scale, "ang_scale": float(ang_scale),
+            "ang_bias": float(bias), "first_sighting": first,
+            "heading_cmd": float(run.cmd[:first, 1].sum() * run.dt), "heading_true": float(th[first] - th[0])}
+
+
+def truth_start(run: MrclamRun) -> MrclamRun:
+    """``run`` with the angular commands before the first sighting scaled so that the heading they give there is
+    the truth's (a what-if that uses the truth: diagnosis only)."""
+    f = fit_odometry(run, 1)
+    if f["heading_cmd"] == 0.0:
+        return run
+    cmd = run.cmd.copy()
+    cmd[:f["first_sighting"], 1] *= f["heading_true"] / f["heading_cmd"]
+    return replace(run, cmd=cmd)
+
+
 def _f(x: float | None, digits: int = 3) -> str:
     return "–" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
 
@@ -100,6 +150,25 @@ def medians(rows: list[dict]) -> str:
     return out
 
 
+def odometry_fits(a: argparse.Namespace) -> int:
+    """``--odometry-fit``: one markdown table row per robot and window length."""
+    out = ("| robot | window (s) | forward scale | angular scale | angular bias (rad/s) | first sighting (step) | "
+           "heading there, commanded | true |\n|---|---|---|---|---|---|---|---|\n")
+    try:
+        for robot in a.robots:
+            run = load_mrclam(a.dir, robot, a.dt)
+            for w in a.odometry_fit or (1.0, 5.0):
+                f = fit_odometry(run, round(w / a.dt))
+                out += (f"| {robot} | {f['window_s']:g} | {f['fwd_scale']:.4f} | {f['ang_scale']:.4f} | "
+                        f"{f['ang_bias']:.5f} | {f['first_sighting']} | {f['heading_cmd']:.3f} | "
+                        f"{f['heading_true']:.3f} |\n")
+    except (OSError, ValueError) as e:
+        print(f"mrclam_filters: {e}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dir", type=Path, help="the dataset directory (Barcodes.dat, RobotN_*.dat, ...)")
@@ -109,12 +178,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise-scale", type=float, default=1.0, help="multiplies the four calibrated sigmas")
     ap.add_argument("--steps", type=int, default=None, help="only the first N steps of each robot")
     ap.add_argument("--json", type=Path, default=None, help="also write every row to this file")
+    ap.add_argument("--odometry-fit", type=float, nargs="*", default=None, metavar="SECONDS",
+                    help="diagnosis: fit the commands to the truth over windows of these lengths (default 1 5) and "
+                         "run no filter")
+    ap.add_argument("--cmd-scale", type=float, nargs=2, default=None, metavar=("FWD", "ANG"),
+                    help="what-if: multiply the forward and angular commands before calibrating and running")
+    ap.add_argument("--truth-start", action="store_true",
+                    help="what-if using the truth: the turns before the first sighting give the true heading there")
     a = ap.parse_args(argv)
+    if a.odometry_fit is not None:
+        return odometry_fits(a)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     rows = []
     try:
         for robot in a.robots:
             run = load_mrclam(a.dir, robot, a.dt)
+            if a.cmd_scale is not None:
+                run = replace(run, cmd=run.cmd * np.array(a.cmd_scale))
+            if a.truth_start:
+                run = truth_start(run)
             noise = calibrate(run).profile()
             V, W = noise_covariances(noise)
             V, W = V * a.noise_scale**2, W * a.noise_scale**2
