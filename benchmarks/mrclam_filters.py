@@ -17,7 +17,8 @@ medians over the robots.
 Diagnosis of the odometry (these use the Vicon truth, which no filter may: they are what-ifs, not results):
 ``--odometry-fit`` prints, per robot, the commands fitted to the truth over windows of the given lengths
 (forward speed scale; angular rate scale and bias) and the heading they give up to the first sighting against
-the truth's, and runs no filter; ``--cmd-scale FWD ANG`` multiplies every forward and angular command (a constant
+the truth's, then the true/commanded heading change of the robots' isolated turns by their length, and runs no
+filter; ``--cmd-scale FWD ANG`` multiplies every forward and angular command (a constant
 odometry calibration, e.g. a fitted one) before the noise calibration and the runs; ``--truth-start`` scales the
 commanded turns before the first sighting so that the heading there is the truth's (the one thing the global
 rotation of a SLAM solution with only the start pose known rests on).
@@ -111,6 +112,27 @@ def fit_odometry(run: MrclamRun, window: int) -> dict:
             "heading_cmd": float(run.cmd[:first, 1].sum() * run.dt), "heading_true": float(th[first] - th[0])}
 
 
+def turn_pulses(run: MrclamRun, quiet: int = 50, merge: int = 5) -> np.ndarray:
+    """The isolated turns of ``run`` (diagnosis): (n, 3) rows of duration (s), commanded and true heading change.
+
+    A turn is a run of steps with a nonzero angular command (gaps of up to ``merge`` steps joined), with at least
+    ``quiet`` steps without one on both sides; its true heading change is taken from 10 steps before it to
+    ``quiet`` steps after (the vehicle answers late), so it holds the straight driving's heading noise too."""
+    th = np.unwrap(np.r_[run.init_pose[2], run.truth[:, 2]])
+    on = np.flatnonzero(run.cmd[:, 1] != 0.0)
+    if on.size == 0:
+        return np.zeros((0, 3))
+    groups = np.split(on, np.flatnonzero(np.diff(on) > merge) + 1)
+    rows = []
+    for i, g in enumerate(groups):
+        s, e = int(g[0]), int(g[-1]) + 1
+        before = s - int(groups[i - 1][-1]) - 1 if i else s
+        after = int(groups[i + 1][0]) - e if i + 1 < len(groups) else run.steps - e
+        if before >= quiet and after >= quiet:
+            rows.append(((e - s) * run.dt, run.cmd[s:e, 1].sum() * run.dt, th[e + quiet] - th[max(s - 10, 0)]))
+    return np.array(rows).reshape(-1, 3)
+
+
 def truth_start(run: MrclamRun) -> MrclamRun:
     """``run`` with the angular commands before the first sighting scaled so that the heading they give there is
     the truth's (a what-if that uses the truth: diagnosis only)."""
@@ -151,9 +173,10 @@ def medians(rows: list[dict]) -> str:
 
 
 def odometry_fits(a: argparse.Namespace) -> int:
-    """``--odometry-fit``: one markdown table row per robot and window length."""
+    """``--odometry-fit``: one markdown table row per robot and window length; the isolated turns by length."""
     out = ("| robot | window (s) | forward scale | angular scale | angular bias (rad/s) | first sighting (step) | "
            "heading there, commanded | true |\n|---|---|---|---|---|---|---|---|\n")
+    pulses = []
     try:
         for robot in a.robots:
             run = load_mrclam(a.dir, robot, a.dt)
@@ -162,9 +185,20 @@ def odometry_fits(a: argparse.Namespace) -> int:
                 out += (f"| {robot} | {f['window_s']:g} | {f['fwd_scale']:.4f} | {f['ang_scale']:.4f} | "
                         f"{f['ang_bias']:.5f} | {f['first_sighting']} | {f['heading_cmd']:.3f} | "
                         f"{f['heading_true']:.3f} |\n")
+            pulses.append(turn_pulses(run))
     except (OSError, ValueError) as e:
         print(f"mrclam_filters: {e}", file=sys.stderr)
         return 2
+    print(out)
+    p = np.vstack(pulses)
+    out = ("| isolated turns of (s) | turns | true / commanded: median | quartiles | sum of true / sum of commanded |\n"
+           "|---|---|---|---|---|\n")
+    for lo, hi in ((0.0, 0.3), (0.3, 0.6), (0.6, 1.2), (1.2, 3.0), (3.0, math.inf)):
+        m = (p[:, 0] >= lo) & (p[:, 0] < hi) & (p[:, 1] != 0.0)
+        if m.any():
+            g = p[m, 2] / p[m, 1]
+            out += (f"| {lo:g}–{hi:g} | {int(m.sum())} | {np.median(g):.3f} | {np.percentile(g, 25):.3f}–"
+                    f"{np.percentile(g, 75):.3f} | {p[m, 2].sum() / p[m, 1].sum():.3f} |\n")
     print(out)
     return 0
 

@@ -19,7 +19,7 @@ from lmsim_zenoh.core.mrclam import MrclamRun, load_mrclam
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
-from mrclam_filters import fit_odometry, truth_start  # noqa: E402
+from mrclam_filters import fit_odometry, truth_start, turn_pulses  # noqa: E402
 
 
 def calibrated_run(fwd_scale: float, ang_scale: float, bias: float, steps: int = 6000, dt: float = 0.02) -> MrclamRun:
@@ -61,6 +61,28 @@ def test_truth_start_gives_the_true_heading_at_the_first_sighting_only() -> None
     np.testing.assert_array_equal(after.cmd[:, 0], run.cmd[:, 0])
     with pytest.raises(ValueError, match="does not fit"):
         fit_odometry(run, run.steps + 1)
+
+
+def test_turn_pulses_are_the_isolated_turns_and_what_they_executed() -> None:
+    steps, dt = 2000, 0.02
+    cmd = np.zeros((steps, 2))
+    cmd[:, 0] = 0.1
+    cmd[200:225, 1] = -0.4  # 0.5 s, executed at half
+    cmd[228:230, 1] = -0.4  # 3 steps later: the same turn
+    cmd[600:610, 1] = 0.5  # 0.2 s, executed in full
+    cmd[640:650, 1] = 0.5  # 30 steps later: neither is isolated
+    cmd[1000:1100, 1] = 0.2  # 2 s, executed in full
+    gain = np.ones(steps)
+    gain[200:230] = 0.5
+    pose, truth = np.zeros(3), np.zeros((steps, 3))
+    for k in range(steps):
+        pose = motion.move(pose, cmd[k, 0] * dt, gain[k] * cmd[k, 1] * dt)
+        truth[k] = pose
+    run = MrclamRun(robot=1, dt=dt, t0=0.0, init_pose=np.zeros(3), landmark_ids=np.array([6]),
+                    landmark_xy=np.zeros((1, 2)), cmd=cmd, truth=truth, sightings=[np.zeros((0, 3))] * steps,
+                    counts={})
+    p = turn_pulses(run)
+    np.testing.assert_allclose(p, [[0.6, -0.216, -0.108], [2.0, 0.4, 0.4]], atol=1e-9)
 
 
 def test_command_line(tmp_path: Path) -> None:
