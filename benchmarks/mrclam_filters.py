@@ -3,6 +3,7 @@
     python benchmarks/mrclam_filters.py DIR [--robots 1 2 3 4 5] [--filters ...] [--dt 0.02]
                                            [--noise-scale 1.0] [--steps N] [--json OUT]
                                            [--odometry-fit [SECONDS ...]] [--cmd-scale FWD ANG] [--truth-start]
+                                           [--self-fit PASSES]
 
 Each robot's log is parsed onto fixed steps (lmsim_zenoh.core.mrclam.load_mrclam), its noise calibrated
 from the ground truth (lmsim_zenoh.core.calibration.calibrate: the per-step variance of 5 s odometry windows, the
@@ -21,7 +22,8 @@ the truth's, then the true/commanded heading change of the robots' isolated turn
 filter; ``--cmd-scale FWD ANG`` multiplies every forward and angular command (a constant
 odometry calibration, e.g. a fitted one) before the noise calibration and the runs; ``--truth-start`` scales the
 commanded turns before the first sighting so that the heading there is the truth's (the one thing the global
-rotation of a SLAM solution with only the start pose known rests on).
+rotation of a SLAM solution with only the start pose known rests on); ``--self-fit PASSES`` scales the commands
+by the same fit made to graph_slam's own smoothed trajectory instead of the truth (a self-calibration).
 """
 
 from __future__ import annotations
@@ -91,7 +93,8 @@ def fit_odometry(run: MrclamRun, window: int) -> dict:
     commanded distance (forward scale; the chord of a turn is shorter than its arc, by about turn^2 / 24).
     A delay between command and motion moves part of a short turn into the next window, which biases the
     angular scale low on short windows (MRCLAM's turns are 0.2-0.5 s pulses); the forward commands are near
-    constant, so their scale is not. Also the heading change up to the first sighting, commanded and true."""
+    constant, so their scale is not. The angular scale and bias are told apart only if the turn rate varies
+    over the windows. Also the heading change up to the first sighting, commanded and true."""
     if window < 1 or window > run.steps:
         raise ValueError(f"a window of {window} steps does not fit a run of {run.steps}")
     poses = np.vstack([run.init_pose, run.truth])
@@ -142,6 +145,25 @@ def truth_start(run: MrclamRun) -> MrclamRun:
     cmd = run.cmd.copy()
     cmd[:f["first_sighting"], 1] *= f["heading_true"] / f["heading_cmd"]
     return replace(run, cmd=cmd)
+
+
+def own_calibration(run: MrclamRun, V: np.ndarray, W: np.ndarray, passes: int, window: int = 250) -> np.ndarray:
+    """(forward, angular) command scales fitted, as :func:`fit_odometry` does, to graph_slam's own smoothed
+    trajectory instead of the truth, ``passes`` times, each on the commands the last pass scaled: a
+    self-calibration that uses no truth (diagnosis: what a graph estimating its odometry scales would reach)."""
+    scale = np.ones(2)
+    empty = np.zeros((0, 3))
+    for _ in range(passes):
+        cur = replace(run, cmd=run.cmd * scale)
+        f = FILTERS["graph_slam"](cur.init_pose, V, W)
+        move = cur.cmd * cur.dt
+        for k in range(cur.steps):
+            f.predict(float(move[k, 0]), float(move[k, 1]))
+            s = cur.sightings[k] if cur.sightings[k].size else empty
+            f.update(s[:, 0].astype(np.int64), s[:, 1], s[:, 2])
+        fit = fit_odometry(replace(cur, truth=f.smoothed_trajectory()), window)
+        scale = scale * np.array([fit["fwd_scale"], fit["ang_scale"]])
+    return scale
 
 
 def _f(x: float | None, digits: int = 3) -> str:
@@ -217,6 +239,9 @@ def main(argv: list[str] | None = None) -> int:
                          "run no filter")
     ap.add_argument("--cmd-scale", type=float, nargs=2, default=None, metavar=("FWD", "ANG"),
                     help="what-if: multiply the forward and angular commands before calibrating and running")
+    ap.add_argument("--self-fit", type=int, default=0, metavar="PASSES",
+                    help="what-if without the truth: scale the commands by a fit to graph_slam's own smoothed "
+                         "trajectory (5 s windows), PASSES times, then run")
     ap.add_argument("--truth-start", action="store_true",
                     help="what-if using the truth: the turns before the first sighting give the true heading there")
     a = ap.parse_args(argv)
@@ -234,6 +259,13 @@ def main(argv: list[str] | None = None) -> int:
             noise = calibrate(run).profile()
             V, W = noise_covariances(noise)
             V, W = V * a.noise_scale**2, W * a.noise_scale**2
+            if a.self_fit > 0:
+                scale = own_calibration(run, V, W, a.self_fit)
+                log.info("robot %d: commands scaled by %.4f %.4f (fitted to graph_slam's smoothed trajectory)",
+                         robot, *scale)
+                run = replace(run, cmd=run.cmd * scale)
+                V, W = noise_covariances(calibrate(run).profile())
+                V, W = V * a.noise_scale**2, W * a.noise_scale**2
             steps = run.steps if a.steps is None else min(a.steps, run.steps)
             log.info("robot %d: %d steps, sigmas fwd %.5f ang %.5f range %.4f bearing %.5f (x %g)", robot, steps,
                      noise.sigma_fwd, noise.sigma_ang, noise.sigma_range, noise.sigma_bearing, a.noise_scale)

@@ -4,6 +4,8 @@ sighting, the command line; on Dataset 6 (when present) robot 5's start as docs/
 
 from __future__ import annotations
 
+import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -94,6 +96,29 @@ def test_command_line(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, str(BENCH / "mrclam_filters.py"), str(d), "--robots", "1",
                         "--odometry-fit", "1000"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "does not fit" in r.stderr
+
+
+def test_what_ifs_run_graph_slam(tmp_path: Path) -> None:
+    """--cmd-scale changes the run (a scaled odometry scores differently), --self-fit fits a forward scale near 1
+    to a log whose odometry is the true motion plus noise (its turn rate is constant, so the angular scale and
+    bias are not told apart there), --truth-start runs."""
+    d = write_dataset(tmp_path / "ds")
+
+    def bench(*args: str) -> tuple[dict, str]:
+        out = tmp_path / "rows.json"
+        r = subprocess.run([sys.executable, str(BENCH / "mrclam_filters.py"), str(d), "--robots", "1", "--filters",
+                            "graph_slam", "--json", str(out), *args], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        return json.loads(out.read_text())[0], r.stderr
+
+    plain, _ = bench()
+    scaled, _ = bench("--cmd-scale", "0.8", "1.1")
+    assert scaled["smoothed_ate"] != plain["smoothed_ate"]
+    _, log = bench("--self-fit", "1")
+    fwd, ang = (float(x) for x in log.split("commands scaled by ")[1].split()[:2])
+    assert abs(fwd - 1.0) < 0.05 and math.isfinite(ang)
+    start, _ = bench("--truth-start")
+    assert start["smoothed_ate"] is not None
 
 
 @pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MRCLAM Dataset 6 not present at {DATASET6}")
