@@ -15,7 +15,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -205,19 +205,8 @@ def open_writer(path: str, bc: BusConfig, **kw: Any) -> McapWriter:
         raise UsageError(f"--foxglove needs the [foxglove] extra (pip install 'lmsim-zenoh[foxglove]'): {e}") from None
 
 
-def observer_mode(bc: BusConfig) -> BusConfig:
-    """``bc`` as the router's client unless the user chose a mode, a listen endpoint or a config file. A
-    recording must not miss a step: a client's one link is to the router, re-dialled by itself within a second
-    after it was closed (its queue blocked while the recorder was paused or descheduled), whereas a peer's
-    direct links to the producers come back only when Zenoh's gossip meshes them again, which on a loaded
-    machine took over a minute (the paused-recorder test: every filter state lost after the pause, and no
-    history reachable, while the filter ran on; docs/faults.md#a-loaded-machine)."""
-    return bc if bc.mode or bc.listen or bc.zenoh_config else replace(bc, mode="client")
-
-
 def run(o: RecordOptions, bc: BusConfig) -> int:
     patterns = check_patterns(o.keys)
-    bc = observer_mode(bc)
     writer = open_writer(o.out, bc, chunk_size=o.chunk_size, compression=o.compression,
                          keep_msgpack=not o.json_only, flush_s=o.flush, metadata={"keys": " ".join(patterns)},
                          foxglove=o.foxglove)

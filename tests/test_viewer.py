@@ -358,13 +358,14 @@ def test_malformed_payloads_on_every_key_do_not_crash_it(procs: Procs, router: s
 
         wait_for(dropped_all, 60, "the viewer to drop the garbage of every key")
         assert viewer.poll() is None, procs.log(viewer)
-        # Valid data afterwards is still logged.
+        # Valid data afterwards is still logged (the filter's states last: one link to the router delivers in
+        # order, so once its status line counts them, what was put before is in too).
         pubs[P.TRUTH_LANDMARKS].put(P.TruthLandmarks(np.arange(3), np.array([[1.0, 1.0], [2, 2], [3, 3]])))
+        pubs[P.PLAN_PATH].put(P.PlanPath(10, 0.5, np.array([[0.0, 0.0], [1.0, 1.0]]), (1.0, 1.0)))
         for k in range(1, 11):
             pubs[P.TRUTH_POSE].put(truth(k))
             pubs["filter/state/bad"].put(state("bad", k))
-        pubs[P.PLAN_PATH].put(P.PlanPath(10, 0.5, np.array([[0.0, 0.0], [1.0, 1.0]]), (1.0, 1.0)))
-        time.sleep(1.0)
+        wait_for(lambda: "filter states bad=10" in procs.log(viewer), 60, "the viewer to log the valid data")
     assert viewer.poll() is None, procs.log(viewer)
     assert procs.stop(viewer) == 0, procs.log(viewer)
     text = procs.log(viewer)

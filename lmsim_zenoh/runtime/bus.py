@@ -183,11 +183,9 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
 
 
 def _set_mode(bc: BusConfig, conf: zenoh.Config, user_set: Callable[[str], bool]) -> str:
-    """The session's mode: the command line's, else the file's, else peer, or client when the way out is
-    another machine (see default_mode)."""
-    mode = bc.mode or ("" if user_set("mode") else default_mode(
-        list(bc.connect) or _endpoints(conf, "connect") or [DEFAULT_ROUTER],
-        bool(bc.listen) or user_set("listen/endpoints")))
+    """The session's mode: the command line's, else the file's, else client, or peer when the user gave a
+    listen endpoint (see default_mode)."""
+    mode = bc.mode or ("" if user_set("mode") else default_mode(bool(bc.listen) or user_set("listen/endpoints")))
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
     return mode or json.loads(conf.get_json("mode"))
@@ -242,19 +240,21 @@ def is_local_endpoint(ep: str, listening: bool = False) -> bool:
     return ip.is_loopback or (ip.is_unspecified and not listening)
 
 
-def default_mode(connect: list[str], listen_given: bool) -> str:
-    """``peer``, except ``client`` when a connect endpoint is on another machine and the user gave no
-    listen endpoint.
+def default_mode(listen_given: bool) -> str:
+    """``client`` (of the router it connects to), except ``peer`` when the user gave a listen endpoint.
 
     In Zenoh 1.10 a router does not relay between peers: the peers connected to it form one region,
-    assumed fully meshed, and the gateway never forwards within a region. Peers mesh by dialling the
-    locators gossiped to them, and ours listen on loopback only, so a peer meets peers on its own machine
-    only. A node on machine B connecting to a router on A must be that router's client to exchange
-    anything with A's peers.
+    assumed fully meshed, and a direct link between two of them that was closed (its queue blocked while
+    one was paused, in a debugger, or descheduled for the 5 s of ``LOCAL_BLOCKED_LINK_S``) comes back only
+    when gossip meshes them again. After a 7 s pause that did not happen within 8 s in 9 of 9 trials, where
+    a client was back in 0.2–1.1 s in 8 of 8 (``benchmarks/peer_pause.py``, interleaved), and a paused
+    ``lmsim record`` got no filter state for a minute while the filter ran on. A client's one link is to the router, which it re-dials
+    itself within a second (``RECONNECT``), and everything it missed meanwhile comes from the histories;
+    its traffic is also all through the router, where access control applies (peers link past it).
+    ``--mode peer`` (with ``--listen`` on an address the other peers reach) keeps the direct links, one hop
+    fewer, for a deployment that prefers speed to that recovery.
     """
-    if not listen_given and not all(is_local_endpoint(e) for e in connect):
-        return "client"
-    return "peer"
+    return "peer" if listen_given else "client"
 
 
 def _endpoints(conf: zenoh.Config, key: str) -> list[str]:
