@@ -246,11 +246,12 @@ def default_mode(listen_given: bool) -> str:
     In Zenoh 1.10 a router does not relay between peers: the peers connected to it form one region,
     assumed fully meshed, and a direct link between two of them that was closed (its queue blocked while
     one was paused, in a debugger, or descheduled for the 5 s of ``LOCAL_BLOCKED_LINK_S``) comes back only
-    when gossip meshes them again. After a 7 s pause that did not happen within 8 s in 9 of 9 trials, where
-    a client was back in 0.2–1.1 s in 8 of 8 (``benchmarks/peer_pause.py``, interleaved), and a paused
-    ``lmsim record`` got no filter state for a minute while the filter ran on. A client's one link is to the router, which it re-dials
-    itself within a second (``RECONNECT``), and everything it missed meanwhile comes from the histories;
-    its traffic is also all through the router, where access control applies (peers link past it).
+    when gossip meshes them again. After a 7 s pause, a peer got nothing sent after it resumed within 8 s
+    in 9 of 9 trials and within 60 s in 3 of 3, where a client was back in 0.2–1.1 s in 11 of 11
+    (``benchmarks/peer_pause.py``, interleaved); a paused ``lmsim record`` got no filter state for a minute
+    while the filter ran on. A client's one link is to the router, which it re-dials itself within a second
+    (``RECONNECT``), and what it missed meanwhile comes from the histories; all its traffic goes through the
+    router, where access control applies (peers link past it).
     ``--mode peer`` (with ``--listen`` on an address the other peers reach) keeps the direct links, one hop
     fewer, for a deployment that prefers speed to that recovery.
     """
