@@ -308,7 +308,8 @@ def _wait_recorded(mcap: McapWriter, rec: Recorder, steps: int, gaps: RecordingG
     keys = [P.MEAS, P.TRUTH_POSE] + [f"{P.FILTER_STATE}/{n}" for n in rec.progress()[1]]
     written, since = -1, time.monotonic()
     while time.monotonic() - since < MCAP_TAIL_S:
-        if all(mcap.top_step.get(k, -1) >= steps for k in keys) and (gaps is None or not gaps.lacking(math.inf)):
+        lacking = gaps is not None and gaps.lacking(math.inf, probe=False)  # the catch-up thread probes
+        if all(mcap.top_step.get(k, -1) >= steps for k in keys) and not lacking:
             return
         if (n := mcap.written()) != written:  # still writing: the deadline counts from its last payload
             written, since = n, time.monotonic()

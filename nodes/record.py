@@ -140,13 +140,15 @@ class RecordingGaps:
         self.heard: dict[str, int] = {}  # key -> the newest step its history said it keeps
         self._probed: dict[str, float] = {}
 
-    def lacking(self, now: float) -> dict[str, np.ndarray]:
+    def lacking(self, now: float, probe: bool = True) -> dict[str, np.ndarray]:
+        """By key, the steps the recording lacks at ``now``; ``probe``: ask the quiet keys' histories how far they
+        are (the catch-up thread does; a check of what is still lacking need not wait on the bus)."""
         w = self.writer
         with w._lock:
             tops = {k: t for k, t in w.top_step.items() if P.stored(k) and not k.startswith(P.FILTER_SMOOTHED)
                     and self.accept(k)}
             quiet = {k for k in tops if now - w.t_top.get(k, now) >= QUIET_S}
-        for k in sorted(quiet):
+        for k in sorted(quiet) if probe else ():
             self._probe(k, tops[k])
         with w._lock:
             run_top = w.top_step.get(P.MEAS, 0)
@@ -165,7 +167,7 @@ class RecordingGaps:
         """Ask ``key``'s history for the step after ``top`` (delivered if it has it) and how far it is; what it
         says is taken at most MAX_AHEAD beyond ``top`` (a forged answer cannot make the recording lack
         unbounded steps)."""
-        t = time.monotonic()  # not ``now``: a caller may ask with now = inf (everything counts as quiet)
+        t = time.monotonic()
         if self.bus is None or t - self._probed.get(key, -PROBE_S) < PROBE_S:
             return
         self._probed[key] = t

@@ -78,7 +78,6 @@ class CoopEkf(KnownMap):
         self.robot_gated = 0
         KnownMap.set_true_landmarks(self, np.zeros(0, dtype=np.int64), np.zeros((0, 2)))  # none yet
 
-
     def _block(self, k: int) -> slice:
         if not 0 <= k < self.n:
             raise ValueError(f"robot index {k} not in [0, {self.n})")

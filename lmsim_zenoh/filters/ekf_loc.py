@@ -77,7 +77,6 @@ class EkfLoc(KnownMap, Filter):
         self.P = np.zeros((3, 3)) if P0 is None else np.array(P0, dtype=float).reshape(3, 3)
         KnownMap.set_true_landmarks(self, np.zeros(0, dtype=np.int64), np.zeros((0, 2)))  # none yet
 
-
     def predict(self, fwd: float, ang: float) -> None:
         self.x, self.P = motion.propagate(self.x, self.P, fwd, ang, self.V)
 
