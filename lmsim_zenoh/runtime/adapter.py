@@ -373,6 +373,9 @@ class NodeRuntime:
             try:
                 pub.put(msg)
             except Exception:
+                if self.stop.is_set():  # a stop closes the session under a running chain: it ends, nothing failed
+                    q.clear()
+                    return
                 self._failed(src, "publish", key)
             n += 1
             if n % self.observe_every == 0 and self._between_deliveries():
